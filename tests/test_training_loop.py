@@ -1,0 +1,233 @@
+"""The training loop: exact resume, checkpoint rotation, lr warm-up, EMA arithmetic, export."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from training import checkpoint, loop
+from training.ema import EMA
+from training.lr import learning_rate
+
+
+# --- lr -----------------------------------------------------------------------------------
+
+
+def test_learning_rate_warms_up_linearly_then_stays():
+    lrs = [learning_rate(s, base_lr=1e-3, warmup_steps=4) for s in range(8)]
+    assert lrs[:4] == pytest.approx([2.5e-4, 5e-4, 7.5e-4, 1e-3])
+    assert lrs[4:] == [1e-3] * 4
+    assert learning_rate(0, base_lr=1e-3, warmup_steps=0) == 1e-3
+    with pytest.raises(ValueError, match="step"):
+        learning_rate(-1, base_lr=1e-3, warmup_steps=4)
+
+
+# --- EMA ----------------------------------------------------------------------------------
+
+
+def test_ema_halves_an_old_weight_after_one_half_life():
+    net = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        net.weight.fill_(0.0)
+    ema = EMA(net, half_life_samples=8, rampup=None)
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+    ema.update(net, batch_size=8)  # one half-life: 0.5 * 0 + 0.5 * 1
+    assert ema.shadow["weight"].item() == pytest.approx(0.5)
+    for _ in range(4):
+        ema.update(net, batch_size=2)  # another half-life in four steps
+    assert ema.shadow["weight"].item() == pytest.approx(0.75)
+    assert ema.samples_seen == 16
+
+
+def test_ema_rampup_caps_the_half_life_early_on():
+    net = torch.nn.Linear(1, 1, bias=False)
+    ema = EMA(net, half_life_samples=1e6, rampup=0.5)
+    # first step of 4 samples: half-life min(1e6, 0.5 * 4) = 2 samples -> beta = 0.5 ** 2
+    assert ema.decay(4) == pytest.approx(0.25)
+
+
+def test_ema_state_round_trip_and_copy_to():
+    net = torch.nn.Linear(3, 2)
+    ema = EMA(net, half_life_samples=10)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(1.0)
+    ema.update(net, batch_size=5)
+    other = EMA(torch.nn.Linear(3, 2), half_life_samples=99)
+    other.load_state_dict(ema.state_dict())
+    target = torch.nn.Linear(3, 2)
+    other.copy_to(target)
+    assert torch.equal(target.weight, ema.shadow["weight"])
+    assert other.samples_seen == 5 and other.half_life_samples == 10
+    with pytest.raises(ValueError, match="does not match"):
+        EMA(torch.nn.Linear(3, 2, bias=False), half_life_samples=1).load_state_dict(ema.state_dict())
+
+
+# --- the loop, on local stand-ins for the model, loss and data ------------------------------
+
+
+class TinyConfig:
+    def __init__(self, variant):
+        self.preset = "stand-in"
+        self.variant = variant
+
+
+class TinyModel(torch.nn.Module):
+    """forward(x (B,10,H,W), t (B,), cond) like a matview model, a few hundred parameters."""
+
+    def __init__(self, variant="unconditional"):
+        super().__init__()
+        self.config = TinyConfig(variant)
+        self.conv = torch.nn.Conv2d(10, 10, 3, padding=1)
+        self.time = torch.nn.Linear(1, 10)
+
+    def forward(self, x, t, cond=None):
+        return self.conv(x) + self.time(t.float()[:, None] / 1000)[:, :, None, None]
+
+
+def tiny_v_loss(model, x0, cond, t, noise):
+    alpha_bar = torch.cumprod(1 - torch.linspace(1e-4, 0.02, 1000), 0)[t][:, None, None, None]
+    a, b = alpha_bar.sqrt(), (1 - alpha_bar).sqrt()
+    return ((model(a * x0 + b * noise, t, cond) - (a * noise - b * x0)) ** 2).mean()
+
+
+class TinyBatches:
+    """Batches that are a function of (seed, step, rank), with the pipeline's state protocol."""
+
+    def __init__(self, *, batch_size, seed, rank, world_size, size=8):
+        self.batch_size, self.seed, self.rank, self.size = batch_size, seed, rank, size
+        self.step = 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        g = torch.Generator().manual_seed(self.seed * 7919 + self.step * 31 + self.rank)
+        self.step += 1
+        return {"x0": torch.rand(self.batch_size, 10, self.size, self.size, generator=g) * 2 - 1, "cond": None}
+
+    def state_dict(self):
+        return {"step": self.step}
+
+    def load_state_dict(self, state):
+        self.step = state["step"]
+
+
+@pytest.fixture
+def stand_ins(monkeypatch):
+    monkeypatch.setattr(loop, "_build", lambda preset, variant: TinyModel(variant))
+    monkeypatch.setattr(loop, "_loss_function", lambda: tiny_v_loss)
+
+
+def run(run_dir, max_steps, **overrides):
+    kwargs = dict(
+        run_dir=run_dir, data=TinyBatches, max_steps=max_steps, model_preset="stand-in", batch_size=4,
+        lr=1e-2, warmup_steps=2, weight_decay=0.01, ema_half_life_samples=8, grad_clip=0.5,
+        checkpoint_every=2, log_every=1, seed=3, device="cpu", progress=False, command=["test"],
+    )
+    kwargs.update(overrides)
+    return loop.training_loop(**kwargs)
+
+
+def final_state(run_dir):
+    return checkpoint.load_checkpoint(checkpoint.latest_checkpoint(run_dir))
+
+
+def assert_bit_equal(a, b, where="state"):
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            assert_bit_equal(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_bit_equal(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+def test_six_steps_equal_three_plus_three_resumed(tmp_path, stand_ins):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    run(straight, 6)
+    first = run(resumed, 3, checkpoint_every=100)  # only the final checkpoint, at step 3
+    assert first["step"] == 3 and checkpoint.list_checkpoints(resumed)[-1][0] == 3
+    out = run(resumed, 6)
+    assert out == {"step": 6, "samples_seen": 24, "run_dir": str(resumed)}
+    a, b = final_state(straight), final_state(resumed)
+    assert a["step"] == b["step"] == 6
+    for part in ("network", "ema", "optimizer"):
+        assert_bit_equal(a[part], b[part], part)
+    assert_bit_equal(a["ranks"][0]["data"], b["ranks"][0]["data"], "data")
+    # training changed the weights, and the EMA lags behind them
+    assert not torch.equal(a["network"]["conv.weight"], TinyModel().conv.weight)
+    assert not torch.equal(a["ema"]["shadow"]["conv.weight"], a["network"]["conv.weight"])
+    # the resumed log has each step once, with the same losses as the straight run
+    log_a, log_b = loop.read_log(straight), loop.read_log(resumed)
+    assert [e["step"] for e in log_b] == [1, 2, 3, 4, 5, 6]
+    assert [e["loss"] for e in log_a] == [e["loss"] for e in log_b]
+    assert [e["lr"] for e in log_a] == pytest.approx([5e-3, 1e-2, 1e-2, 1e-2, 1e-2, 1e-2])
+
+
+def test_rerun_of_a_finished_run_does_nothing_and_keeps_two_checkpoints(tmp_path, stand_ins):
+    run(tmp_path, 6)
+    assert [s for s, _ in checkpoint.list_checkpoints(tmp_path)] == [4, 6]
+    before = final_state(tmp_path)
+    assert run(tmp_path, 6)["step"] == 6
+    assert_bit_equal(before["network"], final_state(tmp_path)["network"])
+    assert not list(tmp_path.glob(".tmp-*"))
+    record = json.loads((tmp_path / "run.json").read_text())
+    assert record["model_preset"] == "stand-in" and record["command"] == ["test"]
+
+
+def test_resume_log_drops_lines_past_the_checkpoint(tmp_path, stand_ins):
+    run(tmp_path, 3, checkpoint_every=100)
+    with open(tmp_path / "log.jsonl", "a") as f:  # a crash after logging step 4 but before its checkpoint
+        f.write(json.dumps({"step": 4, "loss": 9.0}) + "\n")
+    run(tmp_path, 5, checkpoint_every=100)
+    assert [e["step"] for e in loop.read_log(tmp_path)] == [1, 2, 3, 4, 5]
+    assert loop.read_log(tmp_path)[3]["loss"] != 9.0
+
+
+def test_resume_refuses_other_settings(tmp_path, stand_ins):
+    run(tmp_path, 2)
+    with pytest.raises(ValueError, match="batch_size=4"):
+        run(tmp_path, 4, batch_size=8)
+
+
+def test_bad_arguments_are_named(tmp_path, stand_ins):
+    with pytest.raises(ValueError, match="precision"):
+        run(tmp_path, 2, precision="fp16")
+    with pytest.raises(ValueError, match="batch_size"):
+        run(tmp_path, 2, batch_size=0)
+
+
+def test_loss_decreases_on_a_learnable_task(tmp_path, stand_ins):
+    run(tmp_path, 40, lr=2e-2, checkpoint_every=40)
+    losses = [e["loss"] for e in loop.read_log(tmp_path)]
+    assert all(math.isfinite(x) for x in losses)
+    assert sum(losses[-5:]) / 5 < 0.8 * sum(losses[:5]) / 5
+
+
+def test_checkpoint_round_trips_nested_state(tmp_path):
+    import numpy as np
+
+    state = {
+        "optimizer": {"state": {0: {"step": torch.tensor(3.0)}}, "param_groups": [{"betas": (0.9, 0.99)}]},
+        "numpy": np.random.get_state(),
+        "python": __import__("random").getstate(),
+        "torch": torch.get_rng_state(),
+    }
+    back = checkpoint.load_checkpoint(checkpoint.save_checkpoint(state, tmp_path, 7))
+    assert back["optimizer"]["state"][0]["step"].item() == 3.0
+    assert back["optimizer"]["param_groups"][0]["betas"] == (0.9, 0.99)
+    assert back["python"] == state["python"]
+    assert back["numpy"][1].dtype == np.uint32 and (back["numpy"][1] == state["numpy"][1]).all()
+    (tmp_path / "checkpoint-00000009.safetensors").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="checkpoint-00000009"):
+        checkpoint.load_checkpoint(tmp_path / "checkpoint-00000009.safetensors")

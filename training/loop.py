@@ -1,0 +1,444 @@
+"""The training loop: one function, its keyword arguments documented (STYLE items 8-10).
+
+`training_loop(run_dir=..., ...)` trains a matview model with AdamW, a linear warm-up, an
+EMA of the weights and gradient clipping, on one process or under torchrun (DDP). It
+checkpoints into `run_dir`; running the same call again finds the newest checkpoint and
+continues exactly where it stopped, on the same data order. `export_ema(run_dir, dest)`
+turns a run's EMA weights into a matview checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+
+from training import checkpoint, distributed
+from training.ema import EMA
+from training.lr import learning_rate
+
+RUN_FILE = "run.json"
+LOG_FILE = "log.jsonl"
+PRECISIONS = ("fp32", "bf16")
+
+#: data(batch_size=, seed=, rank=, world_size=) -> an iterator of {"x0": (B,10,H,W), "cond": (B,k,H,W)|None}
+#: with state_dict()/load_state_dict(); a dict means keyword arguments for training.pipeline.TrainingBatches.
+DataSpec = dict | Callable[..., Iterator[dict]]
+
+
+def training_loop(
+    *,
+    run_dir: str | Path,
+    data: DataSpec,
+    max_steps: int,
+    model_preset: str = "small",
+    variant: str = "unconditional",
+    init_from: str | Path | None = None,
+    batch_size: int = 32,
+    lr: float = 2e-5,
+    warmup_steps: int = 1000,
+    weight_decay: float = 0.0,
+    adam_betas: tuple[float, float] = (0.9, 0.999),
+    ema_half_life_samples: float = 50_000,
+    ema_rampup: float | None = 0.05,
+    grad_clip: float | None = 1.0,
+    num_timesteps: int = 1000,
+    checkpoint_every: int = 500,
+    keep_checkpoints: int = 2,
+    log_every: int = 10,
+    seed: int = 0,
+    device: str = "auto",
+    precision: str = "fp32",
+    num_threads: int | None = None,
+    progress: bool = True,
+    config: dict | None = None,
+    command: list[str] | None = None,
+) -> dict:
+    """Train (or keep training) the model of `run_dir` up to `max_steps` optimiser steps.
+
+    Args:
+        run_dir: folder for run.json, log.jsonl and checkpoints; an existing run resumes.
+        data: training batches: keyword arguments for `training.pipeline.TrainingBatches`
+            (batch_size, seed, rank and world_size are added), or a callable taking those four
+            keywords and returning an iterator of {"x0": (b,10,H,W) model space,
+            "cond": (b,k,H,W) or None} with state_dict()/load_state_dict().
+        max_steps: optimiser steps to reach (a resumed run stops there too).
+        model_preset: network preset name (`matview.diffusion.network.PRESETS`).
+        variant: "unconditional", "colocated", "natural" or "flash-no-flash".
+        init_from: start a fresh run from these weights: a matview checkpoint (folder or
+            embedded name) or another training run folder (its EMA). A backbone is widened
+            to `variant`'s conditioning (zero-initialised new input channels).
+        batch_size: samples per optimiser step over all processes (split evenly).
+        lr: peak AdamW learning rate; warmup_steps: steps of its linear warm-up.
+        weight_decay, adam_betas: AdamW's other settings.
+        ema_half_life_samples: EMA half-life in training samples; ema_rampup caps it at
+            ema_rampup * samples seen while training is young (None: no cap).
+        grad_clip: clip the global gradient norm to this (None: no clipping, norm still logged).
+        num_timesteps: diffusion timesteps; training draws t uniformly from 0..num_timesteps-1.
+        checkpoint_every: steps between checkpoints (one is also written at max_steps);
+            keep_checkpoints: how many of the newest to keep.
+        log_every: steps between log lines (mean loss, lr, grad norm, samples/s).
+        seed: seeds model initialisation, data order, timesteps and noise.
+        device: "auto", "cpu", "cuda"; under torchrun each process takes its local GPU.
+        precision: "fp32", or "bf16" autocast of the forward pass (for GPUs).
+        num_threads: torch CPU threads per process (None: torch's default).
+        progress: show a tqdm bar (main process only).
+        config, command: recorded in run.json and in exported provenance.
+
+    Returns: {"step", "samples_seen", "run_dir"} at the end.
+    """
+    if max_steps < 0 or batch_size < 1 or checkpoint_every < 1 or log_every < 1:
+        raise ValueError(
+            "max_steps must be >= 0 and batch_size, checkpoint_every, log_every >= 1; got "
+            f"max_steps={max_steps}, batch_size={batch_size}, checkpoint_every={checkpoint_every}, log_every={log_every}"
+        )
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+    run_dir = Path(run_dir)
+    processes = distributed.start(device)
+    try:
+        if batch_size % processes.world_size:
+            raise ValueError(f"batch_size {batch_size} does not split evenly over {processes.world_size} processes")
+        return _train(
+            processes,
+            run_dir=run_dir,
+            data=data,
+            max_steps=max_steps,
+            model_preset=model_preset,
+            variant=variant,
+            init_from=init_from,
+            batch_size=batch_size,
+            lr=lr,
+            warmup_steps=warmup_steps,
+            weight_decay=weight_decay,
+            adam_betas=tuple(adam_betas),
+            ema_half_life_samples=ema_half_life_samples,
+            ema_rampup=ema_rampup,
+            grad_clip=grad_clip,
+            num_timesteps=num_timesteps,
+            checkpoint_every=checkpoint_every,
+            keep_checkpoints=keep_checkpoints,
+            log_every=log_every,
+            seed=seed,
+            precision=precision,
+            progress=progress,
+            config=config,
+            command=command if command is not None else list(sys.argv),
+        )
+    finally:
+        distributed.stop(processes)
+
+
+def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, model_preset, variant,
+           init_from, batch_size, lr, warmup_steps, weight_decay, adam_betas, ema_half_life_samples,
+           ema_rampup, grad_clip, num_timesteps, checkpoint_every, keep_checkpoints, log_every, seed,
+           precision, progress, config, command) -> dict:
+    device = processes.device
+    resume_from = checkpoint.latest_checkpoint(run_dir)
+    run_record = {
+        "model_preset": model_preset,
+        "variant": variant,
+        "init_from": None if init_from is None else str(init_from),
+        "batch_size": batch_size,
+        "seed": seed,
+        "world_size": processes.world_size,
+        "config": config,
+        "command": command,
+    }
+    if resume_from is not None:
+        _check_same_run(run_dir, run_record)
+    elif processes.is_main:
+        _write_json_atomic(run_dir / RUN_FILE, run_record)
+
+    _seed_everything(seed)  # every rank builds the same initial network
+    model = _initial_model(model_preset, variant, None if resume_from is not None else init_from)
+    network = model.to(device)
+    ema = EMA(network, half_life_samples=ema_half_life_samples, rampup=ema_rampup)
+    optimizer = torch.optim.AdamW(
+        network.parameters(), lr=learning_rate(0, base_lr=lr, warmup_steps=warmup_steps),
+        betas=adam_betas, weight_decay=weight_decay,
+    )
+    per_rank_batch = batch_size // processes.world_size
+    batches = _make_batches(data, batch_size=per_rank_batch, seed=seed, rank=processes.rank,
+                            world_size=processes.world_size)
+    _seed_everything(seed * 1_000_003 + processes.rank)
+
+    step = 0
+    if resume_from is not None:
+        state = checkpoint.load_checkpoint(resume_from)
+        if state["world_size"] != processes.world_size:
+            raise ValueError(
+                f"{resume_from} was written by {state['world_size']} processes; resume it with the same number "
+                f"(now {processes.world_size}) so the data order continues"
+            )
+        network.load_state_dict(state["network"])
+        ema.load_state_dict(state["ema"])
+        optimizer.load_state_dict(state["optimizer"])
+        rank_state = state["ranks"][processes.rank]
+        batches.load_state_dict(rank_state["data"])
+        _set_rng_state(rank_state["rng"])
+        step = int(state["step"])
+        if processes.is_main:
+            _truncate_log(run_dir / LOG_FILE, step)
+
+    trained = DistributedDataParallel(network, device_ids=[device.index] if device.type == "cuda" else None) \
+        if processes.distributed else network
+    loss_fn = _loss_function()
+    bar = _progress_bar(processes.is_main and progress, step, max_steps)
+    log_loss = torch.zeros((), device=device)
+    log_steps, log_start = 0, time.perf_counter()
+    grad_norm = torch.zeros((), device=device)
+
+    while step < max_steps:
+        batch = next(batches)
+        x0 = batch["x0"].to(device, non_blocking=True)
+        cond = batch.get("cond")
+        cond = None if cond is None else cond.to(device, non_blocking=True)
+        t, noise = _timesteps_and_noise(seed, step, processes.rank, x0, num_timesteps)
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            loss = loss_fn(trained, x0, cond, t.to(device), noise.to(device))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), grad_clip if grad_clip else math.inf)
+        step_lr = learning_rate(step, base_lr=lr, warmup_steps=warmup_steps)
+        for group in optimizer.param_groups:
+            group["lr"] = step_lr
+        optimizer.step()
+        ema.update(network, batch_size=batch_size)
+        step += 1
+        log_loss += loss.detach().float()
+        log_steps += 1
+        if bar is not None:
+            bar.update(1)
+
+        if step % log_every == 0 or step == max_steps:
+            mean_loss = float(distributed.mean_over_ranks(processes, log_loss / log_steps))
+            if not math.isfinite(mean_loss):
+                raise FloatingPointError(f"training loss became {mean_loss} by step {step} ({run_dir})")
+            elapsed = time.perf_counter() - log_start
+            entry = {
+                "step": step,
+                "samples": ema.samples_seen,
+                "loss": mean_loss,
+                "lr": step_lr,
+                "grad_norm": float(grad_norm),
+                "samples_per_s": log_steps * batch_size / max(elapsed, 1e-9),
+                "time": time.time(),
+            }
+            if processes.is_main:
+                _append_log(run_dir / LOG_FILE, entry)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{mean_loss:.4f}", refresh=False)
+            log_loss.zero_()
+            log_steps, log_start = 0, time.perf_counter()
+
+        if step % checkpoint_every == 0 or step == max_steps:
+            _save(processes, run_dir, step, network, ema, optimizer, batches, keep_checkpoints)
+
+    if bar is not None:
+        bar.close()
+    return {"step": step, "samples_seen": ema.samples_seen, "run_dir": str(run_dir)}
+
+
+def export_ema(run_dir: str | Path, dest: str | Path, *, command: list[str] | None = None) -> Path:
+    """Write the EMA weights of `run_dir`'s newest checkpoint as a matview checkpoint at `dest`.
+
+    dest gets config.json + model.safetensors (`matview.models.save`), with provenance: the
+    run's config and command, steps and samples trained, the checkpoint it came from.
+    """
+    from matview import models
+
+    run_dir = Path(run_dir)
+    model, record, state, source = _ema_model(run_dir)
+    provenance = {
+        "trained_by": "training.loop.training_loop",
+        "run": record,
+        "steps": int(state["step"]),
+        "samples_seen": int(state["ema"]["samples_seen"]),
+        "checkpoint": source.name,
+        "ema_half_life_samples": state["ema"]["half_life_samples"],
+        "export_command": command if command is not None else list(sys.argv),
+    }
+    models.save(model, dest, provenance=provenance)
+    return Path(dest)
+
+
+def _ema_model(run_dir: Path):
+    """(model with the EMA weights, run.json record, checkpoint state, checkpoint path)."""
+    source = checkpoint.latest_checkpoint(run_dir)
+    if source is None:
+        raise ValueError(f"{run_dir}: no checkpoint-*.safetensors; not a training run folder (or not started)")
+    record = _read_json(run_dir / RUN_FILE)
+    model = _build(record["model_preset"], record["variant"])
+    state = checkpoint.load_checkpoint(source)
+    ema = EMA(model, half_life_samples=state["ema"]["half_life_samples"])
+    ema.load_state_dict(state["ema"])
+    ema.copy_to(model)
+    return model, record, state, source
+
+
+# --- the model and the loss (matview's own pieces) ----------------------------------------
+
+
+def _build(preset: str, variant: str) -> nn.Module:
+    from matview import models
+
+    return models.build(preset, variant)
+
+
+def _initial_model(preset: str, variant: str, init_from: str | Path | None) -> nn.Module:
+    """A fresh model, or `init_from`'s weights widened to `variant` when starting a finetune."""
+    if init_from is None:
+        return _build(preset, variant)
+    from matview import models
+
+    source = Path(init_from)
+    if source.is_dir() and checkpoint.latest_checkpoint(source) is not None:
+        start = _ema_model(source)[0]
+    else:
+        start = models.load(init_from)
+    start_preset = getattr(start.config, "preset", None)
+    if start_preset is not None and start_preset != preset:
+        raise ValueError(f"init_from {init_from} is preset {start_preset!r}, but this run trains {preset!r}")
+    if getattr(start.config, "variant", None) != variant:
+        start = models.widen_input(start, variant)
+    return start
+
+
+def _loss_function() -> Callable:
+    from matview.diffusion.denoiser import v_loss
+
+    return v_loss
+
+
+# --- data, randomness ---------------------------------------------------------------------
+
+
+def _make_batches(data: DataSpec, **placement) -> Iterator[dict]:
+    if isinstance(data, dict):
+        from training.pipeline import TrainingBatches
+
+        return TrainingBatches(**data, **placement)
+    if callable(data):
+        return data(**placement)
+    raise ValueError(f"data must be a dict of TrainingBatches arguments or a callable, got {type(data).__name__}")
+
+
+def _timesteps_and_noise(seed: int, step: int, rank: int, x0: torch.Tensor, num_timesteps: int):
+    """t (b,) int64 and noise like x0, a pure function of (seed, step, rank), on the CPU."""
+    digest = hashlib.sha256(f"matview-train:{seed}:{step}:{rank}".encode()).digest()
+    generator = torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
+    t = torch.randint(0, num_timesteps, (x0.shape[0],), generator=generator)
+    noise = torch.randn(x0.shape, generator=generator, dtype=torch.float32)
+    return t, noise
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _rng_state() -> dict:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# --- checkpoints, run record, logs --------------------------------------------------------
+
+
+def _save(processes, run_dir: Path, step: int, network, ema, optimizer, batches, keep: int) -> None:
+    ranks = distributed.all_gather_objects(processes, {"data": batches.state_dict(), "rng": _rng_state()})
+    if processes.is_main:
+        state = {
+            "step": step,
+            "world_size": processes.world_size,
+            "network": network.state_dict(),
+            "ema": ema.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "ranks": ranks,
+        }
+        checkpoint.save_checkpoint(state, run_dir, step, keep=keep)
+    distributed.barrier(processes)
+
+
+def _check_same_run(run_dir: Path, record: dict) -> None:
+    saved = _read_json(run_dir / RUN_FILE)
+    for key in ("model_preset", "variant", "batch_size", "seed", "world_size"):
+        if saved.get(key) != record[key]:
+            raise ValueError(
+                f"{run_dir} holds a run with {key}={saved.get(key)!r}, this call asks for {record[key]!r}; "
+                "resume with the run's own settings or choose another --run-dir"
+            )
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: cannot read the run record ({error})") from error
+
+
+def _write_json_atomic(path: Path, value: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(value, f, indent=2, default=str)
+    os.replace(tmp, path)
+
+
+def _append_log(path: Path, entry: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(entry) + "\n")
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log lines past `step` (written after the checkpoint a resumed run starts from)."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".jsonl", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        f.write("".join(line + "\n" for line in kept))
+    os.replace(tmp, path)
+
+
+def read_log(run_dir: str | Path) -> list[dict]:
+    """The entries of a run's log.jsonl, oldest first."""
+    path = Path(run_dir) / LOG_FILE
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _progress_bar(enabled: bool, step: int, max_steps: int):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=max_steps, initial=step, unit="step", dynamic_ncols=True,
+                mininterval=1.0 if sys.stderr.isatty() else 30.0)
