@@ -1,0 +1,396 @@
+"""The session database: manual picks among ranked replicates, in one SQLite file (WAL mode).
+
+Layout: a *session* (one sitting of a user) holds *captures*; a capture is one run of the
+model on one or two input photos (variant, model id, sampler steps, camera distance) with its
+replicates (seed, render error, rank; rank 1 = lowest render error); a *pick* is the user's
+choice of one replicate of a capture, with a timestamp. A capture may be picked several times.
+
+Input photos are stored inside the database, deduplicated by sha256 (table `inputs`), so the
+file alone reproduces a session and a pick is written in the same transaction as its photo.
+Every write is one transaction (`BEGIN IMMEDIATE`): nothing half-written survives a crash, and
+two connections (processes or threads) may write at once; the loser waits for the lock.
+The schema version is SQLite's `user_version`; opening a file migrates it forward.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import numbers
+import sqlite3
+import threading
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+DEFAULT_FILENAME = "matview-session.sqlite"
+VARIANTS = ("colocated", "natural", "flash-no-flash")
+BUSY_TIMEOUT_S = 30.0
+
+SCHEMA_V1 = """
+CREATE TABLE inputs (
+    sha256 TEXT PRIMARY KEY,
+    bytes BLOB NOT NULL,
+    size INTEGER NOT NULL
+);
+CREATE TABLE sessions (
+    id INTEGER PRIMARY KEY,
+    name TEXT,
+    started_at TEXT NOT NULL
+);
+CREATE TABLE captures (
+    id INTEGER PRIMARY KEY,
+    session_id INTEGER NOT NULL REFERENCES sessions(id),
+    created_at TEXT NOT NULL,
+    variant TEXT NOT NULL,
+    model_id TEXT NOT NULL,
+    steps INTEGER NOT NULL CHECK (steps > 0),
+    camera_distance REAL NOT NULL CHECK (camera_distance > 0)
+);
+CREATE TABLE capture_inputs (
+    capture_id INTEGER NOT NULL REFERENCES captures(id),
+    position INTEGER NOT NULL,
+    path TEXT NOT NULL,
+    sha256 TEXT NOT NULL REFERENCES inputs(sha256),
+    PRIMARY KEY (capture_id, position)
+);
+CREATE TABLE replicates (
+    capture_id INTEGER NOT NULL REFERENCES captures(id),
+    seed INTEGER NOT NULL,
+    render_error REAL NOT NULL,
+    rank INTEGER NOT NULL CHECK (rank >= 1),
+    PRIMARY KEY (capture_id, seed),
+    UNIQUE (capture_id, rank)
+);
+CREATE TABLE picks (
+    id INTEGER PRIMARY KEY,
+    capture_id INTEGER NOT NULL,
+    seed INTEGER NOT NULL,
+    picked_at TEXT NOT NULL,
+    FOREIGN KEY (capture_id, seed) REFERENCES replicates(capture_id, seed)
+);
+CREATE INDEX picks_by_capture ON picks(capture_id);
+CREATE INDEX captures_by_session ON captures(session_id);
+"""
+MIGRATIONS = (SCHEMA_V1,)  # MIGRATIONS[v] takes a database from version v to v + 1
+SCHEMA_VERSION = len(MIGRATIONS)
+
+
+@dataclass(frozen=True)
+class Replicate:
+    """One candidate of a capture: its seed, its render error and its rank (1 = best)."""
+
+    seed: int
+    render_error: float
+    rank: int
+
+
+@dataclass(frozen=True)
+class InputRecord:
+    path: str
+    sha256: str
+
+
+@dataclass(frozen=True)
+class CaptureRecord:
+    id: int
+    session_id: int
+    created_at: str
+    variant: str
+    model_id: str
+    steps: int
+    camera_distance: float
+    inputs: tuple[InputRecord, ...]
+    replicates: tuple[Replicate, ...]  # ordered by rank
+
+
+@dataclass(frozen=True)
+class PickRecord:
+    id: int
+    capture_id: int
+    seed: int
+    rank: int
+    render_error: float
+    picked_at: str
+
+
+@dataclass(frozen=True)
+class AgreementStats:
+    """How the user's picks agree with the render-error ranking.
+
+    count: number of picks; rank1_rate: fraction of picks that were rank 1; mean_rank: mean
+    rank of the picked replicates; chance_rank1_rate: the rank-1 rate picking at random would
+    give (mean of 1/replicates). Rates and means are None when count is 0.
+    """
+
+    count: int
+    rank1_rate: float | None
+    mean_rank: float | None
+    chance_rank1_rate: float | None
+
+    @classmethod
+    def of(cls, picks: Sequence[tuple[int, int]]) -> AgreementStats:
+        """From (rank picked, number of replicates) pairs."""
+        if not picks:
+            return cls(0, None, None, None)
+        n = len(picks)
+        return cls(
+            count=n,
+            rank1_rate=sum(rank == 1 for rank, _ in picks) / n,
+            mean_rank=sum(rank for rank, _ in picks) / n,
+            chance_rank1_rate=sum(1 / replicates for _, replicates in picks) / n,
+        )
+
+
+@dataclass(frozen=True)
+class SessionStats:
+    overall: AgreementStats
+    by_variant: dict[str, AgreementStats]
+
+    def to_dict(self) -> dict:
+        return {"overall": asdict(self.overall), "by_variant": {v: asdict(s) for v, s in self.by_variant.items()}}
+
+
+def now_utc() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="microseconds")
+
+
+class SessionDB:
+    """The session database at `path` (default `./matview-session.sqlite`).
+
+    `create=False` refuses to make a new file (FileNotFoundError). Safe to share between
+    threads; use one SessionDB per process. Close it, or use it as a context manager.
+    """
+
+    def __init__(self, path: str | Path | None = None, *, create: bool = True):
+        self.path = Path(path) if path is not None else Path.cwd() / DEFAULT_FILENAME
+        if not create and not self.path.is_file():
+            raise FileNotFoundError(f"{self.path}: no session database there")
+        self._lock = threading.Lock()
+        try:
+            self._db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False)
+            self._db.execute("PRAGMA foreign_keys = ON")
+            self._db.execute("PRAGMA journal_mode = WAL")
+            self._db.execute("PRAGMA synchronous = FULL")
+            self._migrate()
+        except sqlite3.DatabaseError as error:
+            raise ValueError(f"{self.path}: not a usable matview session database ({error})") from error
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> SessionDB:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def schema_version(self) -> int:
+        return self._read("PRAGMA user_version")[0][0]
+
+    def _migrate(self) -> None:
+        with self._write():
+            version = self._db.execute("PRAGMA user_version").fetchone()[0]
+            if version > SCHEMA_VERSION:
+                raise ValueError(
+                    f"{self.path}: session database schema version {version} is newer than this matview's "
+                    f"({SCHEMA_VERSION}); upgrade matview"
+                )
+            for step in MIGRATIONS[version:]:
+                for statement in step.split(";"):
+                    if statement.strip():
+                        self._db.execute(statement)
+            self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+    def _write(self):
+        return _Transaction(self._db, self._lock)
+
+    # --- writing -----------------------------------------------------------------------------
+
+    def start_session(self, name: str | None = None) -> int:
+        """A new session; returns its id."""
+        with self._write():
+            return self._db.execute("INSERT INTO sessions (name, started_at) VALUES (?, ?)", (name, now_utc())).lastrowid
+
+    def add_capture(
+        self,
+        session_id: int,
+        *,
+        inputs: Sequence[str | Path],
+        variant: str,
+        model_id: str,
+        steps: int,
+        camera_distance: float,
+        replicates: Iterable[Replicate | Mapping],
+    ) -> int:
+        """Record a capture: its input photo file(s) (copied into the database), settings and
+        every replicate (Replicate or {"seed", "render_error", "rank"}, e.g. ranking.json's
+        entries). Returns the capture id."""
+        photos = [_read_input(path) for path in _check_inputs(inputs)]
+        checked = _check_replicates(replicates)
+        _check_settings(variant, model_id, steps, camera_distance)
+        with self._write():
+            if self._db.execute("SELECT 1 FROM sessions WHERE id = ?", (session_id,)).fetchone() is None:
+                raise ValueError(f"{self.path}: no session with id {session_id}")
+            capture_id = self._db.execute(
+                "INSERT INTO captures (session_id, created_at, variant, model_id, steps, camera_distance) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
+                (session_id, now_utc(), variant, model_id, int(steps), float(camera_distance)),
+            ).lastrowid
+            for position, (path, digest, data) in enumerate(photos):
+                self._db.execute(
+                    "INSERT OR IGNORE INTO inputs (sha256, bytes, size) VALUES (?, ?, ?)", (digest, data, len(data))
+                )
+                self._db.execute(
+                    "INSERT INTO capture_inputs (capture_id, position, path, sha256) VALUES (?, ?, ?, ?)",
+                    (capture_id, position, path, digest),
+                )
+            self._db.executemany(
+                "INSERT INTO replicates (capture_id, seed, render_error, rank) VALUES (?, ?, ?, ?)",
+                [(capture_id, r.seed, r.render_error, r.rank) for r in checked],
+            )
+            return capture_id
+
+    def record_pick(self, capture_id: int, seed: int) -> int:
+        """Record at once that the user chose replicate `seed` of capture `capture_id`; returns the pick id."""
+        with self._write():
+            known = self._db.execute(
+                "SELECT 1 FROM replicates WHERE capture_id = ? AND seed = ?", (capture_id, int(seed))
+            ).fetchone()
+            if known is None:
+                raise ValueError(f"{self.path}: capture {capture_id} has no replicate with seed {seed}")
+            return self._db.execute(
+                "INSERT INTO picks (capture_id, seed, picked_at) VALUES (?, ?, ?)", (capture_id, int(seed), now_utc())
+            ).lastrowid
+
+    # --- reading -----------------------------------------------------------------------------
+
+    def _read(self, sql: str, parameters: Sequence = ()) -> list[tuple]:
+        with self._lock:
+            return self._db.execute(sql, parameters).fetchall()
+
+    def sessions(self) -> list[tuple[int, str | None, str]]:
+        """(id, name, started_at) of every session, oldest first."""
+        return self._read("SELECT id, name, started_at FROM sessions ORDER BY id")
+
+    def captures(self, session_id: int | None = None) -> list[CaptureRecord]:
+        where, parameters = ("WHERE session_id = ?", (session_id,)) if session_id is not None else ("", ())
+        rows = self._read(
+            f"SELECT id, session_id, created_at, variant, model_id, steps, camera_distance FROM captures {where} ORDER BY id",
+            parameters,
+        )
+        records = []
+        for row in rows:
+            inputs = self._read("SELECT path, sha256 FROM capture_inputs WHERE capture_id = ? ORDER BY position", (row[0],))
+            replicates = self._read(
+                "SELECT seed, render_error, rank FROM replicates WHERE capture_id = ? ORDER BY rank", (row[0],)
+            )
+            records.append(
+                CaptureRecord(*row, inputs=tuple(InputRecord(*i) for i in inputs), replicates=tuple(Replicate(*r) for r in replicates))
+            )
+        return records
+
+    def picks(self, capture_id: int | None = None) -> list[PickRecord]:
+        where, parameters = ("WHERE p.capture_id = ?", (capture_id,)) if capture_id is not None else ("", ())
+        rows = self._read(
+            "SELECT p.id, p.capture_id, p.seed, r.rank, r.render_error, p.picked_at FROM picks p "
+            f"JOIN replicates r ON r.capture_id = p.capture_id AND r.seed = p.seed {where} ORDER BY p.id",
+            parameters,
+        )
+        return [PickRecord(*row) for row in rows]
+
+    def input_bytes(self, sha256: str) -> bytes:
+        """The stored copy of an input photo, by its sha256."""
+        rows = self._read("SELECT bytes FROM inputs WHERE sha256 = ?", (sha256,))
+        if not rows:
+            raise KeyError(f"{self.path}: no input photo with sha256 {sha256}")
+        return bytes(rows[0][0])
+
+    def stats(self) -> SessionStats:
+        """Agreement of the picks with the render-error ranking, overall and per variant."""
+        rows = self._read(
+            "SELECT c.variant, r.rank, (SELECT COUNT(*) FROM replicates a WHERE a.capture_id = p.capture_id) "
+            "FROM picks p JOIN replicates r ON r.capture_id = p.capture_id AND r.seed = p.seed "
+            "JOIN captures c ON c.id = p.capture_id ORDER BY p.id"
+        )
+        known_first = {variant: i for i, variant in enumerate(VARIANTS)}
+        variants = sorted({variant for variant, _, _ in rows}, key=lambda v: (known_first.get(v, len(VARIANTS)), v))
+        return SessionStats(
+            overall=AgreementStats.of([(rank, n) for _, rank, n in rows]),
+            by_variant={v: AgreementStats.of([(rank, n) for variant, rank, n in rows if variant == v]) for v in variants},
+        )
+
+
+class _Transaction:
+    """`with`: BEGIN IMMEDIATE … COMMIT, or ROLLBACK on any error; holds the connection's lock."""
+
+    def __init__(self, db: sqlite3.Connection, lock: threading.Lock):
+        self.db, self.lock = db, lock
+
+    def __enter__(self):
+        self.lock.acquire()
+        try:
+            self.db.execute("BEGIN IMMEDIATE")
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        finally:
+            self.lock.release()
+
+
+def _check_inputs(inputs: Sequence[str | Path]) -> list[Path]:
+    if isinstance(inputs, (str, Path)):
+        inputs = [inputs]
+    paths = [Path(p) for p in inputs]
+    if not 1 <= len(paths) <= 2:
+        raise ValueError(f"a capture has one or two input photos, got {len(paths)}")
+    return paths
+
+
+def _read_input(path: Path) -> tuple[str, str, bytes]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: input photo not found")
+    data = path.read_bytes()
+    return str(path.resolve()), hashlib.sha256(data).hexdigest(), data
+
+
+def _check_settings(variant: str, model_id: str, steps: int, camera_distance: float) -> None:
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    if not isinstance(model_id, str) or not model_id:
+        raise ValueError(f"model_id must be a non-empty string, got {model_id!r}")
+    if not isinstance(steps, numbers.Integral) or steps < 1:
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    if not isinstance(camera_distance, numbers.Real) or not math.isfinite(camera_distance) or camera_distance <= 0:
+        raise ValueError(f"camera_distance must be a positive number, got {camera_distance!r}")
+
+
+def _check_replicates(replicates: Iterable[Replicate | Mapping]) -> list[Replicate]:
+    checked = []
+    for entry in replicates:
+        if isinstance(entry, Mapping):
+            missing = {"seed", "render_error", "rank"} - entry.keys()
+            if missing:
+                raise ValueError(f"replicate {dict(entry)!r} lacks {', '.join(sorted(missing))}")
+            entry = Replicate(entry["seed"], entry["render_error"], entry["rank"])
+        if not all(isinstance(v, numbers.Integral) for v in (entry.seed, entry.rank)) or not -(2**63) <= entry.seed < 2**63:
+            raise ValueError(f"replicate seed and rank must be integers (seed within 64 bits), got {entry!r}")
+        if not isinstance(entry.render_error, numbers.Real) or not math.isfinite(entry.render_error):
+            raise ValueError(f"replicate render_error must be a finite number, got {entry!r}")
+        checked.append(Replicate(int(entry.seed), float(entry.render_error), int(entry.rank)))
+    if not checked:
+        raise ValueError("a capture needs at least one replicate")
+    seeds = [r.seed for r in checked]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"replicate seeds must be distinct, got {seeds}")
+    ranks = sorted(r.rank for r in checked)
+    if ranks != list(range(1, len(checked) + 1)):
+        raise ValueError(f"replicate ranks must be 1..{len(checked)} once each, got {ranks}")
+    return checked
