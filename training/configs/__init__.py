@@ -1,0 +1,152 @@
+"""Shipped training configs: one typed TrainingConfig per name (`python -m training.train --list`).
+
+The small configs train the embedded models on a CPU at 128²; the paper configs are the
+MatFusion recipe (DESIGN §6) for GPUs. Run folders default to `runs/<name>` under the current
+folder. This project's own training reads materials from `../shared/data/materials` relative to
+the repository root (DEFAULT_MATERIALS); elsewhere pass `--data material_dirs='["DIR"]'`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+#: this project's own training data (not part of the package): ../shared/data/materials
+DEFAULT_MATERIALS = str(REPO_ROOT.parent / "shared" / "data" / "materials")
+
+
+def _help(text: str, default: Any = dataclasses.MISSING, **kwargs):
+    if default is dataclasses.MISSING:
+        return field(metadata={"help": text}, **kwargs)
+    return field(default=default, metadata={"help": text}, **kwargs)
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Everything a training run needs; the fields map one to one onto `training_loop`."""
+
+    name: str = _help("config name")
+    description: str = _help("what this config trains", "")
+    run_dir: str = _help("run folder (checkpoints, logs); default runs/<name>", "")
+    model_preset: str = _help("network preset (matview.diffusion.network.PRESETS)", "small")
+    variant: str = _help("unconditional | colocated | natural | flash-no-flash", "unconditional")
+    init_from: str | None = _help("backbone to finetune from: matview model name/folder or run folder", None)
+    data: dict = _help("keyword arguments for training.pipeline.TrainingBatches", None,
+                       compare=False)
+    batch_size: int = _help("samples per optimiser step, over all processes", 8)
+    lr: float = _help("peak AdamW learning rate", 1e-4)
+    warmup_steps: int = _help("steps of linear lr warm-up", 100)
+    weight_decay: float = _help("AdamW weight decay", 0.0)
+    adam_betas: tuple = _help("AdamW betas", (0.9, 0.999))
+    ema_half_life_samples: float = _help("EMA half-life in training samples", 10_000)
+    ema_rampup: float | None = _help("cap the EMA half-life at this fraction of samples seen (none: off)", 0.05)
+    grad_clip: float | None = _help("clip the gradient norm to this (none: off)", 1.0)
+    max_steps: int = _help("optimiser steps to train to", 10_000)
+    checkpoint_every: int = _help("steps between checkpoints", 50)
+    keep_checkpoints: int = _help("newest checkpoints kept", 2)
+    log_every: int = _help("steps between log lines", 5)
+    seed: int = _help("seed of initialisation, data order and noise", 0)
+    device: str = _help("auto | cpu | cuda", "auto")
+    precision: str = _help("fp32 | bf16 (autocast, for GPUs)", "fp32")
+    num_threads: int | None = _help("torch CPU threads per process (none: torch default)", None)
+
+    def __post_init__(self):
+        if not self.run_dir:
+            object.__setattr__(self, "run_dir", str(Path("runs") / self.name))
+        object.__setattr__(self, "data", dict(self.data or {}))
+        object.__setattr__(self, "adam_betas", tuple(self.adam_betas))
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        out["adam_betas"] = list(self.adam_betas)
+        return out
+
+    def loop_arguments(self) -> dict:
+        """Keyword arguments for `training.loop.training_loop`."""
+        out = dataclasses.asdict(self)
+        del out["name"], out["description"]
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict) -> TrainingConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainingConfig keys {unknown}; known keys: {sorted(known)}")
+        if "name" not in values:
+            raise ValueError("a TrainingConfig needs a 'name'")
+        return cls(**values)
+
+
+def _small_data(variant: str) -> dict:
+    return {"resolution": 128, "material_dirs": [DEFAULT_MATERIALS], "variant": variant}
+
+
+def _paper_data(variant: str) -> dict:
+    return {"resolution": 256, "material_dirs": ["data/inria", "data/cc0"], "variant": variant}
+
+
+_SMALL = dict(model_preset="small", batch_size=8, lr=1e-4, warmup_steps=100, num_threads=2, device="cpu",
+              ema_half_life_samples=10_000, checkpoint_every=25, log_every=5)
+# DESIGN §6: AdamW lr 2e-5 with linear warm-up, batch 32, EMA; backbone 50 epochs, finetunes 19,
+# over the INRIA set (199,068) + 16 crops of 1,877 CC0 maps (30,032): 229,100 samples per epoch.
+_PAPER = dict(model_preset="paper", batch_size=32, lr=2e-5, warmup_steps=5_000, device="cuda",
+              precision="bf16", ema_half_life_samples=500_000, ema_rampup=0.05, checkpoint_every=2_000,
+              log_every=50)
+_PAPER_EPOCH_STEPS = 229_100 // 32
+
+
+def _configs() -> list[TrainingConfig]:
+    small_backbone = "small-unconditional"
+    paper_backbone = "runs/backbone-paper"
+    out = [
+        TrainingConfig(name="backbone-small", variant="unconditional", data=_small_data("unconditional"),
+                       max_steps=20_000, description="unconditional small backbone at 128² on a CPU "
+                       "(procedural + material-folder SVBRDFs); embedded as small-unconditional", **_SMALL),
+    ]
+    for variant in ("colocated", "natural", "flash-no-flash"):
+        out.append(TrainingConfig(
+            name=f"{variant}-small", variant=variant, init_from=small_backbone, data=_small_data(variant),
+            max_steps=20_000, description=f"{variant} small model finetuned from the embedded "
+            f"{small_backbone} backbone; embedded as small-{variant}", **_SMALL))
+    out.append(TrainingConfig(
+        name="backbone-paper", variant="unconditional", data=_paper_data("unconditional"),
+        max_steps=50 * _PAPER_EPOCH_STEPS, description="the paper's backbone (DESIGN §5-6) at 256² on GPUs: "
+        "50 epochs, ~255 h on 4 A40s in the paper", **_PAPER))
+    for variant in ("colocated", "natural", "flash-no-flash"):
+        out.append(TrainingConfig(
+            name=f"{variant}-paper", variant=variant, init_from=paper_backbone, data=_paper_data(variant),
+            max_steps=19 * _PAPER_EPOCH_STEPS, description=f"the paper's {variant} finetune: 19 epochs "
+            "from backbone-paper's EMA, on GPUs", **_PAPER))
+    return out
+
+
+CONFIGS: dict[str, TrainingConfig] = {config.name: config for config in _configs()}
+
+
+def resolve_config(name_or_path: str, *, overrides: dict | None = None,
+                   data_overrides: dict | None = None) -> TrainingConfig:
+    """A shipped config by name, or a JSON file's, with field and data overrides applied."""
+    if name_or_path in CONFIGS:
+        config = CONFIGS[name_or_path]
+    elif name_or_path.endswith(".json") or Path(name_or_path).is_file():
+        path = Path(name_or_path)
+        try:
+            values = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path}: cannot read the config JSON ({error})") from error
+        if not isinstance(values, dict):
+            raise ValueError(f"{path}: a config JSON must be an object of TrainingConfig fields")
+        config = TrainingConfig.from_dict(values)
+    else:
+        raise ValueError(f"unknown config {name_or_path!r}: not a shipped name ({', '.join(CONFIGS)}) nor a JSON file")
+    changes = dict(overrides or {})
+    if "name" in changes or not changes.get("run_dir", True):
+        raise ValueError("overrides cannot change the config name or clear run_dir")
+    if data_overrides:
+        changes["data"] = {**config.data, **data_overrides}
+    return dataclasses.replace(config, **changes) if changes else config
