@@ -1,0 +1,53 @@
+"""The matview explorer: a JupyterLab widget app over a widget-free state.
+
+    from matview.app import Explorer
+    Explorer(photo="flash.png")
+
+`ExplorerState` (in `state`, no widgets) holds settings, light, replicate cards and picks;
+`Explorer` (in `view`, ipywidgets) binds to it; `preview3d.render_preview` renders a picked
+material in 3D offscreen; `env_settings()` reads the MATVIEW_* settings the notebook uses.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+ENVIRONMENT = {
+    "MATVIEW_PHOTO": ("photo", str),
+    "MATVIEW_MODEL": ("model", str),
+    "MATVIEW_VARIANT": ("variant", str),
+    "MATVIEW_NUM_SEEDS": ("num_seeds", int),
+    "MATVIEW_STEPS": ("steps", int),
+    "MATVIEW_RESOLUTION": ("resolution", int),
+    "MATVIEW_CAMERA_DISTANCE": ("camera_distance", float),
+    "MATVIEW_DEVICE": ("device", str),
+    "MATVIEW_SESSION": ("session_path", str),
+    "MATVIEW_EXPORT_DIR": ("export_dir", str),
+}
+
+
+def env_settings(environ: dict | None = None) -> dict:
+    """Explorer settings from the MATVIEW_* environment variables that are set and non-empty
+    (MATVIEW_PHOTO -> photo, MATVIEW_MODEL -> model, MATVIEW_NUM_SEEDS -> num_seeds, ...)."""
+    environ = os.environ if environ is None else environ
+    settings = {}
+    for variable, (name, kind) in ENVIRONMENT.items():
+        text = environ.get(variable, "").strip()
+        if text:
+            try:
+                settings[name] = kind(text)
+            except ValueError:
+                raise ValueError(f"{variable}={text!r}: expected {kind.__name__}") from None
+    return settings
+
+
+def __getattr__(name: str):
+    if name in {"Explorer", "CardView"}:
+        return getattr(importlib.import_module("matview.app.view"), name)
+    if name in {"ExplorerState", "ReplicateCard", "SamplingCancelled"}:
+        return getattr(importlib.import_module("matview.app.state"), name)
+    raise AttributeError(f"module 'matview.app' has no attribute {name!r}")
+
+
+__all__ = ["Explorer", "ExplorerState", "ReplicateCard", "SamplingCancelled", "env_settings"]

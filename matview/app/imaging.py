@@ -1,0 +1,52 @@
+"""Pixels for the explorer's cards: SVBRDF maps and renders as display images, and PNG/JPEG bytes."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+GAMMA = 2.2
+
+
+def to_display(linear: np.ndarray) -> np.ndarray:
+    """(..., 3) linear values in [0, 1] -> (..., 3) uint8 gamma-2.2 encoded."""
+    return (np.clip(linear, 0.0, 1.0) ** (1.0 / GAMMA) * 255.0 + 0.5).astype(np.uint8)
+
+
+def map_image(maps: np.ndarray, part: str) -> np.ndarray:
+    """(10, H, W) SVBRDF -> (H, W, 3) uint8 image of one map, encoded as in the MatFusion layout:
+    albedos gamma 2.2, roughness linear grey, normals n·0.5 + 0.5."""
+    if part == "diffuse":
+        return to_display(np.moveaxis(maps[0:3], 0, -1))
+    if part == "specular":
+        return to_display(np.moveaxis(maps[3:6], 0, -1))
+    if part == "roughness":
+        grey = np.clip(maps[6], 0.0, 1.0)
+        return (np.repeat(grey[..., None], 3, axis=-1) * 255.0 + 0.5).astype(np.uint8)
+    if part == "normals":
+        return (np.clip(np.moveaxis(maps[7:10], 0, -1) * 0.5 + 0.5, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    raise ValueError(f"unknown map {part!r}; expected diffuse, specular, roughness or normals")
+
+
+def placeholder(size: int, level: int = 64) -> np.ndarray:
+    """(size, size, 3) uint8 flat grey: a card before its first sampler step."""
+    return np.full((size, size, 3), level, dtype=np.uint8)
+
+
+def encode(image: np.ndarray, fmt: str | None = None) -> tuple[bytes, str]:
+    """(H, W, 3) uint8 -> (bytes, format). Small images go as PNG (lossless, cheap), large ones
+    as JPEG (faster to encode and send while the light moves)."""
+    from PIL import Image
+
+    height, width = image.shape[:2]
+    fmt = fmt or ("png" if height * width <= 128 * 128 else "jpeg")
+    buffer = io.BytesIO()
+    picture = Image.fromarray(np.ascontiguousarray(image[..., :3]))
+    if fmt == "png":
+        picture.save(buffer, format="PNG", compress_level=1)
+    elif fmt == "jpeg":
+        picture.save(buffer, format="JPEG", quality=90)
+    else:
+        raise ValueError(f"unknown image format {fmt!r}; expected png or jpeg")
+    return buffer.getvalue(), fmt

@@ -1,0 +1,513 @@
+"""Explorer state: everything the explorer app knows, with no widgets (STYLE item 11).
+
+`ExplorerState` holds the capture settings, the moving point light, one `ReplicateCard` per
+seed and the selection. `start_sampling()` runs `matview.capture.capture` in a worker thread
+and streams each step's x0 estimate into the cards; `pick(seed)` records the choice in the
+session database and exports the chosen maps. The view (`matview.app.view`) only binds to it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import math
+import os
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import traitlets
+from traitlets import Any as AnyTrait
+from traitlets import Bool, Dict, Enum, Float, HasTraits, Instance, Int, List, Unicode
+
+VARIANTS = ("colocated", "natural", "flash-no-flash")
+DISPLAY_MODES = ("relit", "diffuse", "specular", "roughness", "normals", "capture")
+DEFAULT_CAMERA_DISTANCE = 2.414
+DEFAULT_SESSION_FILE = "matview-session.sqlite"
+DEFAULT_EXPORT_FOLDER = "matview-exports"
+EXPORT_FORMATS = ("gltf", "materialx")
+MAX_LOG_LINES = 200
+
+
+class SamplingCancelled(Exception):
+    """Raised from the capture callback to stop a run that `cancel()` (or a new run) ended."""
+
+
+def default_photo() -> Path:
+    """The demo photograph shipped with matview (`matview/samples/flash.png`)."""
+    return Path(__file__).resolve().parents[1] / "samples" / "flash.png"
+
+
+def fov_from_distance(distance: float) -> float:
+    """Full field of view in degrees of the camera at (0, 0, distance) framing [-1, 1]²."""
+    return math.degrees(2.0 * math.atan(1.0 / distance))
+
+
+def distance_from_fov(fov_degrees: float) -> float:
+    """Camera distance whose field of view frames [-1, 1]² exactly (inverse of `fov_from_distance`)."""
+    return 1.0 / math.tan(math.radians(fov_degrees) / 2.0)
+
+
+def light_position(azimuth: float, elevation: float, distance: float) -> np.ndarray:
+    """(3,) float32 position of a light at `distance` from the origin; angles in degrees,
+    azimuth from +x towards +y, elevation above the material plane z = 0."""
+    az, el = math.radians(azimuth), math.radians(elevation)
+    return np.array(
+        [distance * math.cos(el) * math.cos(az), distance * math.cos(el) * math.sin(az), distance * math.sin(el)],
+        dtype=np.float32,
+    )
+
+
+def light_angles_from_pointer(u: float, v: float, min_elevation: float = 5.0) -> tuple[float, float]:
+    """(azimuth, elevation) in degrees for a pointer at (u, v) on a card image, both in [0, 1]
+    from the top-left corner: the light leans towards the pointer, straight overhead at the
+    centre and down to `min_elevation` at the edge of the unit disc."""
+    x, y = 2.0 * u - 1.0, 1.0 - 2.0 * v
+    radius = min(math.hypot(x, y), 1.0)
+    azimuth = math.degrees(math.atan2(y, x)) % 360.0
+    elevation = max(min_elevation, 90.0 * (1.0 - radius))
+    return azimuth, elevation
+
+
+def _to_numpy(x: Any) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().to("cpu").float().numpy()
+    return np.asarray(x, dtype=np.float32)
+
+
+def _svbrdf_from_model_space(x: Any) -> np.ndarray:
+    """(B, 10, H, W) model-space x0 estimate -> (B, 10, H, W) float32 SVBRDF in valid ranges."""
+    import torch
+
+    from matview.maps import from_model_space
+
+    x = torch.as_tensor(x).detach().to("cpu", torch.float32)
+    maps = from_model_space(x)
+    maps = getattr(maps, "tensor", maps)
+    return clean_svbrdf(_to_numpy(maps))
+
+
+def clean_svbrdf(maps: np.ndarray) -> np.ndarray:
+    """Clip albedos and roughness to [0, 1] and renormalise the normals (z >= 0) of (..., 10, H, W)."""
+    maps = np.nan_to_num(np.array(maps, dtype=np.float32, copy=True))
+    maps[..., 0:7, :, :] = np.clip(maps[..., 0:7, :, :], 0.0, 1.0)
+    normals = maps[..., 7:10, :, :]
+    normals[..., 2, :, :] = np.maximum(normals[..., 2, :, :], 1e-3)
+    normals /= np.linalg.norm(normals, axis=-3, keepdims=True)
+    return maps
+
+
+class ReplicateCard(HasTraits):
+    """One replicate: its seed, the current maps (live x0 estimate, then the final sample),
+    sampling progress, and render error / rank once the capture has finished."""
+
+    seed = Int()
+    maps = AnyTrait(None, allow_none=True, help="(10, H, W) float32 SVBRDF, or None before the first step")
+    version = Int(0, help="incremented whenever `maps` changes")
+    step = Int(0)
+    steps = Int(1)
+    progress = Float(0.0, help="fraction of sampler steps done, 0..1")
+    render_error = Float(None, allow_none=True)
+    rank = Int(None, allow_none=True, help="1 = lowest render error")
+    done = Bool(False)
+    picked = Bool(False)
+
+    def set_maps(self, maps: np.ndarray) -> None:
+        self.maps = maps
+        self.version += 1
+
+
+def _capture(*args, **kwargs):
+    from matview.capture import capture
+
+    return capture(*args, **kwargs)
+
+
+class ExplorerState(HasTraits):
+    """Capture settings, light, replicate cards and selection of the explorer (no widgets).
+
+    `sampler` defaults to `matview.capture.capture`; tests may pass any callable with its
+    signature. Trait changes made by the sampling thread fire observers on that thread.
+    """
+
+    photos = List(Unicode(), help="input photo path(s); flash/no-flash takes two")
+    variant = Enum(VARIANTS, default_value="colocated")
+    camera_distance = Float(DEFAULT_CAMERA_DISTANCE)
+    fov = Float(fov_from_distance(DEFAULT_CAMERA_DISTANCE), help="degrees, kept in step with camera_distance")
+    num_seeds = Int(4)
+    first_seed = Int(0)
+    steps = Int(20)
+    model = AnyTrait(None, allow_none=True, help="model name, path or loaded model; None: capture's default")
+    resolution = Int(None, allow_none=True, help="replicate size; None: the model's own")
+    batch_size = Int(None, allow_none=True)
+    device = Unicode(None, allow_none=True)
+
+    light_azimuth = Float(45.0)
+    light_elevation = Float(60.0)
+    light_distance = Float(DEFAULT_CAMERA_DISTANCE)
+    orbit = Bool(False, help="animate the light around the material")
+    orbit_speed = Float(45.0, help="degrees of azimuth per second while orbiting")
+
+    cards = List(Instance(ReplicateCard))
+    sort_order = Enum(("rank", "seed"), default_value="rank")
+    display = Enum(DISPLAY_MODES, default_value="relit")
+    show_input = Bool(False)
+    selection = Int(None, allow_none=True, help="the picked seed")
+
+    running = Bool(False)
+    status = Unicode("idle")
+    first_preview_seconds = Float(None, allow_none=True, help="time from start_sampling to the first x0 estimate")
+    result = AnyTrait(None, allow_none=True, help="the last finished CaptureResult")
+    log = List(Unicode())
+
+    session_path = Unicode(help="SQLite session database; default: ./matview-session.sqlite")
+    export_dir = Unicode(help="picked materials go here; default: ./matview-exports")
+    export_format = Enum(EXPORT_FORMATS, default_value="gltf")
+    last_pick = Dict()
+
+    def __init__(self, *, photo: str | os.PathLike | None = None, sampler: Callable | None = None,
+                 workdir: str | os.PathLike | None = None, **settings):
+        workdir = Path(workdir) if workdir is not None else Path.cwd()
+        settings.setdefault("session_path", str(workdir / DEFAULT_SESSION_FILE))
+        settings.setdefault("export_dir", str(workdir / DEFAULT_EXPORT_FOLDER))
+        if photo is not None:
+            settings.setdefault("photos", [str(photo)])
+        settings.setdefault("photos", [str(default_photo())])
+        for key in ("session_path", "export_dir"):
+            settings[key] = str(settings[key])
+        settings["photos"] = [str(p) for p in settings["photos"]]
+        unknown = sorted(set(settings) - set(self.trait_names()))
+        if unknown:
+            raise ValueError(f"ExplorerState: unknown setting(s) {unknown}; expected some of {sorted(self.trait_names())}")
+        self._syncing_fov = False
+        super().__init__(**settings)
+        if "fov" in settings and "camera_distance" not in settings:
+            self.camera_distance = distance_from_fov(self.fov)
+        else:
+            self.fov = fov_from_distance(self.camera_distance)
+        self.sampler = sampler or _capture
+        self._lock = threading.RLock()
+        self._run_id = 0
+        self._cancel = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._run_settings: dict = {}
+        self._db = None
+        self._db_path: str | None = None
+        self._session_id: int | None = None
+        self._recorded: tuple[Any, int] | None = None  # (CaptureResult, its capture id in the DB)
+
+    # ---- settings -------------------------------------------------------------------------
+
+    @traitlets.validate("camera_distance", "light_distance")
+    def _positive_distance(self, proposal):
+        if not proposal.value > 1.0:
+            raise traitlets.TraitError(f"{proposal.trait.name} must be > 1 (the material spans [-1, 1]²), got {proposal.value}")
+        return proposal.value
+
+    @traitlets.validate("fov")
+    def _valid_fov(self, proposal):
+        if not 1.0 <= proposal.value < 90.0:
+            raise traitlets.TraitError(f"fov must be in [1, 90) degrees, got {proposal.value}")
+        return proposal.value
+
+    @traitlets.validate("num_seeds", "steps")
+    def _at_least_one(self, proposal):
+        if proposal.value < 1:
+            raise traitlets.TraitError(f"{proposal.trait.name} must be at least 1, got {proposal.value}")
+        return proposal.value
+
+    @traitlets.validate("light_elevation")
+    def _clamp_elevation(self, proposal):
+        return float(min(90.0, max(1.0, proposal.value)))
+
+    @traitlets.validate("light_azimuth")
+    def _wrap_azimuth(self, proposal):
+        return float(proposal.value % 360.0)
+
+    @traitlets.observe("camera_distance")
+    def _distance_to_fov(self, change):
+        if not self._syncing_fov:
+            self._syncing_fov = True
+            try:
+                self.fov = fov_from_distance(change.new)
+            finally:
+                self._syncing_fov = False
+
+    @traitlets.observe("fov")
+    def _fov_to_distance(self, change):
+        if not self._syncing_fov:
+            self._syncing_fov = True
+            try:
+                self.camera_distance = distance_from_fov(change.new)
+            finally:
+                self._syncing_fov = False
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.first_seed, self.first_seed + self.num_seeds))
+
+    @property
+    def model_id(self) -> str:
+        """What the session database records as the model: its name or path, else the class name."""
+        if self.model is None:
+            return "default"
+        if isinstance(self.model, (str, os.PathLike)):
+            return str(self.model)
+        for attribute in ("name", "model_id", "path"):
+            value = getattr(self.model, attribute, None)
+            if isinstance(value, (str, os.PathLike)) and str(value):
+                return str(value)
+        return type(self.model).__name__
+
+    # ---- light ----------------------------------------------------------------------------
+
+    @property
+    def light(self) -> np.ndarray:
+        """(3,) float32 position of the shared point light."""
+        return light_position(self.light_azimuth, self.light_elevation, self.light_distance)
+
+    def point_light_at(self, u: float, v: float) -> None:
+        """Move the light towards pointer (u, v) in [0, 1]² of a card image (top-left origin)."""
+        azimuth, elevation = light_angles_from_pointer(u, v)
+        with self.hold_trait_notifications():
+            self.light_azimuth = azimuth
+            self.light_elevation = elevation
+
+    def advance_orbit(self, seconds: float) -> None:
+        """Turn the light by `orbit_speed * seconds` degrees of azimuth when `orbit` is on."""
+        if self.orbit:
+            self.light_azimuth = self.light_azimuth + self.orbit_speed * seconds
+
+    # ---- log ------------------------------------------------------------------------------
+
+    def log_message(self, message: str) -> None:
+        stamp = datetime.datetime.now().strftime("%H:%M:%S")
+        self.log = (self.log + [f"{stamp} {message}"])[-MAX_LOG_LINES:]
+
+    @contextlib.contextmanager
+    def logged(self, action: str):
+        """Run a block; an exception is written to `log` (with its type and message) and re-raised."""
+        try:
+            yield
+        except Exception as error:
+            self.log_message(f"{action} failed: {type(error).__name__}: {error}")
+            raise
+
+    # ---- sampling -------------------------------------------------------------------------
+
+    def ordered_cards(self) -> list[ReplicateCard]:
+        """Cards in display order: by rank (unranked last, then by seed) or by seed."""
+        if self.sort_order == "seed":
+            return sorted(self.cards, key=lambda card: card.seed)
+        return sorted(self.cards, key=lambda card: (card.rank is None, card.rank or 0, card.seed))
+
+    def card(self, seed: int) -> ReplicateCard:
+        for card in self.cards:
+            if card.seed == seed:
+                return card
+        raise ValueError(f"no replicate with seed {seed}; seeds shown: {[c.seed for c in self.cards]}")
+
+    def start_sampling(self) -> threading.Thread:
+        """Start a capture in a worker thread and return the thread. Cards for every seed
+        appear at once; each sampler step replaces their maps with the current x0 estimate.
+        A run still going is cancelled first (the new one waits for it to stop)."""
+        with self.logged("sampling"):
+            photos = [Path(p) for p in self.photos]
+            if not photos:
+                raise ValueError("no input photo: set a photo path or upload one")
+            missing = [str(p) for p in photos if not p.is_file()]
+            if missing:
+                raise FileNotFoundError(f"input photo not found: {', '.join(missing)}")
+        with self._lock:
+            previous = self._thread
+            self._cancel.set()
+            self._run_id += 1
+            run_id = self._run_id
+            cancel = threading.Event()
+            self._cancel = cancel
+            seeds, steps = self.seeds, self.steps
+            self.result = None
+            self.selection = None
+            self.first_preview_seconds = None
+            self.cards = [ReplicateCard(seed=seed, steps=steps) for seed in seeds]
+            self._run_settings = dict(inputs=[str(p.resolve()) for p in photos], variant=self.variant,
+                                      model_id=self.model_id, steps=steps, camera_distance=float(self.camera_distance))
+            self.running = True
+            self.status = f"sampling {len(seeds)} seed(s), {steps} steps"
+            settings = dict(variant=self.variant, seeds=seeds, steps=steps, model=self.model,
+                            camera_distance=self.camera_distance, resolution=self.resolution,
+                            batch_size=self.batch_size, device=self.device)
+            thread = threading.Thread(target=self._run, name=f"matview-capture-{run_id}", daemon=True,
+                                      args=(run_id, cancel, previous, photos, settings, time.perf_counter()))
+            self._thread = thread
+        self.log_message(f"sampling seeds {seeds[0]}..{seeds[-1]} with model {self.model_id}, {steps} steps")
+        thread.start()
+        return thread
+
+    def cancel(self) -> None:
+        """Stop the running capture after its current step; the cards keep their last estimate."""
+        with self._lock:
+            if self.running:
+                self._cancel.set()
+                self.status = "cancelling"
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until the current run ends; True if it has."""
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout)
+            return not thread.is_alive()
+        return True
+
+    def _run(self, run_id: int, cancel: threading.Event, previous: threading.Thread | None,
+             photos: list[Path], settings: dict, started: float) -> None:
+        if previous is not None:
+            previous.join()
+        cards = {card.seed: card for card in self.cards}
+
+        def on_step(info: dict) -> None:
+            if cancel.is_set():
+                raise SamplingCancelled()
+            maps = _svbrdf_from_model_space(info["denoised"])
+            step = int(info["i"]) + 1
+            for seed, replicate in zip(info["seeds"], maps):
+                card = cards.get(int(seed))
+                if card is not None:
+                    with card.hold_trait_notifications():
+                        card.step = step
+                        card.progress = min(1.0, step / max(card.steps, 1))
+                        card.set_maps(replicate)
+            if self.first_preview_seconds is None:
+                self.first_preview_seconds = time.perf_counter() - started
+
+        kwargs = {key: value for key, value in settings.items() if value is not None}
+        photo_arg = photos[0] if len(photos) == 1 else photos
+        try:
+            if cancel.is_set():
+                raise SamplingCancelled()
+            result = self.sampler(photo_arg, callback=on_step, progress=False, **kwargs)
+        except SamplingCancelled:
+            self._finish(run_id, "cancelled", "sampling cancelled")
+            return
+        except Exception as error:
+            detail = traceback.format_exception_only(type(error), error)[-1].strip()
+            self._finish(run_id, "error", f"sampling failed: {detail}")
+            return
+        if run_id != self._run_id:
+            return
+        self._apply_result(result, cards)
+        seconds = time.perf_counter() - started
+        self._finish(run_id, "done", f"sampling done in {seconds:.1f} s", result=result)
+
+    def _apply_result(self, result: Any, cards: dict[int, ReplicateCard]) -> None:
+        replicates = clean_svbrdf(_to_numpy(result.replicates))
+        errors = _to_numpy(result.render_errors).reshape(-1)
+        ranks = _to_numpy(result.ranks).reshape(-1).astype(int)
+        for seed, maps, error, rank in zip(result.seeds, replicates, errors, ranks):
+            card = cards.get(int(seed))
+            if card is None:
+                continue
+            with card.hold_trait_notifications():
+                card.set_maps(maps)
+                card.render_error = float(error)
+                card.rank = int(rank)
+                card.step = card.steps
+                card.progress = 1.0
+                card.done = True
+
+    def _finish(self, run_id: int, status: str, message: str, result: Any = None) -> None:
+        with self._lock:
+            if run_id != self._run_id:
+                return
+            if result is not None:
+                self.result = result
+            self.running = False
+            self.status = status
+        self.log_message(message)
+
+    # ---- picks ----------------------------------------------------------------------------
+
+    def pick(self, seed: int) -> dict:
+        """Record `seed` as the chosen replicate of the last capture in the session database
+        (the capture with its input photos, settings and every replicate's seed, render error
+        and rank, written once; then the pick) and export its maps. Returns what was recorded
+        and where the maps went; errors also go to `log`."""
+        with self.logged(f"pick of seed {seed}"):
+            result = self.result
+            if result is None or self.running:
+                raise ValueError("nothing to pick yet: wait for sampling to finish (render errors and ranks come last)")
+            seed = int(seed)
+            replicates = self._replicates(result)
+            if seed not in [r["seed"] for r in replicates]:
+                raise ValueError(f"seed {seed} is not among the replicates {[r['seed'] for r in replicates]}")
+            with self._lock:
+                db = self._session_db()
+                if self._recorded is None or self._recorded[0] is not result:
+                    if self._session_id is None:
+                        self._session_id = db.start_session()
+                    capture_id = db.add_capture(self._session_id, replicates=replicates, **self._run_settings)
+                    self._recorded = (result, capture_id)
+                capture_id = self._recorded[1]
+                pick_id = db.record_pick(capture_id, seed)
+            record = dict(self._run_settings, replicates=replicates, chosen_seed=seed,
+                          session_path=str(self.session_path), session_id=self._session_id,
+                          capture_id=capture_id, pick_id=pick_id,
+                          timestamp=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
+            record.update(self._export(self.card(seed).maps, record))
+            for other in self.cards:
+                other.picked = other.seed == seed
+            self.selection = seed
+            self.last_pick = record
+        self.log_message(f"picked seed {seed}: recorded in {self.session_path}, exported to {record['folder']}")
+        return record
+
+    @staticmethod
+    def _replicates(result: Any) -> list[dict]:
+        errors = _to_numpy(result.render_errors).reshape(-1)
+        ranks = _to_numpy(result.ranks).reshape(-1).astype(int)
+        return [{"seed": int(s), "render_error": float(e), "rank": int(r)}
+                for s, e, r in zip(result.seeds, errors, ranks)]
+
+    def _session_db(self):
+        """The open session database for `session_path` (reopened when the path changes)."""
+        from matview.session import SessionDB
+
+        if self._db is None or self._db_path != self.session_path:
+            self.close_session()
+            Path(self.session_path).parent.mkdir(parents=True, exist_ok=True)
+            self._db = SessionDB(self.session_path)
+            self._db_path = self.session_path
+        return self._db
+
+    def close_session(self) -> None:
+        """Close the session database (a later pick reopens it and starts a new session)."""
+        with self._lock:
+            if self._db is not None:
+                self._db.close()
+            self._db, self._db_path, self._session_id, self._recorded = None, None, None, None
+
+    def _export(self, maps: np.ndarray, record: dict) -> dict:
+        import torch
+
+        from matview import export
+        from matview.materials import save_material
+
+        stem = Path(record["inputs"][0]).stem
+        stamp = record["timestamp"].replace(":", "").replace("-", "").replace("+0000", "Z")
+        folder = Path(self.export_dir) / f"{stem}-seed{record['chosen_seed']:04d}-{stamp}"
+        svbrdf = torch.from_numpy(np.ascontiguousarray(maps))
+        save_material(svbrdf, folder)
+        if self.export_format == "gltf":
+            target = export.export_gltf(svbrdf, folder / "material.gltf")
+        else:
+            target = export.export_materialx(svbrdf, folder / "material.mtlx")
+        return {"folder": str(folder), "export": str(target or "")}
+
+    def stats(self) -> dict:
+        """Agreement of all picks in the session database with the render-error ranking
+        (`SessionDB.stats().to_dict()`: overall and per variant)."""
+        with self.logged("reading session statistics"), self._lock:
+            return self._session_db().stats().to_dict()

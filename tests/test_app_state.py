@@ -1,0 +1,288 @@
+"""ExplorerState without widgets: streaming cards, cancel/restart, ranking, picks and the session DB."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import sqlite3
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from matview.app.state import (
+    ExplorerState,
+    distance_from_fov,
+    fov_from_distance,
+    light_angles_from_pointer,
+    light_position,
+)
+
+SIZE = 8
+
+
+def model_space_level(seed: int, step: int) -> float:
+    """The fake sampler's x0 estimate: a flat model-space value per seed and step."""
+    return -0.9 + 0.1 * step + 0.01 * seed
+
+
+class FakeSampler:
+    """A stand-in with `matview.capture.capture`'s signature and callback contract: each step
+    calls back with a flat model-space x0 estimate per seed; render error = |level - 0.5| of
+    the final diffuse level, so the ranks are known in advance."""
+
+    def __init__(self, step_delay: float = 0.0, fail: Exception | None = None, gate: threading.Event | None = None):
+        self.step_delay, self.fail, self.gate = step_delay, fail, gate
+        self.calls: list[dict] = []
+        self.steps_seen: list[tuple[int, tuple[int, ...]]] = []
+
+    def __call__(self, photos, *, variant, seeds=None, num_seeds=None, steps=20, sampler=None, model=None,
+                 camera_distance=2.414, batch_size=None, device=None, resolution=None, callback=None,
+                 progress=True, out=None):
+        self.calls.append(dict(photos=photos, variant=variant, seeds=list(seeds), steps=steps, model=model,
+                               camera_distance=camera_distance, batch_size=batch_size, progress=progress))
+        if self.gate is not None:
+            self.gate.wait(10)
+        if self.fail is not None:
+            raise self.fail
+        seeds = list(seeds)
+        batch_size = batch_size or len(seeds)
+        replicates = []
+        for batch, start in enumerate(range(0, len(seeds), batch_size)):
+            batch_seeds = seeds[start:start + batch_size]
+            for i in range(steps):
+                x = torch.stack([torch.full((10, SIZE, SIZE), model_space_level(s, i)) for s in batch_seeds])
+                x[:, 7:10] = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
+                self.steps_seen.append((i, tuple(batch_seeds)))
+                if callback is not None:
+                    callback({"i": i, "sigma": 1.0 - i / steps, "x": x, "denoised": x, "seeds": batch_seeds,
+                              "batch": batch})
+                time.sleep(self.step_delay)
+            replicates.append((x + 1) / 2)
+        replicates = torch.cat(replicates)
+        errors = (replicates[:, 0, 0, 0] - 0.5).abs()
+        ranks = torch.empty(len(seeds), dtype=torch.int64)
+        ranks[torch.argsort(errors)] = torch.arange(1, len(seeds) + 1)
+        return SimpleNamespace(replicates=replicates, seeds=seeds, render_errors=errors, ranks=ranks, inputs=None)
+
+
+@pytest.fixture()
+def photo(tmp_path) -> Path:
+    from PIL import Image
+
+    path = tmp_path / "flash.png"
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)).save(path)
+    return path
+
+
+def make_state(tmp_path, photo, sampler, **settings) -> ExplorerState:
+    settings.setdefault("num_seeds", 3)
+    settings.setdefault("steps", 4)
+    return ExplorerState(photo=photo, sampler=sampler, workdir=tmp_path, **settings)
+
+
+def run(state: ExplorerState) -> None:
+    state.start_sampling()
+    assert state.wait(20), "sampling did not finish"
+
+
+def test_geometry_helpers_are_consistent():
+    assert fov_from_distance(2.414) == pytest.approx(45.0, abs=0.01)
+    assert distance_from_fov(fov_from_distance(3.7)) == pytest.approx(3.7)
+    np.testing.assert_allclose(light_position(0.0, 90.0, 2.0), [0, 0, 2], atol=1e-6)
+    np.testing.assert_allclose(light_position(90.0, 0.0, 3.0), [0, 3, 0], atol=1e-6)
+    x, y, z = light_position(30.0, 40.0, 2.5)
+    assert math.hypot(x, y, z) == pytest.approx(2.5)
+    assert light_angles_from_pointer(0.5, 0.5)[1] == 90.0                  # centre: overhead
+    azimuth, elevation = light_angles_from_pointer(1.0, 0.5)               # right edge: +x, low
+    assert azimuth == pytest.approx(0.0) and elevation == 5.0
+    assert light_angles_from_pointer(0.5, 0.0)[0] == pytest.approx(90.0)   # top of the image: +y
+
+
+def test_settings_keep_fov_and_distance_in_step_and_reject_bad_values(tmp_path, photo):
+    state = make_state(tmp_path, photo, FakeSampler())
+    assert state.fov == pytest.approx(fov_from_distance(2.414))
+    state.fov = 60.0
+    assert state.camera_distance == pytest.approx(1 / math.tan(math.radians(30)))
+    state.camera_distance = 4.0
+    assert state.fov == pytest.approx(math.degrees(2 * math.atan(0.25)))
+    with pytest.raises(Exception, match="camera_distance"):
+        state.camera_distance = 0.5
+    with pytest.raises(ValueError, match="unknown setting"):
+        ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, nonsense=1)
+    assert Path(state.session_path) == tmp_path / "matview-session.sqlite"
+
+
+def test_cards_appear_at_once_and_stream_each_step(tmp_path, photo):
+    gate = threading.Event()
+    sampler = FakeSampler(gate=gate)
+    state = make_state(tmp_path, photo, sampler, num_seeds=3, first_seed=5, steps=4)
+    seen: list[tuple[int, int, float]] = []
+    state.start_sampling()
+    assert [card.seed for card in state.cards] == [5, 6, 7]      # before the sampler has stepped
+    assert all(card.maps is None and card.progress == 0 for card in state.cards)
+    assert state.running
+    for card in state.cards:
+        card.observe(lambda change, card=card: seen.append((card.seed, card.step, float(card.maps[0, 0, 0]))),
+                     names="version")
+    gate.set()
+    assert state.wait(20)
+    assert state.status == "done" and not state.running
+    call = sampler.calls[0]
+    assert call["seeds"] == [5, 6, 7] and call["steps"] == 4 and call["progress"] is False
+    assert Path(call["photos"]) == photo
+    for seed in (5, 6, 7):
+        streamed = [(step, level) for s, step, level in seen if s == seed]
+        # four live x0 estimates (albedo = (x + 1) / 2 of the model-space value), then the result
+        assert [step for step, _ in streamed] == [1, 2, 3, 4, 4]
+        for step, level in streamed[:4]:
+            assert level == pytest.approx((model_space_level(seed, step - 1) + 1) / 2, abs=1e-6)
+    assert all(card.progress == 1.0 and card.done for card in state.cards)
+    assert state.first_preview_seconds is not None and state.first_preview_seconds >= 0
+
+
+def test_batches_update_only_their_own_cards(tmp_path, photo):
+    gate = threading.Event()
+    state = make_state(tmp_path, photo, FakeSampler(gate=gate), num_seeds=3, steps=2, batch_size=2)
+    progress_by_step: list[list[float]] = []
+    state.start_sampling()
+    for card in state.cards:
+        card.observe(lambda change: progress_by_step.append([c.progress for c in state.cards]), names="version")
+    gate.set()
+    assert state.wait(20)
+    assert progress_by_step[0] == [0.5, 0.0, 0.0]        # batch 0 (seeds 0, 1), step 1: seed 0
+    assert [0.5, 0.5, 1.0] not in progress_by_step       # seed 2 waits for batch 1
+    assert progress_by_step[3] == [1.0, 1.0, 0.0]
+    assert state.sampler.calls[0]["batch_size"] == 2
+
+
+def test_ranks_from_the_capture_and_sort_order(tmp_path, photo):
+    state = make_state(tmp_path, photo, FakeSampler(), num_seeds=4, steps=3, first_seed=0)
+    run(state)
+    final_levels = {card.seed: (model_space_level(card.seed, 2) + 1) / 2 for card in state.cards}
+    by_error = sorted(final_levels, key=lambda seed: abs(final_levels[seed] - 0.5))
+    for card in state.cards:
+        assert card.render_error == pytest.approx(abs(final_levels[card.seed] - 0.5), abs=1e-6)
+        assert card.rank == by_error.index(card.seed) + 1
+    state.sort_order = "rank"
+    assert [card.seed for card in state.ordered_cards()] == by_error
+    state.sort_order = "seed"
+    assert [card.seed for card in state.ordered_cards()] == [0, 1, 2, 3]
+
+
+def test_cancel_stops_the_worker_and_keeps_the_last_estimate(tmp_path, photo):
+    sampler = FakeSampler(step_delay=0.05)
+    state = make_state(tmp_path, photo, sampler, num_seeds=2, steps=200)
+    state.start_sampling()
+    while not any(card.step >= 2 for card in state.cards):
+        time.sleep(0.01)
+    state.cancel()
+    assert state.wait(5)
+    assert state.status == "cancelled" and not state.running and state.result is None
+    assert len(sampler.steps_seen) < 20
+    assert all(card.maps is not None and not card.done for card in state.cards)
+    assert "cancelled" in state.log[-1]
+    with pytest.raises(ValueError, match="nothing to pick"):
+        state.pick(0)
+    assert "pick of seed 0 failed" in state.log[-1]
+
+
+def test_restart_while_running_cancels_the_old_run(tmp_path, photo):
+    sampler = FakeSampler(step_delay=0.02)
+    state = make_state(tmp_path, photo, sampler, num_seeds=2, steps=100)
+    state.start_sampling()
+    while not state.cards[0].step:
+        time.sleep(0.01)
+    old_cards = state.cards
+    state.steps, state.first_seed = 3, 10
+    state.start_sampling()
+    assert state.wait(20) and state.status == "done"
+    assert [card.seed for card in state.cards] == [10, 11] and all(card.done for card in state.cards)
+    assert not any(card.done for card in old_cards)
+    assert [call["seeds"] for call in sampler.calls] == [[0, 1], [10, 11]]
+    assert list(state.result.seeds) == [10, 11]
+
+
+def test_errors_reach_the_log(tmp_path, photo):
+    state = make_state(tmp_path, photo, FakeSampler(fail=RuntimeError("model exploded")))
+    run(state)
+    assert state.status == "error" and not state.running
+    assert "sampling failed: RuntimeError: model exploded" in state.log[-1]
+    state.photos = [str(tmp_path / "missing.png")]
+    with pytest.raises(FileNotFoundError):
+        state.start_sampling()
+    assert "missing.png" in state.log[-1]
+
+
+def read_rows(path: Path) -> dict[str, list[tuple]]:
+    with sqlite3.connect(path) as db:
+        return {table: db.execute(f"SELECT * FROM {table}").fetchall()
+                for table in ("sessions", "captures", "capture_inputs", "inputs", "replicates", "picks")}
+
+
+def test_pick_records_the_capture_and_exports_the_maps(tmp_path, photo):
+    state = make_state(tmp_path, photo, FakeSampler(), num_seeds=3, steps=2, first_seed=4, model="tiny-test")
+    run(state)
+    best = min(state.cards, key=lambda card: card.rank)
+    other = max(state.cards, key=lambda card: card.rank)
+    record = state.pick(other.seed)
+    rows = read_rows(tmp_path / "matview-session.sqlite")      # written at once, readable by anyone
+    assert len(rows["captures"]) == 1 and len(rows["picks"]) == 1
+    _, _, _, variant, model_id, steps, distance = rows["captures"][0]
+    assert (variant, model_id, steps, distance) == ("colocated", "tiny-test", 2, pytest.approx(2.414))
+    (_, _, path, digest), = rows["capture_inputs"]
+    assert Path(path) == photo.resolve() and digest == hashlib.sha256(photo.read_bytes()).hexdigest()
+    assert rows["inputs"][0][1] == photo.read_bytes()           # the image copy
+    assert sorted((seed, rank) for _, seed, _, rank in rows["replicates"]) == sorted(
+        (card.seed, card.rank) for card in state.cards)
+    for _, seed, error, _ in rows["replicates"]:
+        assert error == pytest.approx(state.card(seed).render_error)
+    assert rows["picks"][0][2] == other.seed
+    assert state.selection == other.seed and state.card(other.seed).picked
+    assert not state.card(best.seed).picked
+
+    folder = Path(record["folder"])
+    assert folder.parent == tmp_path / "matview-exports"
+    for part in ("diffuse", "specular", "roughness", "normals"):
+        assert (folder / f"{part}.png").is_file()
+    from matview.materials import load_material
+
+    exported = load_material(folder)
+    exported = getattr(exported, "tensor", exported)
+    np.testing.assert_allclose(exported[0].numpy(), state.card(other.seed).maps[0], atol=1 / 255)
+    assert Path(record["export"]).is_file() and Path(record["export"]).suffix == ".gltf"
+
+    state.pick(best.seed)                                       # same capture, second pick
+    rows = read_rows(tmp_path / "matview-session.sqlite")
+    assert len(rows["captures"]) == 1 and [p[2] for p in rows["picks"]] == [other.seed, best.seed]
+    stats = state.stats()
+    assert stats["overall"]["count"] == 2 and stats["overall"]["rank1_rate"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="not among"):
+        state.pick(99)
+
+
+def test_picks_survive_a_restart(tmp_path, photo):
+    first = make_state(tmp_path, photo, FakeSampler(), num_seeds=2, steps=2, export_format="materialx")
+    run(first)
+    record = first.pick(first.cards[0].seed)
+    assert Path(record["export"]).suffix == ".mtlx" and Path(record["export"]).is_file()
+    first.close_session()
+    del first                                                   # a kernel restart: a new state, same folder
+    second = make_state(tmp_path, photo, FakeSampler(), num_seeds=2, steps=2)
+    assert second.stats()["overall"]["count"] == 1
+    run(second)
+    second.pick(second.cards[1].seed)
+    rows = read_rows(tmp_path / "matview-session.sqlite")
+    assert len(rows["sessions"]) == 2 and len(rows["captures"]) == 2 and len(rows["picks"]) == 2
+    assert len(rows["inputs"]) == 1                             # the same photo is stored once
+    assert second.stats()["overall"]["count"] == 2
+
+
+def test_the_default_sampler_is_matview_capture(tmp_path, photo):
+    state = ExplorerState(photo=photo, workdir=tmp_path)
+    assert state.sampler.__module__ == "matview.app.state" and state.sampler.__name__ == "_capture"
