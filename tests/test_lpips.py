@@ -151,7 +151,7 @@ def test_cli_refuses_different_sizes_unless_resize(tmp_path, capsys, examples):
     error = capsys.readouterr().err
     assert "big.png is 128x128" in error and "--resize" in error
     assert main(["lpips", ref, str(tmp_path / "big.png"), "--resize"]) == 0
-    assert float(capsys.readouterr().out) == pytest.approx(0.137566, abs=0.02)
+    assert float(capsys.readouterr().out) == pytest.approx(0.137566, abs=2e-5)  # area averaging undoes the 2x2 repeat
 
 
 def test_cli_names_a_missing_file(tmp_path, capsys):

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 
 DESCRIPTION = """\
 Print the LPIPS distance (AlexNet backbone, v0.1 linear layers; Zhang et al. 2018) of two
@@ -30,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--resize",
         action="store_true",
-        help="resize B to A's size (bilinear, antialiased) instead of refusing images of different sizes",
+        help="resize B to A's size (area averaging when shrinking, bilinear when enlarging) "
+        "instead of refusing images of different sizes",
     )
     parser.add_argument("--device", default="cpu", help="torch device to run on (default: cpu)")
     parser.set_defaults(run=run)
@@ -38,6 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from matview.lpips import lpips_distance
+    from matview.maps import resize
 
     a, b = read_rgb(args.a), read_rgb(args.b)
     if a.shape != b.shape:
@@ -46,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
                 f"{args.a} is {a.shape[-1]}x{a.shape[-2]} but {args.b} is {b.shape[-1]}x{b.shape[-2]}; "
                 "LPIPS compares images of the same size (pass --resize to resize B to A's size)"
             )
-        b = F.interpolate(b[None], size=a.shape[-2:], mode="bilinear", antialias=True, align_corners=False)[0].clamp(0, 1)
+        b = resize(b, tuple(a.shape[-2:]))
     with torch.no_grad():
         distance = lpips_distance(a, b, device=args.device)
     print(f"{distance.item():.6f}")
@@ -55,7 +56,9 @@ def run(args: argparse.Namespace) -> int:
 
 def read_rgb(path: Path) -> torch.Tensor:
     """An image file as (3, H, W) float32 with stored values scaled to [0, 1]."""
-    hwc = np.asarray(_read_image(path), dtype=np.float32)
+    from matview.io import read_image
+
+    hwc = read_image(path)
     if hwc.ndim == 2:
         hwc = hwc[:, :, None]
     channels = hwc.shape[2]
@@ -65,26 +68,3 @@ def read_rgb(path: Path) -> torch.Tensor:
         hwc = hwc[:, :, :3]
     return torch.from_numpy(np.ascontiguousarray(hwc)).permute(2, 0, 1)
 
-
-def _read_image(path: Path) -> np.ndarray:
-    """(H, W, C) float32 in [0, 1] for integer files; stand-in until `matview.io.read_image` exists."""
-    try:
-        from matview.io import read_image
-    except ImportError:
-        pass
-    else:
-        return read_image(path)
-    import OpenImageIO as oiio
-
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"{path}: no such image file")
-    image = oiio.ImageInput.open(str(path))
-    if image is None:
-        raise ValueError(f"{path}: cannot read as an image ({oiio.geterror()})")
-    try:
-        pixels = image.read_image(format="float")
-    finally:
-        image.close()
-    if pixels is None:
-        raise ValueError(f"{path}: cannot read pixels ({oiio.geterror()})")
-    return np.asarray(pixels, dtype=np.float32)
