@@ -1,0 +1,476 @@
+"""The explorer's ipywidgets view: builds widgets and binds them to an `ExplorerState`.
+
+All card images come from one `FrameLoop` thread that owns the moderngl renderer: it uploads
+the replicates when their maps change, relights them under the shared point light, encodes
+and pushes the images at most `fps` times a second (ipywidgets has no back-pressure, so
+sending more only delays the newest frame). Every widget carries a `matview-*` CSS class.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import ipywidgets as widgets
+import numpy as np
+from ipyevents import Event
+
+from matview.app import imaging
+from matview.app.frames import FrameLoop
+from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
+
+CARD_PIXELS = 192
+UPLOAD_FOLDER = "matview-uploads"
+CSS = """
+<style>
+.matview-card { border: 1px solid #ccc; border-radius: 4px; padding: 4px; }
+.matview-card.matview-picked { border: 2px solid #2a7; }
+.matview-card-image img, img.matview-card-image { image-rendering: pixelated; cursor: crosshair;
+  user-select: none; -webkit-user-drag: none; }
+.matview-log textarea { font-family: monospace; font-size: 11px; }
+</style>
+"""
+
+
+def _styled(widget: widgets.Widget, *classes: str) -> widgets.Widget:
+    for name in classes:
+        widget.add_class(name)
+    return widget
+
+
+class CardView:
+    """The widgets of one replicate card, kept in step with its `ReplicateCard`."""
+
+    def __init__(self, card: ReplicateCard, on_pick: Callable[[int], None], on_pointer: Callable[[dict], None]):
+        self.card = card
+        self.image = _styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px", height=f"{CARD_PIXELS}px")),
+                             "matview-card-image")
+        self.progress = _styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
+                                "matview-card-progress")
+        self.label = _styled(widgets.HTML(), "matview-card-label")
+        self.pick_button = _styled(widgets.Button(description="Pick", button_style="success",
+                                                  tooltip="record this replicate as the best match and export it"),
+                                   "matview-pick")
+        self.pick_button.on_click(lambda _: on_pick(card.seed))
+        self.box = _styled(widgets.VBox([self.image, self.progress, self.label, self.pick_button]),
+                           "matview-card", f"matview-seed-{card.seed}")
+        self.drag = Event(source=self.image, watched_events=["mousemove", "wheel"], prevent_default_action=True,
+                          throttle_or_debounce="throttle", wait=15)
+        self.press = Event(source=self.image, watched_events=["mousedown"], prevent_default_action=True)
+        self.drag.on_dom_event(on_pointer)
+        self.press.on_dom_event(on_pointer)
+        self.shown_key: Any = None
+        card.observe(self._update_text, names=["step", "progress", "render_error", "rank", "done", "picked"])
+        self._update_text()
+
+    def _update_text(self, change=None) -> None:
+        card = self.card
+        parts = [f"<b>seed {card.seed}</b>"]
+        if card.rank is not None:
+            parts.append(f"rank {card.rank}")
+        if card.render_error is not None:
+            parts.append(f"error {card.render_error:.4f}")
+        if not card.done:
+            parts.append(f"step {card.step}/{card.steps}")
+        with self.progress.hold_sync():
+            self.progress.value = card.progress
+            self.progress.bar_style = "success" if card.done else ""
+        self.label.value = " · ".join(parts)
+        self.pick_button.disabled = not card.done
+        if card.picked:
+            self.box.add_class("matview-picked")
+        else:
+            self.box.remove_class("matview-picked")
+
+    def close(self) -> None:
+        self.card.unobserve(self._update_text, names=["step", "progress", "render_error", "rank", "done", "picked"])
+        for widget in (self.drag, self.press, self.image, self.progress, self.label, self.pick_button, self.box):
+            widget.close()
+
+
+class Explorer(widgets.VBox):
+    """The matview explorer: sample replicates from a photo, relight them live, pick one.
+
+    `Explorer(photo="flash.png", model=..., num_seeds=4)` makes its own `ExplorerState` from the
+    keyword settings; pass `state=` to bind to an existing one. `renderer_factory(size)` makes
+    the GL renderer (default `matview.gl.GLRenderer`); `fps` caps the frames sent per second.
+    """
+
+    def __init__(self, state: ExplorerState | None = None, *, fps: float = 30.0,
+                 renderer_factory: Callable[[int], Any] | None = None, **settings):
+        self.state = state if state is not None else ExplorerState(**settings)
+        if state is not None and settings:
+            raise ValueError(f"Explorer: pass either state= or settings, not both (got {sorted(settings)})")
+        self._renderer_factory = renderer_factory or _gl_renderer
+        self._card_views: dict[int, CardView] = {}
+        self._views_lock = threading.RLock()
+        self._links: list = []
+        self._frame_state: dict = {"uploaded": None, "renderer": None, "size": None, "photo": None}
+        self._last_tick = time.perf_counter()
+        self.frames_sent = 0
+        self._build()
+        super().__init__([widgets.HTML(CSS), self.controls, self.light_box, self.display_box, self.input_box,
+                          self.grid, self.preview_box, self.stats_box, self.log_box])
+        self.add_class("matview-explorer")
+        self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
+        self._bind()
+        self._rebuild_cards()
+        self._refresh_stats()
+
+    # ---- construction ---------------------------------------------------------------------
+
+    def _build(self) -> None:
+        s = self.state
+        narrow = widgets.Layout(width="190px")
+        self.photo_path = _styled(widgets.Text(value=s.photos[0] if s.photos else "", description="photo",
+                                               placeholder="path to a photo", layout=widgets.Layout(width="420px")),
+                                  "matview-photo")
+        self.photo_path2 = _styled(widgets.Text(value=s.photos[1] if len(s.photos) > 1 else "", description="no-flash",
+                                                placeholder="second photo (flash/no-flash)",
+                                                layout=widgets.Layout(width="420px")), "matview-photo2")
+        self.upload = _styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo"),
+                              "matview-upload")
+        self.variant = _styled(widgets.Dropdown(options=list(VARIANTS), description="variant", layout=narrow),
+                               "matview-variant")
+        self.camera_distance = _styled(widgets.BoundedFloatText(min=1.01, max=100.0, step=0.1, description="camera d",
+                                                                layout=narrow), "matview-camera-distance")
+        self.fov = _styled(widgets.BoundedFloatText(min=1.0, max=89.9, step=1.0, description="fov °", layout=narrow),
+                           "matview-fov")
+        self.num_seeds = _styled(widgets.BoundedIntText(min=1, max=64, description="seeds", layout=narrow),
+                                 "matview-num-seeds")
+        self.first_seed = _styled(widgets.IntText(description="first seed", layout=narrow), "matview-first-seed")
+        self.steps = _styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow), "matview-steps")
+        self.model = _styled(widgets.Text(description="model", placeholder="default", layout=widgets.Layout(width="420px")),
+                             "matview-model")
+        self.sample_button = _styled(widgets.Button(description="Sample", button_style="primary", icon="play",
+                                                    tooltip="sample the replicates (one per seed)"), "matview-sample")
+        self.cancel_button = _styled(widgets.Button(description="Cancel", button_style="warning", icon="stop",
+                                                    disabled=True), "matview-cancel")
+        self.status = _styled(widgets.HTML(), "matview-status")
+        self.controls = _styled(widgets.VBox([
+            widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
+            widgets.HBox([self.variant, self.camera_distance, self.fov]),
+            widgets.HBox([self.num_seeds, self.first_seed, self.steps]),
+            self.model,
+            widgets.HBox([self.sample_button, self.cancel_button, self.status]),
+        ]), "matview-controls")
+
+        slider = dict(continuous_update=True, readout_format=".1f", layout=widgets.Layout(width="320px"))
+        self.azimuth = _styled(widgets.FloatSlider(min=0.0, max=360.0, step=1.0, description="azimuth °", **slider),
+                               "matview-azimuth")
+        self.elevation = _styled(widgets.FloatSlider(min=1.0, max=90.0, step=1.0, description="elevation °", **slider),
+                                 "matview-elevation")
+        self.light_distance = _styled(widgets.FloatSlider(min=1.05, max=10.0, step=0.05, description="distance",
+                                                          **slider), "matview-light-distance")
+        self.orbit = _styled(widgets.ToggleButton(description="Orbit", icon="refresh",
+                                                  tooltip="animate the light around the material"), "matview-orbit")
+        self.light_box = _styled(widgets.HBox([self.azimuth, self.elevation, self.light_distance, self.orbit]),
+                                 "matview-light")
+
+        self.display = _styled(widgets.ToggleButtons(options=[(_DISPLAY_LABELS[m], m) for m in DISPLAY_MODES],
+                                                     description="show"), "matview-display")
+        self.show_input = _styled(widgets.Checkbox(description="input photo"), "matview-show-input")
+        self.sort = _styled(widgets.ToggleButtons(options=[("by rank", "rank"), ("by seed", "seed")],
+                                                  description="sort"), "matview-sort")
+        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input])])
+        self.input_image = _styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
+                                   "matview-input")
+        self.input_box = widgets.VBox([widgets.HTML("<b>input photo</b>"), self.input_image],
+                                      layout=widgets.Layout(display="none"))
+        self.grid = _styled(widgets.GridBox(layout=widgets.Layout(
+            grid_template_columns=f"repeat(auto-fill, {CARD_PIXELS + 14}px)", grid_gap="6px")), "matview-grid")
+
+        self.preview_image = _styled(widgets.Image(format="png", layout=widgets.Layout(width="320px")),
+                                     "matview-preview3d")
+        self.preview_button = _styled(widgets.Button(description="3D preview", icon="cube", disabled=True,
+                                                     tooltip="render the picked material as a displaced 3D surface under the current light"),
+                                      "matview-preview3d-button")
+        self.preview_box = widgets.VBox([self.preview_button, self.preview_image])
+        self.stats = _styled(widgets.HTML(), "matview-stats")
+        self.stats_refresh = _styled(widgets.Button(description="Refresh", icon="refresh"), "matview-stats-refresh")
+        self.stats_box = widgets.VBox([widgets.HBox([widgets.HTML("<b>agreement with the ranking</b>"),
+                                                     self.stats_refresh]), self.stats])
+        self.log_area = _styled(widgets.Textarea(disabled=True, layout=widgets.Layout(width="100%", height="90px")),
+                           "matview-log")
+        self.log_box = widgets.VBox([widgets.HTML("<b>log</b>"), self.log_area])
+
+    def _bind(self) -> None:
+        s = self.state
+        for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance), ("fov", self.fov),
+                              ("num_seeds", self.num_seeds), ("first_seed", self.first_seed), ("steps", self.steps),
+                              ("light_azimuth", self.azimuth), ("light_elevation", self.elevation),
+                              ("light_distance", self.light_distance), ("orbit", self.orbit),
+                              ("display", self.display), ("show_input", self.show_input), ("sort_order", self.sort)]:
+            self._links.append(widgets.link((s, trait), (widget, "value")))
+        self.model.value = "" if s.model is None else s.model_id
+        self.model.disabled = s.model is not None and not isinstance(s.model, (str, Path))
+        self.model.observe(self._model_edited, names="value")
+        self.photo_path.observe(self._photo_edited, names="value")
+        self.photo_path2.observe(self._photo_edited, names="value")
+        s.observe(self._photos_changed, names="photos")
+        self.upload.observe(self._uploaded, names="value")
+        self.sample_button.on_click(lambda _: self._guarded("sampling", s.start_sampling))
+        self.cancel_button.on_click(lambda _: s.cancel())
+        self.stats_refresh.on_click(lambda _: self._refresh_stats())
+        self.preview_button.on_click(lambda _: self._start_preview3d())
+        s.observe(self._rebuild_cards, names="cards")
+        s.observe(self._reorder_cards, names="sort_order")
+        s.observe(self._running_changed, names=["running", "status"])
+        s.observe(self._log_changed, names="log")
+        s.observe(self._selection_changed, names="selection")
+        s.observe(self._redraw, names=["light_azimuth", "light_elevation", "light_distance", "orbit", "display",
+                                       "camera_distance"])
+        s.observe(self._input_toggled, names=["show_input", "photos"])
+        self._running_changed()
+        self._log_changed()
+        self._input_toggled()
+
+    # ---- state -> widgets ----------------------------------------------------------------
+
+    def _rebuild_cards(self, change=None) -> None:
+        with self._views_lock:
+            old = self._card_views
+            self._card_views = {}
+            for card in self.state.cards:
+                view = CardView(card, self._pick, self._pointer)
+                card.observe(self._card_changed, names=["version", "rank"])
+                self._card_views[card.seed] = view
+            for view in old.values():
+                view.card.unobserve(self._card_changed, names=["version", "rank"])
+                view.close()
+            self._frame_state["uploaded"] = None
+        self._reorder_cards()
+        self._redraw()
+
+    def _reorder_cards(self, change=None) -> None:
+        with self._views_lock:
+            self.grid.children = [self._card_views[card.seed].box for card in self.state.ordered_cards()
+                                  if card.seed in self._card_views]
+
+    def _card_changed(self, change) -> None:
+        if change.name == "rank":
+            self._reorder_cards()
+        self._redraw()
+
+    def _running_changed(self, change=None) -> None:
+        s = self.state
+        self.sample_button.disabled = False
+        self.cancel_button.disabled = not s.running
+        self.sample_button.description = "Restart" if s.running else "Sample"
+        self.status.value = f"<span class='matview-status-{s.status.split()[0]}'>{s.status}</span>"
+        if not s.running and s.status == "done":
+            self._redraw()
+
+    def _log_changed(self, change=None) -> None:
+        self.log_area.value = "\n".join(reversed(self.state.log))
+
+    def _selection_changed(self, change=None) -> None:
+        self.preview_button.disabled = self.state.selection is None
+        if self.state.selection is not None:
+            self._refresh_stats()
+            self._start_preview3d()
+
+    def _input_toggled(self, change=None) -> None:
+        self.input_box.layout.display = "" if self.state.show_input else "none"
+        if self.state.show_input:
+            self._guarded("showing the input photo", self._show_input)
+
+    def _show_input(self) -> None:
+        from matview.io import load_photo
+
+        photo = load_photo(self.state.photos[0], 256)
+        image = imaging.to_display(np.moveaxis(np.asarray(photo, dtype=np.float32), 0, -1))
+        self.input_image.value, self.input_image.format = imaging.encode(image)
+
+    def _refresh_stats(self) -> None:
+        if not Path(self.state.session_path).is_file():
+            self.stats.value = "<i>no picks recorded yet</i>"
+            return
+        try:
+            stats = self.state.stats()
+        except Exception:
+            return
+        self.stats.value = _stats_html(stats)
+
+    # ---- widgets -> state -----------------------------------------------------------------
+
+    def _guarded(self, action: str, function: Callable, *args) -> Any:
+        """Run a handler; its error is already (or now) in the state's log instead of lost."""
+        try:
+            return function(*args)
+        except Exception as error:
+            if not self.state.log or type(error).__name__ not in self.state.log[-1]:
+                self.state.log_message(f"{action} failed: {type(error).__name__}: {error}")
+            return None
+
+    def _model_edited(self, change) -> None:
+        self.state.model = change.new.strip() or None
+
+    def _photo_edited(self, change=None) -> None:
+        photos = [p.strip() for p in (self.photo_path.value, self.photo_path2.value) if p.strip()]
+        if photos != list(self.state.photos):
+            self.state.photos = photos
+
+    def _photos_changed(self, change) -> None:
+        photos = list(change.new)
+        self.photo_path.value = photos[0] if photos else ""
+        self.photo_path2.value = photos[1] if len(photos) > 1 else ""
+
+    def _uploaded(self, change) -> None:
+        files = list(change.new or ())
+        if not files:
+            return
+        folder = Path(self.state.session_path).parent / UPLOAD_FOLDER
+        folder.mkdir(parents=True, exist_ok=True)
+        paths = []
+        for item in files[:2]:
+            target = folder / Path(item["name"]).name
+            temporary = target.with_name(f".{target.name}.tmp")
+            temporary.write_bytes(bytes(item["content"]))
+            temporary.replace(target)
+            paths.append(str(target))
+        self.state.photos = paths
+        self.state.log_message(f"uploaded {', '.join(paths)}")
+
+    def _pick(self, seed: int) -> None:
+        self._guarded(f"pick of seed {seed}", self.state.pick, seed)
+
+    def _pointer(self, event: dict) -> None:
+        """ipyevents handler shared by all card images: drag (or click) moves the light, the
+        wheel changes its distance."""
+        kind = event.get("type")
+        if kind == "wheel":
+            step = 1.1 if event.get("deltaY", 0) > 0 else 1 / 1.1
+            self.state.light_distance = float(np.clip(self.state.light_distance * step, 1.05, 10.0))
+            return
+        if kind == "mousemove" and not (event.get("buttons", 0) & 1):
+            return
+        width, height = event.get("boundingRectWidth") or 1, event.get("boundingRectHeight") or 1
+        u = float(np.clip(event.get("relativeX", 0) / width, 0.0, 1.0))
+        v = float(np.clip(event.get("relativeY", 0) / height, 0.0, 1.0))
+        self.state.point_light_at(u, v)
+
+    # ---- frames ---------------------------------------------------------------------------
+
+    def _redraw(self, change=None) -> None:
+        self._frames.request()
+
+    def _draw(self) -> bool:
+        """One frame on the frame thread: upload changed maps, render and push changed images.
+        Returns True while the light orbits (draw again next frame)."""
+        now = time.perf_counter()
+        self.state.advance_orbit(min(now - self._last_tick, 0.1))
+        self._last_tick = now
+        with self._views_lock:
+            views = [self._card_views[c.seed] for c in self.state.cards if c.seed in self._card_views]
+        ready = [view for view in views if view.card.maps is not None]
+        images: dict[int, np.ndarray] = {}
+        mode = self.state.display
+        if ready and mode in ("relit", "capture"):
+            renders = self._relight([view.card for view in ready], mode)
+            images = {view.card.seed: image for view, image in zip(ready, renders)}
+        elif ready:
+            images = {view.card.seed: imaging.map_image(view.card.maps, mode) for view in ready}
+        light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
+        for view in views:
+            key = (light_key, view.card.version) if view.card.maps is not None else "placeholder"
+            if key == view.shown_key:
+                continue
+            image = images.get(view.card.seed)
+            if image is None:
+                image = imaging.placeholder(self._frame_state["size"] or 32)
+            data, fmt = imaging.encode(image)
+            with view.image.hold_sync():
+                view.image.format = fmt
+                view.image.value = data
+            view.shown_key = key
+        self.frames_sent += 1
+        return self.state.orbit
+
+    def _relight(self, cards: list[ReplicateCard], mode: str) -> np.ndarray:
+        """(N, H, W, 3) uint8 renders of the cards' maps under the shared light (or the capture light)."""
+        stack = np.stack([card.maps for card in cards]).astype(np.float32)
+        size = stack.shape[-1]
+        frame = self._frame_state
+        if frame["renderer"] is None or frame["size"] != size:
+            self._release_renderer()
+            frame["renderer"], frame["size"] = self._renderer_factory(size), size
+        versions = tuple((card.seed, card.version) for card in cards)
+        distance = self.state.camera_distance
+        if frame["uploaded"] != versions:
+            frame["renderer"].upload(stack)
+            frame["uploaded"] = versions
+        light = self.state.light if mode == "relit" else np.array([0.0, 0.0, distance], dtype=np.float32)
+        return np.asarray(frame["renderer"].render_uploaded(light, camera_distance=distance))
+
+    def _release_renderer(self) -> None:
+        renderer = self._frame_state.get("renderer")
+        self._frame_state.update(renderer=None, uploaded=None)
+        if renderer is not None:
+            renderer.close()
+
+    def _frame_error(self, error: BaseException) -> None:
+        self.state.log_message(f"drawing the cards failed: {type(error).__name__}: {error}")
+
+    # ---- 3D preview -----------------------------------------------------------------------
+
+    def _start_preview3d(self) -> None:
+        seed = self.state.selection
+        if seed is None:
+            return
+        maps, light = self.state.card(seed).maps, self.state.light
+        self.preview_button.disabled = True
+
+        def work():
+            try:
+                from matview.app.preview3d import render_preview
+
+                image = render_preview(maps, light=light, size=(320, 240))
+                self.preview_image.value, self.preview_image.format = imaging.encode(image, "png")
+            except Exception as error:
+                self.state.log_message(f"3D preview failed: {type(error).__name__}: {error}")
+            finally:
+                self.preview_button.disabled = self.state.selection is None
+
+        threading.Thread(target=work, name="matview-preview3d", daemon=True).start()
+
+    # ---- lifetime -------------------------------------------------------------------------
+
+    def close(self) -> None:
+        if not hasattr(self, "_frames") or getattr(self, "_closed", False):  # half-built or closed already
+            return super().close()
+        self._closed = True
+        self.state.cancel()
+        self._frames.close()
+        for link in self._links:
+            link.unlink()
+        with self._views_lock:
+            for view in self._card_views.values():
+                view.close()
+            self._card_views = {}
+        super().close()
+
+
+_DISPLAY_LABELS = {"relit": "relit", "diffuse": "diffuse", "specular": "specular", "roughness": "roughness",
+                   "normals": "normals", "capture": "capture light"}
+
+
+def _gl_renderer(size: int):
+    from matview.gl import GLRenderer
+
+    return GLRenderer(size)
+
+
+def _stats_html(stats: dict) -> str:
+    def row(name: str, entry: dict) -> str:
+        def fmt(value, spec):
+            return "–" if value is None else format(value, spec)
+
+        return (f"<tr><td>{name}</td><td>{entry['count']}</td><td>{fmt(entry['rank1_rate'], '.0%')}</td>"
+                f"<td>{fmt(entry['chance_rank1_rate'], '.0%')}</td><td>{fmt(entry['mean_rank'], '.2f')}</td></tr>")
+
+    rows = [row("all", stats["overall"])] + [row(v, e) for v, e in stats.get("by_variant", {}).items()]
+    return ("<table class='matview-stats-table'><tr><th></th><th>picks</th><th>picked rank 1</th>"
+            "<th>by chance</th><th>mean rank picked</th></tr>" + "".join(rows) + "</table>")

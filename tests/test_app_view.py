@@ -1,0 +1,176 @@
+"""The explorer view bound to a state (no browser): widgets <-> state, card frames, pacing."""
+
+from __future__ import annotations
+
+import io
+import threading
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from matview.app.frames import FrameLoop
+from matview.app.state import ExplorerState
+
+from test_app_state import SIZE, FakeSampler, model_space_level, photo  # noqa: F401  (photo is a fixture)
+
+ipywidgets = pytest.importorskip("ipywidgets")
+
+
+def decode(view) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(bytes(view.image.value))).convert("RGB"))
+
+
+def wait_for(condition, timeout=10.0) -> None:
+    end = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > end:
+            raise AssertionError("timed out")
+        time.sleep(0.01)
+
+
+@pytest.fixture()
+def app(tmp_path, photo):  # noqa: F811
+    from matview.app import Explorer
+
+    state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=3, steps=3)
+    explorer = Explorer(state)
+    yield explorer
+    explorer.close()
+
+
+def shown(app) -> dict[int, bytes]:
+    return {seed: bytes(view.image.value) for seed, view in app._card_views.items()}
+
+
+def test_controls_and_state_are_linked(app):
+    state = app.state
+    app.azimuth.value = 123.0
+    assert state.light_azimuth == 123.0
+    state.light_elevation = 33.0
+    assert app.elevation.value == 33.0
+    app.fov.value = 60.0
+    assert state.camera_distance == pytest.approx(np.sqrt(3.0))
+    assert app.camera_distance.value == pytest.approx(np.sqrt(3.0))
+    app.model.value = "some/model"
+    assert state.model == "some/model"
+    app.photo_path.value = "/elsewhere.png"
+    assert state.photos == ["/elsewhere.png"]
+    for widget, name in [(app.sample_button, "matview-sample"), (app.cancel_button, "matview-cancel"),
+                         (app.grid, "matview-grid"), (app.stats, "matview-stats")]:
+        assert name in widget._dom_classes
+
+
+def test_sampling_fills_the_grid_and_sorting_reorders_it(app):
+    state = app.state
+    app.sample_button.click()
+    assert len(app.grid.children) == 3                             # cards at once
+    assert all("matview-card" in box._dom_classes for box in app.grid.children)
+    assert state.wait(10) and state.status == "done"
+    wait_for(lambda: all(view.image.value for view in app._card_views.values()))
+    ranked = [card.seed for card in state.ordered_cards()]
+    seeds_in_grid = [int(next(c for c in box._dom_classes if c.startswith("matview-seed-"))[13:])
+                     for box in app.grid.children]
+    assert seeds_in_grid == ranked
+    app.sort.value = "seed"
+    assert [box for box in app.grid.children] == [app._card_views[s].box for s in sorted(ranked)]
+    for view in app._card_views.values():
+        assert f"rank {view.card.rank}" in view.label.value and not view.pick_button.disabled
+        assert view.progress.value == 1.0
+
+
+def test_frames_follow_the_light_and_the_display_mode(app):
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    wait_for(lambda: all(view.shown_key and view.shown_key != "placeholder" for view in app._card_views.values())
+             and all(view.card.done for view in app._card_views.values()))
+    time.sleep(0.2)
+    before = shown(app)
+    state.light_azimuth, state.light_elevation = 180.0, 20.0
+    wait_for(lambda: all(shown(app)[seed] != before[seed] for seed in before))
+    for view in app._card_views.values():
+        assert decode(view).shape == (SIZE, SIZE, 3)
+    state.display = "roughness"                                      # a flat roughness per seed
+    wait_for(lambda: all(view.shown_key[0][0] == "roughness" for view in app._card_views.values()))
+    for seed, view in app._card_views.items():
+        expected = (model_space_level(seed, 2) + 1) / 2 * 255
+        assert np.abs(decode(view).astype(float) - expected).max() <= 1.0
+
+
+def test_pointer_on_a_card_moves_the_light(app):
+    state = app.state
+    geometry = {"boundingRectWidth": 192, "boundingRectHeight": 192}
+    app._pointer({"type": "mousedown", "relativeX": 96, "relativeY": 96, **geometry})
+    assert state.light_elevation == pytest.approx(90.0, abs=1.0)
+    app._pointer({"type": "mousemove", "buttons": 1, "relativeX": 192, "relativeY": 96, **geometry})
+    assert state.light_azimuth == pytest.approx(0.0, abs=1e-6) and state.light_elevation == 5.0
+    app._pointer({"type": "mousemove", "buttons": 0, "relativeX": 96, "relativeY": 0, **geometry})
+    assert state.light_elevation == 5.0                              # hovering without a button: no change
+    distance = state.light_distance
+    app._pointer({"type": "wheel", "deltaY": 100})
+    assert state.light_distance == pytest.approx(distance * 1.1)
+
+
+def test_orbit_turns_the_light(app):
+    state = app.state
+    state.light_azimuth = 10.0
+    state.orbit = True
+    wait_for(lambda: state.light_azimuth > 12.0, timeout=5)
+    state.orbit = False
+    time.sleep(0.1)
+    stopped = state.light_azimuth
+    time.sleep(0.2)
+    assert state.light_azimuth == stopped
+
+
+def test_drawing_errors_reach_the_log(tmp_path, photo):  # noqa: F811
+    from matview.app import Explorer
+
+    def broken_renderer(size):
+        raise RuntimeError("no GL here")
+
+    state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=1, steps=1)
+    app = Explorer(state, renderer_factory=broken_renderer)
+    try:
+        state.start_sampling()
+        assert state.wait(10)
+        wait_for(lambda: any("no GL here" in line for line in state.log))
+        assert "no GL here" in app.log_area.value
+    finally:
+        app.close()
+
+
+def test_frame_loop_coalesces_requests_and_keeps_its_pace():
+    starts: list[float] = []
+    loop = FrameLoop(lambda: starts.append(time.perf_counter()) or False, fps=20)
+    try:
+        for _ in range(200):
+            loop.request()
+            time.sleep(0.001)
+        time.sleep(0.15)
+    finally:
+        loop.close()
+    elapsed = starts[-1] - starts[0]
+    assert 2 <= len(starts) <= elapsed * 20 + 2
+    assert min(np.diff(starts)) >= 0.05 * 0.95
+
+
+def test_frame_loop_animates_while_draw_asks_for_more():
+    count = []
+    done = threading.Event()
+
+    def draw():
+        count.append(1)
+        if len(count) >= 5:
+            done.set()
+            return False
+        return True
+
+    loop = FrameLoop(draw, fps=100)
+    loop.request()
+    assert done.wait(2)
+    time.sleep(0.1)
+    loop.close()
+    assert len(count) == 5
