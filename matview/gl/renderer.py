@@ -31,7 +31,7 @@ def _shader(name: str) -> str:
 
 def _program_sources() -> tuple[str, str]:
     header = "#version 330 core\n"
-    return header + _shader("fullscreen.vert"), header + _shader("ggx.glsl") + _shader("relight.frag")
+    return header + _shader("fullscreen.vert.glsl"), header + _shader("ggx.glsl") + _shader("relight.frag.glsl")
 
 
 def _as_maps(svbrdfs, size: int) -> np.ndarray:
