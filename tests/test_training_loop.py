@@ -8,6 +8,8 @@ import math
 import pytest
 import torch
 
+from matview.diffusion.denoiser import v_loss
+from matview.models import build
 from training import checkpoint, loop
 from training.ema import EMA
 from training.lr import learning_rate
@@ -67,38 +69,13 @@ def test_ema_state_round_trip_and_copy_to():
         EMA(torch.nn.Linear(3, 2, bias=False), half_life_samples=1).load_state_dict(ema.state_dict())
 
 
-# --- the loop, on local stand-ins for the model, loss and data ------------------------------
-
-
-class TinyConfig:
-    def __init__(self, variant):
-        self.preset = "stand-in"
-        self.variant = variant
-
-
-class TinyModel(torch.nn.Module):
-    """forward(x (B,10,H,W), t (B,), cond) like a matview model, a few hundred parameters."""
-
-    def __init__(self, variant="unconditional"):
-        super().__init__()
-        self.config = TinyConfig(variant)
-        self.conv = torch.nn.Conv2d(10, 10, 3, padding=1)
-        self.time = torch.nn.Linear(1, 10)
-
-    def forward(self, x, t, cond=None):
-        return self.conv(x) + self.time(t.float()[:, None] / 1000)[:, :, None, None]
-
-
-def tiny_v_loss(model, x0, cond, t, noise):
-    alpha_bar = torch.cumprod(1 - torch.linspace(1e-4, 0.02, 1000), 0)[t][:, None, None, None]
-    a, b = alpha_bar.sqrt(), (1 - alpha_bar).sqrt()
-    return ((model(a * x0 + b * noise, t, cond) - (a * noise - b * x0)) ** 2).mean()
+# --- the loop: the real tiny network and v-loss, on a local stand-in for the data pipeline ----
 
 
 class TinyBatches:
     """Batches that are a function of (seed, step, rank), with the pipeline's state protocol."""
 
-    def __init__(self, *, batch_size, seed, rank, world_size, size=8):
+    def __init__(self, *, batch_size, seed, rank, world_size, size=16):
         self.batch_size, self.seed, self.rank, self.size = batch_size, seed, rank, size
         self.step = 0
 
@@ -117,15 +94,9 @@ class TinyBatches:
         self.step = state["step"]
 
 
-@pytest.fixture
-def stand_ins(monkeypatch):
-    monkeypatch.setattr(loop, "_build", lambda preset, variant: TinyModel(variant))
-    monkeypatch.setattr(loop, "_loss_function", lambda: tiny_v_loss)
-
-
 def run(run_dir, max_steps, **overrides):
     kwargs = dict(
-        run_dir=run_dir, data=TinyBatches, max_steps=max_steps, model_preset="stand-in", batch_size=4,
+        run_dir=run_dir, data=TinyBatches, max_steps=max_steps, model_preset="tiny", batch_size=4,
         lr=1e-2, warmup_steps=2, weight_decay=0.01, ema_half_life_samples=8, grad_clip=0.5,
         checkpoint_every=2, log_every=1, seed=3, device="cpu", progress=False, command=["test"],
     )
@@ -152,7 +123,7 @@ def assert_bit_equal(a, b, where="state"):
         assert a == b, where
 
 
-def test_six_steps_equal_three_plus_three_resumed(tmp_path, stand_ins):
+def test_six_steps_equal_three_plus_three_resumed(tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     run(straight, 6)
     first = run(resumed, 3, checkpoint_every=100)  # only the final checkpoint, at step 3
@@ -165,8 +136,10 @@ def test_six_steps_equal_three_plus_three_resumed(tmp_path, stand_ins):
         assert_bit_equal(a[part], b[part], part)
     assert_bit_equal(a["ranks"][0]["data"], b["ranks"][0]["data"], "data")
     # training changed the weights, and the EMA lags behind them
-    assert not torch.equal(a["network"]["conv.weight"], TinyModel().conv.weight)
-    assert not torch.equal(a["ema"]["shadow"]["conv.weight"], a["network"]["conv.weight"])
+    key = "unet.conv_in.weight"
+    torch.manual_seed(3)
+    assert not torch.equal(a["network"][key], build("tiny").state_dict()[key])
+    assert not torch.equal(a["ema"]["shadow"][key], a["network"][key])
     # the resumed log has each step once, with the same losses as the straight run
     log_a, log_b = loop.read_log(straight), loop.read_log(resumed)
     assert [e["step"] for e in log_b] == [1, 2, 3, 4, 5, 6]
@@ -174,7 +147,7 @@ def test_six_steps_equal_three_plus_three_resumed(tmp_path, stand_ins):
     assert [e["lr"] for e in log_a] == pytest.approx([5e-3, 1e-2, 1e-2, 1e-2, 1e-2, 1e-2])
 
 
-def test_rerun_of_a_finished_run_does_nothing_and_keeps_two_checkpoints(tmp_path, stand_ins):
+def test_rerun_of_a_finished_run_does_nothing_and_keeps_two_checkpoints(tmp_path):
     run(tmp_path, 6)
     assert [s for s, _ in checkpoint.list_checkpoints(tmp_path)] == [4, 6]
     before = final_state(tmp_path)
@@ -182,10 +155,10 @@ def test_rerun_of_a_finished_run_does_nothing_and_keeps_two_checkpoints(tmp_path
     assert_bit_equal(before["network"], final_state(tmp_path)["network"])
     assert not list(tmp_path.glob(".tmp-*"))
     record = json.loads((tmp_path / "run.json").read_text())
-    assert record["model_preset"] == "stand-in" and record["command"] == ["test"]
+    assert record["model_preset"] == "tiny" and record["command"] == ["test"]
 
 
-def test_resume_log_drops_lines_past_the_checkpoint(tmp_path, stand_ins):
+def test_resume_log_drops_lines_past_the_checkpoint(tmp_path):
     run(tmp_path, 3, checkpoint_every=100)
     with open(tmp_path / "log.jsonl", "a") as f:  # a crash after logging step 4 but before its checkpoint
         f.write(json.dumps({"step": 4, "loss": 9.0}) + "\n")
@@ -194,24 +167,42 @@ def test_resume_log_drops_lines_past_the_checkpoint(tmp_path, stand_ins):
     assert loop.read_log(tmp_path)[3]["loss"] != 9.0
 
 
-def test_resume_refuses_other_settings(tmp_path, stand_ins):
+def test_resume_refuses_other_settings(tmp_path):
     run(tmp_path, 2)
     with pytest.raises(ValueError, match="batch_size=4"):
         run(tmp_path, 4, batch_size=8)
 
 
-def test_bad_arguments_are_named(tmp_path, stand_ins):
+def test_bad_arguments_are_named(tmp_path):
     with pytest.raises(ValueError, match="precision"):
         run(tmp_path, 2, precision="fp16")
     with pytest.raises(ValueError, match="batch_size"):
         run(tmp_path, 2, batch_size=0)
 
 
-def test_loss_decreases_on_a_learnable_task(tmp_path, stand_ins):
-    run(tmp_path, 40, lr=2e-2, checkpoint_every=40)
-    losses = [e["loss"] for e in loop.read_log(tmp_path)]
-    assert all(math.isfinite(x) for x in losses)
-    assert sum(losses[-5:]) / 5 < 0.8 * sum(losses[:5]) / 5
+class OneMaterial(TinyBatches):
+    """Every sample is the same smooth pattern: a denoiser can learn it, so the loss must fall."""
+
+    def __next__(self):
+        self.step += 1
+        ramp = torch.linspace(-0.8, 0.8, self.size)
+        x0 = (ramp[None, :, None] * ramp[None, None, :] * torch.linspace(-1, 1, 10)[:, None, None])
+        return {"x0": x0.expand(self.batch_size, -1, -1, -1).clone(), "cond": None}
+
+
+def test_training_lowers_the_loss_when_there_is_something_to_learn(tmp_path):
+    run(tmp_path, 40, data=OneMaterial, lr=3e-3, warmup_steps=5, batch_size=8, checkpoint_every=40)
+    assert all(math.isfinite(e["loss"]) for e in loop.read_log(tmp_path))
+    torch.manual_seed(3)
+    initial = build("tiny")  # the run's own initialisation (seed 3)
+    trained = build("tiny")
+    trained.load_state_dict(final_state(tmp_path)["network"])
+    x0 = next(OneMaterial(batch_size=32, seed=0, rank=0, world_size=1))["x0"]
+    t = torch.linspace(0, 999, 32).long()
+    noise = torch.randn(x0.shape, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        before, after = (v_loss(m, x0, None, t, noise).item() for m in (initial, trained))
+    assert after < 0.75 * before
 
 
 def test_checkpoint_round_trips_nested_state(tmp_path):

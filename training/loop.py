@@ -54,7 +54,6 @@ def training_loop(
     ema_half_life_samples: float = 50_000,
     ema_rampup: float | None = 0.05,
     grad_clip: float | None = 1.0,
-    num_timesteps: int = 1000,
     checkpoint_every: int = 500,
     keep_checkpoints: int = 2,
     log_every: int = 10,
@@ -86,7 +85,7 @@ def training_loop(
         ema_half_life_samples: EMA half-life in training samples; ema_rampup caps it at
             ema_rampup * samples seen while training is young (None: no cap).
         grad_clip: clip the global gradient norm to this (None: no clipping, norm still logged).
-        num_timesteps: diffusion timesteps; training draws t uniformly from 0..num_timesteps-1.
+        Timesteps are drawn uniformly from the model's training schedule (0..T-1).
         checkpoint_every: steps between checkpoints (one is also written at max_steps);
             keep_checkpoints: how many of the newest to keep.
         log_every: steps between log lines (mean loss, lr, grad norm, samples/s).
@@ -129,7 +128,6 @@ def training_loop(
             ema_half_life_samples=ema_half_life_samples,
             ema_rampup=ema_rampup,
             grad_clip=grad_clip,
-            num_timesteps=num_timesteps,
             checkpoint_every=checkpoint_every,
             keep_checkpoints=keep_checkpoints,
             log_every=log_every,
@@ -145,7 +143,7 @@ def training_loop(
 
 def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, model_preset, variant,
            init_from, batch_size, lr, warmup_steps, weight_decay, adam_betas, ema_half_life_samples,
-           ema_rampup, grad_clip, num_timesteps, checkpoint_every, keep_checkpoints, log_every, seed,
+           ema_rampup, grad_clip, checkpoint_every, keep_checkpoints, log_every, seed,
            precision, progress, config, command) -> dict:
     device = processes.device
     resume_from = checkpoint.latest_checkpoint(run_dir)
@@ -166,7 +164,8 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
 
     _seed_everything(seed)  # every rank builds the same initial network
     model = _initial_model(model_preset, variant, None if resume_from is not None else init_from)
-    network = model.to(device)
+    network = model.to(device).train()
+    alphas_cumprod = _training_alphas_cumprod(network).to(device)
     ema = EMA(network, half_life_samples=ema_half_life_samples, rampup=ema_rampup)
     optimizer = torch.optim.AdamW(
         network.parameters(), lr=learning_rate(0, base_lr=lr, warmup_steps=warmup_steps),
@@ -208,9 +207,9 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
         x0 = batch["x0"].to(device, non_blocking=True)
         cond = batch.get("cond")
         cond = None if cond is None else cond.to(device, non_blocking=True)
-        t, noise = _timesteps_and_noise(seed, step, processes.rank, x0, num_timesteps)
+        t, noise = _timesteps_and_noise(seed, step, processes.rank, x0, len(alphas_cumprod))
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-            loss = loss_fn(trained, x0, cond, t.to(device), noise.to(device))
+            loss = loss_fn(trained, x0, cond, t.to(device), noise.to(device), alphas_cumprod=alphas_cumprod)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), grad_clip if grad_clip else math.inf)
@@ -306,23 +305,32 @@ def _initial_model(preset: str, variant: str, init_from: str | Path | None) -> n
         return _build(preset, variant)
     from matview import models
 
+    from matview.diffusion.network import PRESETS
+
     source = Path(init_from)
     if source.is_dir() and checkpoint.latest_checkpoint(source) is not None:
         start = _ema_model(source)[0]
     else:
         start = models.load(init_from)
-    start_preset = getattr(start.config, "preset", None)
-    if start_preset is not None and start_preset != preset:
-        raise ValueError(f"init_from {init_from} is preset {start_preset!r}, but this run trains {preset!r}")
-    if getattr(start.config, "variant", None) != variant:
+    if preset in PRESETS and start.unet.config.replace(in_channels=10) != PRESETS[preset].replace(in_channels=10):
+        raise ValueError(f"init_from {init_from}: its network is not the {preset!r} preset this run trains")
+    if start.variant != variant:
         start = models.widen_input(start, variant)
     return start
 
 
 def _loss_function() -> Callable:
+    """loss(model, x0, cond, t, noise, *, alphas_cumprod) -> scalar mean v-prediction error."""
     from matview.diffusion.denoiser import v_loss
 
     return v_loss
+
+
+def _training_alphas_cumprod(network: nn.Module) -> torch.Tensor:
+    """ᾱ (T,) of the schedule the network trains on (its config says which)."""
+    from matview.diffusion.denoiser import training_alphas_cumprod
+
+    return training_alphas_cumprod(network)
 
 
 # --- data, randomness ---------------------------------------------------------------------
