@@ -180,6 +180,14 @@ def test_bad_arguments_are_named(tmp_path):
         run(tmp_path, 2, batch_size=0)
 
 
+class ConditionedBatches(TinyBatches):
+    """TinyBatches with a colocated-shaped condition (photo + halfway map, 6 channels)."""
+
+    def __next__(self):
+        batch = super().__next__()
+        return {**batch, "cond": batch["x0"][:, :6].flip(-1)}
+
+
 class OneMaterial(TinyBatches):
     """Every sample is the same smooth pattern: a denoiser can learn it, so the loss must fall."""
 
@@ -222,3 +230,42 @@ def test_checkpoint_round_trips_nested_state(tmp_path):
     (tmp_path / "checkpoint-00000009.safetensors").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="checkpoint-00000009"):
         checkpoint.load_checkpoint(tmp_path / "checkpoint-00000009.safetensors")
+
+
+def test_export_ema_writes_a_loadable_matview_checkpoint(tmp_path):
+    from matview import models
+
+    run(tmp_path / "run", 4)
+    dest = loop.export_ema(tmp_path / "run", tmp_path / "model", command=["export", "test"])
+    model = models.load(dest)
+    state = final_state(tmp_path / "run")
+    for name, value in model.state_dict().items():
+        assert torch.equal(value, state["ema"]["shadow"][name]), name
+    provenance = model.provenance
+    assert provenance["steps"] == 4 and provenance["samples_seen"] == 16
+    assert provenance["run"]["command"] == ["test"] and provenance["export_command"] == ["export", "test"]
+    run(tmp_path / "run", 6)
+    loop.export_ema(tmp_path / "run", dest)  # replaces the export in place
+    assert models.load(dest).provenance["steps"] == 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model", "run"]
+
+
+def test_finetune_starts_from_the_backbone_widened(tmp_path):
+    run(tmp_path / "backbone", 2)
+    backbone_ema = final_state(tmp_path / "backbone")["ema"]["shadow"]
+    widened = []
+    real_initial = loop._initial_model
+
+    def spy(*args):
+        widened.append(real_initial(*args))
+        return widened[-1]
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(loop, "_initial_model", spy)
+        run(tmp_path / "colocated", 1, variant="colocated", init_from=str(tmp_path / "backbone"),
+            data=ConditionedBatches, lr=0.0)
+    start = widened[0].state_dict()
+    key = "unet.conv_in.weight"
+    assert start[key].shape[1] == 16
+    assert torch.equal(start[key][:, :10], backbone_ema[key]) and not start[key][:, 10:].any()
+    assert torch.equal(start["unet.conv_out.weight"], backbone_ema["unet.conv_out.weight"])
