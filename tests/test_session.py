@@ -219,13 +219,18 @@ def test_a_writer_killed_mid_write_leaves_a_consistent_database(tmp_path, photo)
     with SessionDB(path) as db:  # a second writer while the first one runs
         mine = db.start_session("beside")
         add(db, mine, photo)
-    time.sleep(0.5)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:  # let it get a few picks in, then kill it mid-loop
+        with SessionDB(path) as db:
+            if len(db.picks()) >= 5:
+                break
+        time.sleep(0.05)
     process.send_signal(signal.SIGKILL)
     process.wait()
     with SessionDB(path) as db:
         assert sqlite3.connect(path).execute("PRAGMA integrity_check").fetchone()[0] == "ok"
         captures = db.captures()
-        assert len(captures) > 1
+        assert len(captures) >= 6
         assert all(len(c.replicates) == (3 if c.session_id == mine else 4) and len(c.inputs) == 1 for c in captures)
         picks = db.picks()
         assert len(captures) - 2 <= len(picks) <= len(captures)  # at most the last capture lacks its pick
