@@ -497,7 +497,7 @@ class ExplorerState(HasTraits):
 
         stem = Path(record["inputs"][0]).stem
         stamp = record["timestamp"].replace(":", "").replace("-", "").replace("+0000", "Z")
-        folder = Path(self.export_dir) / f"{stem}-seed{record['chosen_seed']:04d}-{stamp}"
+        folder = Path(self.export_dir) / f"{stem}-seed{record['chosen_seed']:04d}-{stamp}-pick{record['pick_id']}"
         svbrdf = torch.from_numpy(np.ascontiguousarray(maps))
         save_material(svbrdf, folder)
         if self.export_format == "gltf":
