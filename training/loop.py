@@ -34,7 +34,8 @@ LOG_FILE = "log.jsonl"
 PRECISIONS = ("fp32", "bf16")
 
 #: data(batch_size=, seed=, rank=, world_size=) -> an iterator of {"x0": (B,10,H,W), "cond": (B,k,H,W)|None}
-#: with state_dict()/load_state_dict(); a dict means keyword arguments for training.pipeline.TrainingBatches.
+#: with state_dict()/load_state_dict(); a dict means keyword arguments for training.pipeline.TrainingBatches
+#: (or for the class its "class_name" names).
 DataSpec = dict | Callable[..., Iterator[dict]]
 
 
@@ -70,7 +71,8 @@ def training_loop(
     Args:
         run_dir: folder for run.json, log.jsonl and checkpoints; an existing run resumes.
         data: training batches: keyword arguments for `training.pipeline.TrainingBatches`
-            (batch_size, seed, rank and world_size are added), or a callable taking those four
+            (batch_size, seed, rank and world_size are added; "class_name": "pkg.mod.Class"
+            picks another class with that protocol), or a callable taking those four
             keywords and returning an iterator of {"x0": (b,10,H,W) model space,
             "cond": (b,k,H,W) or None} with state_dict()/load_state_dict().
         max_steps: optimiser steps to reach (a resumed run stops there too).
@@ -338,12 +340,23 @@ def _training_alphas_cumprod(network: nn.Module) -> torch.Tensor:
 
 def _make_batches(data: DataSpec, **placement) -> Iterator[dict]:
     if isinstance(data, dict):
-        from training.pipeline import TrainingBatches
-
-        return TrainingBatches(**data, **placement)
+        kwargs = dict(data)
+        factory = _import(kwargs.pop("class_name", "training.pipeline.TrainingBatches"))
+        return factory(**kwargs, **placement)
     if callable(data):
         return data(**placement)
     raise ValueError(f"data must be a dict of TrainingBatches arguments or a callable, got {type(data).__name__}")
+
+
+def _import(dotted: str):
+    """The object named "package.module.Name"."""
+    import importlib
+
+    module_name, _, name = dotted.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError, ValueError) as error:
+        raise ValueError(f"data class_name {dotted!r}: cannot import it ({error})") from error
 
 
 def _timesteps_and_noise(seed: int, step: int, rank: int, x0: torch.Tensor, num_timesteps: int):

@@ -1,0 +1,95 @@
+"""The training CLI, alone and under torchrun with 2 CPU processes (gloo), including resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from training import checkpoint, loop
+from training.configs import CONFIGS
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class StandInBatches:
+    """Data of the pipeline's protocol, a function of (seed, step, rank), at `size`²."""
+
+    def __init__(self, *, batch_size, seed, rank, world_size, size=32):
+        self.batch_size, self.seed, self.rank, self.world_size, self.size = batch_size, seed, rank, world_size, size
+        self.step = 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        g = torch.Generator().manual_seed(self.seed * 7919 + self.step * 31 + self.rank)
+        self.step += 1
+        return {"x0": torch.rand(self.batch_size, 10, self.size, self.size, generator=g) * 2 - 1, "cond": None}
+
+    def state_dict(self):
+        return {"step": self.step, "rank": self.rank, "world_size": self.world_size}
+
+    def load_state_dict(self, state):
+        self.step = state["step"]
+
+
+def tiny_config(tmp_path) -> Path:
+    config = {
+        "name": "ddp-test", "model_preset": "tiny", "variant": "unconditional",
+        "data": {"class_name": "test_ddp.StandInBatches", "size": 32},
+        "batch_size": 4, "lr": 1e-3, "warmup_steps": 2, "checkpoint_every": 1, "log_every": 1,
+        "device": "cpu", "num_threads": 1,
+    }
+    path = tmp_path / "ddp-test.json"
+    path.write_text(json.dumps(config))
+    return path
+
+
+def run_cli(args, *, processes=None, timeout=120):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REPO)])}
+    launcher = [sys.executable, "-m", "training.train"] if processes is None else [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={processes}",
+        "-m", "training.train"]
+    result = subprocess.run([*launcher, *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
+    return result
+
+
+def test_list_prints_the_shipped_names():
+    names = run_cli(["--list"]).stdout.split()
+    assert names == list(CONFIGS)
+    assert {"backbone-small", "colocated-small", "natural-small", "flash-no-flash-small", "backbone-paper"} <= set(names)
+
+
+def test_dry_run_prints_the_resolved_config_with_overrides(tmp_path):
+    run_dir = tmp_path / "run"
+    out = json.loads(run_cli(["colocated-small", "--dry-run", "--batch-size", "4", "--grad-clip", "none",
+                              "--data", "resolution=64", "--run-dir", str(run_dir)]).stdout)
+    assert out["name"] == "colocated-small" and out["variant"] == "colocated"
+    assert out["batch_size"] == 4 and out["grad_clip"] is None and out["data"]["resolution"] == 64
+    assert out["init_from"] == "small-unconditional"
+    assert out["run_dir"] == str(run_dir) and not run_dir.exists()  # a dry run writes nothing
+
+
+def test_torchrun_two_processes_train_checkpoint_and_resume(tmp_path):
+    config, run_dir = tiny_config(tmp_path), tmp_path / "run"
+    run_cli([str(config), "--max-steps", "2", "--run-dir", str(run_dir), "--no-progress"], processes=2)
+    assert [e["step"] for e in loop.read_log(run_dir)] == [1, 2]  # rank 0 alone writes the log
+    assert json.loads((run_dir / "run.json").read_text())["world_size"] == 2
+    state = checkpoint.load_checkpoint(checkpoint.latest_checkpoint(run_dir))
+    assert state["step"] == 2 and state["world_size"] == 2 and state["ema"]["samples_seen"] == 8
+    assert [r["data"] for r in state["ranks"]] == [{"step": 2, "rank": 0, "world_size": 2},
+                                                   {"step": 2, "rank": 1, "world_size": 2}]
+    # the checkpoint holds the unwrapped network's names, not DDP's "module." ones
+    assert all(name.startswith("unet.") for name in state["network"])
+
+    run_cli([str(config), "--max-steps", "3", "--run-dir", str(run_dir), "--no-progress"], processes=2)
+    assert [e["step"] for e in loop.read_log(run_dir)] == [1, 2, 3]
+    resumed = checkpoint.load_checkpoint(checkpoint.latest_checkpoint(run_dir))
+    assert resumed["step"] == 3 and [r["data"]["step"] for r in resumed["ranks"]] == [3, 3]
+    assert [s for s, _ in checkpoint.list_checkpoints(run_dir)] == [2, 3]
