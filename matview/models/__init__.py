@@ -1,0 +1,341 @@
+"""Model checkpoints: build, save, load and widen matview models.
+
+A checkpoint is a folder `NAME/` holding `config.json` and `model.safetensors` (no pickles):
+
+    {"format": "matview-checkpoint", "version": 1,
+     "unet": {...UNetConfig...},
+     "variant": "unconditional" | "colocated" | "natural" | "flash-no-flash",
+     "schedule": {"name": "linear", "zero_snr": bool, "sampler_compat": None | "jax" | ..., ...},
+     "provenance": {...}}
+
+`load(name)` also finds the models embedded in the package (`matview/models/embedded/<name>/`,
+listed by `available()`). A variant with k condition channels has a U-Net of 10 + k inputs,
+fed `[x (10), cond (k)]` along channels like the reference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from matview.diffusion.network import PRESETS, UNet, UNetConfig
+from matview.io import MaterialError
+
+FORMAT = "matview-checkpoint"
+VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+SVBRDF_CHANNELS = 10
+# Condition channels per variant (DESIGN §5).
+VARIANTS = {"unconditional": 0, "colocated": 6, "natural": 3, "flash-no-flash": 6}
+EMBEDDED_DIR = Path(__file__).resolve().parent / "embedded"
+_CONFIG_KEYS = {"format", "version", "unet", "variant", "schedule", "provenance"}
+
+
+class CheckpointError(MaterialError):
+    """A checkpoint folder or file that cannot be read or does not fit the code (a ValueError)."""
+
+
+def default_schedule() -> dict[str, Any]:
+    """Schedule of our own models: linear betas, zero-terminal-SNR at training and sampling."""
+    return {"name": "linear", "num_timesteps": 1000, "beta_start": 1e-4, "beta_end": 0.02,
+            "zero_snr": True, "sampler_compat": None}
+
+
+def compat_schedule() -> dict[str, Any]:
+    """Schedule of the released checkpoints: trained with zero-SNR, sampled like the
+    reference JAX Euler-ancestral (no zero-SNR, integer grid) — `sampler_compat="jax"`."""
+    return {**default_schedule(), "sampler_compat": "jax"}
+
+
+def _check_variant(variant: str) -> int:
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}: expected one of {', '.join(VARIANTS)}")
+    return VARIANTS[variant]
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    """The typed content of a checkpoint's config.json."""
+
+    unet: UNetConfig
+    variant: str
+    schedule: dict[str, Any] = field(default_factory=default_schedule)
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        k = _check_variant(self.variant)
+        if self.unet.in_channels != SVBRDF_CHANNELS + k:
+            raise ValueError(
+                f"variant {self.variant!r} needs {SVBRDF_CHANNELS + k} U-Net input channels "
+                f"({SVBRDF_CHANNELS} SVBRDF + {k} condition), but unet.in_channels is {self.unet.in_channels}"
+            )
+        if self.unet.out_channels != SVBRDF_CHANNELS:
+            raise ValueError(f"unet.out_channels must be {SVBRDF_CHANNELS}, got {self.unet.out_channels}")
+
+    @property
+    def condition_channels(self) -> int:
+        return VARIANTS[self.variant]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": FORMAT, "version": VERSION, "unet": self.unet.to_dict(),
+                "variant": self.variant, "schedule": dict(self.schedule),
+                "provenance": dict(self.provenance)}
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = CONFIG_FILE) -> CheckpointConfig:
+        """Parse a config.json dict; raises CheckpointError naming `source` on any misfit."""
+        if not isinstance(data, dict):
+            raise CheckpointError(f"{source}: expected a JSON object")
+        if data.get("format") != FORMAT:
+            raise CheckpointError(f"{source}: not a matview checkpoint (format {data.get('format')!r}, expected {FORMAT!r})")
+        if data.get("version") != VERSION:
+            raise CheckpointError(
+                f"{source}: checkpoint version {data.get('version')!r}; this matview reads version {VERSION}"
+            )
+        unknown = sorted(set(data) - _CONFIG_KEYS)
+        if unknown:
+            raise CheckpointError(f"{source}: unknown keys {unknown}; expected {sorted(_CONFIG_KEYS)}")
+        for key in ("unet", "variant"):
+            if key not in data:
+                raise CheckpointError(f"{source}: missing key {key!r}")
+        for key in ("schedule", "provenance"):
+            if not isinstance(data.get(key, {}), dict):
+                raise CheckpointError(f"{source}: {key!r} must be a JSON object")
+        try:
+            return cls(
+                unet=UNetConfig.from_dict(data["unet"]),
+                variant=data["variant"],
+                schedule={**default_schedule(), **data.get("schedule", {})},
+                provenance=dict(data.get("provenance", {})),
+            )
+        except (TypeError, ValueError) as error:
+            raise CheckpointError(f"{source}: {error}") from None
+
+
+class MatviewModel(nn.Module):
+    """A U-Net plus what it was trained for.
+
+    forward(x (B, 10, H, W) scaled noisy SVBRDF, t (B,) or scalar timesteps in 0…999,
+    cond (B or 1, k, H, W) or None) -> (B, 10, H, W) network output (the v-prediction).
+    """
+
+    def __init__(self, unet: UNet, variant: str, *, schedule: dict[str, Any] | None = None,
+                 provenance: dict[str, Any] | None = None):
+        super().__init__()
+        self.unet = unet
+        self.config = CheckpointConfig(
+            unet=unet.config, variant=variant,
+            schedule={**default_schedule(), **(schedule or {})}, provenance=dict(provenance or {}),
+        )
+
+    @property
+    def variant(self) -> str:
+        return self.config.variant
+
+    @property
+    def condition_channels(self) -> int:
+        return self.config.condition_channels
+
+    @property
+    def schedule(self) -> dict[str, Any]:
+        return self.config.schedule
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        return self.config.provenance
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor | float, cond: torch.Tensor | None = None) -> torch.Tensor:
+        k = self.condition_channels
+        if x.ndim != 4 or x.shape[1] != SVBRDF_CHANNELS:
+            raise ValueError(f"{self.variant} model: x must be (B, {SVBRDF_CHANNELS}, H, W), got {tuple(x.shape)}")
+        if k == 0:
+            if cond is not None:
+                raise ValueError("unconditional model: cond must be None")
+            return self.unet(x, t)
+        if cond is None:
+            raise ValueError(f"{self.variant} model needs cond of shape (B, {k}, H, W)")
+        if cond.ndim != 4 or cond.shape[1] != k or cond.shape[2:] != x.shape[2:] \
+                or cond.shape[0] not in (1, x.shape[0]):
+            raise ValueError(
+                f"{self.variant} model: cond must be (B or 1, {k}, {x.shape[2]}, {x.shape[3]}) "
+                f"for x {tuple(x.shape)}, got {tuple(cond.shape)}"
+            )
+        cond = cond.to(dtype=x.dtype).expand(x.shape[0], -1, -1, -1)
+        return self.unet(torch.cat([x, cond], dim=1), t)
+
+    def extra_repr(self) -> str:
+        return f"variant={self.variant!r}, condition_channels={self.condition_channels}"
+
+
+def build(preset: str | UNetConfig = "small", variant: str = "unconditional", **overrides: Any) -> MatviewModel:
+    """A freshly initialised model: `preset` (a name in PRESETS or a UNetConfig) with
+    in_channels set for `variant` and any UNetConfig field overridden."""
+    k = _check_variant(variant)
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}: expected one of {', '.join(PRESETS)}")
+        preset = PRESETS[preset]
+    config = preset.replace(in_channels=SVBRDF_CHANNELS + k, out_channels=SVBRDF_CHANNELS, **overrides)
+    return MatviewModel(UNet(config), variant)
+
+
+def widen_input(model: MatviewModel, variant: str) -> MatviewModel:
+    """A conditional `variant` made from an unconditional backbone (DESIGN §5): a copy whose
+    input conv gains the variant's condition channels with zero weights, so the new model's
+    output equals the backbone's whatever the condition holds."""
+    k = _check_variant(variant)
+    if model.condition_channels != 0:
+        raise ValueError(f"widen_input needs an unconditional backbone, got a {model.variant!r} model")
+    if k == 0:
+        raise ValueError("widen_input: the target variant must be conditional")
+    config = model.unet.config.replace(in_channels=SVBRDF_CHANNELS + k)
+    reference = next(model.parameters())
+    with torch.device(reference.device):
+        unet = UNet(config).to(reference.dtype)
+    state = {name: tensor.detach().clone() for name, tensor in model.unet.state_dict().items()}
+    old = state["conv_in.weight"]
+    widened = old.new_zeros((old.shape[0], SVBRDF_CHANNELS + k, *old.shape[2:]))
+    widened[:, :old.shape[1]] = old
+    state["conv_in.weight"] = widened
+    unet.load_state_dict(state)
+    provenance = {"widened_from": {"variant": model.variant, "provenance": dict(model.provenance)},
+                  "widened_to": variant}
+    return MatviewModel(unet, variant, schedule=dict(model.schedule), provenance=provenance)
+
+
+def read_safetensors(path: str | Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """All tensors of a safetensors file; CheckpointError naming the path if it is missing,
+    truncated or corrupt."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: weights file not found")
+    try:
+        return load_file(str(path), device=str(device))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise CheckpointError(f"{path}: not a readable safetensors file (truncated or corrupt?): {error}") from None
+
+
+def save(model: MatviewModel, path: str | Path, *, provenance: dict[str, Any] | None = None) -> Path:
+    """Write `model` as the checkpoint folder `path` atomically (a temporary folder beside it,
+    then a rename); an existing checkpoint there is replaced, any other non-empty folder is
+    refused. `provenance` entries are added to the model's own. Returns the folder."""
+    path = Path(path)
+    if path.exists() and not _replaceable(path):
+        raise CheckpointError(f"{path}: exists and is not a matview checkpoint folder; refusing to replace it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    config = dataclasses.replace(model.config, provenance={**model.provenance, **(provenance or {})})
+    state = {name: tensor.detach().to("cpu").contiguous() for name, tensor in model.unet.state_dict().items()}
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        save_file(state, str(staging / WEIGHTS_FILE), metadata={"format": "pt", "matview": FORMAT})
+        (staging / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+        umask = _umask()
+        for name in (WEIGHTS_FILE, CONFIG_FILE):
+            with open(staging / name, "rb") as handle:
+                os.fsync(handle.fileno())
+            os.chmod(staging / name, 0o666 & ~umask)
+        os.chmod(staging, 0o777 & ~umask)
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            os.replace(path, old / path.name)
+            os.replace(staging, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, path)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+    return path
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def _replaceable(path: Path) -> bool:
+    if not path.is_dir():
+        return False
+    if not any(path.iterdir()):
+        return True
+    try:
+        return json.loads((path / CONFIG_FILE).read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def available() -> list[str]:
+    """Names of the models embedded in the package (for `load(name)`)."""
+    if not EMBEDDED_DIR.is_dir():
+        return []
+    return sorted(p.name for p in EMBEDDED_DIR.iterdir() if (p / CONFIG_FILE).is_file())
+
+
+def resolve(path_or_name: str | Path) -> Path:
+    """The checkpoint folder for a path or an embedded model name."""
+    path = Path(path_or_name)
+    if path.is_dir():
+        return path
+    if isinstance(path_or_name, str) and path_or_name in available():
+        return EMBEDDED_DIR / path_or_name
+    names = ", ".join(available()) or "none"
+    raise FileNotFoundError(f"{path}: no checkpoint folder there and no embedded model of that name (embedded: {names})")
+
+
+def read_config(path_or_name: str | Path) -> CheckpointConfig:
+    """The typed config.json of a checkpoint folder or embedded model."""
+    folder = resolve(path_or_name)
+    config_path = folder / CONFIG_FILE
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path}: not found (a matview checkpoint folder holds {CONFIG_FILE} and {WEIGHTS_FILE})")
+    try:
+        data = json.loads(config_path.read_text())
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{config_path}: not valid JSON ({error})") from None
+    return CheckpointConfig.from_dict(data, source=str(config_path))
+
+
+def load(path_or_name: str | Path, device: str | torch.device | None = None) -> MatviewModel:
+    """The model in a checkpoint folder, or the embedded model of that name, in eval mode on
+    `device` (default CPU)."""
+    folder = resolve(path_or_name)
+    config = read_config(folder)
+    weights_path = folder / WEIGHTS_FILE
+    device = torch.device(device or "cpu")
+    tensors = read_safetensors(weights_path, device)
+    with torch.device("meta"):
+        unet = UNet(config.unet)
+    expected = unet.state_dict()
+    described = f"the network described in {folder / CONFIG_FILE}"
+    missing = sorted(set(expected) - set(tensors))
+    extra = sorted(set(tensors) - set(expected))
+    if missing or extra:
+        raise CheckpointError(
+            f"{weights_path}: tensors do not fit {described}: "
+            f"missing {missing[:5]}{' …' if len(missing) > 5 else ''} ({len(missing)}), "
+            f"unexpected {extra[:5]}{' …' if len(extra) > 5 else ''} ({len(extra)})"
+        )
+    for key, tensor in expected.items():
+        if tensors[key].shape != tensor.shape:
+            raise CheckpointError(
+                f"{weights_path}: {key} has shape {tuple(tensors[key].shape)}, "
+                f"{described} implies {tuple(tensor.shape)}"
+            )
+        if not tensors[key].is_floating_point():
+            raise CheckpointError(f"{weights_path}: {key} has dtype {tensors[key].dtype}, expected floating point")
+    unet.load_state_dict({k: v.to(torch.float32) for k, v in tensors.items()}, assign=True)
+    model = MatviewModel(unet, config.variant, schedule=config.schedule, provenance=config.provenance)
+    return model.eval()
