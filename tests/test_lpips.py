@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import io
+import json
 import pickle
 from pathlib import Path
 
@@ -11,6 +13,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 import torch
+from safetensors import safe_open
 
 from matview.cli import main
 from matview.lpips import LPIPS, MIN_SIZE, lpips_distance, load_bundled_weights, model_on
@@ -158,3 +161,15 @@ def test_cli_names_a_missing_file(tmp_path, capsys):
     missing = tmp_path / "nope.png"
     assert main(["lpips", str(LPIPS_DATA / "ex_ref.png"), str(missing)]) == 1
     assert "nope.png" in capsys.readouterr().err
+
+
+def test_provenance_records_the_bundled_file_and_its_sources():
+    weights = ROOT / "matview" / "weights" / "lpips_alex_v0.1.safetensors"
+    provenance = (ROOT / "matview" / "weights" / "PROVENANCE.md").read_text()
+    assert f"sha256 of the converted file: `{hashlib.sha256(weights.read_bytes()).hexdigest()}`" in provenance
+    with safe_open(str(weights), "pt") as handle:
+        sources = json.loads(handle.metadata()["provenance"])
+    for source in (sources["linear_layers"], sources["backbone"]):
+        artifact_sha = source.rsplit(" ", 1)[1]
+        assert f"`{artifact_sha}`" in provenance
+    assert "BSD 2-Clause" in provenance and "BSD 3-Clause" in provenance
