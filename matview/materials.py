@@ -7,7 +7,8 @@ Layouts `load_material` recognises (how each file's values are read):
   half/float files (EXR, float TIFF) hold linear values; roughness: linear in every format
   (the first channel of an RGB file); normals: n·0.5+0.5 in every format, OpenGL.
 * **Metal-rough sets**, a folder with a base colour, roughness and normal map (metallic is
-  optional; without one the material is a dielectric, m = 0), named like ambientCG
+  optional; without one the material is a dielectric, m = 0; a file's role is the last map
+  word in its name, and other maps such as disp/ao/arm/height are ignored), named like ambientCG
   (`*_Color`, `*_Metalness`, `*_Roughness`, `*_NormalGL` / `*_NormalDX`), Poly Haven
   (`*_diff_*`, `*_metal_*`, `*_rough_*`, `*_nor_gl_*` / `*_nor_dx_*`) or generically
   (basecolor/albedo/color, metallic/metalness, roughness, normal); .jpg files are accepted
@@ -63,6 +64,13 @@ ROLE_WORDS = {
     "roughness": ("roughness", "rough"),
     "normal": ("normal", "normals", "nor", "nrm", "normalgl", "normaldx", "norgl", "nordx"),
 }
+# Words naming other kinds of map: a file whose last map word is one of these plays no role,
+# so "rusty_metal_disp_2k" is a displacement map, not a metallic one.
+OTHER_MAP_WORDS = (
+    "disp", "displacement", "height", "bump", "ao", "ambientocclusion", "occlusion", "arm", "orm",
+    "opacity", "alpha", "mask", "spec", "specular", "gloss", "glossiness", "emission", "emissive",
+    "translucency", "transmission", "sss", "diffuse", "preview", "thumb", "thumbnail", "idmap", "cavity",
+)
 GL_HINTS = ("gl", "opengl", "normalgl", "norgl")
 DX_HINTS = ("dx", "directx", "normaldx", "nordx")
 
@@ -83,6 +91,8 @@ def _tokens(path: Path) -> list[str]:
 
 def _role_of(path: Path) -> str | None:
     for token in reversed(_tokens(path)):
+        if token in OTHER_MAP_WORDS:
+            return None
         for role, words in ROLE_WORDS.items():
             if token in words:
                 return role

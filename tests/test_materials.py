@@ -280,6 +280,9 @@ NAMINGS = {
 def test_metal_rough_naming_schemes(tmp_path, naming):
     truth = metal_rough_truth()
     write_metal_rough(tmp_path / naming, NAMINGS[naming], *truth)
+    for other in ("disp", "ao", "arm", "Displacement", "AmbientOcclusion", "height"):  # maps we do not use
+        stem = NAMINGS[naming]["base"].rsplit("_", 1)[0] if naming == "ambientcg" else "rough_metal"
+        write_image(tmp_path / naming / f"{stem}_{other}_1k.png", np.zeros((32, 32, 3), dtype=np.float32))
     layout = detect_layout(tmp_path / naming)
     assert layout.kind == "metal-rough"
     assert {role: path.name for role, path in layout.files.items()} == NAMINGS[naming]
