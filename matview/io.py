@@ -3,7 +3,7 @@
 No material logic lives here (see `matview.materials`). Depth names, shared by reading and
 writing: 8 and 16 (unsigned integer, values mapped to [0, 1]), "half" and "float" (raw
 values). Formats follow the file extension: .png (8/16), .jpg/.jpeg (8), .tif/.tiff
-(8/16/half/float), .exr (half/float).
+(8/16/half/float; OpenImageIO stores TIFF "half" as 32-bit float), .exr (half/float).
 """
 
 from __future__ import annotations

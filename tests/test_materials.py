@@ -414,13 +414,12 @@ def test_pypbr_sets_load_as_opengl_metal_rough(folder):
         "roughness": "roughness.png",
         "normal": "normal.png",
     }
-    svbrdf = load_material(folder, size=128)
-    assert svbrdf.size == (128, 128)
+    svbrdf = load_material(folder)
+    assert svbrdf.size == (1024, 1024)
     assert_valid(svbrdf)
     assert torch.allclose(svbrdf.specular, torch.full_like(svbrdf.specular, 0.04))  # metallic is 0 in both
     # the set's own diffuse.png (basecolor·(1-m) gamma-encoded) agrees with our conversion
-    own_diffuse = load_material(folder).diffuse
-    assert (own_diffuse - chw(folder / "diffuse.png") ** 2.2).abs().max() < 1e-6
+    assert (svbrdf.diffuse - chw(folder / "diffuse.png") ** 2.2).abs().max() < 1e-6
 
 
 def test_pypbr_normals_are_opengl_by_their_height_map():
