@@ -27,11 +27,12 @@ ENVIRONMENT = {
 }
 
 
-def env_settings(environ: dict | None = None) -> dict:
-    """Explorer settings from the MATVIEW_* environment variables that are set and non-empty
-    (MATVIEW_PHOTO -> photo, MATVIEW_MODEL -> model, MATVIEW_NUM_SEEDS -> num_seeds, ...)."""
+def env_settings(environ: dict | None = None, **defaults) -> dict:
+    """Explorer settings: `defaults` that are not None, overridden by the MATVIEW_* environment
+    variables that are set and non-empty (MATVIEW_PHOTO -> photo, MATVIEW_MODEL -> model,
+    MATVIEW_NUM_SEEDS -> num_seeds, ...; see ENVIRONMENT)."""
     environ = os.environ if environ is None else environ
-    settings = {}
+    settings = {name: value for name, value in defaults.items() if value is not None}
     for variable, (name, kind) in ENVIRONMENT.items():
         text = environ.get(variable, "").strip()
         if text:

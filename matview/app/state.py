@@ -398,6 +398,9 @@ class ExplorerState(HasTraits):
             return
         if run_id != self._run_id:
             return
+        label = (getattr(result, "settings", None) or {}).get("model")
+        if self.model is None and isinstance(label, str) and label:
+            self._run_settings["model_id"] = label  # what capture chose for "the default model"
         self._apply_result(result, cards)
         seconds = time.perf_counter() - started
         self._finish(run_id, "done", f"sampling done in {seconds:.1f} s", result=result)
