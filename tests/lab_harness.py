@@ -64,6 +64,9 @@ def hermetic_env(root: Path, extra: dict[str, str] | None = None) -> dict[str, s
                       ("JUPYTERLAB_WORKSPACES_DIR", "lab-workspaces")]:
         (root / sub).mkdir(parents=True, exist_ok=True)
         env[name] = str(root / sub)
+    notification = root / "lab-settings" / "@jupyterlab" / "apputils-extension" / "notification.jupyterlab-settings"
+    notification.parent.mkdir(parents=True, exist_ok=True)
+    notification.write_text('{"fetchNews": "false", "checkForUpdates": false}')
     env["JUPYTER_PLATFORM_DIRS"] = "1"
     env["OMP_NUM_THREADS"] = env.get("OMP_NUM_THREADS", "1")
     env.update(extra or {})
