@@ -1,0 +1,348 @@
+"""Photo(s) in, ranked replicates out (DESIGN §1, §7).
+
+`capture(photo)` loads the photo(s) at the model's resolution, builds the variant's condition,
+samples one replicate per seed (each from its own generator, so a seed gives the same
+replicate whatever the batch), converts them to SVBRDF maps, scores each by render error
+(LPIPS against the photo under the capture lighting, `matview.ranking`) and, with `out`,
+writes `OUT/seed-NNNN/` (MatFusion layout) per replicate plus `OUT/ranking.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, PHOTO_ROLES, build_condition, check_photo_count, check_variant
+
+DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
+DEFAULT_RESOLUTION = 256
+MIN_RESOLUTION = 32  # LPIPS (AlexNet) needs at least 31 px to rank
+RANKING_FILE = "ranking.json"
+
+PhotoInput = str | os.PathLike | Tensor
+
+
+@dataclass
+class CaptureResult:
+    """What `capture` made.
+
+    replicates: (N, 10, H, W) float32 SVBRDF maps (CPU), one per seed, in `seeds` order.
+    render_errors: (N,) float32 LPIPS under the capture lighting (NaN when unconditional).
+    ranks: (N,) int64, 1 = lowest render error.
+    inputs: the linear (3, H, W) photos the model was conditioned on (at H × W).
+    condition: the model-space condition (k, H, W), None when unconditional.
+    """
+
+    replicates: Tensor
+    seeds: list[int]
+    render_errors: Tensor
+    ranks: Tensor
+    inputs: list[Tensor]
+    variant: str
+    condition: Tensor | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+    out: Path | None = None
+
+    def ranking(self) -> list[dict[str, Any]]:
+        """[{"seed", "render_error", "rank"}, …] ordered by rank (render_error None if NaN)."""
+        rows = []
+        for seed, error, rank in zip(self.seeds, self.render_errors.tolist(), self.ranks.tolist()):
+            rows.append({"seed": int(seed), "render_error": None if math.isnan(error) else float(error), "rank": int(rank)})
+        return sorted(rows, key=lambda row: row["rank"])
+
+    def best(self) -> Tensor:
+        """The rank-1 replicate, (10, H, W)."""
+        return self.replicates[int(torch.argmin(self.ranks))]
+
+
+def seed_folder_name(seed: int) -> str:
+    """Folder of a replicate in a capture output: seed-0007."""
+    return f"seed-{int(seed):04d}"
+
+
+def _as_photo_list(photos: PhotoInput | Sequence[PhotoInput] | None) -> list[PhotoInput]:
+    if photos is None:
+        return []
+    if isinstance(photos, (str, os.PathLike)) or (isinstance(photos, Tensor) and photos.ndim == 3):
+        return [photos]
+    if isinstance(photos, Tensor) and photos.ndim == 4:
+        return list(photos)
+    return list(photos)
+
+
+def _load_photos(photos: list[PhotoInput], variant: str, resolution: int) -> list[Tensor]:
+    """Linear (3, S, S) photos at `resolution`; MaterialError / ValueError naming the photo."""
+    from matview.io import MaterialError, load_photo
+    from matview.maps import center_crop_square, resize
+
+    roles = PHOTO_ROLES[variant]
+    loaded = []
+    for index, photo in enumerate(photos):
+        role = roles[index] if index < len(roles) else f"photo {index + 1}"
+        if isinstance(photo, (str, os.PathLike)):
+            try:
+                loaded.append(load_photo(photo, resolution))
+            except MaterialError as error:
+                raise MaterialError(
+                    f"{error} — {role} for the {variant} variant must be an 8/16-bit PNG, JPEG or TIFF "
+                    "or a float EXR of at least 16x16 px"
+                ) from None
+            continue
+        tensor = torch.as_tensor(photo)
+        if tensor.ndim != 3 or tensor.shape[0] != 3 or not tensor.is_floating_point():
+            raise ValueError(f"{role}: expected a file path or a linear RGB float tensor (3, H, W), got {tuple(tensor.shape)} {tensor.dtype}")
+        if min(tensor.shape[1:]) < 16:
+            raise ValueError(f"{role} is {tensor.shape[2]}x{tensor.shape[1]} px; need at least 16 px on each side")
+        loaded.append(resize(center_crop_square(tensor.to(torch.float32).cpu()), resolution).contiguous())
+    return loaded
+
+
+def _resolve_model(model: Any, variant: str) -> tuple[Any, str]:
+    """(MatviewModel for `variant`, a label for it): the given one, one loaded by name/path,
+    the embedded default, or (no embedded default yet) an untrained small preset with a warning."""
+    from matview import models
+
+    label = str(model) if isinstance(model, (str, os.PathLike)) else "given model"
+    if model is None:
+        label = DEFAULT_MODELS[variant]
+        name = DEFAULT_MODELS[variant]
+        if name in models.available():
+            model = models.load(name)
+        else:
+            warnings.warn(
+                f"no embedded {variant} model ({name!r}) is installed: using a freshly built, UNTRAINED "
+                "'small' network, whose replicates are noise-like; pass model=NAME|PATH (--model) for real results",
+                stacklevel=3,
+            )
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                model = models.build("small", variant)
+            label = "untrained small preset"
+    elif isinstance(model, (str, os.PathLike)):
+        model = models.load(model)
+    model_variant = getattr(model, "variant", None)
+    if model_variant != variant:
+        raise ValueError(
+            f"the model is a {model_variant!r} model but the capture asks for variant {variant!r}; "
+            f"pass --variant {model_variant} or a {variant} model"
+        )
+    return model.eval(), label
+
+
+def training_resolution(model: Any) -> int:
+    """The resolution a model was trained at, from its provenance (a "resolution" entry,
+    searched recursively), else DEFAULT_RESOLUTION."""
+
+    def find(value: Any) -> int | None:
+        if isinstance(value, dict):
+            if isinstance(value.get("resolution"), int):
+                return value["resolution"]
+            for item in value.values():
+                found = find(item)
+                if found is not None:
+                    return found
+        return None
+
+    return find(getattr(model, "provenance", {}) or {}) or DEFAULT_RESOLUTION
+
+
+def _check_resolution(model: Any, resolution: int) -> None:
+    levels = len(model.unet.config.widths) if hasattr(model, "unet") else 1
+    multiple = 2 ** (levels - 1)
+    if not isinstance(resolution, int) or resolution < MIN_RESOLUTION or resolution % multiple:
+        raise ValueError(
+            f"resolution must be an integer ≥ {MIN_RESOLUTION} and a multiple of {multiple} for this network, got {resolution!r}"
+        )
+
+
+def _check_seeds(seeds: Sequence[int] | None, num_seeds: int) -> list[int]:
+    if seeds is None:
+        if not isinstance(num_seeds, int) or num_seeds < 1:
+            raise ValueError(f"num_seeds must be a positive integer, got {num_seeds!r}")
+        return list(range(num_seeds))
+    seeds = [int(seed) for seed in seeds]
+    if not seeds:
+        raise ValueError("seeds must list at least one seed")
+    if any(seed < 0 for seed in seeds):
+        raise ValueError(f"seeds must be non-negative integers, got {seeds}")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct (a seed always gives the same replicate), got {seeds}")
+    return seeds
+
+
+def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.device) -> int:
+    """Replicates per sampler batch: all of them unless the activations would not fit in
+    about a quarter of the free memory (a rough estimate: 40 live feature maps of the widest
+    full-resolution level per replicate)."""
+    widths = model.unet.config.widths if hasattr(model, "unet") else (128,)
+    per_item = 40 * max(widths[0] * resolution**2, widths[-1] * (resolution // 2 ** (len(widths) - 1)) ** 2) * 4
+    if device.type == "cuda":
+        free = torch.cuda.mem_get_info(device)[0]
+    else:
+        try:
+            free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            free = 8 << 30
+    return max(1, min(num_seeds, int(free // 4 // per_item)))
+
+
+class _AutocastModel:
+    """The network under bf16 autocast on CUDA (the sampler's arithmetic stays float32)."""
+
+    def __init__(self, model: Any, device: torch.device) -> None:
+        self.model, self.device = model, device
+
+    def __call__(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
+        if self.device.type == "cuda":
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                return self.model(y, t, cond).float()
+        return self.model(y, t, cond)
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w") as file:
+            json.dump(data, file, indent=2)
+            file.write("\n")
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+
+
+def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str = "png") -> Path:
+    """Write `OUT/seed-NNNN/` (MatFusion layout) per replicate and `OUT/ranking.json`, each
+    atomically. Returns OUT."""
+    from matview.io import MaterialError
+    from matview.materials import save_material
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise MaterialError(f"{out}: exists and is not a folder; choose another output folder (-o)")
+    out.mkdir(parents=True, exist_ok=True)
+    for seed, maps in zip(result.seeds, result.replicates):
+        save_material(maps, out / seed_folder_name(seed), format=format)
+    _write_json_atomic(out / RANKING_FILE, result.ranking())
+    result.out = out
+    return out
+
+
+def capture(
+    photos: PhotoInput | Sequence[PhotoInput] | None,
+    *,
+    variant: str = "colocated",
+    seeds: Sequence[int] | None = None,
+    num_seeds: int = 10,
+    steps: int = 20,
+    sampler: str = "euler_a",
+    model: Any = None,
+    camera_distance: float = DEFAULT_CAMERA_DISTANCE,
+    batch_size: int | None = None,
+    device: str | torch.device | None = None,
+    resolution: int | None = None,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+    progress: bool = True,
+    out: str | os.PathLike | None = None,
+    format: str = "png",
+) -> CaptureResult:
+    """Sample ranked replicate SVBRDFs for one capture.
+
+    photos: a path or a linear (3, H, W) tensor, or a list of them (flash-no-flash: flash
+        first, then no-flash); none for the unconditional variant.
+    variant: "colocated" (flash photo), "natural", "flash-no-flash" or "unconditional".
+    seeds: explicit replicate seeds (distinct, ≥ 0); default range(num_seeds).
+    steps, sampler: sampler steps and name (`matview.diffusion.samplers.SAMPLERS`).
+    model: a MatviewModel, a checkpoint name/path, or None for the embedded default of the
+        variant (an untrained small network, with a warning, while none is installed).
+        A given model is moved to `device`.
+    camera_distance: camera/flash distance, material spanning [−1, 1]² (2.414 ≈ 45° fov).
+    batch_size: replicates per sampler batch (default: all that fit); results do not depend on it.
+    device: torch device (default cuda if available, else cpu); bf16 autocast on CUDA.
+    resolution: replicate size (default: the model's training resolution).
+    callback: called per sampler step with {"i", "sigma", "x", "denoised" (model space,
+        the batch's x0 estimates), "seeds" (the batch's seeds), "batch", "num_batches", "steps"}.
+    progress: tqdm progress bar on stderr.
+    out: folder to write replicates and ranking.json to (see `write_capture`), in `format`.
+    """
+    from matview.diffusion.denoiser import VDenoiser
+    from matview.diffusion.samplers import SeedNoise, get_sampler
+    from matview.diffusion.schedule import sampler_sigmas
+    from matview.maps import from_model_space
+    from matview.ranking import ranks as rank_errors
+    from matview.ranking import render_errors
+
+    check_variant(variant)
+    photo_list = _as_photo_list(photos)
+    check_photo_count(variant, len(photo_list))
+    sample = get_sampler(sampler)
+    seed_list = _check_seeds(seeds, num_seeds)
+    if not camera_distance > 0:
+        raise ValueError(f"camera distance must be positive, got {camera_distance}")
+    device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+    network, model_label = _resolve_model(model, variant)
+    network = network.to(device)
+    resolution = training_resolution(network) if resolution is None else resolution
+    _check_resolution(network, resolution)
+    sigmas = sampler_sigmas(network, steps)
+    inputs = _load_photos(photo_list, variant, resolution)
+    condition = build_condition(variant, inputs, camera_distance=camera_distance)
+    cond = None if condition is None else condition[None].to(device)
+    if batch_size is None:
+        batch_size = auto_batch_size(network, resolution, len(seed_list), device)
+    if not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    denoiser = VDenoiser.for_model(_AutocastModel(network, device), network.schedule)
+    batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)
+    samples = []
+    try:
+        for index, batch_seeds in enumerate(batches):
+            def on_step(event: dict[str, Any], batch_seeds=batch_seeds, index=index) -> None:
+                bar.update(1)
+                if callback is not None:
+                    callback({**event, "seeds": list(batch_seeds), "batch": index, "num_batches": len(batches), "steps": steps})
+
+            noise = SeedNoise(batch_seeds, device=device)
+            x = noise((10, resolution, resolution)) * sigmas[0].item()
+            with torch.inference_mode():
+                samples.append(sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu())
+    finally:
+        bar.close()
+    replicates = from_model_space(torch.cat(samples))
+    if variant == "unconditional":
+        errors = torch.full((len(seed_list),), float("nan"))
+    else:
+        errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance)
+    result = CaptureResult(
+        replicates=replicates,
+        seeds=seed_list,
+        render_errors=errors,
+        ranks=rank_errors(errors),
+        inputs=inputs,
+        variant=variant,
+        condition=condition,
+        settings={
+            "variant": variant, "steps": steps, "sampler": sampler, "camera_distance": float(camera_distance),
+            "resolution": resolution, "batch_size": batch_size, "device": str(device),
+            "model": model_label,
+            "schedule": dict(network.schedule),
+        },
+    )
+    if out is not None:
+        write_capture(result, out, format=format)
+    return result

@@ -1,0 +1,149 @@
+"""`matview capture PHOTO [PHOTO2] -o OUT`: photo(s) in, ranked replicate SVBRDFs out."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+DESCRIPTION = """\
+Estimate SVBRDFs (diffuse, specular, roughness, normal maps) of a flat material from a photo
+with a MatFusion-style diffusion model. One replicate is sampled per seed; each is re-rendered
+under the capture lighting and ranked by its LPIPS render error against the photo (1 = best).
+
+Writes OUT/seed-NNNN/{diffuse,specular,roughness,normals}.png per replicate (MatFusion layout)
+and OUT/ranking.json: a list of {"seed", "render_error", "rank"} ordered by rank.
+
+Variants and their photos:
+  colocated       one photo taken with the flash next to the lens (a phone's flash)
+  natural         one photo under the ambient light
+  flash-no-flash  two photos of the same view: the flash photo, then the no-flash photo
+
+8-bit photos are taken as sRGB-ish (linearised with v^2.2), centre-cropped to a square and
+resized to the model's resolution. The same seed gives the same replicate every time.
+
+examples:
+  matview capture photo.jpg --variant colocated --num-seeds 10 -o out/photo
+  matview capture flash.png noflash.png --variant flash-no-flash --seeds 3,7 -o out/pair
+  matview capture photo.jpg --fov 60 --steps 30 --sampler dpmpp_2m -o out/wide"""
+
+
+def _seed_list(text: str) -> list[int]:
+    try:
+        seeds = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds wants comma-separated non-negative integers like 3,7,11, got {text!r}") from None
+    if not seeds or any(seed < 0 for seed in seeds):
+        raise argparse.ArgumentTypeError(f"--seeds wants comma-separated non-negative integers like 3,7,11, got {text!r}")
+    return seeds
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from matview.diffusion.samplers import SAMPLERS
+    from matview.materials import SAVE_FORMATS
+
+    parser = subparsers.add_parser(
+        "capture",
+        help="photo(s) of a flat material in, ranked replicate SVBRDFs out",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("photos", nargs="+", type=Path, metavar="PHOTO",
+                        help="the photo (flash-no-flash: the flash photo, then the no-flash photo)")
+    parser.add_argument("-o", "--out", type=Path, required=True, metavar="OUT",
+                        help="output folder for seed-NNNN/ replicate folders and ranking.json")
+    parser.add_argument("--variant", default="colocated", choices=["colocated", "natural", "flash-no-flash"],
+                        help="how the photo was lit (default: colocated, i.e. a flash next to the lens)")
+    seeds = parser.add_mutually_exclusive_group()
+    seeds.add_argument("--num-seeds", type=_positive_int, default=10, metavar="N",
+                       help="number of replicates, seeds 0..N-1 (default: 10)")
+    seeds.add_argument("--seeds", type=_seed_list, metavar="A,B,...", help="explicit replicate seeds, e.g. 3,7,11")
+    parser.add_argument("--steps", type=_positive_int, default=20, help="sampler steps (default: 20)")
+    parser.add_argument("--sampler", default="euler_a", choices=list(SAMPLERS),
+                        help="sampler (default: euler_a, the paper's Euler-ancestral)")
+    parser.add_argument("--model", default=None, metavar="NAME|PATH",
+                        help="embedded model name or checkpoint folder (default: the embedded model for the variant)")
+    geometry = parser.add_mutually_exclusive_group()
+    geometry.add_argument("--camera-distance", type=_positive_float, default=None, metavar="D",
+                          help="camera (and flash) distance in units of half the photographed width "
+                          "(default: 2.414, i.e. a 45° field of view)")
+    geometry.add_argument("--fov", type=_positive_float, default=None, metavar="DEG",
+                          help="the camera's full field of view across the cropped square, in degrees "
+                          "(instead of --camera-distance; distance = 1/tan(fov/2))")
+    parser.add_argument("--resolution", type=_positive_int, default=None, metavar="S",
+                        help="replicate size in pixels (default: the model's training resolution)")
+    parser.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
+                        help="replicates sampled together (default: all that fit; results do not depend on it)")
+    parser.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
+    parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
+                        help="map file format (default: png, 8-bit)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from matview.capture import capture, seed_folder_name
+    from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE
+    from matview.render import fov_to_distance
+
+    if args.fov is not None:
+        if not args.fov < 180:
+            raise ValueError(f"--fov must be below 180 degrees, got {args.fov}")
+        distance = fov_to_distance(args.fov)
+    else:
+        distance = args.camera_distance if args.camera_distance is not None else DEFAULT_CAMERA_DISTANCE
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        result = _capture(capture, args, distance)
+    if not args.quiet:
+        print(f"{len(result.seeds)} replicates ({result.settings['model']}, {args.steps} {args.sampler} steps, "
+              f"{result.settings['resolution']}²) in {args.out}")
+        print("rank  seed  render error  folder")
+        for row in result.ranking():
+            error = "n/a" if row["render_error"] is None else f"{row['render_error']:.4f}"
+            print(f"{row['rank']:>4}  {row['seed']:>4}  {error:>12}  {seed_folder_name(row['seed'])}")
+    return 0
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"matview capture: warning: {message}", file=sys.stderr, flush=True)
+
+
+def _capture(capture, args: argparse.Namespace, distance: float):
+    return capture(
+        args.photos,
+        variant=args.variant,
+        seeds=args.seeds,
+        num_seeds=args.num_seeds,
+        steps=args.steps,
+        sampler=args.sampler,
+        model=args.model,
+        camera_distance=distance,
+        batch_size=args.batch_size,
+        device=args.device,
+        resolution=args.resolution,
+        progress=not args.quiet,
+        out=args.out,
+        format=args.format,
+    )

@@ -1,0 +1,95 @@
+"""Render error: how well each replicate explains the input photo (DESIGN §1, §6).
+
+Each replicate is re-rendered under the capture lighting and compared with the photo by LPIPS
+in display space (clip to [0, 1], gamma 2.2), so lower is better:
+
+* colocated: the GGX render under the flash at the camera (`render_colocated`);
+* flash-no-flash: the same colocated render, against the flash photo (the first photo);
+* natural: the lighting is unknown. We use the uniform-white-environment approximation:
+  under light of equal radiance from every direction a surface's radiance is its albedo,
+  about (diffuse + specular) per pixel, and does not depend on its normal or roughness. The
+  image is (diffuse + specular) scaled by one exposure per replicate that matches the photo's
+  mean brightness (a natural photo's exposure is arbitrary). It therefore ranks albedo
+  agreement only; normals and roughness, which uniform light hides, do not count.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_count, normalize_photo
+
+DISPLAY_GAMMA = 2.2
+
+
+def capture_lighting_renders(
+    replicates: Tensor,
+    photos: Sequence[Tensor],
+    variant: str,
+    *,
+    camera_distance: float = DEFAULT_CAMERA_DISTANCE,
+) -> tuple[Tensor, Tensor]:
+    """(renders (N, 3, H, W), photo (3, H, W)): the replicates re-rendered under the capture
+    lighting and the photo they should match, both linear and clipped to [0, 1].
+
+    replicates: (N, 10, H, W) SVBRDF maps (not model space); photos: the capture's linear
+    (3, H, W) photos at the replicates' resolution.
+    """
+    from matview.render import render_colocated
+
+    if variant == "unconditional":
+        raise ValueError("unconditional replicates have no photo to rank against; render errors need a conditional variant")
+    check_photo_count(variant, len(photos))
+    if replicates.ndim != 4 or replicates.shape[1] != 10:
+        raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
+    photo = normalize_photo(photos[0]).to(replicates.device)
+    if photo.shape != (3, *replicates.shape[2:]):
+        raise ValueError(f"photo is {tuple(photo.shape)}, replicates are {tuple(replicates.shape)}; they need the same H, W")
+    replicates = replicates.to(torch.float32)
+    if variant in ("colocated", "flash-no-flash"):
+        renders = render_colocated(replicates, float(camera_distance)).clamp(0.0, 1.0)
+    else:
+        albedo = (replicates[:, 0:3] + replicates[:, 3:6]).clamp(0.0, 1.0)
+        exposure = photo.mean() / albedo.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
+        renders = (albedo * exposure).clamp(0.0, 1.0)
+    return renders, photo
+
+
+def to_display(linear: Tensor) -> Tensor:
+    """Linear [0, 1] → display values clip(x)^(1/2.2)."""
+    return linear.clamp(0.0, 1.0).pow(1.0 / DISPLAY_GAMMA)
+
+
+@torch.no_grad()
+def render_errors(
+    replicates: Tensor,
+    photos: Sequence[Tensor],
+    variant: str,
+    *,
+    camera_distance: float = DEFAULT_CAMERA_DISTANCE,
+    batch_size: int = 16,
+) -> Tensor:
+    """LPIPS between the photo and each replicate under the capture lighting: (N,) float32.
+
+    replicates: (N, 10, H, W) SVBRDF maps; photos: the capture's linear (3, H, W) photos
+    (H, W ≥ 31 for LPIPS); camera_distance: of the capture (colocated / flash-no-flash).
+    """
+    from matview.lpips import lpips_distance
+
+    renders, photo = capture_lighting_renders(replicates, photos, variant, camera_distance=camera_distance)
+    target = to_display(photo)
+    errors = [lpips_distance(to_display(chunk), target.expand_as(chunk)) for chunk in renders.split(batch_size)]
+    return torch.cat(errors).to(torch.float32).cpu()
+
+
+def ranks(errors: Tensor | Sequence[float]) -> Tensor:
+    """Rank of each error, 1 = lowest; ties keep index order, NaN ranks last. (N,) → (N,) int64."""
+    errors = torch.as_tensor(errors, dtype=torch.float64).flatten()
+    keys = torch.where(torch.isnan(errors), torch.full_like(errors, float("inf")), errors)
+    order = torch.sort(keys, stable=True).indices
+    result = torch.empty_like(order)
+    result[order] = torch.arange(1, len(order) + 1)
+    return result
