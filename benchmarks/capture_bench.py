@@ -1,0 +1,118 @@
+"""Capture performance for `matview bench`: 10 replicates × 20 Euler-A steps at 256², end to end.
+
+    .venv/bin/python -m benchmarks.capture_bench [--preset small] [--seeds 10] [--steps 20] [--resolution 256]
+
+End to end = `matview.capture.capture` on a photo file: loading and resizing the photo, the
+condition, sampling every replicate, converting to maps and ranking by render error (LPIPS).
+The network is a freshly built (untrained) `preset` model; its weights do not change the cost.
+Goal: ≤ 10 s with the small preset. Prints JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+GOAL_SECONDS = 10.0
+
+
+def _photo_file(folder: Path, size: int) -> Path:
+    from matview.io import write_image
+    from matview.render import render_colocated
+
+    from benchmarks.render_bench import synthetic_svbrdfs
+
+    photo = render_colocated(synthetic_svbrdfs(1, size)[0], 2.414).clamp(0, 1).pow(1 / 2.2)
+    path = folder / "photo.png"
+    write_image(path, photo.permute(1, 2, 0))
+    return path
+
+
+def capture_time(
+    *,
+    preset: str = "small",
+    variant: str = "colocated",
+    num_seeds: int = 10,
+    steps: int = 20,
+    resolution: int = 256,
+    sampler: str = "euler_a",
+    device: str | None = None,
+    threads: int | None = None,
+    warmup: bool = True,
+) -> dict:
+    """Seconds for one capture of `num_seeds` replicates × `steps` steps at `resolution`², split
+    into sampling (first to last sampler step) and the rest (photo, maps, ranking)."""
+    from matview import models
+    from matview.capture import capture
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(0)
+    model = models.build(preset, variant)
+    with tempfile.TemporaryDirectory() as folder:
+        photo = _photo_file(Path(folder), resolution)
+        settings = dict(variant=variant, model=model, resolution=resolution, sampler=sampler, device=device, progress=False)
+        if warmup:  # first-call costs (LPIPS weights, allocator, kernels) are not per capture
+            capture(photo, num_seeds=1, steps=1, **settings)
+        step_times: list[float] = []
+
+        def on_step(event: dict) -> None:
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            step_times.append(time.perf_counter())
+
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        result = capture(photo, num_seeds=num_seeds, steps=steps, callback=on_step, **settings)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        total = time.perf_counter() - start
+    # callbacks fire after each step's network call: steps 2..N span N-1 step intervals
+    per_step = (step_times[-1] - step_times[0]) / max(len(step_times) - 1, 1)
+    return {
+        "benchmark": "capture_end_to_end",
+        "preset": preset,
+        "variant": variant,
+        "replicates": num_seeds,
+        "steps": steps,
+        "sampler": sampler,
+        "resolution": resolution,
+        "batch_size": result.settings["batch_size"],
+        "device": str(result.settings["device"]),
+        "device_name": torch.cuda.get_device_name() if device.startswith("cuda") else "cpu",
+        "threads": torch.get_num_threads(),
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "seconds": round(total, 3),
+        "seconds_per_step": round(per_step, 4),
+        "seconds_outside_sampling": round(total - per_step * len(step_times), 3),
+        "goal_seconds": GOAL_SECONDS,
+        "meets_goal": total <= GOAL_SECONDS,
+    }
+
+
+def run_all() -> list[dict]:
+    """The capture benchmark at its default settings (10 × 20 Euler-A steps, 256², small)."""
+    return [capture_time()]
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="small")
+    parser.add_argument("--variant", default="colocated")
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--resolution", type=int, default=256)
+    parser.add_argument("--sampler", default="euler_a")
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    print(json.dumps(capture_time(preset=args.preset, variant=args.variant, num_seeds=args.seeds, steps=args.steps,
+                                  resolution=args.resolution, sampler=args.sampler, device=args.device,
+                                  threads=args.threads), indent=2))
