@@ -100,3 +100,12 @@ def test_empty_or_missing_folders_raise(tmp_path):
         MaterialFolder(tmp_path / "missing", 32)
     with pytest.raises(ValueError, match="working size"):
         MaterialFolder(tmp_path, 4)
+
+
+def test_uncached_folder_reads_the_same_maps(tmp_path, reference):
+    save_material(reference, tmp_path / "a")
+    save_material(reference.flip(-1) * torch.tensor([1.0] * 7 + [-1.0, 1.0, 1.0])[:, None, None], tmp_path / "b")
+    cached, lazy = MaterialFolder(tmp_path, 32), MaterialFolder(tmp_path, 32, cache=False)
+    assert len(lazy) == 2 and lazy._maps is None
+    for index in range(2):
+        assert torch.equal(cached[index], lazy[index])

@@ -4,8 +4,9 @@
 metal-rough sets (ambientCG / Poly Haven naming) and single-image INRIA 5-panel or strip PNGs,
 anything `matview.materials.load_material` reads — loads each once, centre-crops it to a
 square, resamples it to the working resolution `size` (area averaging when shrinking) and keeps
-it in memory as a float16 tensor (10 · size² · 2 bytes each: 1.3 MB at 256²). Items come back
-as float32 (10, size, size) SVBRDFs. Folders that are not materials are searched (a few levels
+it in memory as a float16 tensor (10 · size² · 2 bytes each: 1.3 MB at 256²; `cache=False`
+reads the files on every access instead, for sets too large for memory). Items come back as
+float32 (10, size, size) SVBRDFs. Folders that are not materials are searched (a few levels
 deep); a material's own sub-folders (e.g. `photos/`) are not.
 """
 
@@ -70,12 +71,13 @@ def find_materials(root: str | os.PathLike) -> list[Path]:
 class MaterialFolder:
     """The materials under `root`, cached in memory at size × size.
 
-    max_materials: keep only the first N (sorted by path). Item i is a float32 (10, size, size)
+    max_materials: keep only the first N (sorted by path). cache: keep the resized maps in memory
+    (default) or load them from disk on each access. Item i is a float32 (10, size, size)
     SVBRDF; `names[i]` is its path relative to `root`. `wrap` is False: these maps do not tile."""
 
     wrap = False
 
-    def __init__(self, root: str | os.PathLike, size: int = 256, *, max_materials: int | None = None):
+    def __init__(self, root: str | os.PathLike, size: int = 256, *, max_materials: int | None = None, cache: bool = True):
         if not isinstance(size, int) or size < 8:
             raise ValueError(f"working size must be an int >= 8, got {size!r}")
         self.root = Path(root)
@@ -83,7 +85,7 @@ class MaterialFolder:
         paths = find_materials(self.root)[:max_materials]
         self.paths = paths
         self.names = [str(p.relative_to(self.root)) if p != self.root else p.name for p in paths]
-        self._maps = torch.stack([self._load(p) for p in paths])
+        self._maps = torch.stack([self._load(p) for p in paths]) if cache else None
 
     def _load(self, path: Path) -> torch.Tensor:
         svbrdf = load_material(path)
@@ -96,7 +98,7 @@ class MaterialFolder:
     def __getitem__(self, index: int) -> torch.Tensor:
         if not -len(self) <= index < len(self):
             raise IndexError(f"material index {index} out of range for {len(self)} materials in {self.root}")
-        maps = self._maps[index].float()
+        maps = (self._maps[index] if self._maps is not None else self._load(self.paths[index])).float()
         return torch.cat([maps[:7], torch.nn.functional.normalize(maps[7:10], dim=0)])
 
     def __repr__(self) -> str:
