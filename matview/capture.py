@@ -28,6 +28,8 @@ DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
 DEFAULT_RESOLUTION = 256
 MIN_RESOLUTION = 32  # LPIPS (AlexNet) needs at least 31 px to rank
 RANKING_FILE = "ranking.json"
+# Variants whose models train on white-point-normalised photos (see matview.diffusion.conditions).
+EXPOSURE_NORMALIZED_VARIANTS = ("natural", "flash-no-flash")
 
 PhotoInput = str | os.PathLike | Tensor
 
@@ -297,7 +299,8 @@ def capture(
     _check_resolution(network, resolution)
     sigmas = sampler_sigmas(network, steps)
     inputs = _load_photos(photo_list, variant, resolution)
-    condition = build_condition(variant, inputs, camera_distance=camera_distance)
+    condition = build_condition(variant, inputs, camera_distance=camera_distance,
+                                normalize_exposure=variant in EXPOSURE_NORMALIZED_VARIANTS)
     cond = None if condition is None else condition[None].to(device)
     if batch_size is None:
         batch_size = auto_batch_size(network, resolution, len(seed_list), device)

@@ -4,7 +4,9 @@ Each replicate is re-rendered under the capture lighting and compared with the p
 in display space (clip to [0, 1], gamma 2.2), so lower is better:
 
 * colocated: the GGX render under the flash at the camera (`render_colocated`);
-* flash-no-flash: the same colocated render, against the flash photo (the first photo);
+* flash-no-flash: the flash photo (the first photo) is the no-flash photo's ambient light plus
+  the flash: it is predicted as no-flash + k·(colocated render), with k ≥ 0 the least-squares
+  flash strength per replicate (the pair's flash-to-ambient ratio is unknown);
 * natural: the lighting is unknown. We use the uniform-white-environment approximation:
   under light of equal radiance from every direction a surface's radiance is its albedo,
   about (diffuse + specular) per pixel, and does not depend on its normal or roughness. The
@@ -49,8 +51,14 @@ def capture_lighting_renders(
     if photo.shape != (3, *replicates.shape[2:]):
         raise ValueError(f"photo is {tuple(photo.shape)}, replicates are {tuple(replicates.shape)}; they need the same H, W")
     replicates = replicates.to(torch.float32)
-    if variant in ("colocated", "flash-no-flash"):
+    if variant == "colocated":
         renders = render_colocated(replicates, float(camera_distance)).clamp(0.0, 1.0)
+    elif variant == "flash-no-flash":
+        ambient = normalize_photo(photos[1]).to(replicates.device)
+        flash = render_colocated(replicates, float(camera_distance), clip=False)
+        flash_part = photo - ambient
+        strength = (flash * flash_part).sum(dim=(1, 2, 3)) / flash.square().sum(dim=(1, 2, 3)).clamp_min(1e-12)
+        renders = (ambient + strength.clamp_min(0.0).view(-1, 1, 1, 1) * flash).clamp(0.0, 1.0)
     else:
         albedo = (replicates[:, 0:3] + replicates[:, 3:6]).clamp(0.0, 1.0)
         exposure = photo.mean() / albedo.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)

@@ -174,9 +174,13 @@ def test_render_error_ranks_the_true_material_first():
     errors = render_errors(torch.stack([worst, truth, worse]), [photo], "colocated", camera_distance=2.414)
     assert errors[1].item() == pytest.approx(0.0, abs=1e-6)
     assert ranks(errors).tolist()[1] == 1 and errors[0] > errors[1] and errors[2] > errors[1]
-    # flash-no-flash ranks against the flash photo under the colocated flash
-    fnf = render_errors(torch.stack([worst, truth]), [photo, photo * 0.2], "flash-no-flash")
-    assert fnf[1].item() == pytest.approx(0.0, abs=1e-6) and fnf[0] > fnf[1]
+    # flash-no-flash: the flash photo is the no-flash ambient plus the colocated flash, at any strength
+    ambient = smooth_svbrdf(SIZE, seed=6)[0:3] * 0.3
+    flash_photo = (ambient + 0.6 * render_colocated(truth, 2.414, clip=False)).clamp(0, 1)
+    renders, _ = capture_lighting_renders(truth[None], [flash_photo, ambient], "flash-no-flash")
+    torch.testing.assert_close(renders[0], flash_photo, atol=1e-4, rtol=0)
+    fnf = render_errors(torch.stack([worst, truth, worse]), [flash_photo, ambient], "flash-no-flash")
+    assert fnf[1].item() == pytest.approx(0.0, abs=1e-3) and fnf[0] > fnf[1] and fnf[2] > fnf[1]
 
 
 def test_natural_render_uses_albedo_under_uniform_light():

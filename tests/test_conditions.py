@@ -90,3 +90,16 @@ def test_bad_inputs_are_named():
         build_condition("natural", [photo() * float("nan")])
     with pytest.raises(ValueError, match="camera distance"):
         build_condition("colocated", [photo()], camera_distance=0)
+
+
+def test_exposure_normalisation_divides_by_the_flash_photos_white_point():
+    flash, no_flash = photo(seed=5) * 0.3, photo(seed=6) * 0.1
+    flat = flash.flatten().sort().values
+    white = flat[(flat.numel() - 1) * 95 // 100] * 1.2
+    cond = build_condition("flash-no-flash", [flash, no_flash], normalize_exposure=True)
+    torch.testing.assert_close(cond[:3], (flash / white).clamp(0, 1) * 2 - 1)
+    torch.testing.assert_close(cond[3:], (no_flash / white).clamp(0, 1) * 2 - 1)
+    natural = build_condition("natural", [flash], normalize_exposure=True)
+    # after normalisation the 95th percentile sits at 1/1.2, whatever the photo's exposure
+    assert ((natural + 1) / 2).flatten().quantile(0.95).item() == pytest.approx(1 / 1.2, abs=0.01)
+    torch.testing.assert_close(build_condition("natural", [flash * 7], normalize_exposure=True), natural)
