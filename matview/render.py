@@ -29,7 +29,7 @@ DEFAULT_CAMERA_DISTANCE = 2.414
 DOME_RADIUS = 2.41
 DOME_SOBOL_SEED = 51234
 # Elements per intermediate (..., 3, rows, W) tensor before rendering is split into row bands.
-BAND_ELEMENTS = 1 << 22
+BAND_ELEMENTS = 1 << 17
 
 
 def pixel_positions(

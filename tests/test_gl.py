@@ -97,18 +97,34 @@ def test_many_lights_and_replicates_split_into_passes(monkeypatch):
     assert max_step(images, as_uint8(torch_images(svbrdfs, lights, 2.0, 2.2))) <= 2
 
 
-def test_render_uploaded_is_the_same_frame_as_render(gl):
+def test_live_path_matches_torch_and_render(gl):
     svbrdfs, light = random_svbrdfs(4, SIZE, seed=6), torch.tensor([0.7, -0.5, 1.2])
     gl.upload(svbrdfs)
     assert gl.uploaded_count == 4
     frame = gl.render_uploaded(light, camera_distance=2.0, exposure=1.5)
     assert frame.shape == (4, SIZE, SIZE, 3) and frame.dtype == np.uint8
-    np.testing.assert_array_equal(frame, gl.render(svbrdfs, light, 2.0, exposure=1.5, gamma=2.2)[:, 0])
+    expected = R.to_display(R.render(svbrdfs, light, R.colocated(2.0), exposure=1.5), 2.2).permute(0, 2, 3, 1).numpy()
+    assert max_step(frame, as_uint8(expected)) <= 2
+    assert max_step(frame, gl.render(svbrdfs, light, 2.0, exposure=1.5, gamma=2.2)[:, 0]) <= 2
+    linear = gl.render_uploaded(light, camera_distance=2.0, gamma=None)
+    assert max_step(linear, as_uint8(R.render(svbrdfs, light, R.colocated(2.0)).permute(0, 2, 3, 1).numpy())) <= 2
     packed = gl.render_uploaded(light, camera_distance=2.0, exposure=1.5, as_bytes=True)
     assert [len(b) for b in packed] == [SIZE * SIZE * 3] * 4
     assert packed[2] == frame[2].tobytes()
     moved = gl.render_uploaded((-0.7, 0.5, 1.2), camera_distance=2.0, exposure=1.5)
     assert not np.array_equal(moved, frame)
+
+
+def test_live_path_on_the_reference_edge_cases():
+    data = np.load(FIXTURES)
+    svbrdf = torch.from_numpy(data["svbrdf"]).permute(0, 3, 1, 2)
+    svbrdf = torch.cat((svbrdf[:, :7], svbrdf[:, 7:] * 2 - 1), dim=1)  # out-of-range maps, flipped normals
+    with open_renderer(64) as renderer:
+        renderer.upload(svbrdf)
+        for setup in (1, 4, 5):
+            light, camera = data["light_pos"][setup], data["camera_pos"][setup]
+            frame = renderer.render_uploaded(light, camera_distance=float(camera[2]), gamma=None)
+            assert max_step(frame, as_uint8(np.clip(data["renders"][:, setup], 0, 1))) <= 2, f"setup {setup}"
 
 
 def test_maps_of_another_size_are_area_resampled(gl):

@@ -29,21 +29,28 @@ def _shader(name: str) -> str:
     return resources.files("matview.gl").joinpath(name).read_text(encoding="utf-8")
 
 
-def _program_sources() -> tuple[str, str]:
+def _program_sources(fragment: str) -> tuple[str, str]:
     header = "#version 330 core\n"
-    return header + _shader("fullscreen.vert.glsl"), header + _shader("ggx.glsl") + _shader("relight.frag.glsl")
+    return header + _shader("fullscreen.vert.glsl"), header + _shader("ggx.glsl") + _shader(fragment)
 
 
-def _as_maps(svbrdfs, size: int) -> np.ndarray:
-    """(N, 10, H, W) torch/numpy → texture-array layers (3N, S, S, 4) float32, resampled to S."""
-    maps = torch.as_tensor(np.asarray(svbrdfs) if not isinstance(svbrdfs, torch.Tensor) else svbrdfs)
+def _resampled(svbrdfs, size: int) -> torch.Tensor:
+    """(N, 10, H, W) torch/numpy → (N, 10, S, S) float32 CPU tensor (area when shrinking)."""
+    maps = svbrdfs if isinstance(svbrdfs, torch.Tensor) else torch.as_tensor(np.asarray(svbrdfs))
     if maps.dim() != 4 or maps.shape[1] != 10:
         raise ValueError(f"svbrdfs must have shape (N, 10, H, W), got {tuple(maps.shape)}")
     maps = maps.detach().to("cpu", torch.float32)
     if maps.shape[-2:] != (size, size):
-        shrinking = maps.shape[-2] >= size and maps.shape[-1] >= size
-        mode = "area" if shrinking else "bilinear"
-        maps = F.interpolate(maps, size=(size, size), mode=mode, **({} if shrinking else {"align_corners": False}))
+        if maps.shape[-2] >= size and maps.shape[-1] >= size:
+            maps = F.interpolate(maps, size=(size, size), mode="area")
+        else:
+            maps = F.interpolate(maps, size=(size, size), mode="bilinear", align_corners=False)
+    return maps
+
+
+def _texture_layers(maps: torch.Tensor) -> np.ndarray:
+    """(N, 10, S, S) → texture-array layers (3N, S, S, 4) float32, three per replicate:
+    (diffuse.rgb, roughness), (specular.rgb, 0), (normal.xyz, 0)."""
     zeros = torch.zeros_like(maps[:, :1])
     layers = torch.stack(
         (
@@ -54,6 +61,33 @@ def _as_maps(svbrdfs, size: int) -> np.ndarray:
         dim=1,
     )  # (N, 3, 4, S, S)
     return np.ascontiguousarray(layers.flatten(0, 1).permute(0, 2, 3, 1).numpy())
+
+
+def _unorm(values: np.ndarray, bits: int) -> np.ndarray:
+    return np.round(np.clip(values, 0.0, 1.0) * (2**bits - 1)).astype(np.uint32)
+
+
+def _pack_11_11_10(rgb: np.ndarray) -> np.ndarray:
+    return _unorm(rgb[:, 0], 11) | (_unorm(rgb[:, 1], 11) << 11) | (_unorm(rgb[:, 2], 10) << 22)
+
+
+def _packed_texels(maps: torch.Tensor) -> np.ndarray:
+    """(N, 10, S, S) → (N·S, S, 4) uint32, one texel per pixel for live.frag.glsl: diffuse and
+    specular 11/11/10-bit, normal x, y 16-bit (after normalising and flipping to z ≥ 0),
+    roughness as float32 bits; replicates stacked by rows."""
+    normal = maps[:, 7:10] / maps[:, 7:10].norm(dim=1, keepdim=True).clamp_min(1e-12)
+    normal = torch.where(normal[:, 2:3] < 0, -normal, normal).numpy()
+    values = maps.numpy()
+    texels = np.stack(
+        (
+            _pack_11_11_10(values[:, 0:3]),
+            _pack_11_11_10(values[:, 3:6]),
+            _unorm(normal[:, 0] * 0.5 + 0.5, 16) | (_unorm(normal[:, 1] * 0.5 + 0.5, 16) << 16),
+            np.ascontiguousarray(values[:, 6]).view(np.uint32),
+        ),
+        axis=-1,
+    )  # (N, S, S, 4)
+    return np.ascontiguousarray(texels.reshape(-1, texels.shape[2], 4))
 
 
 def _camera(distance: float) -> tuple[float, float, float]:
@@ -97,11 +131,13 @@ class GLRenderer:
             limits = self._ctx.info
             self._max_layers = int(limits["GL_MAX_ARRAY_TEXTURE_LAYERS"])
             self._max_side = int(min(limits["GL_MAX_RENDERBUFFER_SIZE"], *limits["GL_MAX_VIEWPORT_DIMS"]))
-            vertex, fragment = _program_sources()
-            self._program = self._ctx.program(vertex_shader=vertex, fragment_shader=fragment)
-            self._program["maps"].value = 0
-            self._vao = self._ctx.vertex_array(self._program, [])
-        self._live = None  # (maps texture, framebuffer, renderbuffer, count) of `upload`
+            self._programs = {}
+            for name, fragment, sampler in (("relight", "relight.frag.glsl", "maps"), ("live", "live.frag.glsl", "packed_maps")):
+                vertex_source, fragment_source = _program_sources(fragment)
+                program = self._ctx.program(vertex_shader=vertex_source, fragment_shader=fragment_source)
+                program[sampler].value = 0
+                self._programs[name] = (program, self._ctx.vertex_array(program, []))
+        self._live = None  # (packed maps texture, framebuffer, renderbuffer, count) of `upload`
 
     # -- lifetime -------------------------------------------------------------------------
     def close(self) -> None:
@@ -111,8 +147,9 @@ class GLRenderer:
                 return
             with self._ctx:
                 self._release_live()
-                self._vao.release()
-                self._program.release()
+                for program, vao in self._programs.values():
+                    vao.release()
+                    program.release()
             self._ctx.release()
             self._ctx = None
 
@@ -134,24 +171,25 @@ class GLRenderer:
 
     # -- drawing ----------------------------------------------------------------------------
     def _maps_texture(self, svbrdfs):
-        layers = _as_maps(svbrdfs, self.size)
+        layers = _texture_layers(_resampled(svbrdfs, self.size))
         if layers.shape[0] > self._max_layers:
             raise ValueError(f"at most {self._max_layers // 3} replicates fit one upload, got {layers.shape[0] // 3}")
         texture = self._ctx.texture_array((self.size, self.size, layers.shape[0]), 4, data=layers, dtype="f4")
         return texture, layers.shape[0] // 3
 
-    def _draw(self, light, camera_distance, exposure, gamma, clip, origin, first, replicates) -> None:
-        program = self._program
-        program["origin"].value = origin
-        program["size"].value = self.size
-        program["first_replicate"].value = first
-        program["light_pos"].value = _light(light)
-        program["camera_pos"].value = _camera(camera_distance)
-        program["exposure"].value = float(exposure)
-        program["inv_gamma"].value = 0.0 if gamma is None else 1.0 / float(gamma)
-        program["clip_output"].value = bool(clip)
-        self._ctx.viewport = (origin[0], origin[1], self.size, replicates * self.size)
-        self._vao.render(mode=self._ctx.TRIANGLES, vertices=3)
+    def _draw(self, name, light, camera_distance, exposure, gamma, viewport, **uniforms) -> None:
+        program, vao = self._programs[name]
+        uniforms.update(
+            size=self.size,
+            light_pos=_light(light),
+            camera_pos=_camera(camera_distance),
+            exposure=float(exposure),
+            inv_gamma=0.0 if gamma is None else 1.0 / float(gamma),
+        )
+        for key, value in uniforms.items():
+            program[key].value = value
+        self._ctx.viewport = viewport
+        vao.render(mode=self._ctx.TRIANGLES, vertices=3)
 
     def render(
         self,
@@ -206,7 +244,11 @@ class GLRenderer:
                 for start in range(0, len(lights), lights_per_pass):
                     chunk = lights[start : start + lights_per_pass]
                     for column, light in enumerate(chunk):
-                        self._draw(light, camera_distance, exposure, gamma, clip, (column * size, 0), first, replicates)
+                        viewport = (column * size, 0, size, replicates * size)
+                        self._draw(
+                            "relight", light, camera_distance, exposure, gamma, viewport,
+                            origin=(column * size, 0), first_replicate=first, clip_output=bool(clip),
+                        )
                     viewport = (0, 0, len(chunk) * size, replicates * size)
                     raw = fbo.read(viewport=viewport, components=4, dtype=gl_dtype)
                     atlas = np.frombuffer(raw, dtype=dtype).reshape(replicates, size, len(chunk), size, 4)
@@ -218,14 +260,21 @@ class GLRenderer:
 
     # -- live relighting --------------------------------------------------------------------
     def upload(self, svbrdfs) -> None:
-        """Keep (N, 10, H, W) replicates on the GPU for `render_uploaded` (replaces earlier ones)."""
+        """Keep (N, 10, H, W) replicates on the GPU for `render_uploaded` (replaces earlier ones).
+
+        The live path packs each pixel's maps into one 128-bit texel (albedos 11/11/10-bit,
+        normal x, y 16-bit, roughness float) so a frame costs one texture fetch per pixel; its
+        8-bit frames agree with `render` within 1-2 levels.
+        """
+        maps = _resampled(svbrdfs, self.size)
+        count = maps.shape[0]
+        if count * self.size > self._max_side:
+            raise ValueError(f"at most {self._max_side // self.size} replicates of {self.size}² fit one live frame, got {count}")
+        texels = _packed_texels(maps)
         with self._lock:
             self._check_open()
             with self._ctx:
-                texture, count = self._maps_texture(svbrdfs)
-                if count * self.size > self._max_side:
-                    texture.release()
-                    raise ValueError(f"at most {self._max_side // self.size} replicates of {self.size}² fit one live frame, got {count}")
+                texture = self._ctx.texture((self.size, count * self.size), 4, data=texels, dtype="u4")
                 self._release_live()
                 color = self._ctx.renderbuffer((self.size, count * self.size), 4, dtype="f1")
                 fbo = self._ctx.framebuffer(color_attachments=[color])
@@ -256,7 +305,7 @@ class GLRenderer:
             with self._ctx:
                 texture.use(location=0)
                 fbo.use()
-                self._draw(light, camera_distance, exposure, gamma, True, (0, 0), 0, count)
+                self._draw("live", light, camera_distance, exposure, gamma, (0, 0, self.size, count * self.size))
                 raw = fbo.read(components=3, dtype="f1")
         if as_bytes:
             stride = self.size * self.size * 3
