@@ -141,6 +141,22 @@ def _resolve_model(model: Any, variant: str) -> tuple[Any, str]:
     return model.eval(), label
 
 
+def _resolve_null_model(model: Any):
+    """The unconditional backbone for guidance: the given model, a name/path, or the embedded one."""
+    from matview import models
+
+    if model is None:
+        name = DEFAULT_MODELS["unconditional"]
+        if name not in models.available():
+            raise ValueError(f"guidance needs an unconditional backbone: no embedded {name!r}; pass null_model=NAME|PATH (--null-model)")
+        model = name
+    if isinstance(model, (str, os.PathLike)):
+        model = models.load(model)
+    if getattr(model, "variant", None) != "unconditional":
+        raise ValueError(f"the guidance null model must be unconditional, got a {getattr(model, 'variant', None)!r} model")
+    return model.eval()
+
+
 def training_resolution(model: Any) -> int:
     """The resolution a model was trained at, from its provenance (a "resolution" entry,
     searched recursively), else DEFAULT_RESOLUTION."""
@@ -258,6 +274,8 @@ def capture(
     progress: bool = True,
     out: str | os.PathLike | None = None,
     format: str = "png",
+    guidance_scale: float = 1.0,
+    null_model: Any = None,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -277,8 +295,12 @@ def capture(
         the batch's x0 estimates), "seeds" (the batch's seeds), "batch", "num_batches", "steps"}.
     progress: tqdm progress bar on stderr.
     out: folder to write replicates and ranking.json to (see `write_capture`), in `format`.
+    guidance_scale: classifier-free guidance against an unconditional backbone,
+        x0 = null + s·(cond − null); 1 (the paper's setting) is plain conditional sampling.
+    null_model: the unconditional backbone for guidance (model, name or path; default the
+        embedded unconditional model).
     """
-    from matview.diffusion.denoiser import VDenoiser
+    from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
     from matview.diffusion.samplers import SeedNoise, get_sampler
     from matview.diffusion.schedule import sampler_sigmas
     from matview.maps import from_model_space
@@ -307,6 +329,10 @@ def capture(
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     denoiser = VDenoiser.for_model(_AutocastModel(network, device), network.schedule)
+    if guidance_scale != 1.0:
+        backbone = _resolve_null_model(null_model).to(device)
+        null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device), network.schedule)
+        denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     from tqdm.auto import tqdm
@@ -343,6 +369,7 @@ def capture(
             "variant": variant, "steps": steps, "sampler": sampler, "camera_distance": float(camera_distance),
             "resolution": resolution, "batch_size": batch_size, "device": str(device),
             "model": model_label,
+            "guidance_scale": float(guidance_scale),
             "schedule": dict(network.schedule),
         },
     )

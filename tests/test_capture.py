@@ -129,6 +129,22 @@ def test_other_variants_capture(model_dirs, photo_path, variant, count, tmp_path
     assert all(math.isfinite(row["render_error"]) for row in ranking)
 
 
+def test_tensor_photos_and_guidance(model_dirs, photo_path, tmp_path):
+    common = dict(variant="colocated", seeds=[3], steps=2, model=str(model_dirs["colocated"]), resolution=SIZE,
+                  device="cpu", progress=False)
+    from_file = capture(photo_path, **common)
+    from_tensor = capture(from_file.inputs[0] * 1.0, **common)
+    torch.testing.assert_close(from_tensor.replicates, from_file.replicates)
+    torch.manual_seed(1)
+    backbone = models.save(models.build("tiny", "unconditional"), tmp_path / "backbone")
+    plain = capture(photo_path, guidance_scale=1.0, null_model=str(backbone), **common)
+    torch.testing.assert_close(plain.replicates, from_file.replicates)
+    guided = capture(photo_path, guidance_scale=3.0, null_model=str(backbone), **common)
+    assert torch.isfinite(guided.replicates).all() and not torch.allclose(guided.replicates, plain.replicates)
+    with pytest.raises(ValueError, match="must be unconditional"):
+        capture(photo_path, guidance_scale=2.0, null_model=str(model_dirs["colocated"]), **common)
+
+
 def test_fallback_to_an_untrained_model_warns(photo_path, monkeypatch):
     import matview.capture as capture_module
 

@@ -96,6 +96,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
     parser.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
+    parser.add_argument("--guidance-scale", type=float, default=1.0, metavar="S",
+                        help="classifier-free guidance against an unconditional backbone (default: 1, i.e. off, "
+                        "the paper's setting)")
+    parser.add_argument("--null-model", default=None, metavar="NAME|PATH",
+                        help="unconditional backbone for --guidance-scale (default: the embedded one)")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
@@ -146,4 +151,6 @@ def _capture(capture, args: argparse.Namespace, distance: float):
         progress=not args.quiet,
         out=args.out,
         format=args.format,
+        guidance_scale=args.guidance_scale,
+        null_model=args.null_model,
     )
