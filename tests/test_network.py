@@ -151,10 +151,26 @@ def test_bad_inputs_are_rejected():
 
 def test_upsample_equals_nearest_then_conv():
     up = Upsample(6)
-    x = torch.randn(2, 6, 5, 7).contiguous(memory_format=torch.channels_last)
-    fast = up(x)
-    reference = up.conv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
-    torch.testing.assert_close(fast, reference, rtol=1e-5, atol=1e-5)
+    for shape in ((2, 6, 5, 7), (1, 6, 1, 1)):
+        x = torch.randn(*shape, requires_grad=True)
+        fast = up(x)
+        reference = up.conv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
+        torch.testing.assert_close(fast, reference, rtol=1e-5, atol=1e-5)
+        assert fast.is_contiguous(memory_format=torch.channels_last)
+        # same gradients for the input and the 3×3 weights (training uses the fast path)
+        for g_fast, g_ref in zip(torch.autograd.grad(fast.square().sum(), [x, up.conv.weight]),
+                                 torch.autograd.grad(reference.square().sum(), [x, up.conv.weight])):
+            torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-4)
+
+
+def test_upsample_kernel_cache_follows_weight_updates():
+    up = Upsample(4)
+    x = torch.randn(1, 4, 3, 3)
+    with torch.no_grad():
+        up(x)
+        up.conv.weight.mul_(-2.0)
+        up.conv.bias.add_(1.0)
+        torch.testing.assert_close(up(x), up.conv(F.interpolate(x, scale_factor=2.0)), rtol=1e-5, atol=1e-5)
 
 
 def _attention(swapped: bool) -> SelfAttention:

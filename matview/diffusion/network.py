@@ -21,6 +21,8 @@ products over (B·H·W, C)); the output is returned contiguous.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -178,21 +180,20 @@ def _channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
-def pointwise(x: torch.Tensor, conv: nn.Conv2d, residual: torch.Tensor | None = None) -> torch.Tensor:
-    """1×1 `conv` of x (B, C, H, W) as one matrix product over channels-last pixels,
-    plus `residual` (B, out, H, W) if given. Returns channels-last (B, out, H, W)."""
-    pixels = x.permute(0, 2, 3, 1)
-    weight = conv.weight.flatten(1)
-    if residual is None:
-        out = F.linear(pixels, weight, conv.bias)
-    else:
-        # addmm fuses the residual add into the GEMM; the bias rides on the residual.
-        flat = pixels.reshape(-1, pixels.shape[-1])
-        base = residual.permute(0, 2, 3, 1).reshape(flat.shape[0], -1)
-        if conv.bias is not None:
-            base = base + conv.bias
-        out = torch.addmm(base, flat, weight.t()).view(*pixels.shape[:-1], -1)
-    return out.permute(0, 3, 1, 2)
+def pointwise(x: torch.Tensor, conv: nn.Conv2d, extra_bias: torch.Tensor | None = None) -> torch.Tensor:
+    """1×1 `conv` of x (B, C, H, W) as one matrix product over channels-last pixels (plus
+    `extra_bias` (out,) if given). Returns channels-last (B, out, H, W)."""
+    bias = conv.bias if extra_bias is None else conv.bias + extra_bias
+    return F.linear(x.permute(0, 2, 3, 1), conv.weight.flatten(1), bias).permute(0, 3, 1, 2)
+
+
+def pointwise_accumulate(out: torch.Tensor, x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
+    """out += 1×1 `conv` of x without its bias, in place inside the matrix product;
+    out (B, O, H, W) must be a channels-last tensor of our own (not a view of an input)."""
+    flat_out = out.permute(0, 2, 3, 1).view(-1, out.shape[1])
+    flat_x = x.permute(0, 2, 3, 1).reshape(-1, x.shape[1])
+    flat_out.addmm_(flat_x, conv.weight.flatten(1).t())
+    return out
 
 
 def group_norm(config: UNetConfig, channels: int) -> nn.GroupNorm:
@@ -232,8 +233,13 @@ class ConvNextBlock(nn.Module):
         h += self.time_proj(temb)[:, :, None, None]
         h = _group_norm(h, self.norm)
         h = _activate_(pointwise(h, self.expand), self.activation)
-        skip = x if self.shortcut is None else pointwise(x, self.shortcut)
-        return pointwise(h, self.project, residual=skip)
+        if self.shortcut is None:
+            out = pointwise(h, self.project)
+            out += x
+            return out
+        # shortcut(x) + project(h): one GEMM accumulates into the other, biases folded
+        out = pointwise(x, self.shortcut, extra_bias=self.project.bias)
+        return pointwise_accumulate(out, h, self.project)
 
 
 class ResNetBlock(nn.Module):
@@ -292,10 +298,9 @@ class SelfAttention(nn.Module):
             out = F.scaled_dot_product_attention(
                 q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
             ).transpose(1, 2)
-        out = out.reshape(b, h * w, c)
-        residual = x.permute(0, 2, 3, 1).reshape(b, h * w, c)
-        out = torch.addmm(residual.reshape(-1, c) + self.to_out.bias, out.reshape(-1, c), self.to_out.weight.t())
-        return out.view(b, h, w, c).permute(0, 3, 1, 2)
+        out = self.to_out(out.reshape(b, h, w, c)).permute(0, 3, 1, 2)
+        out += x
+        return out
 
 
 class Downsample(nn.Module):
@@ -312,39 +317,63 @@ class Downsample(nn.Module):
         return self.conv(x)
 
 
+def _fold_taps(kernel: torch.Tensor, dim: int) -> torch.Tensor:
+    """3 taps of a 3×3 kernel along `dim` -> 2 taps per output parity, stacked parity-first:
+    parity 0 (even outputs) sees input offsets (-1, 0) with taps (k0, k1 + k2); parity 1 sees
+    offsets (0, +1) with taps (k0 + k1, k2). Returns (2, *kernel.shape with 2 taps at dim)."""
+    k0, k1, k2 = kernel.unbind(dim)
+    return torch.stack([torch.stack([k0, k1 + k2], dim), torch.stack([k0 + k1, k2], dim)])
+
+
+def subpixel_kernel(weight: torch.Tensor) -> torch.Tensor:
+    """(O, I, 3, 3) conv weight -> (4·O, I, 2, 2): the four 2×2 kernels that compute the 3×3
+    conv of a nearest-×2 upsampled image from the original, output parity (a, b) in block
+    2a + b."""
+    rows = _fold_taps(weight, 2)                                 # (2a, O, I, 2, 3)
+    both = _fold_taps(rows, 4)                                   # (2b, 2a, O, I, 2, 2)
+    return both.transpose(0, 1).reshape(4 * weight.shape[0], weight.shape[1], 2, 2)
+
+
 class Upsample(nn.Module):
     """Nearest ×2 upsampling followed by a 3×3 conv, computed without the upsampled image.
 
     Every output pixel of parity (a, b) sees a 2×2 neighbourhood of the input, so the 3×3
-    conv over the ×2 image equals four 2×2 convs over the input (4/9 of the multiply-adds),
-    interleaved. `reference=True` runs the literal interpolate + conv instead."""
+    conv over the ×2 image is one 2×2 conv over the input with 4× the output channels (4/9 of
+    the multiply-adds), whose parity blocks are then interleaved. `reference=True` runs the
+    literal interpolate + conv instead. Without autograd the folded kernel is cached until
+    the weight changes."""
 
     def __init__(self, channels: int):
         super().__init__()
         self.conv = nn.Conv2d(channels, channels, 3, padding=1)
         self.reference = False
+        self._cache: tuple[Any, torch.Tensor, torch.Tensor] | None = None
+
+    def _kernel(self) -> tuple[torch.Tensor, torch.Tensor]:
+        weight, bias = self.conv.weight, self.conv.bias
+        if torch.is_grad_enabled() and weight.requires_grad:
+            return subpixel_kernel(weight), bias.repeat(4)
+        try:
+            key = (weight.data_ptr(), weight._version, bias.data_ptr(), bias._version, weight.dtype)
+        except RuntimeError:  # inference tensors have no version counter
+            return subpixel_kernel(weight), bias.repeat(4)
+        if self._cache is None or self._cache[0] != key:
+            self._cache = (key, subpixel_kernel(weight.detach()), bias.detach().repeat(4))
+        return self._cache[1], self._cache[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.reference:
             return self.conv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
-        b, c, h, w = x.shape
-        weight = self.conv.weight
-        out_channels = weight.shape[0]
-        # Rows of the 3×3 kernel fold into two taps per parity: a=0 sees rows (i-1, i) with
-        # weights (w0, w1+w2); a=1 sees rows (i, i+1) with (w0+w1, w2). Same for columns.
-        rows = [torch.stack([weight[:, :, 0], weight[:, :, 1] + weight[:, :, 2]], 2),
-                torch.stack([weight[:, :, 0] + weight[:, :, 1], weight[:, :, 2]], 2)]
-        out = x.new_empty((b, h, 2, w, 2, out_channels))
-        padded = F.pad(x, (1, 1, 1, 1))
-        for a in (0, 1):
-            for bb in (0, 1):
-                k = rows[a]
-                k = torch.stack([k[..., 0], k[..., 1] + k[..., 2]], 3) if bb == 0 else \
-                    torch.stack([k[..., 0] + k[..., 1], k[..., 2]], 3)
-                window = padded[:, :, a:a + h + 1, bb:bb + w + 1]
-                y = F.conv2d(window, k.contiguous(memory_format=torch.channels_last), self.conv.bias)
-                out[:, :, a, :, bb] = y.permute(0, 2, 3, 1)
-        return out.view(b, 2 * h, 2 * w, out_channels).permute(0, 3, 1, 2)
+        b, _, h, w = x.shape
+        out_channels = self.conv.out_channels
+        kernel, bias = self._kernel()
+        # (B, 4·O, H+1, W+1): block (a, b) at position (i + a, j + b) is output (2i + a, 2j + b)
+        y = F.conv2d(_channels_last(x), kernel, bias, padding=1).permute(0, 2, 3, 1)
+        y = y.reshape(b, h + 1, w + 1, 2, 2, out_channels)
+        sb, sh, sw, sa, sbb, so = y.stride()
+        interleaved = y.as_strided((b, h, 2, w, 2, out_channels), (sb, sh, sh + sa, sw, sw + sbb, so))
+        out = interleaved.contiguous().view(b, 2 * h, 2 * w, out_channels)
+        return out.permute(0, 3, 1, 2)
 
 
 def timestep_embedding(t: torch.Tensor, channels: int, max_period: float) -> torch.Tensor:
@@ -494,6 +523,21 @@ class UNet(nn.Module):
                 x = level.resample(x)
         x = _activate_(_group_norm(x, self.norm_out), config.activation)
         return self.conv_out(x).contiguous()
+
+
+def keep_large_allocations() -> bool:
+    """Make glibc's malloc keep freed large blocks for reuse instead of returning them to the
+    OS (process-wide; RSS then stays at its peak). On CPU, activations above 32 MB (every
+    level-0 tensor at 256²) are otherwise mmap-ed fresh each time and pay a page fault per
+    4 KiB on first touch, which makes memory-bound ops several times slower. Returns False
+    where the C library has no `mallopt` (not glibc)."""
+    name = ctypes.util.find_library("c")
+    try:
+        mallopt = ctypes.CDLL(name).mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(mallopt(m_mmap_threshold, 1 << 30)) and bool(mallopt(m_trim_threshold, (1 << 31) - 1))
 
 
 def count_parameters(module: nn.Module) -> int:

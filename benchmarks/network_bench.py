@@ -1,0 +1,172 @@
+"""U-Net speed on this machine's CPU: the paper forward and small-preset training rates.
+
+    python benchmarks/network_bench.py paper [--size 256] [--repeats 2] [--compile]
+    python benchmarks/network_bench.py train [--presets small,tiny] [--size 128] [--batch 8]
+    python benchmarks/network_bench.py flops
+
+Each prints a JSON dict. The paper forward is timed with the fp32 matmul (sgemm) rate
+measured right before and after every forward, so the achieved fraction of the machine's
+matmul rate stays meaningful on a shared CPU. FLOPs are counted with torch's FlopCounterMode:
+"nominal" for the reference formulation (nearest ×2 then 3×3 conv), "executed" for what our
+network runs (the upsample conv as four 2×2 convs, 4/9 of the multiply-adds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from contextlib import contextmanager
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from matview.diffusion.network import PRESETS, UNet, UNetConfig, Upsample, count_parameters, keep_large_allocations
+
+
+@contextmanager
+def threads(count: int | None):
+    """Run with `count` intra-op threads (None: leave as is)."""
+    before = torch.get_num_threads()
+    if count:
+        torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def sgemm_rate(n: int = 2048, repeats: int = 3) -> float:
+    """Best fp32 n×n×n matmul rate over `repeats` runs, GFLOP/s."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = min(_seconds(lambda: a @ b) for _ in range(repeats))
+    return 2 * n**3 / best / 1e9
+
+
+def _seconds(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def forward_flops(config: UNetConfig, size: int, batch: int = 1, *, reference: bool = True) -> int:
+    """FLOPs of one forward (counted on the meta device; elementwise ops not counted)."""
+    with torch.device("meta"):
+        net = UNet(config)
+        for module in net.modules():
+            if isinstance(module, Upsample):
+                module.reference = reference
+        x = torch.empty(batch, config.in_channels, size, size)
+        with FlopCounterMode(display=False) as counter, torch.no_grad():
+            net(x, torch.full((batch,), 500.0))
+    return counter.get_total_flops()
+
+
+def paper_forward(size: int = 256, repeats: int = 2, *, compile: bool = False, num_threads: int | None = 2,
+                  compat: bool = False, seed: int = 0) -> dict:
+    """Time the paper preset (16 inputs), batch 1, fp32, no_grad, channels-last.
+
+    Returns the forward seconds, the sgemm rate measured around each forward, the FLOP
+    counts and the achieved fractions (nominal and executed FLOP/s over the sgemm rate).
+    """
+    keep_large_allocations()
+    config = PRESETS["paper"].replace(in_channels=16, compat_swapped_heads=compat)
+    nominal = forward_flops(config, size, reference=True)
+    executed = forward_flops(config, size, reference=False)
+    torch.manual_seed(seed)
+    with threads(num_threads), torch.no_grad():
+        net = UNet(config).eval().to(memory_format=torch.channels_last)
+        x = torch.randn(1, 16, size, size).contiguous(memory_format=torch.channels_last)
+        t = torch.tensor([500.0])
+        run = net
+        compile_seconds = None
+        if compile:
+            import torch._inductor.config as inductor_config
+
+            inductor_config.freezing = True
+            run = torch.compile(net)
+            compile_seconds = _seconds(lambda: run(x, t))
+        first = _seconds(lambda: run(x, t))
+        rates, seconds = [sgemm_rate()], []
+        for _ in range(repeats):
+            seconds.append(_seconds(lambda: run(x, t)))
+            rates.append(sgemm_rate())
+    around = [(a + b) / 2 for a, b in zip(rates, rates[1:])]
+    return {
+        "preset": "paper", "size": size, "batch": 1, "dtype": "float32", "channels_last": True,
+        "compile": compile, "compat_swapped_heads": compat, "threads": num_threads or torch.get_num_threads(),
+        "parameters": count_parameters(net),
+        "nominal_gflop": nominal / 1e9, "executed_gflop": executed / 1e9,
+        "compile_s": compile_seconds, "first_forward_s": first,
+        "forward_s": seconds, "best_forward_s": min(seconds),
+        "sgemm_gflops": rates,
+        "nominal_gflops": [nominal / s / 1e9 for s in seconds],
+        "nominal_fraction_of_sgemm": [nominal / s / 1e9 / r for s, r in zip(seconds, around)],
+        "executed_fraction_of_sgemm": [executed / s / 1e9 / r for s, r in zip(seconds, around)],
+    }
+
+
+def training_rate(config: UNetConfig, size: int = 128, batch: int = 8, steps: int = 3,
+                  num_threads: int | None = 2, seed: int = 0) -> dict:
+    """Training samples/s of `config`: forward + MSE loss + backward + AdamW step, fp32,
+    channels-last, after one warm-up step."""
+    keep_large_allocations()
+    torch.manual_seed(seed)
+    with threads(num_threads):
+        net = UNet(config).train().to(memory_format=torch.channels_last)
+        optimiser = torch.optim.AdamW(net.parameters(), lr=1e-4)
+        x = torch.randn(batch, config.in_channels, size, size).contiguous(memory_format=torch.channels_last)
+        target = torch.randn(batch, config.out_channels, size, size)
+        t = torch.randint(0, 1000, (batch,)).float()
+
+        def step():
+            optimiser.zero_grad(set_to_none=True)
+            loss = torch.nn.functional.mse_loss(net(x, t), target)
+            loss.backward()
+            optimiser.step()
+
+        step()
+        seconds = [_seconds(step) for _ in range(steps)]
+    return {
+        "widths": list(config.widths), "attention_levels": list(config.attention_levels),
+        "block": config.block, "parameters": count_parameters(net), "size": size, "batch": batch,
+        "step_s": seconds, "samples_per_s": batch / min(seconds),
+        "gflop_per_sample_forward": forward_flops(config, size) / 1e9,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("what", choices=("paper", "train", "flops"))
+    parser.add_argument("--size", type=int, default=None)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--compile", action="store_true")
+    parser.add_argument("--compat", action="store_true", help="time the released swapped-head attention")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--presets", default="small,tiny")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=3)
+    args = parser.parse_args(argv)
+    if args.what == "paper":
+        result = paper_forward(args.size or 256, args.repeats, compile=args.compile,
+                               num_threads=args.threads, compat=args.compat)
+    elif args.what == "train":
+        result = {name: training_rate(PRESETS[name], args.size or 128, args.batch, args.steps, args.threads)
+                  for name in args.presets.split(",")}
+    else:
+        size = args.size or 256
+        result = {
+            f"{name}_{'released' if compat else 'spatial'}": {
+                "nominal_gflop": forward_flops(config, size) / 1e9,
+                "executed_gflop": forward_flops(config, size, reference=False) / 1e9,
+            }
+            for name, compat in (("paper", False), ("paper", True))
+            for config in [PRESETS[name].replace(in_channels=16, compat_swapped_heads=compat)]
+        }
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
