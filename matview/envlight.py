@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from matview.maps import height_from_normals
-from matview.render import DEFAULT_CAMERA_DISTANCE, pixel_positions, shade
+from matview.render import DEFAULT_CAMERA_DISTANCE, _check_svbrdf, pixel_positions, shade
 
 LUMINANCE = (0.2126, 0.7152, 0.0722)
 # Elements per (..., K, 3, H, W) intermediate before samples are processed in smaller groups.
@@ -250,8 +250,6 @@ def render_environment(
     The result is linear and unclipped, scaled by `exposure`; differentiable in `svbrdf`
     (the shadowing itself is not differentiated).
     """
-    from matview.render import _check_svbrdf
-
     _check_svbrdf(svbrdf)
     if num_samples < 1:
         raise ValueError(f"num_samples must be positive, got {num_samples}")

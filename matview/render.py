@@ -152,12 +152,23 @@ def render(
     positions = pixel_positions(height, width, device=svbrdf.device, dtype=svbrdf.dtype)
 
     rows_per_band = max(1, BAND_ELEMENTS // max(1, math.prod(batch) * 3 * width))
-    bands = []
+    tracked = torch.is_grad_enabled() and any(
+        isinstance(t, Tensor) and t.requires_grad for t in (svbrdf, light_pos, camera_pos, exposure, light_power)
+    )
+    bands, image = [], None
     for top in range(0, height, rows_per_band):
         rows = slice(top, min(height, top + rows_per_band))
         band = _render_band(svbrdf[..., rows, :], positions[:, rows], light_pos, camera_pos, falloff, light_power)
         band = band * exposure
-        bands.append(band.clamp(0.0, 1.0) if clip else band)
+        band = band.clamp(0.0, 1.0) if clip else band
+        if tracked or rows_per_band >= height:
+            bands.append(band)
+        else:  # no autograd: write bands into one output instead of concatenating copies
+            if image is None:
+                image = band.new_empty(*band.shape[:-2], height, width)
+            image[..., rows, :] = band
+    if image is not None:
+        return image
     return bands[0] if len(bands) == 1 else torch.cat(bands, dim=-2)
 
 

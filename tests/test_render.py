@@ -178,6 +178,8 @@ def test_row_bands_give_the_same_image(monkeypatch):
     monkeypatch.setattr(R, "BAND_ELEMENTS", 2 * 8 * 3 * 16 * 3)  # three rows per band
     banded = R.render(svbrdfs, lights, R.colocated(2.41))
     assert torch.equal(whole, banded)
+    tracked = R.render(svbrdfs.clone().requires_grad_(), lights, R.colocated(2.41))  # concatenated bands
+    assert torch.equal(whole, tracked.detach())
 
 
 def test_exposure_scales_before_the_clip():
