@@ -146,3 +146,8 @@ def test_bad_input_and_lifetime_errors():
     renderer.close()  # closing twice is harmless
     with pytest.raises(RuntimeError, match="closed"):
         renderer.render(torch.zeros(1, 10, 8, 8), (0, 0, 1))
+
+
+def test_a_context_that_cannot_start_says_what_to_install():
+    with pytest.raises(RuntimeError, match="libegl1 libegl-mesa0 libgl1-mesa-dri"):
+        GLRenderer(8, backend="no-such-backend")

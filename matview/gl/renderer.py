@@ -1,8 +1,10 @@
 """Headless moderngl GGX renderer: the formulas of `matview.render` in GLSL (`ggx.glsl`).
 
 `GLRenderer` owns a standalone OpenGL 3.3 context (EGL by default, which Mesa's llvmpipe
-provides without a display), uploads replicates' maps into a texture array and relights them
-into an off-screen framebuffer that is read back as numpy arrays.
+provides without a display). `render` uploads replicates' maps as float32 into a texture array
+(`relight.frag.glsl`) and relights them into an off-screen framebuffer read back as numpy
+arrays; the live path (`upload` + `render_uploaded`, `live.frag.glsl`) keeps packed maps on
+the GPU and reads back 8-bit frames.
 """
 
 from __future__ import annotations
