@@ -44,7 +44,8 @@ def pixel_positions(
 
 
 def _normalize(v: Tensor, dim: int = -3) -> Tensor:
-    return v / torch.linalg.vector_norm(v, dim=dim, keepdim=True).clamp_min(1e-12)
+    # A plain sum of squares: torch.linalg.vector_norm over a non-innermost dim is ~10x slower on CPU.
+    return v * (v * v).sum(dim=dim, keepdim=True).clamp_min(1e-24).rsqrt()
 
 
 def _dot(a: Tensor, b: Tensor) -> Tensor:
