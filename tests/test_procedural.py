@@ -114,3 +114,11 @@ def test_bad_arguments_raise():
         ProceduralMaterials(0, SIZE, families=["lava"])
     with pytest.raises(ValueError, match="at least 8"):
         ProceduralMaterials(0, 4)
+
+
+def test_same_material_at_any_resolution():
+    small = ProceduralMaterials(seed=1, size=32).batch(range(8))
+    large = torch.nn.functional.avg_pool2d(ProceduralMaterials(seed=1, size=64).batch(range(8)), 2)
+    same = (small[:, :7] - large[:, :7]).abs().mean((1, 2, 3))
+    other = (small[:, :7] - large.roll(1, 0)[:, :7]).abs().mean((1, 2, 3))
+    assert (same < 0.05).all() and (same < other / 3).all()  # only pixel-scale detail differs

@@ -75,6 +75,11 @@ class _Rng:
     def randn(self, *shape) -> torch.Tensor:
         return torch.randn(shape, generator=self.generator)
 
+    def child(self) -> "_Rng":
+        """An independent stream that costs this one a single draw, so draws whose number
+        depends on the resolution do not shift the rest of the material."""
+        return _Rng(int(torch.randint(0, 2**62, (), generator=self.generator)))
+
 
 # ---------------------------------------------------------------------------------------------
 # Periodic noise primitives. Coordinates are in texture units: u (right) and v (down) in [0, 1).
@@ -117,6 +122,7 @@ def fbm(rng: _Rng, size: int, cells: float, octaves: int = 5, gain: float = 0.5,
 
     cells: knots across the map at the first octave; stretch > 1 makes features longer along u
     (fewer knots in x) — fibres, brushing, grain."""
+    rng = rng.child()
     total = torch.zeros(size, size)
     amplitude = 1.0
     for octave in range(octaves):
@@ -160,6 +166,7 @@ def smoothstep(edge0: float, edge1: float, x: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class _Voronoi:
+    cells: int  # points per side (ids run to cells²)
     f1: torch.Tensor  # (S, S) distance to the nearest feature point (texture units)
     f2: torch.Tensor  # distance to the second nearest
     cell: torch.Tensor  # (S, S) int64 id of the nearest point's cell
@@ -194,7 +201,7 @@ def voronoi(rng: _Rng, size: int, cells: int, jitter: float = 0.9, squash: float
     nearest = two.indices[0]
     cell = torch.gather(torch.stack(ids), 0, nearest[None])[0]
     offset = torch.gather(torch.stack(offs), 0, nearest[None, None].expand(1, 2, size, size))[0]
-    return _Voronoi(two.values[0], two.values[1], cell, offset)
+    return _Voronoi(cells, two.values[0], two.values[1], cell, offset)
 
 
 def splat_segments(size: int, start: torch.Tensor, end: torch.Tensor, weight: torch.Tensor, width: float) -> torch.Tensor:
@@ -358,7 +365,7 @@ def _stone(rng: _Rng, size: int) -> _Layers:
         minerals[3] = minerals[3] * rng.uniform(0.05, 0.3)
         share = torch.tensor([rng.uniform(0.5, 1), rng.uniform(0.1, 0.6), rng.uniform(0.0, 0.4), rng.uniform(0.05, 0.4)])
         crystals = voronoi(rng, size, rng.integer(24, 64), 1.0)
-        per_crystal = _cell_random(rng, crystals.cell, int(crystals.cell.max()) + 1, 4)
+        per_crystal = _cell_random(rng, crystals.cell, crystals.cells**2, 4)
         which = torch.searchsorted(torch.cumsum(share / share.sum(), 0), per_crystal[0].flatten().contiguous())
         which = which.clamp(max=3).view(size, size)
         base = minerals[which].permute(2, 0, 1) * _tint(torch.ones(3), per_crystal[1:], 0.25)
@@ -401,8 +408,8 @@ def _stone(rng: _Rng, size: int) -> _Layers:
     else:  # concrete / plaster with pits
         height = rng.uniform(0.001, 0.004) * shape + 0.0008 * fbm(rng, size, size / 4, 2)
         pits = voronoi(rng, size, rng.integer(12, 40))
-        radius = rng.uniform(0.1, 0.3) / pits.cell.max().add(1).sqrt()
-        keep = _cell_random(rng, pits.cell, int(pits.cell.max()) + 1)[0] < rng.uniform(0.2, 0.7)
+        radius = rng.uniform(0.1, 0.3) / pits.cells
+        keep = _cell_random(rng, pits.cell, pits.cells**2)[0] < rng.uniform(0.2, 0.7)
         pit = (1 - (pits.f1 / radius).clamp(max=1) ** 2) * keep
         height = height - rng.uniform(0.001, 0.004) * pit
         base = _lerp(colour_a, colour_b, smoothstep(-1, 1, fbm(rng, size, cells, 5)) * 0.5)
@@ -412,7 +419,7 @@ def _stone(rng: _Rng, size: int) -> _Layers:
 
 
 def _cells(rng: _Rng, size: int) -> _Layers:
-    kind = rng.choice(["cobble", "cracked", "leather", "scales"])
+    kind = rng.choice(["cobble", "cracked", "leather", "scales"], [0.35, 0.3, 0.25, 0.1])
     warp_u, warp_v = fbm(rng, size, 3, 4), fbm(rng, size, 3, 4)
     if kind == "leather":
         colour = _colour(rng, rng.choice(["leather", "leather", "vivid", "neutral"]))
@@ -624,8 +631,12 @@ def _fabric(rng: _Rng, size: int) -> _Layers:
     warp_map = colour_warp[:, None, None].expand(3, size, size)
     weft_map = colour_weft[:, None, None].expand(3, size, size)
     if rng.chance(0.35):  # stripes / tartan: thread colours follow a repeating colour sequence
-        period = rng.integer(2, 8)
-        sequence = torch.stack([_colour(rng, "vivid") for _ in range(period)] + [colour_warp])
+        period = rng.integer(2, 4)
+        hue = rng.uniform(0, 360)
+        sequence = torch.stack(
+            [_hsv(hue + rng.uniform(-40, 40), rng.uniform(0.2, 0.7), rng.uniform(0.15, 0.8)) for _ in range(period)]
+            + [colour_warp]
+        )
         pattern = torch.randint(0, period + 1, (threads,), generator=rng.generator)
         warp_map = sequence[pattern[cx]].permute(2, 0, 1)
         weft_map = sequence[pattern[cy]].permute(2, 0, 1) if rng.chance(0.6) else weft_map
@@ -649,7 +660,7 @@ def _metal(rng: _Rng, size: int) -> _Layers:
         height = 0.00003 * brush
     elif kind == "hammered":
         dents = voronoi(rng, size, rng.integer(8, 25), 1.0)
-        r = 1.0 / math.sqrt(dents.cell.max().item() + 1)
+        r = 1.0 / dents.cells
         dome = (dents.f1 / r).clamp(max=1.2) ** 2
         height = rng.uniform(0.004, 0.01) * dome * r * 10
         rough = rng.uniform(0.1, 0.35) + 0.03 * detail

@@ -1,0 +1,96 @@
+"""Training-data throughput (samples/s) of `training.pipeline.TrainingBatches` on this machine.
+
+    .venv/bin/python benchmarks/data_bench.py [--size 128] [--batch-size 8] [--batches 6]
+        [--workers 0,2] [--variants unconditional,colocated,natural,flash-no-flash]
+        [--materials DIR] [--envmaps DIR]
+
+For each variant and worker count it times `--batches` batches after one warm-up batch and
+reports samples/s, plus the procedural generator alone (one thread). With --materials the
+sources are procedural + that folder (equal weights); natural variants use --envmaps when given
+(procedural skies otherwise). Prints JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+
+
+def procedural_rate(size: int, count: int = 24) -> dict:
+    """Procedural SVBRDFs per second on one thread, generator only."""
+    from training.procedural import ProceduralMaterials
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        materials = ProceduralMaterials(seed=0, size=size)
+        materials.sample(0)
+        start = time.perf_counter()
+        for index in range(1, count + 1):
+            materials.sample(index)
+        elapsed = time.perf_counter() - start
+    finally:
+        torch.set_num_threads(threads)
+    return {"size": size, "samples_per_s": count / elapsed}
+
+
+def pipeline_rate(*, variant: str, size: int, batch_size: int, batches: int, workers: int,
+                  materials: str | None, envmaps: str | None) -> dict:
+    """samples/s of TrainingBatches after one warm-up batch."""
+    from training.pipeline import TrainingBatches
+
+    sources = ["procedural"] + ([materials] if materials else [])
+    pipeline = TrainingBatches(sources, size=size, batch_size=batch_size, variant=variant, num_workers=workers,
+                               envmap_dir=envmaps if variant in ("natural", "flash-no-flash") else None)
+    try:
+        next(pipeline)
+        start = time.perf_counter()
+        for _ in range(batches):
+            next(pipeline)
+        elapsed = time.perf_counter() - start
+    finally:
+        pipeline.close()
+    return {"variant": variant, "workers": workers, "sources": len(sources),
+            "samples_per_s": batches * batch_size / elapsed}
+
+
+def measure(size: int = 128, batch_size: int = 8, batches: int = 6, workers=(0, 2),
+            variants=("unconditional", "colocated", "natural", "flash-no-flash"),
+            materials: str | None = None, envmaps: str | None = None) -> dict:
+    """All the figures as one JSON-safe dict."""
+    results = [
+        pipeline_rate(variant=variant, size=size, batch_size=batch_size, batches=batches, workers=n,
+                      materials=materials, envmaps=envmaps)
+        for variant in variants for n in workers
+    ]
+    return {"size": size, "batch_size": batch_size, "cpu_count": os.cpu_count(),
+            "procedural_one_thread": procedural_rate(size), "pipeline": results}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=128, help="output resolution (default 128)")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--batches", type=int, default=6, help="timed batches per case (after one warm-up)")
+    parser.add_argument("--workers", default="0,2", help="comma-separated DataLoader worker counts")
+    parser.add_argument("--variants", default="unconditional,colocated,natural,flash-no-flash")
+    parser.add_argument("--materials", default=None, help="material folder to add as a source "
+                        f"(e.g. {SHARED / 'materials'})")
+    parser.add_argument("--envmaps", default=None, help=f"environment map folder (e.g. {SHARED / 'envmaps'})")
+    args = parser.parse_args(argv)
+    figures = measure(args.size, args.batch_size, args.batches, [int(n) for n in args.workers.split(",")],
+                      args.variants.split(","), args.materials, args.envmaps)
+    print(json.dumps(figures, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
