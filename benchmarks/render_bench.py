@@ -26,8 +26,8 @@ def synthetic_svbrdfs(count: int, size: int, seed: int = 0) -> torch.Tensor:
 
 
 def torch_dome_time(size: int = 256, num_lights: int = 128, repeats: int = 3, threads: int | None = None) -> dict:
-    """Seconds for the torch renderer to render one size² material under the evaluation dome
-    (no autograd, CPU), median of `repeats` runs after one warm-up."""
+    """Seconds (wall and CPU) for the torch renderer to render one size² material under the
+    evaluation dome (no autograd, CPU), median of `repeats` runs after one warm-up."""
     from matview.render import render_dome
 
     previous = torch.get_num_threads()
@@ -35,13 +35,14 @@ def torch_dome_time(size: int = 256, num_lights: int = 128, repeats: int = 3, th
         torch.set_num_threads(threads)
     try:
         svbrdf = synthetic_svbrdfs(1, size)[0]
-        times = []
+        times, cpu_times = [], []
         with torch.no_grad():
             render_dome(svbrdf, num_lights=num_lights)
             for _ in range(repeats):
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.process_time()
                 render_dome(svbrdf, num_lights=num_lights)
                 times.append(time.perf_counter() - start)
+                cpu_times.append(time.process_time() - cpu_start)
         used_threads = torch.get_num_threads()
     finally:
         torch.set_num_threads(previous)
@@ -52,6 +53,7 @@ def torch_dome_time(size: int = 256, num_lights: int = 128, repeats: int = 3, th
         "lights": num_lights,
         "seconds": round(seconds, 4),
         "ms_per_light": round(1000 * seconds / num_lights, 3),
+        "cpu_seconds": round(statistics.median(cpu_times), 4),  # summed over threads; robust to a busy machine
         "torch_threads": used_threads,
         "device": "cpu",
     }
