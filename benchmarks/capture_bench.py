@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -69,11 +70,11 @@ def capture_time(
 
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         result = capture(photo, num_seeds=num_seeds, steps=steps, callback=on_step, **settings)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        total = time.perf_counter() - start
+        total, cpu_total = time.perf_counter() - start, time.process_time() - cpu_start
     # callbacks fire after each step's network call: steps 2..N span N-1 step intervals
     per_step = (step_times[-1] - step_times[0]) / max(len(step_times) - 1, 1)
     return {
@@ -90,6 +91,10 @@ def capture_time(
         "threads": torch.get_num_threads(),
         "parameters": sum(p.numel() for p in model.parameters()),
         "seconds": round(total, 3),
+        # CPU time of all threads: on a busy machine wall time overstates the cost; this / threads
+        # is roughly the wall time the same run takes on an idle one
+        "cpu_seconds": round(cpu_total, 3),
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "seconds_per_step": round(per_step, 4),
         "seconds_outside_sampling": round(total - per_step * len(step_times), 3),
         "goal_seconds": GOAL_SECONDS,
