@@ -69,12 +69,14 @@ def gl_relight_fps(num_replicates: int = 10, size: int = 256, frames: int = 120)
         renderer.upload(svbrdfs)
         renderer.render_uploaded((0.0, 0.0, 2.0))  # warm-up: shader compile, first allocation
         frame_times = []
+        cpu_start = time.process_time()
         for frame in range(frames):
             angle = 2 * math.pi * frame / frames
             light = (math.cos(angle), math.sin(angle), 1.5)
             start = time.perf_counter()
             renderer.render_uploaded(light)
             frame_times.append(time.perf_counter() - start)
+        cpu_seconds = time.process_time() - cpu_start
         info = renderer.info
     total = sum(frame_times)
     return {
@@ -84,6 +86,9 @@ def gl_relight_fps(num_replicates: int = 10, size: int = 256, frames: int = 120)
         "frames": frames,
         "fps": round(frames / total, 1),
         "median_frame_ms": round(1000 * statistics.median(frame_times), 2),
+        # CPU time of all threads (llvmpipe's included): on an idle machine with C cores the
+        # frame rate is at most C / cpu_s_per_frame.
+        "cpu_ms_per_frame": round(1000 * cpu_seconds / frames, 2),
         "gl_renderer": info["GL_RENDERER"],
     }
 
