@@ -79,8 +79,8 @@ def test_weights_choose_the_sources(red_folder):
 
 
 def test_accepts_the_training_configs_data_settings(red_folder):
-    data = dict(CONFIGS["colocated-small"].data, material_dirs=[str(red_folder)], resolution=SIZE)
-    batches = TrainingBatches(**data, batch_size=2, seed=0, rank=0, world_size=1)
+    data = dict(CONFIGS["colocated-small"].data, material_dirs=[str(red_folder)], resolution=SIZE, num_workers=0)
+    batches = TrainingBatches(**dict(data, variant="colocated"), batch_size=2, seed=0, rank=0, world_size=1)
     batch = next(batches)
     assert batch["x0"].shape == (2, 10, SIZE, SIZE) and batch["cond"].shape == (2, 6, SIZE, SIZE)
     assert len(batches.sources) == 2  # procedural + the folder
@@ -97,3 +97,13 @@ def test_bad_arguments_raise(tmp_path):
         TrainingBatches(size=64, resolution=128)
     with pytest.raises(ValueError, match="no materials found"):
         TrainingBatches([str(tmp_path)])
+
+
+def test_batched_condition_rendering_on_a_device():
+    batches = TrainingBatches(size=SIZE, batch_size=2, seed=3, variant="colocated", condition_device="cpu")
+    first = next(batches)
+    again = batches.batch_at(0)
+    assert first["cond"].shape == (2, 6, SIZE, SIZE) and torch.equal(first["cond"], again["cond"])
+    per_sample = TrainingBatches(size=SIZE, batch_size=2, seed=3, variant="colocated").batch_at(0)
+    assert torch.equal(first["x0"], per_sample["x0"])  # same materials, conditions from another stream
+    assert not torch.equal(first["cond"], per_sample["cond"])

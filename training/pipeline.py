@@ -9,7 +9,10 @@ Data order is a pure function of (seed, rank, step): sample j of step s on rank 
 its own generator seeded with (seed, r, s·batch_size + j), so `batch_at(step)` is
 reproducible, workers cannot reorder anything, and a resumed run (`load_state_dict`)
 continues the same stream. Iterating uses a torch DataLoader with `num_workers` processes
-(in-order), or the calling process when num_workers is 0.
+(in-order), or the calling process when num_workers is 0. With `condition_device` the
+conditions are instead rendered batched in the calling process on that device (e.g. "cuda",
+where the natural variants' shadowed environment lighting is much faster than in CPU
+workers); the stream is then still a function of (seed, rank, step), but a different one.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from matview.diffusion.conditions import check_variant
-from matview.maps import to_model_space
+from matview.maps import from_model_space, to_model_space
 from training.augment import Augmentations, mix_materials, mixture_count
 from training.conditions import ConditionRenderer, ConditionSettings
 from training.datasets import MaterialFolder
@@ -133,6 +136,8 @@ class TrainingBatches:
     augment: Augmentations or a dict of its fields; conditions: ConditionSettings or a dict;
         envmap_dir: environment maps for natural / flash-no-flash (else procedural skies).
     cache_materials: keep folders in memory (False: read files on every access).
+    condition_device: render conditions batched on this device in the calling process
+        (None: per sample, in the workers).
     """
 
     def __init__(
@@ -154,6 +159,7 @@ class TrainingBatches:
         conditions: ConditionSettings | dict | None = None,
         envmap_dir: str | None = None,
         cache_materials: bool = True,
+        condition_device: str | torch.device | None = None,
     ):
         if size is not None and resolution is not None and size != resolution:
             raise ValueError(f"give size or resolution (the same thing), not both: {size} vs {resolution}")
@@ -180,8 +186,11 @@ class TrainingBatches:
         self.seed, self.rank, self.world_size, self.num_workers = int(seed), int(rank), int(world_size), num_workers
         self.augment, self.conditions = augment, conditions
         renderer = None if variant == "unconditional" else ConditionRenderer(variant, conditions)
-        self._plan = _Plan(tuple(self.sources), torch.tensor(weights, dtype=torch.float), size,
-                           material_seed(material_seed(self.seed, 0x7A11), self.rank), augment, renderer)
+        self.condition_device = None if condition_device is None or renderer is None else torch.device(condition_device)
+        self._batch_renderer = renderer if self.condition_device is not None else None
+        stream_seed = material_seed(material_seed(self.seed, 0x7A11), self.rank)
+        self._plan = _Plan(tuple(self.sources), torch.tensor(weights, dtype=torch.float), size, stream_seed,
+                           augment, None if self._batch_renderer is not None else renderer)
         self._stream = _SampleStream(self._plan)
         self.step = 0
         self._iterator = None
@@ -189,7 +198,14 @@ class TrainingBatches:
     def batch_at(self, step: int) -> dict:
         """The batch of `step` (a pure function of seed, rank and step), made in this process."""
         first = step * self.batch_size
-        return _collate([self._stream[first + j] for j in range(self.batch_size)])
+        return self._add_conditions(_collate([self._stream[first + j] for j in range(self.batch_size)]), step)
+
+    def _add_conditions(self, batch: dict, step: int) -> dict:
+        if self._batch_renderer is None:
+            return batch
+        generator = torch.Generator().manual_seed(material_seed(self._plan.stream_seed ^ 0xC0FFEE, step))
+        svbrdfs = from_model_space(batch["x0"].to(self.condition_device))
+        return {"x0": batch["x0"], "cond": self._batch_renderer(svbrdfs, generator).cond}
 
     def __iter__(self) -> Iterator[dict]:
         return self
@@ -205,7 +221,7 @@ class TrainingBatches:
                     prefetch_factor=2, persistent_workers=False,
                 )
                 self._iterator = iter(loader)
-            batch = next(self._iterator)
+            batch = self._add_conditions(next(self._iterator), self.step)
         self.step += 1
         return batch
 
