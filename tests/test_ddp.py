@@ -8,40 +8,16 @@ import subprocess
 import sys
 from pathlib import Path
 
-import torch
-
 from training import checkpoint, loop
 from training.configs import CONFIGS
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-class StandInBatches:
-    """Data of the pipeline's protocol, a function of (seed, step, rank), at `size`²."""
-
-    def __init__(self, *, batch_size, seed, rank, world_size, size=32):
-        self.batch_size, self.seed, self.rank, self.world_size, self.size = batch_size, seed, rank, world_size, size
-        self.step = 0
-
-    def __iter__(self):
-        return self
-
-    def __next__(self):
-        g = torch.Generator().manual_seed(self.seed * 7919 + self.step * 31 + self.rank)
-        self.step += 1
-        return {"x0": torch.rand(self.batch_size, 10, self.size, self.size, generator=g) * 2 - 1, "cond": None}
-
-    def state_dict(self):
-        return {"step": self.step, "rank": self.rank, "world_size": self.world_size}
-
-    def load_state_dict(self, state):
-        self.step = state["step"]
-
-
 def tiny_config(tmp_path) -> Path:
     config = {
         "name": "ddp-test", "model_preset": "tiny", "variant": "unconditional",
-        "data": {"class_name": "test_ddp.StandInBatches", "size": 32},
+        "data": {"resolution": 32, "num_workers": 0},  # procedural materials at 32²
         "batch_size": 4, "lr": 1e-3, "warmup_steps": 2, "checkpoint_every": 1, "log_every": 1,
         "device": "cpu", "num_threads": 1,
     }
@@ -50,8 +26,8 @@ def tiny_config(tmp_path) -> Path:
     return path
 
 
-def run_cli(args, *, processes=None, timeout=120):
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join([str(REPO / "tests"), str(REPO)])}
+def run_cli(args, *, processes=None, timeout=300):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     launcher = [sys.executable, "-m", "training.train"] if processes is None else [
         sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={processes}",
         "-m", "training.train"]
@@ -83,8 +59,7 @@ def test_torchrun_two_processes_train_checkpoint_and_resume(tmp_path):
     assert json.loads((run_dir / "run.json").read_text())["world_size"] == 2
     state = checkpoint.load_checkpoint(checkpoint.latest_checkpoint(run_dir))
     assert state["step"] == 2 and state["world_size"] == 2 and state["ema"]["samples_seen"] == 8
-    assert [r["data"] for r in state["ranks"]] == [{"step": 2, "rank": 0, "world_size": 2},
-                                                   {"step": 2, "rank": 1, "world_size": 2}]
+    assert [(r["data"]["rank"], r["data"]["step"]) for r in state["ranks"]] == [(0, 2), (1, 2)]
     # the checkpoint holds the unwrapped network's names, not DDP's "module." ones
     assert all(name.startswith("unet.") for name in state["network"])
 

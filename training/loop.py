@@ -71,8 +71,8 @@ def training_loop(
     Args:
         run_dir: folder for run.json, log.jsonl and checkpoints; an existing run resumes.
         data: training batches: keyword arguments for `training.pipeline.TrainingBatches`
-            (batch_size, seed, rank and world_size are added; "class_name": "pkg.mod.Class"
-            picks another class with that protocol), or a callable taking those four
+            (batch_size, seed, rank, world_size and variant are added; "class_name":
+            "pkg.mod.Class" picks another class with that protocol), or a callable taking the four
             keywords and returning an iterator of {"x0": (b,10,H,W) model space,
             "cond": (b,k,H,W) or None} with state_dict()/load_state_dict().
         max_steps: optimiser steps to reach (a resumed run stops there too).
@@ -174,7 +174,7 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
         betas=adam_betas, weight_decay=weight_decay,
     )
     per_rank_batch = batch_size // processes.world_size
-    batches = _make_batches(data, batch_size=per_rank_batch, seed=seed, rank=processes.rank,
+    batches = _make_batches(data, variant=variant, batch_size=per_rank_batch, seed=seed, rank=processes.rank,
                             world_size=processes.world_size)
     _seed_everything(seed * 1_000_003 + processes.rank)
 
@@ -338,10 +338,13 @@ def _training_alphas_cumprod(network: nn.Module) -> torch.Tensor:
 # --- data, randomness ---------------------------------------------------------------------
 
 
-def _make_batches(data: DataSpec, **placement) -> Iterator[dict]:
+def _make_batches(data: DataSpec, *, variant: str, **placement) -> Iterator[dict]:
+    """The batch source; a dict spec gets the run's variant (the conditions it must render)."""
     if isinstance(data, dict):
         kwargs = dict(data)
         factory = _import(kwargs.pop("class_name", "training.pipeline.TrainingBatches"))
+        if kwargs.setdefault("variant", variant) != variant:
+            raise ValueError(f"data variant {kwargs['variant']!r} differs from the model variant {variant!r}")
         return factory(**kwargs, **placement)
     if callable(data):
         return data(**placement)

@@ -3,7 +3,8 @@
 The small configs train the embedded models on a CPU at 128²; the paper configs are the
 MatFusion recipe (DESIGN §6) for GPUs. Run folders default to `runs/<name>` under the current
 folder. This project's own training reads materials from `../shared/data/materials` relative to
-the repository root (DEFAULT_MATERIALS); elsewhere pass `--data material_dirs='["DIR"]'`.
+the repository root (DEFAULT_MATERIALS, DEFAULT_ENVMAPS); elsewhere pass
+`--data material_dirs='["DIR"]'` (and `--data envmap_dir=DIR`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from typing import Any
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: this project's own training data (not part of the package): ../shared/data/materials
 DEFAULT_MATERIALS = str(REPO_ROOT.parent / "shared" / "data" / "materials")
+#: and environment maps for the natural and flash/no-flash conditions: ../shared/data/envmaps
+DEFAULT_ENVMAPS = str(REPO_ROOT.parent / "shared" / "data" / "envmaps")
 
 
 def _help(text: str, default: Any = dataclasses.MISSING, **kwargs):
@@ -83,15 +86,23 @@ class TrainingConfig:
 
 
 def _small_data(variant: str) -> dict:
-    return {"resolution": 128, "material_dirs": [DEFAULT_MATERIALS], "variant": variant}
+    """Procedural materials and the material folder, half each, at 128²; one loader worker."""
+    data = {"resolution": 128, "material_dirs": [DEFAULT_MATERIALS], "num_workers": 1}
+    if variant in ("natural", "flash-no-flash"):
+        data.update(envmap_dir=DEFAULT_ENVMAPS, conditions={"env_samples": 8})
+    return data
 
 
 def _paper_data(variant: str) -> dict:
-    return {"resolution": 256, "material_dirs": ["data/inria", "data/cc0"], "variant": variant}
+    """The user's INRIA set and CC0 crops at 256² (folders relative to the current folder)."""
+    data = {"resolution": 256, "sources": [], "material_dirs": ["data/inria", "data/cc0"], "num_workers": 8}
+    if variant in ("natural", "flash-no-flash"):
+        data.update(envmap_dir="data/envmaps")
+    return data
 
 
-_SMALL = dict(model_preset="small", batch_size=8, lr=1e-4, warmup_steps=100, num_threads=2, device="cpu",
-              ema_half_life_samples=10_000, checkpoint_every=25, log_every=5)
+_SMALL = dict(model_preset="small", batch_size=8, lr=2e-4, warmup_steps=50, num_threads=2, device="cpu",
+              ema_half_life_samples=10_000, checkpoint_every=10, log_every=1)
 # DESIGN §6: AdamW lr 2e-5 with linear warm-up, batch 32, EMA; backbone 50 epochs, finetunes 19,
 # over the INRIA set (199,068) + 16 crops of 1,877 CC0 maps (30,032): 229,100 samples per epoch.
 _PAPER = dict(model_preset="paper", batch_size=32, lr=2e-5, warmup_steps=5_000, device="cuda",
