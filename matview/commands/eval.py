@@ -1,0 +1,91 @@
+"""`matview eval DATASET --variant V -o report.json`: score a model and baselines on reference materials."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+DESCRIPTION = """\
+Score SVBRDF estimates against reference materials like the MatFusion paper (DESIGN §6).
+
+DATASET is a folder of material folders (MatFusion layout NAME/{diffuse,specular,roughness,
+normals}.png, or metal-rough sets), or one material folder. For the colocated variant a
+folder's photos/00.png (a real flash photo) is the input when present; otherwise the input is
+the reference rendered under the variant's lighting (colocated: the flash at the camera;
+natural and flash-no-flash: direct light from --envmap). The model samples --num-seeds
+replicates (seeds 0..N-1) per material; every replicate and every baseline is scored:
+
+  RMSE per map on [0, 1] maps (diffuse/specular linear, normals encoded n*0.5+0.5),
+  mean normal angle (degrees), mean LPIPS over the 128-light evaluation dome, and LPIPS of
+  the re-render under the capture lighting against the input.
+
+Selections: fixed seed 0, render-error (the capture's ranking) and oracle (best dome LPIPS).
+Baselines: flat (constant diffuse whose flash render has the photo's mean), photo (the photo
+as diffuse), first-step (the model's x0 estimate at the first sampler step), optimise
+(gradient descent on the maps through the differentiable renderer, TV prior).
+
+Writes the JSON report (rewritten after each material), a Markdown table next to it
+(.md) and figures in <report>-figures/: bars.png and NAME-grid.png (columns: input,
+reference, replicates in rank order; rows: capture lighting and two novel lights).
+Real photos: the camera distance is a guess (2.414, about 45 degrees); their framing may
+differ from the render geometry, which shows in the input LPIPS of the reference row."""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "eval",
+        help="score a model and baselines on a folder of reference materials (JSON + Markdown + figures)",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("dataset", type=Path, metavar="DATASET", help="folder of reference material folders")
+    parser.add_argument("--variant", required=True, choices=["colocated", "natural", "flash-no-flash"],
+                        help="model variant (which input the model takes)")
+    parser.add_argument("--num-seeds", type=int, default=10, help="replicates per material, seeds 0..N-1 (default 10)")
+    parser.add_argument("--steps", type=int, default=20, help="sampler steps (default 20)")
+    parser.add_argument("--model", default=None,
+                        help="model name or checkpoint folder (default: the embedded model of the variant; "
+                             "an untrained small network, said so in the report, while none is embedded)")
+    parser.add_argument("--sampler", default="euler_a", help="sampler name (default euler_a)")
+    parser.add_argument("--size", type=int, default=256, help="evaluation resolution, maps and photos (default 256)")
+    parser.add_argument("--baselines", default="all",
+                        help="comma-separated subset of flat,photo,first-step,optimise, or all, or none (default all)")
+    parser.add_argument("--limit", type=int, default=None, help="evaluate only the first K materials (by name)")
+    parser.add_argument("--camera-distance", type=float, default=2.414,
+                        help="camera (and flash) distance, material spanning [-1, 1]² (default 2.414 ≈ 45°)")
+    parser.add_argument("--envmap", type=Path, default=None,
+                        help="equirectangular HDR (EXR) lighting the rendered inputs of the natural and flash-no-flash variants")
+    parser.add_argument("--lpips-gamma", type=float, default=1.0,
+                        help="LPIPS compares clip(render)^(1/gamma); 1 (default) compares linear renders like the "
+                             "reference score.py, 2.2 display-encoded ones")
+    parser.add_argument("--dome-lights", type=int, default=128, help="evaluation dome lights (default 128, the paper's)")
+    parser.add_argument("--optimise-steps", type=int, default=200, help="Adam steps of the optimisation baseline (default 200)")
+    parser.add_argument("--batch-size", type=int, default=None, help="replicates per sampler batch (default: all that fit)")
+    parser.add_argument("--device", default=None, help="torch device (default cuda if available, else cpu)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the bar chart and the grid images")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="REPORT.json", help="report file to write")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from matview.evaluate import EvalSettings, evaluate, markdown_table, parse_baselines
+
+    if args.output.suffix.lower() != ".json":
+        raise ValueError(f"-o {args.output}: the report is JSON; name it REPORT.json")
+    baselines = parse_baselines(args.baselines)
+    settings = EvalSettings(
+        variant=args.variant, num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler, size=args.size,
+        baselines=baselines, limit=args.limit, camera_distance=args.camera_distance, lpips_gamma=args.lpips_gamma,
+        dome_lights=args.dome_lights, optimise_steps=args.optimise_steps, batch_size=args.batch_size, device=args.device,
+    )
+    envmap = None
+    if args.envmap is not None:
+        from matview.envlight import EnvironmentMap
+
+        envmap = EnvironmentMap.load(args.envmap)
+    report = evaluate(args.dataset, settings, model=args.model, out=args.output, envmap=envmap,
+                      figures=not args.no_figures)
+    print(markdown_table(report))
+    print(f"report: {args.output}; table: {args.output.with_suffix('.md')}"
+          + ("" if args.no_figures else f"; figures: {args.output.with_name(args.output.stem + '-figures')}"))
+    return 0
