@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import io
 import threading
 import time
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from matview.app.frames import FrameLoop
+from matview.app.imaging import decode_data_url
 from matview.app.state import ExplorerState
 
 from test_app_state import SIZE, FakeSampler, model_space_level, photo  # noqa: F401  (photo is a fixture)
@@ -19,7 +18,7 @@ ipywidgets = pytest.importorskip("ipywidgets")
 
 
 def decode(view) -> np.ndarray:
-    return np.asarray(Image.open(io.BytesIO(bytes(view.image.value))).convert("RGB"))
+    return decode_data_url(bytes(view.image.value))
 
 
 def wait_for(condition, timeout=10.0) -> None:
@@ -48,8 +47,8 @@ def test_controls_and_state_are_linked(app):
     state = app.state
     app.azimuth.value = 123.0
     assert state.light_azimuth == 123.0
-    state.light_elevation = 33.0
-    assert app.elevation.value == 33.0
+    state.light_elevation = 33.0                                     # sliders follow once per frame
+    wait_for(lambda: app.elevation.value == 33.0)
     app.fov.value = 60.0
     assert state.camera_distance == pytest.approx(np.sqrt(3.0))
     assert app.camera_distance.value == pytest.approx(np.sqrt(3.0))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import io
 
 import numpy as np
@@ -50,3 +51,22 @@ def encode(image: np.ndarray, fmt: str | None = None) -> tuple[bytes, str]:
     else:
         raise ValueError(f"unknown image format {fmt!r}; expected png or jpeg")
     return buffer.getvalue(), fmt
+
+
+def data_url(image: np.ndarray, fmt: str | None = None) -> bytes:
+    """(H, W, 3) uint8 -> b"data:image/...;base64,..." for an `ipywidgets.Image(format="url")`.
+    Chromium shows data URLs without the blob fetch that `format="png"` images go through, which
+    keeps up better when many card images change at once."""
+    data, fmt = encode(image, fmt)
+    return b"data:image/" + fmt.encode() + b";base64," + base64.b64encode(data)
+
+
+def decode_data_url(url: bytes | str) -> np.ndarray:
+    """Inverse of `data_url`: the (H, W, 3) uint8 pixels."""
+    from PIL import Image
+
+    text = url.decode() if isinstance(url, (bytes, bytearray, memoryview)) else url
+    if not text.startswith("data:image/") or ";base64," not in text:
+        raise ValueError(f"not a base64 image data URL: {text[:40]!r}")
+    payload = base64.b64decode(text.split(";base64,", 1)[1])
+    return np.asarray(Image.open(io.BytesIO(payload)).convert("RGB"))

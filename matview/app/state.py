@@ -126,6 +126,12 @@ def _capture(*args, **kwargs):
     return capture(*args, **kwargs)
 
 
+def _import_capture() -> None:
+    """Import torch and the capture pipeline (seconds on a busy CPU) so the first Sample does not wait for it."""
+    import matview.capture  # noqa: F401
+    import matview.ranking  # noqa: F401
+
+
 class ExplorerState(HasTraits):
     """Capture settings, light, replicate cards and selection of the explorer (no widgets).
 
@@ -189,6 +195,8 @@ class ExplorerState(HasTraits):
         else:
             self.fov = fov_from_distance(self.camera_distance)
         self.sampler = sampler or _capture
+        if sampler is None:
+            threading.Thread(target=_import_capture, name="matview-warm-up", daemon=True).start()
         self._lock = threading.RLock()
         self._run_id = 0
         self._cancel = threading.Event()
@@ -382,6 +390,7 @@ class ExplorerState(HasTraits):
                         card.set_maps(replicate)
             if self.first_preview_seconds is None:
                 self.first_preview_seconds = time.perf_counter() - started
+                self.log_message(f"first live estimate after {self.first_preview_seconds:.2f} s")
 
         kwargs = {key: value for key, value in settings.items() if value is not None}
         photo_arg = photos[0] if len(photos) == 1 else photos

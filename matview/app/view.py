@@ -22,6 +22,8 @@ from matview.app.frames import FrameLoop
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
 
 CARD_PIXELS = 192
+FRAMES_IN_FLIGHT = 2
+ACK_TIMEOUT_S = 0.5
 UPLOAD_FOLDER = "matview-uploads"
 CSS = """
 <style>
@@ -45,7 +47,7 @@ class CardView:
 
     def __init__(self, card: ReplicateCard, on_pick: Callable[[int], None], on_pointer: Callable[[dict], None]):
         self.card = card
-        self.image = _styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px", height=f"{CARD_PIXELS}px")),
+        self.image = _styled(widgets.Image(format="url", value=b"", layout=widgets.Layout(width=f"{CARD_PIXELS}px", height=f"{CARD_PIXELS}px")),
                              "matview-card-image")
         self.progress = _styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
                                 "matview-card-progress")
@@ -110,9 +112,17 @@ class Explorer(widgets.VBox):
         self._frame_state: dict = {"uploaded": None, "renderer": None, "size": None, "photo": None}
         self._last_tick = time.perf_counter()
         self.frames_sent = 0
+        self.frame_stats = {"waited_s": 0.0, "drawn_s": 0.0}
+        self._acks = threading.Condition()
+        self._frames_pushed = self._frames_acked = 0
+        self._closing = False
+        self._frame_out = widgets.IntText(0, layout=widgets.Layout(display="none"))
+        self._frame_in = widgets.IntText(0, layout=widgets.Layout(display="none"))
+        self._frame_link = widgets.jsdlink((self._frame_out, "value"), (self._frame_in, "value"))
+        self._frame_in.observe(self._frame_acked, names="value")
         self._build()
         super().__init__([widgets.HTML(CSS), self.controls, self.light_box, self.display_box, self.input_box,
-                          self.grid, self.preview_box, self.stats_box, self.log_box])
+                          self.grid, self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in])
         self.add_class("matview-explorer")
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
         self._bind()
@@ -200,10 +210,14 @@ class Explorer(widgets.VBox):
         s = self.state
         for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance), ("fov", self.fov),
                               ("num_seeds", self.num_seeds), ("first_seed", self.first_seed), ("steps", self.steps),
-                              ("light_azimuth", self.azimuth), ("light_elevation", self.elevation),
-                              ("light_distance", self.light_distance), ("orbit", self.orbit),
-                              ("display", self.display), ("show_input", self.show_input), ("sort_order", self.sort)]:
+                              ("orbit", self.orbit), ("display", self.display), ("show_input", self.show_input),
+                              ("sort_order", self.sort)]:
             self._links.append(widgets.link((s, trait), (widget, "value")))
+        # The light sliders follow the state once per frame (`_sync_light_sliders`), not once per
+        # pointer event: a drag then costs the browser one slider update per frame.
+        for trait, widget in self._light_sliders():
+            widget.value = getattr(s, trait)
+            widget.observe(lambda change, trait=trait: setattr(self.state, trait, change.new), names="value")
         self.model.value = "" if s.model is None else s.model_id
         self.model.disabled = s.model is not None and not isinstance(s.model, (str, Path))
         self.model.observe(self._model_edited, names="value")
@@ -358,36 +372,82 @@ class Explorer(widgets.VBox):
         self._frames.request()
 
     def _draw(self) -> bool:
-        """One frame on the frame thread: upload changed maps, render and push changed images.
-        Returns True while the light orbits (draw again next frame)."""
+        """One frame on the frame thread: wait until the browser has caught up, then upload
+        changed maps, render and push the images that changed. True while the light orbits."""
+        self._await_browser()
         now = time.perf_counter()
         self.state.advance_orbit(min(now - self._last_tick, 0.1))
         self._last_tick = now
+        self._sync_light_sliders()
         with self._views_lock:
             views = [self._card_views[c.seed] for c in self.state.cards if c.seed in self._card_views]
+        mode = self.state.display
+        if mode == "relit":
+            light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
+        else:  # the maps ignore the light, the capture render only depends on the camera
+            light_key = (mode, None, self.state.camera_distance)
+        keys = {view.card.seed: (light_key, view.card.version) if view.card.maps is not None else "placeholder"
+                for view in views}
+        stale = [view for view in views if keys[view.card.seed] != view.shown_key]
+        if not stale:
+            return self.state.orbit
         ready = [view for view in views if view.card.maps is not None]
         images: dict[int, np.ndarray] = {}
-        mode = self.state.display
         if ready and mode in ("relit", "capture"):
             renders = self._relight([view.card for view in ready], mode)
             images = {view.card.seed: image for view, image in zip(ready, renders)}
         elif ready:
-            images = {view.card.seed: imaging.map_image(view.card.maps, mode) for view in ready}
-        light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
-        for view in views:
-            key = (light_key, view.card.version) if view.card.maps is not None else "placeholder"
-            if key == view.shown_key:
-                continue
+            images = {view.card.seed: imaging.map_image(view.card.maps, mode) for view in stale if view in ready}
+        for view in stale:
             image = images.get(view.card.seed)
             if image is None:
                 image = imaging.placeholder(self._frame_state["size"] or 32)
-            data, fmt = imaging.encode(image)
-            with view.image.hold_sync():
-                view.image.format = fmt
-                view.image.value = data
-            view.shown_key = key
+            view.image.value = imaging.data_url(image)
+            view.shown_key = keys[view.card.seed]
         self.frames_sent += 1
+        self.frame_stats["drawn_s"] += time.perf_counter() - now
+        self._frame_pushed()
         return self.state.orbit
+
+    # Flow control: ipywidgets has no back-pressure, and frames sent faster than the browser
+    # shows them cancel each other's image loads (fewer frames shown, not more). After each frame
+    # the kernel bumps `_frame_out`; a jsdlink copies it into `_frame_in` in the browser, whose
+    # change comes back to the kernel once the browser has handled everything sent before it.
+    # At most FRAMES_IN_FLIGHT frames go unacknowledged; without a browser (nbclient, a closed
+    # tab) each wait ends after ACK_TIMEOUT_S.
+
+    def _frame_pushed(self) -> None:
+        with self._acks:
+            self._frames_pushed += 1
+            number = self._frames_pushed
+        self._frame_out.value = number
+
+    def _frame_acked(self, change) -> None:
+        with self._acks:
+            self._frames_acked = max(self._frames_acked, int(change.new))
+            self._acks.notify_all()
+
+    def _await_browser(self) -> None:
+        start = time.perf_counter()
+        with self._acks:
+            self._acks.wait_for(lambda: self._frames_pushed - self._frames_acked < FRAMES_IN_FLIGHT or self._closing,
+                                timeout=ACK_TIMEOUT_S)
+        self.frame_stats["waited_s"] += time.perf_counter() - start
+
+    @property
+    def frames_acked(self) -> int:
+        """Frames the browser has confirmed (0 without one)."""
+        return self._frames_acked
+
+    def _light_sliders(self) -> list[tuple[str, widgets.FloatSlider]]:
+        return [("light_azimuth", self.azimuth), ("light_elevation", self.elevation),
+                ("light_distance", self.light_distance)]
+
+    def _sync_light_sliders(self) -> None:
+        for trait, widget in self._light_sliders():
+            value = getattr(self.state, trait)
+            if abs(widget.value - value) > 1e-9:
+                widget.value = value
 
     def _relight(self, cards: list[ReplicateCard], mode: str) -> np.ndarray:
         """(N, H, W, 3) uint8 renders of the cards' maps under the shared light (or the capture light)."""
@@ -443,7 +503,12 @@ class Explorer(widgets.VBox):
             return super().close()
         self._closed = True
         self.state.cancel()
+        with self._acks:
+            self._closing = True
+            self._acks.notify_all()
         self._frames.close()
+        for widget in (self._frame_link, self._frame_out, self._frame_in):
+            widget.close()
         for link in self._links:
             link.unlink()
         with self._views_lock:

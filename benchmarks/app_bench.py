@@ -1,0 +1,147 @@
+"""Explorer responsiveness, measured in a real browser (JupyterLab + Debian's chromium).
+
+    .venv/bin/python benchmarks/app_bench.py [--preset tiny] [--seeds 10] [--resolution 64] [--steps 8]
+
+Two figures, both taken with page JavaScript in the browser:
+* first_preview_s: from the click on Sample to the first card image showing a live x0 estimate
+  (the first card `load` event whose pixels are not the flat placeholder); goal ≤ 1 s with a
+  small model. `kernel_first_preview_s` is the same span seen by the kernel (start_sampling to
+  the first sampler callback).
+* drag_fps: card image `load` events per card per second while the light is dragged
+  continuously over the cards for `--drag-seconds` (button-held mousemove events dispatched by
+  page JS at `--pointer-rate` per second, like a real mouse; Playwright's own mouse needs a
+  round trip per move); goal ≥ 15. The view paces frames at 30 fps: that is the ceiling.
+The model is a freshly built (untrained) `--preset` network saved to a temporary folder: the
+timings depend on its size, not on its training. Prints JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+
+JS_WATCH = """() => {
+  window.__matview = {click: null, firstPreview: null, loads: 0, counting: false};
+  const placeholder = (img) => {
+    const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
+    const g = c.getContext('2d'); g.drawImage(img, 0, 0);
+    const d = g.getImageData(0, 0, c.width, c.height).data;
+    for (let i = 0; i < d.length; i += 4) if (d[i] !== d[0] || d[i + 1] !== d[1] || d[i + 2] !== d[2]) return false;
+    return true;
+  };
+  document.addEventListener('click', (e) => {
+    if (e.target.closest && e.target.closest('.matview-sample')) window.__matview.click = performance.now();
+  }, true);
+  document.addEventListener('load', (e) => {
+    const m = window.__matview;
+    if (!(e.target.classList && e.target.classList.contains('matview-card-image'))) return;
+    if (m.counting) m.loads += 1;
+    if (m.click !== null && m.firstPreview === null && !placeholder(e.target)) m.firstPreview = performance.now();
+  }, true);
+}"""
+
+JS_DRAG = """async ({seconds, rate}) => {
+  const imgs = Array.from(document.querySelectorAll('.matview-card-image'));
+  const m = window.__matview;
+  const at = (img, u, v) => { const r = img.getBoundingClientRect();
+    return {bubbles: true, cancelable: true, buttons: 1, clientX: r.left + u * r.width, clientY: r.top + v * r.height}; };
+  imgs[0].dispatchEvent(new MouseEvent('mousedown', at(imgs[0], 0.5, 0.5)));
+  m.loads = 0; m.counting = true;
+  const t0 = performance.now(); let n = 0;
+  while (performance.now() - t0 < seconds * 1000) {
+    const img = imgs[Math.floor(n / 30) % Math.min(imgs.length, 3)];
+    const phase = (n % 30) / 30;
+    img.dispatchEvent(new MouseEvent('mousemove', at(img, 0.1 + 0.8 * phase, 0.2 + 1.2 * Math.abs(0.5 - phase))));
+    n += 1;
+    await new Promise((resolve) => setTimeout(resolve, 1000 / rate));
+  }
+  const elapsed = performance.now() - t0;
+  m.counting = false;
+  imgs[0].dispatchEvent(new MouseEvent('mouseup', at(imgs[0], 0.5, 0.5)));
+  return [m.loads, elapsed, n];
+}"""
+
+JS_KERNEL_EXEC = """(code) => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel
+  .requestExecute({code, silent: true}).done.then(() => null)"""
+
+
+def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, steps: int = 8,
+            drag_seconds: float = 3.0, pointer_rate: float = 60.0, photo: Path | None = None) -> dict:
+    """Run the explorer in chromium and return the measured figures (see the module docstring)."""
+    import torch
+
+    import lab_harness as lab_tools
+    from matview import models
+
+    photo = photo or (REPO / ".." / "shared" / "data" / "photos" / "henzler-0231.jpg").resolve()
+    with tempfile.TemporaryDirectory() as folder:
+        root = Path(folder)
+        torch.manual_seed(0)
+        model = models.save(models.build(preset, "colocated"), root / f"{preset}-colocated")
+        workdir, jupyter_root = root / "work", root / "jupyter"
+        workdir.mkdir()
+        jupyter_root.mkdir()
+        env = {"MATVIEW_MODEL": str(model), "MATVIEW_NUM_SEEDS": str(seeds), "MATVIEW_STEPS": str(steps),
+               "MATVIEW_RESOLUTION": str(resolution)}
+        with lab_tools.jupyterlab(workdir, jupyter_root, photo=photo, env=env) as lab, \
+                lab_tools.chromium_page(viewport=(1600, 1400)) as page:
+            lab_tools.open_and_run_all(page, lab)
+            page.evaluate(JS_WATCH)
+            page.click(".matview-sample")
+            deadline = time.monotonic() + 600
+            while not any(word in lab_tools.status_text(page) for word in ("done", "error")):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("sampling did not finish within 600 s")
+                time.sleep(0.1)
+            if "error" in lab_tools.status_text(page):
+                raise RuntimeError(f"sampling failed: {lab_tools.log_text(page)}")
+            lab_tools.wait_for_cards(page, seeds)
+            first = page.evaluate("() => window.__matview.firstPreview - window.__matview.click")
+            log = lab_tools.log_text(page)
+            kernel_first = float(log.split("first live estimate after ")[1].split()[0])
+            counter = workdir / "frames-pushed.txt"
+            kernel_frames = lambda: (page.evaluate(JS_KERNEL_EXEC, f"open({str(counter)!r}, 'w').write(repr((app.frames_sent, app.frames_acked, app.frame_stats['waited_s'], app.frame_stats['drawn_s'])))")  # noqa: E731
+                                     or eval(counter.read_text()))
+            pushed_before = kernel_frames()
+            loads, elapsed_ms, moves = page.evaluate(JS_DRAG, {"seconds": drag_seconds, "rate": pointer_rate})
+            pushed_after = kernel_frames()
+            pushed, acked, waited, drawn = (after - before for after, before in zip(pushed_after, pushed_before))
+            figures = {
+                "preset": preset, "seeds": seeds, "resolution": resolution, "steps": steps,
+                "first_preview_s": round(first / 1000.0, 3),
+                "kernel_first_preview_s": kernel_first,
+                "drag_fps": round(loads / seeds / (elapsed_ms / 1000.0), 1),
+                "pointer_events_per_s": round(moves / (elapsed_ms / 1000.0), 1),
+                "card_image_loads": loads,
+                "frames_pushed_per_s": round(pushed / (elapsed_ms / 1000.0), 1),
+                "frames_acked_per_s": round(acked / (elapsed_ms / 1000.0), 1),
+                "kernel_ms_per_frame": round(1000 * drawn / max(pushed, 1), 1),
+                "kernel_ms_waiting_per_frame": round(1000 * waited / max(pushed, 1), 1),
+            }
+    return figures
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="tiny", help="network preset of the stand-in model (tiny, small)")
+    parser.add_argument("--seeds", type=int, default=10, help="replicates, i.e. cards in the grid (default 10)")
+    parser.add_argument("--resolution", type=int, default=64, help="replicate size in pixels (default 64)")
+    parser.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
+    parser.add_argument("--drag-seconds", type=float, default=3.0, help="how long to drag the light (default 3)")
+    parser.add_argument("--pointer-rate", type=float, default=60.0, help="mousemove events per second (default 60)")
+    parser.add_argument("--photo", type=Path, help="input photo (default: a shared test photo)")
+    args = parser.parse_args(argv)
+    print(json.dumps(measure(preset=args.preset, seeds=args.seeds, resolution=args.resolution, steps=args.steps,
+                             drag_seconds=args.drag_seconds, pointer_rate=args.pointer_rate, photo=args.photo), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
