@@ -113,6 +113,8 @@ def test_settings_keep_fov_and_distance_in_step_and_reject_bad_values(tmp_path, 
     assert state.fov == pytest.approx(math.degrees(2 * math.atan(0.25)))
     with pytest.raises(Exception, match="camera_distance"):
         state.camera_distance = 0.5
+    with pytest.raises(ValueError, match="variant"):
+        ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, variant="sunlight")
     with pytest.raises(ValueError, match="unknown setting"):
         ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, nonsense=1)
     assert Path(state.session_path) == tmp_path / "matview-session.sqlite"

@@ -52,6 +52,12 @@ def test_controls_and_state_are_linked(app):
     app.fov.value = 60.0
     assert state.camera_distance == pytest.approx(np.sqrt(3.0))
     assert app.camera_distance.value == pytest.approx(np.sqrt(3.0))
+    app.resolution.value = 64
+    assert state.resolution == 64
+    app.resolution.value = 0
+    assert state.resolution is None                                  # 0: the model's own size
+    app.export_format.value = "materialx"
+    assert state.export_format == "materialx"
     app.model.value = "some/model"
     assert state.model == "some/model"
     app.photo_path.value = "/elsewhere.png"

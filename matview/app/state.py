@@ -189,7 +189,10 @@ class ExplorerState(HasTraits):
         if unknown:
             raise ValueError(f"ExplorerState: unknown setting(s) {unknown}; expected some of {sorted(self.trait_names())}")
         self._syncing_fov = False
-        super().__init__(**settings)
+        try:
+            super().__init__(**settings)
+        except traitlets.TraitError as error:
+            raise ValueError(f"ExplorerState: {error}") from None
         if "fov" in settings and "camera_distance" not in settings:
             self.camera_distance = distance_from_fov(self.fov)
         else:

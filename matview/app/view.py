@@ -154,6 +154,11 @@ class Explorer(widgets.VBox):
         self.steps = _styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow), "matview-steps")
         self.model = _styled(widgets.Text(description="model", placeholder="default", layout=widgets.Layout(width="420px")),
                              "matview-model")
+        self.resolution = _styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
+                                                         tooltip="replicate size; 0: the model's own", layout=narrow),
+                                  "matview-resolution")
+        self.export_format = _styled(widgets.Dropdown(options=[("glTF 2.0", "gltf"), ("MaterialX", "materialx")],
+                                                      description="export", layout=narrow), "matview-export-format")
         self.sample_button = _styled(widgets.Button(description="Sample", button_style="primary", icon="play",
                                                     tooltip="sample the replicates (one per seed)"), "matview-sample")
         self.cancel_button = _styled(widgets.Button(description="Cancel", button_style="warning", icon="stop",
@@ -163,7 +168,7 @@ class Explorer(widgets.VBox):
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps]),
-            self.model,
+            widgets.HBox([self.model, self.resolution, self.export_format]),
             widgets.HBox([self.sample_button, self.cancel_button, self.status]),
         ]), "matview-controls")
 
@@ -211,8 +216,10 @@ class Explorer(widgets.VBox):
         for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance), ("fov", self.fov),
                               ("num_seeds", self.num_seeds), ("first_seed", self.first_seed), ("steps", self.steps),
                               ("orbit", self.orbit), ("display", self.display), ("show_input", self.show_input),
-                              ("sort_order", self.sort)]:
+                              ("sort_order", self.sort), ("export_format", self.export_format)]:
             self._links.append(widgets.link((s, trait), (widget, "value")))
+        self._links.append(widgets.link((s, "resolution"), (self.resolution, "value"),
+                                        transform=(lambda size: size or 0, lambda size: size or None)))
         # The light sliders follow the state once per frame (`_sync_light_sliders`), not once per
         # pointer event: a drag then costs the browser one slider update per frame.
         for trait, widget in self._light_sliders():
