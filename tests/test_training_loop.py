@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 
 import pytest
 import torch
@@ -269,3 +271,21 @@ def test_finetune_starts_from_the_backbone_widened(tmp_path):
     assert start[key].shape[1] == 16
     assert torch.equal(start[key][:, :10], backbone_ema[key]) and not start[key][:, 10:].any()
     assert torch.equal(start["unet.conv_out.weight"], backbone_ema["unet.conv_out.weight"])
+
+
+class SignalledBatches(TinyBatches):
+    """Sends this process SIGTERM while making the batch of step 2 (the third)."""
+
+    def __next__(self):
+        if self.step == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return super().__next__()
+
+
+def test_sigterm_finishes_the_step_checkpoints_and_a_rerun_continues(tmp_path):
+    out = run(tmp_path / "stopped", 6, data=SignalledBatches, checkpoint_every=100)
+    assert out["step"] == 3 and checkpoint.list_checkpoints(tmp_path / "stopped")[-1][0] == 3
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the loop's handler is gone again
+    run(tmp_path / "stopped", 6, checkpoint_every=100)
+    run(tmp_path / "straight", 6, checkpoint_every=100)
+    assert_bit_equal(final_state(tmp_path / "stopped")["network"], final_state(tmp_path / "straight")["network"])

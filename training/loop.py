@@ -14,8 +14,10 @@ import json
 import math
 import os
 import random
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -97,6 +99,8 @@ def training_loop(
         num_threads: torch CPU threads per process (None: torch's default).
         progress: show a tqdm bar (main process only).
         config, command: recorded in run.json and in exported provenance.
+
+    SIGTERM or Ctrl-C stops after the current step and writes a checkpoint first.
 
     Returns: {"step", "samples_seen", "run_dir"} at the end.
     """
@@ -203,56 +207,90 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
     log_loss = torch.zeros((), device=device)
     log_steps, log_start = 0, time.perf_counter()
     grad_norm = torch.zeros((), device=device)
+    stop = _StopRequest()
 
-    while step < max_steps:
-        batch = next(batches)
-        x0 = batch["x0"].to(device, non_blocking=True)
-        cond = batch.get("cond")
-        cond = None if cond is None else cond.to(device, non_blocking=True)
-        t, noise = _timesteps_and_noise(seed, step, processes.rank, x0, len(alphas_cumprod))
-        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-            loss = loss_fn(trained, x0, cond, t.to(device), noise.to(device), alphas_cumprod=alphas_cumprod)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), grad_clip if grad_clip else math.inf)
-        step_lr = learning_rate(step, base_lr=lr, warmup_steps=warmup_steps)
-        for group in optimizer.param_groups:
-            group["lr"] = step_lr
-        optimizer.step()
-        ema.update(network, batch_size=batch_size)
-        step += 1
-        log_loss += loss.detach().float()
-        log_steps += 1
-        if bar is not None:
-            bar.update(1)
+    try:
+        while step < max_steps:
+            batch = next(batches)
+            x0 = batch["x0"].to(device, non_blocking=True)
+            cond = batch.get("cond")
+            cond = None if cond is None else cond.to(device, non_blocking=True)
+            t, noise = _timesteps_and_noise(seed, step, processes.rank, x0, len(alphas_cumprod))
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                loss = loss_fn(trained, x0, cond, t.to(device), noise.to(device), alphas_cumprod=alphas_cumprod)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), grad_clip if grad_clip else math.inf)
+            step_lr = learning_rate(step, base_lr=lr, warmup_steps=warmup_steps)
+            for group in optimizer.param_groups:
+                group["lr"] = step_lr
+            optimizer.step()
+            ema.update(network, batch_size=batch_size)
+            step += 1
+            log_loss += loss.detach().float()
+            log_steps += 1
+            if bar is not None:
+                bar.update(1)
 
-        if step % log_every == 0 or step == max_steps:
-            mean_loss = float(distributed.mean_over_ranks(processes, log_loss / log_steps))
-            if not math.isfinite(mean_loss):
-                raise FloatingPointError(f"training loss became {mean_loss} by step {step} ({run_dir})")
-            elapsed = time.perf_counter() - log_start
-            entry = {
-                "step": step,
-                "samples": ema.samples_seen,
-                "loss": mean_loss,
-                "lr": step_lr,
-                "grad_norm": float(grad_norm),
-                "samples_per_s": log_steps * batch_size / max(elapsed, 1e-9),
-                "time": time.time(),
-            }
-            if processes.is_main:
-                _append_log(run_dir / LOG_FILE, entry)
-                if bar is not None:
-                    bar.set_postfix(loss=f"{mean_loss:.4f}", refresh=False)
-            log_loss.zero_()
-            log_steps, log_start = 0, time.perf_counter()
+            if step % log_every == 0 or step == max_steps:
+                mean_loss = float(distributed.mean_over_ranks(processes, log_loss / log_steps))
+                if not math.isfinite(mean_loss):
+                    raise FloatingPointError(f"training loss became {mean_loss} by step {step} ({run_dir})")
+                elapsed = time.perf_counter() - log_start
+                entry = {
+                    "step": step,
+                    "samples": ema.samples_seen,
+                    "loss": mean_loss,
+                    "lr": step_lr,
+                    "grad_norm": float(grad_norm),
+                    "samples_per_s": log_steps * batch_size / max(elapsed, 1e-9),
+                    "time": time.time(),
+                }
+                if processes.is_main:
+                    _append_log(run_dir / LOG_FILE, entry)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{mean_loss:.4f}", refresh=False)
+                log_loss.zero_()
+                log_steps, log_start = 0, time.perf_counter()
 
-        if step % checkpoint_every == 0 or step == max_steps:
-            _save(processes, run_dir, step, network, ema, optimizer, batches, keep_checkpoints)
+            stopping = stop.agreed(processes)
+            if step % checkpoint_every == 0 or step == max_steps or stopping:
+                _save(processes, run_dir, step, network, ema, optimizer, batches, keep_checkpoints)
+            if stopping:
+                break
+    finally:
+        stop.restore()
 
     if bar is not None:
         bar.close()
     return {"step": step, "samples_seen": ema.samples_seen, "run_dir": str(run_dir)}
+
+
+class _StopRequest:
+    """SIGTERM/SIGINT end training after the current step, with a checkpoint (not mid-step).
+
+    Under DDP the ranks agree each step (any rank signalled: all stop), so none waits forever.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                self._previous[signum] = signal.signal(signum, self._request)
+
+    def _request(self, signum, frame):
+        self.requested = True
+
+    def agreed(self, processes: distributed.Processes) -> bool:
+        if not processes.distributed:
+            return self.requested
+        flag = torch.tensor(float(self.requested), device=processes.device)
+        return bool(distributed.mean_over_ranks(processes, flag) > 0)
+
+    def restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
 
 
 def export_ema(run_dir: str | Path, dest: str | Path, *, command: list[str] | None = None) -> Path:
