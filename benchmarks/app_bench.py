@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
 
 JS_WATCH = """() => {
   window.__matview = {click: null, firstPreview: null, loads: 0, counting: false};
@@ -77,6 +76,8 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
     """Run the explorer in chromium and return the measured figures (see the module docstring)."""
     import torch
 
+    if str(REPO / "tests") not in sys.path:
+        sys.path.insert(0, str(REPO / "tests"))  # the JupyterLab + chromium helpers shared with test_browser.py
     import lab_harness as lab_tools
     from matview import models
 
