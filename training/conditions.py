@@ -74,7 +74,7 @@ class ConditionSettings:
 
     distance_gamma: tuple[float, float] = (2.0, 2.0)  # colocated camera distance ~ Gamma(shape, scale)
     distance_range: tuple[float, float] = (1.0, 12.0)  # clamp: 90° to 9.5° field of view
-    exposure_range: tuple[float, float] = (0.5, 2.0)  # log-uniform exposure multiplier
+    exposure_range: tuple[float, float] = (0.5, 1.5)  # log-uniform exposure multiplier
     normalise_probability: float = 0.5  # colocated: chance of white-point normalising first
     natural_distance_range: tuple[float, float] = (2.0, 4.0)  # natural / flash-no-flash camera
     flash_ratio_range: tuple[float, float] = (1 / 50, 3 / 2)  # flash / environment, log-uniform
