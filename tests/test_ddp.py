@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch
+
 from training import checkpoint, loop
 from training.configs import CONFIGS
 
@@ -68,3 +70,12 @@ def test_torchrun_two_processes_train_checkpoint_and_resume(tmp_path):
     resumed = checkpoint.load_checkpoint(checkpoint.latest_checkpoint(run_dir))
     assert resumed["step"] == 3 and [r["data"]["step"] for r in resumed["ranks"]] == [3, 3]
     assert [s for s, _ in checkpoint.list_checkpoints(run_dir)] == [2, 3]
+
+    from matview import models
+
+    dest = tmp_path / "model"
+    run_cli([str(config), "--run-dir", str(run_dir), "--export", str(dest)])
+    exported = models.load(dest)
+    assert exported.variant == "unconditional" and exported.provenance["steps"] == 3
+    assert exported.provenance["samples_seen"] == 12
+    assert torch.equal(exported.state_dict()["unet.conv_in.weight"], resumed["ema"]["shadow"]["unet.conv_in.weight"])

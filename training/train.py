@@ -3,7 +3,10 @@
 CONFIG is a shipped config name (`--list` shows them) or a JSON file of TrainingConfig
 fields. Every scalar field can be overridden (`--batch-size 16`, `--lr 1e-4`, ...) and data
 settings with `--data KEY=VALUE`. Rerunning the same command resumes from the newest
-checkpoint in the run folder. Several processes: `torchrun --nproc-per-node N -m training.train ...`.
+checkpoint in the run folder; SIGTERM or Ctrl-C stops after the current step with a checkpoint
+(so `timeout -s TERM 30m python -m training.train ...` trains for a time box). `--export DEST`
+writes the run's EMA weights as a matview model. Several processes:
+`torchrun --nproc-per-node N -m training.train ...`.
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--data", action="append", default=[], metavar="KEY=VALUE",
                         help="override one data-pipeline setting (VALUE is parsed as JSON when it can be)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    parser.add_argument("--export", metavar="DEST", default=None,
+                        help="do not train: write the run's EMA weights as a matview checkpoint folder DEST "
+                        "(config.json + model.safetensors; an existing checkpoint there is replaced)")
     for field in dataclasses.fields(TrainingConfig):
         if field.name in _SPECIAL:
             continue
@@ -69,13 +75,18 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
 
-    from training.loop import training_loop
+    from training.loop import export_ema, training_loop
 
+    command = ["python", "-m", "training.train", *argv]
+    if args.export:
+        dest = export_ema(config.run_dir, args.export, command=command)
+        print(f"exported the EMA of {config.run_dir} to {dest}")
+        return 0
     training_loop(
         **config.loop_arguments(),
         progress=not args.no_progress,
         config=config.to_dict(),
-        command=["python", "-m", "training.train", *argv],
+        command=command,
     )
     return 0
 
