@@ -40,6 +40,11 @@ def test_mesh_vertices_sit_on_the_pixel_grid_at_the_integrated_height():
     np.testing.assert_allclose(points[..., 2], expected, atol=1e-6)
     assert points[..., 2].max() - points[..., 2].min() == pytest.approx(2 * 0.15, rel=0.1)  # the bump's height
     assert mesh.n_cells == 2 * (SIZE - 1) ** 2
+    noisy = flat()
+    noisy[7:10] = np.random.default_rng(0).normal(size=(3, SIZE, SIZE)) * [[[0.5]], [[0.5]], [[0.0]]] + [[[0]], [[0]], [[1]]]
+    noisy[7:10] /= np.linalg.norm(noisy[7:10], axis=0)
+    relief = np.ptp(np.asarray(preview_mesh(noisy, height_scale=10.0).points)[:, 2])
+    assert relief == pytest.approx(0.5)                                # spikes are capped at max_relief
     uv = np.asarray(mesh.active_texture_coordinates).reshape(SIZE, SIZE, 2)
     assert uv[0, 0, 1] > 0.9 and uv[-1, 0, 1] < 0.1            # image row 0 is the top (v = 1)
 

@@ -14,6 +14,7 @@ import torch
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")  # headless: no X display
 
 MAX_MESH_SIDE = 128
+MAX_RELIEF = 0.5  # in the units where the material spans [-1, 1]²
 _RENDER_LOCK = threading.Lock()
 CAMERAS = {
     "oblique": ((0.0, -2.6, 2.2), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
@@ -30,10 +31,13 @@ def _maps_tensor(maps) -> torch.Tensor:
     return tensor.detach().to("cpu", torch.float32)
 
 
-def preview_mesh(maps, *, height_scale: float = 1.0, max_side: int = MAX_MESH_SIDE):
+def preview_mesh(maps, *, height_scale: float = 1.0, max_relief: float | None = MAX_RELIEF,
+                 max_side: int = MAX_MESH_SIDE):
     """pyvista PolyData of the material: one vertex per map pixel (maps larger than `max_side`
     are area-averaged first) at x = 2(j + 0.5)/W - 1, y = 1 - 2(i + 0.5)/H and
-    z = height_scale · height_from_normals(normals), with texture coordinates (0..1, v up)."""
+    z = height_scale · height_from_normals(normals), with texture coordinates (0..1, v up).
+    A relief (max z - min z) above `max_relief` is scaled down to it: noisy normals (an early
+    or untrained estimate) integrate to spikes that would hide the material."""
     import pyvista as pv
 
     from matview.maps import height_from_normals, normalize_normals, resize
@@ -43,6 +47,9 @@ def preview_mesh(maps, *, height_scale: float = 1.0, max_side: int = MAX_MESH_SI
         tensor = resize(tensor, max_side)
     normals = normalize_normals(tensor[7:10])
     height = height_from_normals(normals)[0].numpy() * float(height_scale)
+    relief = float(height.max() - height.min())
+    if max_relief is not None and relief > max_relief:
+        height = height * (max_relief / relief)
     rows, cols = height.shape
     x = 2.0 * (np.arange(cols) + 0.5) / cols - 1.0
     y = 1.0 - 2.0 * (np.arange(rows) + 0.5) / rows

@@ -73,7 +73,7 @@ class CardView:
         if card.rank is not None:
             parts.append(f"rank {card.rank}")
         if card.render_error is not None:
-            parts.append(f"error {card.render_error:.4f}")
+            parts.append(f"error {card.render_error:.3f}")
         if not card.done:
             parts.append(f"step {card.step}/{card.steps}")
         with self.progress.hold_sync():
@@ -197,12 +197,13 @@ class Explorer(widgets.VBox):
         self.grid = _styled(widgets.GridBox(layout=widgets.Layout(
             grid_template_columns=f"repeat(auto-fill, {CARD_PIXELS + 14}px)", grid_gap="6px")), "matview-grid")
 
-        self.preview_image = _styled(widgets.Image(format="png", layout=widgets.Layout(width="320px")),
+        self.preview_image = _styled(widgets.Image(format="png", layout=widgets.Layout(width="320px", display="none")),
                                      "matview-preview3d")
+        self.preview_status = _styled(widgets.HTML(), "matview-preview3d-status")
         self.preview_button = _styled(widgets.Button(description="3D preview", icon="cube", disabled=True,
                                                      tooltip="render the picked material as a displaced 3D surface under the current light"),
                                       "matview-preview3d-button")
-        self.preview_box = widgets.VBox([self.preview_button, self.preview_image])
+        self.preview_box = widgets.VBox([widgets.HBox([self.preview_button, self.preview_status]), self.preview_image])
         self.stats = _styled(widgets.HTML(), "matview-stats")
         self.stats_refresh = _styled(widgets.Button(description="Refresh", icon="refresh"), "matview-stats-refresh")
         self.stats_box = widgets.VBox([widgets.HBox([widgets.HTML("<b>agreement with the ranking</b>"),
@@ -489,14 +490,19 @@ class Explorer(widgets.VBox):
             return
         maps, light = self.state.card(seed).maps, self.state.light
         self.preview_button.disabled = True
+        self.preview_status.value = f"rendering seed {seed} in 3D…"
 
         def work():
             try:
                 from matview.app.preview3d import render_preview
 
                 image = render_preview(maps, light=light, size=(320, 240))
-                self.preview_image.value, self.preview_image.format = imaging.encode(image, "png")
+                with self.preview_image.hold_sync():
+                    self.preview_image.value, self.preview_image.format = imaging.encode(image, "png")
+                self.preview_image.layout.display = ""
+                self.preview_status.value = f"seed {seed}, displaced by its integrated normals, under the current light"
             except Exception as error:
+                self.preview_status.value = "3D preview failed (see the log)"
                 self.state.log_message(f"3D preview failed: {type(error).__name__}: {error}")
             finally:
                 self.preview_button.disabled = self.state.selection is None
