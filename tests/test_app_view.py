@@ -102,6 +102,20 @@ def test_frames_follow_the_light_and_the_display_mode(app):
     for seed, view in app._card_views.items():
         expected = (model_space_level(seed, 2) + 1) / 2 * 255
         assert np.abs(decode(view).astype(float) - expected).max() <= 1.0
+    state.display = "capture"                                        # what the ranking compares with the photo
+    wait_for(lambda: all(view.shown_key[0][0] == "capture" for view in app._card_views.values()))
+    import torch
+
+    from matview.ranking import capture_lighting_renders, to_display
+    from matview.io import load_photo
+
+    for view in app._card_views.values():
+        renders, _ = capture_lighting_renders(torch.from_numpy(view.card.maps[None]), [load_photo(state.photos[0], SIZE)],
+                                              "colocated", camera_distance=state.camera_distance)
+        expected = to_display(renders)[0].permute(1, 2, 0).numpy() * 255
+        assert np.abs(decode(view).astype(float) - expected).max() <= 1.0
+        centre = decode(view)[SIZE // 2, SIZE // 2].astype(float)
+        assert centre.mean() > decode(view)[0, 0].astype(float).mean()     # the flash hot spot is in the middle
 
 
 def test_pointer_on_a_card_moves_the_light(app):

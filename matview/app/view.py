@@ -392,8 +392,8 @@ class Explorer(widgets.VBox):
         mode = self.state.display
         if mode == "relit":
             light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
-        else:  # the maps ignore the light, the capture render only depends on the camera
-            light_key = (mode, None, self.state.camera_distance)
+        else:  # the maps ignore the light; the capture render depends on the photos and the camera
+            light_key = (mode, tuple(self.state.photos), self.state.variant, self.state.camera_distance)
         keys = {view.card.seed: (light_key, view.card.version) if view.card.maps is not None else "placeholder"
                 for view in views}
         stale = [view for view in views if keys[view.card.seed] != view.shown_key]
@@ -401,8 +401,11 @@ class Explorer(widgets.VBox):
             return self.state.orbit
         ready = [view for view in views if view.card.maps is not None]
         images: dict[int, np.ndarray] = {}
-        if ready and mode in ("relit", "capture"):
-            renders = self._relight([view.card for view in ready], mode)
+        if ready and mode == "relit":
+            renders = self._relight([view.card for view in ready])
+            images = {view.card.seed: image for view, image in zip(ready, renders)}
+        elif ready and mode == "capture":
+            renders = self._capture_renders([view.card for view in ready])
             images = {view.card.seed: image for view, image in zip(ready, renders)}
         elif ready:
             images = {view.card.seed: imaging.map_image(view.card.maps, mode) for view in stale if view in ready}
@@ -457,8 +460,29 @@ class Explorer(widgets.VBox):
             if abs(widget.value - value) > 1e-9:
                 widget.value = value
 
-    def _relight(self, cards: list[ReplicateCard], mode: str) -> np.ndarray:
-        """(N, H, W, 3) uint8 renders of the cards' maps under the shared light (or the capture light)."""
+    def _capture_renders(self, cards: list[ReplicateCard]) -> np.ndarray:
+        """(N, H, W, 3) uint8: the cards' maps re-rendered under the capture lighting, as the
+        ranking compares them with the photo (`matview.ranking.capture_lighting_renders`)."""
+        import torch
+
+        from matview.ranking import capture_lighting_renders
+
+        stack = torch.from_numpy(np.stack([card.maps for card in cards]).astype(np.float32))
+        renders, _ = capture_lighting_renders(stack, self._photos_at(stack.shape[-1]), self.state.variant,
+                                              camera_distance=self.state.camera_distance)
+        return imaging.to_display(renders.permute(0, 2, 3, 1).numpy())
+
+    def _photos_at(self, size: int) -> list:
+        """The input photos, linear (3, size, size), as capture loads them (cached per path and size)."""
+        from matview.io import load_photo
+
+        key = (tuple(self.state.photos), size)
+        if self._frame_state["photo"] is None or self._frame_state["photo"][0] != key:
+            self._frame_state["photo"] = (key, [load_photo(path, size) for path in self.state.photos])
+        return self._frame_state["photo"][1]
+
+    def _relight(self, cards: list[ReplicateCard]) -> np.ndarray:
+        """(N, H, W, 3) uint8 renders of the cards' maps under the shared point light (GL)."""
         stack = np.stack([card.maps for card in cards]).astype(np.float32)
         size = stack.shape[-1]
         frame = self._frame_state
@@ -470,8 +494,7 @@ class Explorer(widgets.VBox):
         if frame["uploaded"] != versions:
             frame["renderer"].upload(stack)
             frame["uploaded"] = versions
-        light = self.state.light if mode == "relit" else np.array([0.0, 0.0, distance], dtype=np.float32)
-        return np.asarray(frame["renderer"].render_uploaded(light, camera_distance=distance))
+        return np.asarray(frame["renderer"].render_uploaded(self.state.light, camera_distance=distance))
 
     def _release_renderer(self) -> None:
         renderer = self._frame_state.get("renderer")
@@ -532,7 +555,7 @@ class Explorer(widgets.VBox):
 
 
 _DISPLAY_LABELS = {"relit": "relit", "diffuse": "diffuse", "specular": "specular", "roughness": "roughness",
-                   "normals": "normals", "capture": "capture light"}
+                   "normals": "normals", "capture": "as captured"}
 
 
 def _gl_renderer(size: int):
