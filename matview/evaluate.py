@@ -115,21 +115,31 @@ class DomeScorer:
     The reference's dome renders and their LPIPS features are computed once; `__call__`
     (N, 10, H, W) → (N,) renders each candidate under the same lights (clipped, then raised to
     1/gamma) and averages LPIPS over them. Equals `lpips_distance` per light, averaged.
+    renderer: None renders with the torch renderer (`matview.render.render`); a
+    `matview.gl.GLRenderer` of the maps' size renders the same formulas with OpenGL (float32
+    readback, within ~4e-4 of torch per pixel, and several times faster on a CPU).
     """
 
-    def __init__(self, reference: Tensor, *, num_lights: int = 128, gamma: float = 1.0, chunk: int = DOME_CHUNK):
+    def __init__(self, reference: Tensor, *, num_lights: int = 128, gamma: float = 1.0, chunk: int = DOME_CHUNK,
+                 renderer: Any = None):
         from matview.render import DOME_RADIUS, colocated, dome_lights
 
-        self.gamma, self.chunk = gamma, chunk
+        self.gamma, self.chunk, self.renderer = gamma, chunk, renderer
         self.lights = dome_lights(num_lights, device=reference.device)
         self.camera = colocated(DOME_RADIUS).to(reference.device)
         with torch.no_grad():
             self.reference_units = [self._units(reference, lights) for lights in self.lights.split(chunk)]
 
     def _units(self, svbrdf: Tensor, lights: Tensor) -> list[Tensor]:
-        from matview.render import render
+        from matview.render import DOME_RADIUS, render
 
-        renders = render(svbrdf[None], lights, self.camera)
+        if self.renderer is None:
+            renders = render(svbrdf[None], lights, self.camera)
+        else:
+            import numpy as np
+
+            images = self.renderer.render(svbrdf[None].cpu(), lights.cpu().numpy(), DOME_RADIUS, dtype=np.float32)
+            renders = torch.from_numpy(images[0]).permute(0, 3, 1, 2).to(svbrdf.device)
         return _lpips_units(_gamma(renders, self.gamma))
 
     @torch.no_grad()
@@ -141,6 +151,23 @@ class DomeScorer:
                 total = total + _lpips_from_units(self._units(candidate, lights), reference_units).sum()
             scores.append(total / len(self.lights))
         return torch.stack(scores).float().cpu()
+
+
+def open_dome_renderer(choice: str, size: int) -> tuple[Any, str]:
+    """(renderer for `DomeScorer`, its name): "torch" → (None, "torch"); "gl" → a GLRenderer
+    (RuntimeError if no OpenGL context can be made); "auto" → GL when possible, else torch."""
+    if choice not in ("auto", "gl", "torch"):
+        raise ValueError(f"dome renderer must be auto, gl or torch, got {choice!r}")
+    if choice == "torch":
+        return None, "torch"
+    try:
+        from matview.gl import GLRenderer
+
+        return GLRenderer(size), "gl"
+    except (RuntimeError, ImportError):
+        if choice == "gl":
+            raise
+        return None, "torch"
 
 
 @torch.no_grad()
@@ -255,6 +282,7 @@ class EvalSettings:
     lpips_gamma: float = 1.0
     dome_lights: int = 128
     optimise_steps: int = 200
+    dome_renderer: str = "auto"
     batch_size: int | None = None
     device: str | None = None
 
@@ -336,6 +364,7 @@ def _write_text(path: Path, text: str) -> None:
 
 def evaluate_material(
     folder: Path, model: Any, settings: EvalSettings, *, envmap: Any = None, device: torch.device,
+    dome_renderer: Any = None,
 ) -> tuple[dict[str, Any], dict[str, Tensor]]:
     """Score one material: (its report entry, tensors for the figures: "inputs" list,
     "reference" (10,H,W), "replicates" (N,10,H,W), "ranks" (N,))."""
@@ -360,7 +389,7 @@ def evaluate_material(
                      camera_distance=settings.camera_distance, batch_size=settings.batch_size, device=device,
                      resolution=settings.size, callback=keep_first_step, progress=False)
     sampling_seconds = time.perf_counter() - started
-    dome = DomeScorer(reference, num_lights=settings.dome_lights, gamma=settings.lpips_gamma)
+    dome = DomeScorer(reference, num_lights=settings.dome_lights, gamma=settings.lpips_gamma, renderer=dome_renderer)
 
     def score_all(estimates: Tensor) -> list[dict[str, float]]:
         return score(reference, estimates, photos, settings.variant, camera_distance=settings.camera_distance, dome=dome)
@@ -426,7 +455,7 @@ def markdown_table(report: dict[str, Any]) -> str:
               f"({report['inputs']['photo']} real photos, {report['inputs']['rendered']} rendered inputs); "
               f"{settings['num_seeds']} seeds × {settings['steps']} {settings['sampler']} steps at {settings['size']}²; "
               f"camera distance {settings['camera_distance']}; LPIPS on {'linear' if settings['lpips_gamma'] == 1.0 else 'gamma ' + str(settings['lpips_gamma'])} "
-              f"clipped renders, {settings['dome_lights']} dome lights.")
+              f"clipped renders, {settings['dome_lights']} dome lights ({report.get('dome_renderer', 'torch')} renderer).")
     columns = ["method", "LPIPS dome", "LPIPS input", "RMSE diffuse", "RMSE specular", "RMSE roughness",
                "RMSE normals", "normal angle (°)"]
     lines = [header, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
@@ -456,18 +485,39 @@ def evaluate(
     folders = find_materials(dataset)[: settings.limit]
     device = torch.device(settings.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     network, label = resolve_model(model, settings.variant)
+    renderer, renderer_name = open_dome_renderer(settings.dome_renderer, settings.size)
     figure_dir = out.with_name(out.stem + "-figures")
     report: dict[str, Any] = {
         "format": "matview-eval", "version": 1, "complete": False,
         "dataset": str(dataset), "model": label, "settings": {**settings.__dict__, "baselines": list(settings.baselines)},
-        "device": str(device), "torch": torch.__version__, "materials": [],
+        "device": str(device), "torch": torch.__version__, "dome_renderer": renderer_name, "materials": [],
     }
+    try:
+        _evaluate_all(report, folders, network, settings, envmap=envmap, device=device, renderer=renderer,
+                      out=out, figure_dir=figure_dir if figures else None, log=log)
+    finally:
+        if renderer is not None:
+            renderer.close()
+    table = markdown_table(report)
+    _write_text(out.with_suffix(".md"), table)
+    if figures:
+        report["figures"] = str(figure_module.bar_chart(report, figure_dir / "bars.png"))
+        _write_json(out, report)
+    return report
+
+
+def _evaluate_all(report: dict[str, Any], folders: list[Path], network: Any, settings: EvalSettings, *, envmap: Any,
+                  device: torch.device, renderer: Any, out: Path, figure_dir: Path | None,
+                  log: Callable[[str], None]) -> None:
+    from matview import figures as figure_module
+
     for index, folder in enumerate(folders):
-        entry, tensors = evaluate_material(folder, network, settings, envmap=envmap, device=device)
+        entry, tensors = evaluate_material(folder, network, settings, envmap=envmap, device=device,
+                                           dome_renderer=renderer)
         report["materials"].append(entry)
         summary = ", ".join(f"{name} {entry['methods'][name]['lpips_dome']:.3f}" for name in ("fixed_seed", "render_error", "oracle"))
         log(f"[{index + 1}/{len(folders)}] {folder.name} ({entry['input']} input, {entry['seconds']:.0f} s): dome LPIPS {summary}")
-        if figures:
+        if figure_dir is not None:
             figure_dir.mkdir(parents=True, exist_ok=True)
             figure_module.comparison_grid(tensors["inputs"][0], tensors["reference"], tensors["replicates"],
                                           figure_dir / f"{folder.name}-grid.png", ranks=tensors["ranks"],
@@ -477,12 +527,6 @@ def evaluate(
     report["complete"] = True
     _finish(report)
     _write_json(out, report)
-    table = markdown_table(report)
-    _write_text(out.with_suffix(".md"), table)
-    if figures:
-        report["figures"] = str(figure_module.bar_chart(report, figure_dir / "bars.png"))
-        _write_json(out, report)
-    return report
 
 
 def _finish(report: dict[str, Any]) -> None:

@@ -113,9 +113,10 @@ def bar_chart(report: dict[str, Any], path: str | os.PathLike) -> Path:
         axis.set_title(title + " (lower is better)")
         axis.set_xticks(positions, materials, rotation=45, ha="right", fontsize=8)
         axis.grid(axis="y", alpha=0.3)
-    axes[0, 0].legend(fontsize=7, ncol=2)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    figure.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     figure.suptitle(f"matview eval: {report['model']}", fontsize=9)
-    figure.tight_layout()
+    figure.tight_layout(rect=(0, 0.07, 1, 0.97))
     handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
     os.close(handle)
     try:

@@ -69,6 +69,21 @@ def test_dome_scorer_equals_lpips_per_light(gamma):
     assert scores[1].item() == pytest.approx(0.0, abs=1e-6)
 
 
+def test_gl_dome_scorer_equals_torch():
+    reference, candidate = smooth_material(4), smooth_material(5)
+    renderer, name = evaluate.open_dome_renderer("gl", SIZE)
+    try:
+        assert name == "gl"
+        with_gl = evaluate.DomeScorer(reference, num_lights=8, renderer=renderer)(candidate[None])
+    finally:
+        renderer.close()
+    with_torch = evaluate.DomeScorer(reference, num_lights=8)(candidate[None])
+    assert with_gl.item() == pytest.approx(with_torch.item(), abs=2e-3)
+    assert evaluate.open_dome_renderer("torch", SIZE) == (None, "torch")
+    with pytest.raises(ValueError, match="auto, gl or torch"):
+        evaluate.open_dome_renderer("vulkan", SIZE)
+
+
 def test_input_lpips_is_zero_for_the_material_that_made_the_photo():
     material = smooth_material(3)
     photo = render_colocated(material, 2.414)

@@ -59,6 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="LPIPS compares clip(render)^(1/gamma); 1 (default) compares linear renders like the "
                              "reference score.py, 2.2 display-encoded ones")
     parser.add_argument("--dome-lights", type=int, default=128, help="evaluation dome lights (default 128, the paper's)")
+    parser.add_argument("--dome-renderer", choices=["auto", "gl", "torch"], default="auto",
+                        help="renderer of the dome images: gl (OpenGL, same formulas, faster on a CPU), torch, or "
+                             "auto (gl when an OpenGL context can be made; default)")
     parser.add_argument("--optimise-steps", type=int, default=200, help="Adam steps of the optimisation baseline (default 200)")
     parser.add_argument("--batch-size", type=int, default=None, help="replicates per sampler batch (default: all that fit)")
     parser.add_argument("--device", default=None, help="torch device (default cuda if available, else cpu)")
@@ -76,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
     settings = EvalSettings(
         variant=args.variant, num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler, size=args.size,
         baselines=baselines, limit=args.limit, camera_distance=args.camera_distance, lpips_gamma=args.lpips_gamma,
-        dome_lights=args.dome_lights, optimise_steps=args.optimise_steps, batch_size=args.batch_size, device=args.device,
+        dome_lights=args.dome_lights, optimise_steps=args.optimise_steps, dome_renderer=args.dome_renderer,
+        batch_size=args.batch_size, device=args.device,
     )
     envmap = None
     if args.envmap is not None:
