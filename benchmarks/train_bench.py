@@ -59,12 +59,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--processes", default="1,2", help="comma-separated process counts")
     args = parser.parse_args(argv)
+    load_before = os.getloadavg()[0]
     results = [
         measure(args.config, int(n), steps=args.steps, warmup=args.warmup, threads=args.threads,
                 batch_size=args.batch_size, device=args.device)
         for n in args.processes.split(",")
     ]
-    print(json.dumps({"config": args.config, "device": args.device, "results": results}, indent=2))
+    report = {"config": args.config, "device": args.device, "results": results,
+              "load_average_1min": [load_before, os.getloadavg()[0]]}  # a shared CPU skews wall time
+    print(json.dumps(report, indent=2))
     return 0
 
 
