@@ -224,15 +224,8 @@ def run(only: Sequence[str] = NAMES, *, quick: bool = False, log: Callable[[str]
 
 def write_report(path: str | os.PathLike, report: dict[str, Any]) -> Path:
     """Write the report as JSON atomically (temp file in the same folder + os.replace)."""
+    from matview.evaluate import write_text_atomic
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w") as file:
-            json.dump(report, file, indent=2)
-            file.write("\n")
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, json.dumps(report, indent=2) + "\n")
     return path

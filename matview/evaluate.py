@@ -338,28 +338,25 @@ def resolve_model(model: Any, variant: str) -> tuple[Any, str]:
     return model.eval(), "given model"
 
 
-def _write_json(path: Path, data: Any) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` atomically (temp file in the same folder + os.replace), with the
+    permissions of a newly created file (0666 less the umask)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(handle, "w") as file:
-            json.dump(data, file, indent=2)
-            file.write("\n")
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
-
-
-def _write_text(path: Path, text: str) -> None:
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w") as file:
             file.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(temp, 0o666 & ~umask)
         os.replace(temp, path)
     except BaseException:
         Path(temp).unlink(missing_ok=True)
         raise
+
+
+def _write_json(path: Path, data: Any) -> None:
+    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def evaluate_material(
@@ -499,7 +496,7 @@ def evaluate(
         if renderer is not None:
             renderer.close()
     table = markdown_table(report)
-    _write_text(out.with_suffix(".md"), table)
+    write_text_atomic(out.with_suffix(".md"), table)
     if figures:
         report["figures"] = str(figure_module.bar_chart(report, figure_dir / "bars.png"))
         _write_json(out, report)
