@@ -2,12 +2,13 @@
 
     .venv/bin/python benchmarks/data_bench.py [--size 128] [--batch-size 8] [--batches 6]
         [--workers 0,2] [--variants unconditional,colocated,natural,flash-no-flash]
-        [--materials DIR] [--envmaps DIR]
+        [--materials DIR] [--envmaps DIR] [--threads 1]
 
 For each variant and worker count it times `--batches` batches after one warm-up batch and
 reports samples/s, plus the procedural generator alone (one thread). With --materials the
 sources are procedural + that folder (equal weights); natural variants use --envmaps when given
-(procedural skies otherwise). Prints JSON.
+(procedural skies otherwise). --threads sets torch's threads in this process (workers always use
+one); on a shared, busy machine one thread is much faster than two for these small ops. Prints JSON.
 """
 
 from __future__ import annotations
@@ -71,7 +72,8 @@ def measure(size: int = 128, batch_size: int = 8, batches: int = 6, workers=(0, 
                       materials=materials, envmaps=envmaps)
         for variant in variants for n in workers
     ]
-    return {"size": size, "batch_size": batch_size, "cpu_count": os.cpu_count(),
+    return {"size": size, "batch_size": batch_size, "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(),
+            "load_average": os.getloadavg()[0],
             "procedural_one_thread": procedural_rate(size), "pipeline": results}
 
 
@@ -85,7 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--materials", default=None, help="material folder to add as a source "
                         f"(e.g. {SHARED / 'materials'})")
     parser.add_argument("--envmaps", default=None, help=f"environment map folder (e.g. {SHARED / 'envmaps'})")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of this process (default 1)")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     figures = measure(args.size, args.batch_size, args.batches, [int(n) for n in args.workers.split(",")],
                       args.variants.split(","), args.materials, args.envmaps)
     print(json.dumps(figures, indent=2))

@@ -195,3 +195,13 @@ def test_bad_input_raises():
         mix_materials(torch.zeros(1, 10, 8, 8), torch.Generator())
     with pytest.raises(ValueError, match="crop_scale"):
         Augmentations(crop_scale=(0.8, 0.5))
+
+
+def test_unit_normals_agree_with_maps_normalize_normals():
+    from matview.maps import normalize_normals
+    from training.augment import unit_normals
+
+    torch.manual_seed(1)
+    vectors = torch.randn(2, 3, 16, 16)
+    vectors[0, 2, 0, 0] = 0.0
+    assert torch.allclose(unit_normals(vectors), normalize_normals(vectors), atol=1e-6)

@@ -20,6 +20,7 @@ import torch
 from matview.io import MaterialError
 from matview.maps import SVBRDF, center_crop_square
 from matview.materials import detect_layout, load_material
+from training.augment import unit_normals
 
 __all__ = ["MaterialFolder", "find_materials"]
 
@@ -99,7 +100,7 @@ class MaterialFolder:
         if not -len(self) <= index < len(self):
             raise IndexError(f"material index {index} out of range for {len(self)} materials in {self.root}")
         maps = (self._maps[index] if self._maps is not None else self._load(self.paths[index])).float()
-        return torch.cat([maps[:7], torch.nn.functional.normalize(maps[7:10], dim=0)])
+        return torch.cat([maps[:7], unit_normals(maps[7:10])])
 
     def __repr__(self) -> str:
         return f"MaterialFolder({str(self.root)!r}, size={self.size}, materials={len(self)})"
