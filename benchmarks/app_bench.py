@@ -7,7 +7,8 @@ Two figures, both taken with page JavaScript in the browser:
   (the first card `load` event whose pixels are not the flat placeholder); goal ≤ 1 s with a
   small model. `kernel_first_preview_s` is the same span seen by the kernel (start_sampling to
   the first sampler callback).
-* drag_fps: card image `load` events per card per second while the light is dragged
+* drag_fps: card image `load` events per strip per second (each row of cards is one strip
+  image, see matview.app.cards) while the light is dragged
   continuously over the cards for `--drag-seconds` (button-held mousemove events dispatched by
   page JS at `--pointer-rate` per second, like a real mouse; Playwright's own mouse needs a
   round trip per move); goal ≥ 15. The view paces frames at 30 fps: that is the ceiling.
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -55,9 +57,9 @@ JS_DRAG = """async ({seconds, rate}) => {
   m.loads = 0; m.counting = true;
   const t0 = performance.now(); let n = 0;
   while (performance.now() - t0 < seconds * 1000) {
-    const img = imgs[Math.floor(n / 30) % Math.min(imgs.length, 3)];
-    const phase = (n % 30) / 30;
-    img.dispatchEvent(new MouseEvent('mousemove', at(img, 0.1 + 0.8 * phase, 0.2 + 1.2 * Math.abs(0.5 - phase))));
+    const img = imgs[Math.floor(n / 60) % imgs.length];
+    const phase = (n % 60) / 60;
+    img.dispatchEvent(new MouseEvent('mousemove', at(img, 0.05 + 0.9 * phase, 0.2 + 1.2 * Math.abs(0.5 - phase))));
     n += 1;
     await new Promise((resolve) => setTimeout(resolve, 1000 / rate));
   }
@@ -69,6 +71,55 @@ JS_DRAG = """async ({seconds, rate}) => {
 
 JS_KERNEL_EXEC = """(code) => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel
   .requestExecute({code, silent: true}).done.then(() => null)"""
+
+
+def descendants_cpu_by_process() -> dict[str, float]:
+    """CPU seconds of every process below this one, by pid and command name."""
+    children: dict[int, list[int]] = {}
+    stats: dict[int, tuple[str, list[str]]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                text = open(f"/proc/{entry}/stat").read()
+                cmd = open(f"/proc/{entry}/cmdline").read().replace("\0", " ")[:80]
+            except OSError:
+                continue
+            fields = text[text.rindex(")") + 2:].split()
+            stats[int(entry)] = (cmd, fields)
+            children.setdefault(int(fields[1]), []).append(int(entry))
+    out, stack = {}, list(children.get(os.getpid(), []))
+    while stack:
+        pid = stack.pop()
+        if pid in stats:
+            cmd, fields = stats[pid]
+            out[f"{pid} {cmd}"] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        stack.extend(children.get(pid, []))
+    return out
+
+
+def descendants_cpu_seconds() -> float:
+    """User + system CPU seconds of every process below this one (the JupyterLab server, its
+    kernel, Playwright's driver and chromium), from /proc: a figure other users' load does not
+    change, unlike wall-clock rates."""
+    children: dict[int, list[int]] = {}
+    stats: dict[int, list[str]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                text = open(f"/proc/{entry}/stat").read()
+            except OSError:
+                continue
+            fields = text[text.rindex(")") + 2:].split()
+            stats[int(entry)] = fields
+            children.setdefault(int(fields[1]), []).append(int(entry))
+    ticks, stack = 0, list(children.get(os.getpid(), []))
+    while stack:
+        pid = stack.pop()
+        fields = stats.get(pid)
+        if fields:
+            ticks += int(fields[11]) + int(fields[12])
+        stack.extend(children.get(pid, []))
+    return ticks / os.sysconf("SC_CLK_TCK")
 
 
 def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, steps: int = 8,
@@ -104,26 +155,37 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
             if "error" in lab_tools.status_text(page):
                 raise RuntimeError(f"sampling failed: {lab_tools.log_text(page)}")
             lab_tools.wait_for_cards(page, seeds)
+            strips = page.locator(".matview-card-image").count()
             first = page.evaluate("() => window.__matview.firstPreview - window.__matview.click")
             log = lab_tools.log_text(page)
             kernel_first = float(log.split("first live estimate after ")[1].split()[0])
             counter = workdir / "frames-pushed.txt"
             kernel_frames = lambda: (page.evaluate(JS_KERNEL_EXEC, f"open({str(counter)!r}, 'w').write(repr((app.frames_sent, app.frames_acked, app.frame_stats['waited_s'], app.frame_stats['drawn_s'])))")  # noqa: E731
                                      or eval(counter.read_text()))
+            cpu_before = descendants_cpu_seconds()
+            by_before = descendants_cpu_by_process()
             pushed_before = kernel_frames()
             loads, elapsed_ms, moves = page.evaluate(JS_DRAG, {"seconds": drag_seconds, "rate": pointer_rate})
             pushed_after = kernel_frames()
+            cpu = descendants_cpu_seconds() - cpu_before
+            by_after = descendants_cpu_by_process()
+            if os.environ.get("MATVIEW_BENCH_DEBUG"):
+                for key in by_after:
+                    print(round(by_after[key] - by_before.get(key, 0.0), 2), key, file=sys.stderr)
             pushed, acked, waited, drawn = (after - before for after, before in zip(pushed_after, pushed_before))
             figures = {
                 "preset": preset, "seeds": seeds, "resolution": resolution, "steps": steps,
                 "first_preview_s": round(first / 1000.0, 3),
                 "kernel_first_preview_s": kernel_first,
-                "drag_fps": round(loads / seeds / (elapsed_ms / 1000.0), 1),
+                "drag_fps": round(loads / strips / (elapsed_ms / 1000.0), 1),
                 "pointer_events_per_s": round(moves / (elapsed_ms / 1000.0), 1),
                 "card_image_loads": loads,
                 "frames_pushed_per_s": round(pushed / (elapsed_ms / 1000.0), 1),
                 "frames_acked_per_s": round(acked / (elapsed_ms / 1000.0), 1),
                 "kernel_ms_per_frame": round(1000 * drawn / max(pushed, 1), 1),
+                "cpu_ms_per_frame": round(1000 * cpu / max(acked, 1), 1),
+                "cpu_cores_busy": round(cpu / (elapsed_ms / 1000.0), 2),
+                "load_average_1min": os.getloadavg()[0],
                 "kernel_ms_waiting_per_frame": round(1000 * waited / max(pushed, 1), 1),
             }
     return figures

@@ -152,10 +152,11 @@ def card_pixels(page, index: int = 0) -> list[int]:
 
 
 def wait_for_cards(page, count: int, timeout_ms: int = 120_000) -> None:
-    """Until `count` card images have loaded a frame and sampling reports done."""
+    """Until there are `count` cards and every card image strip has loaded a frame."""
     page.wait_for_function(
         """(n) => { const imgs = document.querySelectorAll('.matview-card-image');
-                    return imgs.length === n && Array.from(imgs).every(i => i.complete && i.naturalWidth > 0); }""",
+                    return document.querySelectorAll('.matview-card').length === n && imgs.length > 0
+                      && Array.from(imgs).every(i => i.complete && i.naturalWidth > 0); }""",
         arg=count, timeout=timeout_ms)
 
 

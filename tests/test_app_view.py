@@ -17,8 +17,15 @@ from test_app_state import SIZE, FakeSampler, model_space_level, photo  # noqa: 
 ipywidgets = pytest.importorskip("ipywidgets")
 
 
-def decode(view) -> np.ndarray:
-    return decode_data_url(bytes(view.image.value))
+def decode(app, seed) -> np.ndarray:
+    """The tile of `seed` as the browser receives it: decoded from its row's strip."""
+    row = next(row for row in app._rows if seed in row.seeds)
+    strip = decode_data_url(bytes(row.image.value))
+    size = strip.shape[0]
+    index = row.seeds.index(seed)
+    assert strip.shape[1] == size * len(row.seeds)
+    np.testing.assert_array_equal(strip[:, index * size:(index + 1) * size], app.shown_tile(seed))
+    return strip[:, index * size:(index + 1) * size]
 
 
 def wait_for(condition, timeout=10.0) -> None:
@@ -40,7 +47,7 @@ def app(tmp_path, photo):  # noqa: F811
 
 
 def shown(app) -> dict[int, bytes]:
-    return {seed: bytes(view.image.value) for seed, view in app._card_views.items()}
+    return {seed: app.shown_tile(seed).tobytes() for seed in app._card_views}
 
 
 def test_controls_and_state_are_linked(app):
@@ -67,68 +74,82 @@ def test_controls_and_state_are_linked(app):
         assert name in widget._dom_classes
 
 
-def test_sampling_fills_the_grid_and_sorting_reorders_it(app):
-    state = app.state
-    app.sample_button.click()
-    assert len(app.grid.children) == 3                             # cards at once
-    assert all("matview-card" in box._dom_classes for box in app.grid.children)
-    assert state.wait(10) and state.status == "done"
-    wait_for(lambda: all(view.image.value for view in app._card_views.values()))
-    ranked = [card.seed for card in state.ordered_cards()]
-    seeds_in_grid = [int(next(c for c in box._dom_classes if c.startswith("matview-seed-"))[13:])
-                     for box in app.grid.children]
-    assert seeds_in_grid == ranked
-    app.sort.value = "seed"
-    assert [box for box in app.grid.children] == [app._card_views[s].box for s in sorted(ranked)]
-    for view in app._card_views.values():
-        assert f"rank {view.card.rank}" in view.label.value and not view.pick_button.disabled
-        assert view.progress.value == 1.0
+def test_sampling_fills_the_grid_and_sorting_reorders_it(tmp_path, photo):  # noqa: F811
+    from matview.app import Explorer
+
+    state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=5, steps=3)
+    app = Explorer(state, columns=2)
+    try:
+        app.sample_button.click()
+        assert [row.seeds for row in app._rows] == [[0, 1], [2, 3], [4]]      # cards at once, in rows of 2
+        assert all("matview-card" in view.box._dom_classes for view in app._card_views.values())
+        assert state.wait(10) and state.status == "done"
+        wait_for(app.images_ready)
+        ranked = [card.seed for card in state.ordered_cards()]
+        assert [seed for row in app._rows for seed in row.seeds] == ranked
+        assert list(app.grid.children) == [row.box for row in app._rows]
+        first_row_cards = app._rows[0].controls.children
+        assert [int(next(c for c in box._dom_classes if c.startswith("matview-seed-"))[13:])
+                for box in first_row_cards] == ranked[:2]
+        app.sort.value = "seed"
+        assert [row.seeds for row in app._rows] == [[0, 1], [2, 3], [4]]
+        for view in app._card_views.values():
+            assert f"rank {view.card.rank}" in view.label.value and not view.pick_button.disabled
+            assert view.progress.value == 1.0
+        wait_for(app.images_ready)
+        assert decode_data_url(bytes(app._rows[2].image.value)).shape == (SIZE, SIZE, 3)   # a row of one
+    finally:
+        app.close()
 
 
 def test_frames_follow_the_light_and_the_display_mode(app):
     state = app.state
     state.start_sampling()
     assert state.wait(10)
-    wait_for(lambda: all(view.shown_key and view.shown_key != "placeholder" for view in app._card_views.values())
-             and all(view.card.done for view in app._card_views.values()))
+    wait_for(lambda: app.images_ready() and all(view.card.done for view in app._card_views.values()))
     time.sleep(0.2)
     before = shown(app)
     state.light_azimuth, state.light_elevation = 180.0, 20.0
     wait_for(lambda: all(shown(app)[seed] != before[seed] for seed in before))
-    for view in app._card_views.values():
-        assert decode(view).shape == (SIZE, SIZE, 3)
+    for seed in app._card_views:
+        assert decode(app, seed).shape == (SIZE, SIZE, 3)
     state.display = "roughness"                                      # a flat roughness per seed
-    wait_for(lambda: all(view.shown_key[0][0] == "roughness" for view in app._card_views.values()))
-    for seed, view in app._card_views.items():
+    wait_for(lambda: all(row.shown_key[0][0][0] == "roughness" for row in app._rows))
+    for seed in app._card_views:
         expected = (model_space_level(seed, 2) + 1) / 2 * 255
-        assert np.abs(decode(view).astype(float) - expected).max() <= 1.0
+        assert np.abs(decode(app, seed).astype(float) - expected).max() <= 1.0
     state.display = "capture"                                        # what the ranking compares with the photo
-    wait_for(lambda: all(view.shown_key[0][0] == "capture" for view in app._card_views.values()))
+    wait_for(lambda: all(row.shown_key[0][0][0] == "capture" for row in app._rows))
     import torch
 
     from matview.ranking import capture_lighting_renders, to_display
     from matview.io import load_photo
 
-    for view in app._card_views.values():
+    for seed, view in app._card_views.items():
         renders, _ = capture_lighting_renders(torch.from_numpy(view.card.maps[None]), [load_photo(state.photos[0], SIZE)],
                                               "colocated", camera_distance=state.camera_distance)
         expected = to_display(renders)[0].permute(1, 2, 0).numpy() * 255
-        assert np.abs(decode(view).astype(float) - expected).max() <= 1.0
-        centre = decode(view)[SIZE // 2, SIZE // 2].astype(float)
-        assert centre.mean() > decode(view)[0, 0].astype(float).mean()     # the flash hot spot is in the middle
+        tile = decode(app, seed).astype(float)
+        assert np.abs(tile - expected).max() <= 1.0
+        assert tile[SIZE // 2, SIZE // 2].mean() > tile[0, 0].mean()    # the flash hot spot is in the middle
 
 
 def test_pointer_on_a_card_moves_the_light(app):
     state = app.state
-    geometry = {"boundingRectWidth": 192, "boundingRectHeight": 192}
-    app._pointer({"type": "mousedown", "relativeX": 96, "relativeY": 96, **geometry})
-    assert state.light_elevation == pytest.approx(90.0, abs=1.0)
-    app._pointer({"type": "mousemove", "buttons": 1, "relativeX": 192, "relativeY": 96, **geometry})
-    assert state.light_azimuth == pytest.approx(0.0, abs=1e-6) and state.light_elevation == 5.0
-    app._pointer({"type": "mousemove", "buttons": 0, "relativeX": 96, "relativeY": 0, **geometry})
+    app.state.start_sampling()
+    assert state.wait(10)
+    row = app._rows[0]
+    assert len(row.seeds) == 3
+    geometry = {"boundingRectWidth": 3 * 192, "boundingRectHeight": 192}
+    row._pointer({"type": "mousedown", "relativeX": 192 + 96, "relativeY": 96, **geometry}, app._pointer)
+    assert state.light_elevation == pytest.approx(90.0, abs=1.0)     # centre of the second card
+    row._pointer({"type": "mousemove", "buttons": 1, "relativeX": 3 * 192 - 1, "relativeY": 96, **geometry},
+                 app._pointer)                                     # right edge of the third card
+    assert state.light_azimuth == pytest.approx(0.0, abs=1.0) and state.light_elevation == 5.0
+    row._pointer({"type": "mousemove", "buttons": 0, "relativeX": 96, "relativeY": 0, **geometry}, app._pointer)
     assert state.light_elevation == 5.0                              # hovering without a button: no change
     distance = state.light_distance
-    app._pointer({"type": "wheel", "deltaY": 100})
+    row._pointer({"type": "wheel", "deltaY": 100, **geometry}, app._pointer)
     assert state.light_distance == pytest.approx(distance * 1.1)
 
 

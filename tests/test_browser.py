@@ -64,7 +64,7 @@ def test_open_run_sample_drag_pick(tmp_path, tiny_model):
             image.scroll_into_view_if_needed()
             time.sleep(0.3)
             before = lab_tools.card_pixels(page)
-            assert len(before) == 32 * 32 * 4
+            assert len(before) == 2 * 32 * 32 * 4                   # one strip: both cards' 32² images
             lab_tools.drag(page, image, [(0.5, 0.5), (0.85, 0.3), (0.95, 0.1)])
             wait_until(lambda: lab_tools.card_pixels(page) != before, 20, "the card image to change")
             azimuth = float(page.locator(".matview-azimuth .widget-readout").inner_text())

@@ -24,7 +24,7 @@ assert app.state.status == "done", app.state.log
 cards = app.state.ordered_cards()
 assert [c.rank for c in cards] == [1, 2] and all(c.render_error is not None for c in cards)
 deadline = time.monotonic() + 20
-while not all(v.image.value and v.shown_key != "placeholder" for v in app._card_views.values()):
+while not app.images_ready():
     assert time.monotonic() < deadline, "card images were not drawn"
     time.sleep(0.05)
 picked = cards[-1].seed

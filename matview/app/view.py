@@ -15,81 +15,17 @@ from typing import Any, Callable
 
 import ipywidgets as widgets
 import numpy as np
-from ipyevents import Event
 
 from matview.app import imaging
+from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled
 from matview.app.frames import FrameLoop
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
 
-CARD_PIXELS = 192
 FRAMES_IN_FLIGHT = 2
 ACK_TIMEOUT_S = 0.5
+SLIDER_SYNC_S = 0.2
+DEFAULT_COLUMNS = 5
 UPLOAD_FOLDER = "matview-uploads"
-CSS = """
-<style>
-.matview-card { border: 1px solid #ccc; border-radius: 4px; padding: 4px; }
-.matview-card.matview-picked { border: 2px solid #2a7; }
-.matview-card-image img, img.matview-card-image { image-rendering: pixelated; cursor: crosshair;
-  user-select: none; -webkit-user-drag: none; }
-.matview-log textarea { font-family: monospace; font-size: 11px; }
-</style>
-"""
-
-
-def _styled(widget: widgets.Widget, *classes: str) -> widgets.Widget:
-    for name in classes:
-        widget.add_class(name)
-    return widget
-
-
-class CardView:
-    """The widgets of one replicate card, kept in step with its `ReplicateCard`."""
-
-    def __init__(self, card: ReplicateCard, on_pick: Callable[[int], None], on_pointer: Callable[[dict], None]):
-        self.card = card
-        self.image = _styled(widgets.Image(format="url", value=b"", layout=widgets.Layout(width=f"{CARD_PIXELS}px", height=f"{CARD_PIXELS}px")),
-                             "matview-card-image")
-        self.progress = _styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
-                                "matview-card-progress")
-        self.label = _styled(widgets.HTML(), "matview-card-label")
-        self.pick_button = _styled(widgets.Button(description="Pick", button_style="success",
-                                                  tooltip="record this replicate as the best match and export it"),
-                                   "matview-pick")
-        self.pick_button.on_click(lambda _: on_pick(card.seed))
-        self.box = _styled(widgets.VBox([self.image, self.progress, self.label, self.pick_button]),
-                           "matview-card", f"matview-seed-{card.seed}")
-        self.drag = Event(source=self.image, watched_events=["mousemove", "wheel"], prevent_default_action=True,
-                          throttle_or_debounce="throttle", wait=15)
-        self.press = Event(source=self.image, watched_events=["mousedown"], prevent_default_action=True)
-        self.drag.on_dom_event(on_pointer)
-        self.press.on_dom_event(on_pointer)
-        self.shown_key: Any = None
-        card.observe(self._update_text, names=["step", "progress", "render_error", "rank", "done", "picked"])
-        self._update_text()
-
-    def _update_text(self, change=None) -> None:
-        card = self.card
-        parts = [f"<b>seed {card.seed}</b>"]
-        if card.rank is not None:
-            parts.append(f"rank {card.rank}")
-        if card.render_error is not None:
-            parts.append(f"error {card.render_error:.3f}")
-        if not card.done:
-            parts.append(f"step {card.step}/{card.steps}")
-        with self.progress.hold_sync():
-            self.progress.value = card.progress
-            self.progress.bar_style = "success" if card.done else ""
-        self.label.value = " · ".join(parts)
-        self.pick_button.disabled = not card.done
-        if card.picked:
-            self.box.add_class("matview-picked")
-        else:
-            self.box.remove_class("matview-picked")
-
-    def close(self) -> None:
-        self.card.unobserve(self._update_text, names=["step", "progress", "render_error", "rank", "done", "picked"])
-        for widget in (self.drag, self.press, self.image, self.progress, self.label, self.pick_button, self.box):
-            widget.close()
 
 
 class Explorer(widgets.VBox):
@@ -97,20 +33,26 @@ class Explorer(widgets.VBox):
 
     `Explorer(photo="flash.png", model=..., num_seeds=4)` makes its own `ExplorerState` from the
     keyword settings; pass `state=` to bind to an existing one. `renderer_factory(size)` makes
-    the GL renderer (default `matview.gl.GLRenderer`); `fps` caps the frames sent per second.
+    the GL renderer (default `matview.gl.GLRenderer`); `fps` caps the frames sent per second;
+    `columns` cards go in a row.
     """
 
-    def __init__(self, state: ExplorerState | None = None, *, fps: float = 30.0,
+    def __init__(self, state: ExplorerState | None = None, *, fps: float = 30.0, columns: int = DEFAULT_COLUMNS,
                  renderer_factory: Callable[[int], Any] | None = None, **settings):
+        if columns < 1:
+            raise ValueError(f"columns must be at least 1, got {columns}")
+        self.columns = int(columns)
         self.state = state if state is not None else ExplorerState(**settings)
         if state is not None and settings:
             raise ValueError(f"Explorer: pass either state= or settings, not both (got {sorted(settings)})")
         self._renderer_factory = renderer_factory or _gl_renderer
         self._card_views: dict[int, CardView] = {}
+        self._rows: list[CardRow] = []
         self._views_lock = threading.RLock()
         self._links: list = []
         self._frame_state: dict = {"uploaded": None, "renderer": None, "size": None, "photo": None}
         self._last_tick = time.perf_counter()
+        self._sliders_synced = 0.0
         self.frames_sent = 0
         self.frame_stats = {"waited_s": 0.0, "drawn_s": 0.0}
         self._acks = threading.Condition()
@@ -134,37 +76,37 @@ class Explorer(widgets.VBox):
     def _build(self) -> None:
         s = self.state
         narrow = widgets.Layout(width="190px")
-        self.photo_path = _styled(widgets.Text(value=s.photos[0] if s.photos else "", description="photo",
+        self.photo_path = styled(widgets.Text(value=s.photos[0] if s.photos else "", description="photo",
                                                placeholder="path to a photo", layout=widgets.Layout(width="420px")),
                                   "matview-photo")
-        self.photo_path2 = _styled(widgets.Text(value=s.photos[1] if len(s.photos) > 1 else "", description="no-flash",
+        self.photo_path2 = styled(widgets.Text(value=s.photos[1] if len(s.photos) > 1 else "", description="no-flash",
                                                 placeholder="second photo (flash/no-flash)",
                                                 layout=widgets.Layout(width="420px")), "matview-photo2")
-        self.upload = _styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo"),
+        self.upload = styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo"),
                               "matview-upload")
-        self.variant = _styled(widgets.Dropdown(options=list(VARIANTS), description="variant", layout=narrow),
+        self.variant = styled(widgets.Dropdown(options=list(VARIANTS), description="variant", layout=narrow),
                                "matview-variant")
-        self.camera_distance = _styled(widgets.BoundedFloatText(min=1.01, max=100.0, step=0.1, description="camera d",
+        self.camera_distance = styled(widgets.BoundedFloatText(min=1.01, max=100.0, step=0.1, description="camera d",
                                                                 layout=narrow), "matview-camera-distance")
-        self.fov = _styled(widgets.BoundedFloatText(min=1.0, max=89.9, step=1.0, description="fov °", layout=narrow),
+        self.fov = styled(widgets.BoundedFloatText(min=1.0, max=89.9, step=1.0, description="fov °", layout=narrow),
                            "matview-fov")
-        self.num_seeds = _styled(widgets.BoundedIntText(min=1, max=64, description="seeds", layout=narrow),
+        self.num_seeds = styled(widgets.BoundedIntText(min=1, max=64, description="seeds", layout=narrow),
                                  "matview-num-seeds")
-        self.first_seed = _styled(widgets.IntText(description="first seed", layout=narrow), "matview-first-seed")
-        self.steps = _styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow), "matview-steps")
-        self.model = _styled(widgets.Text(description="model", placeholder="default", layout=widgets.Layout(width="420px")),
+        self.first_seed = styled(widgets.IntText(description="first seed", layout=narrow), "matview-first-seed")
+        self.steps = styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow), "matview-steps")
+        self.model = styled(widgets.Text(description="model", placeholder="default", layout=widgets.Layout(width="420px")),
                              "matview-model")
-        self.resolution = _styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
+        self.resolution = styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
                                                          tooltip="replicate size; 0: the model's own", layout=narrow),
                                   "matview-resolution")
-        self.export_format = _styled(widgets.Dropdown(options=[("glTF 2.0", "gltf"), ("MaterialX", "materialx")],
+        self.export_format = styled(widgets.Dropdown(options=[("glTF 2.0", "gltf"), ("MaterialX", "materialx")],
                                                       description="export", layout=narrow), "matview-export-format")
-        self.sample_button = _styled(widgets.Button(description="Sample", button_style="primary", icon="play",
+        self.sample_button = styled(widgets.Button(description="Sample", button_style="primary", icon="play",
                                                     tooltip="sample the replicates (one per seed)"), "matview-sample")
-        self.cancel_button = _styled(widgets.Button(description="Cancel", button_style="warning", icon="stop",
+        self.cancel_button = styled(widgets.Button(description="Cancel", button_style="warning", icon="stop",
                                                     disabled=True), "matview-cancel")
-        self.status = _styled(widgets.HTML(), "matview-status")
-        self.controls = _styled(widgets.VBox([
+        self.status = styled(widgets.HTML(), "matview-status")
+        self.controls = styled(widgets.VBox([
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps]),
@@ -173,42 +115,41 @@ class Explorer(widgets.VBox):
         ]), "matview-controls")
 
         slider = dict(continuous_update=True, readout_format=".1f", layout=widgets.Layout(width="320px"))
-        self.azimuth = _styled(widgets.FloatSlider(min=0.0, max=360.0, step=1.0, description="azimuth °", **slider),
+        self.azimuth = styled(widgets.FloatSlider(min=0.0, max=360.0, step=1.0, description="azimuth °", **slider),
                                "matview-azimuth")
-        self.elevation = _styled(widgets.FloatSlider(min=1.0, max=90.0, step=1.0, description="elevation °", **slider),
+        self.elevation = styled(widgets.FloatSlider(min=1.0, max=90.0, step=1.0, description="elevation °", **slider),
                                  "matview-elevation")
-        self.light_distance = _styled(widgets.FloatSlider(min=1.05, max=10.0, step=0.05, description="distance",
+        self.light_distance = styled(widgets.FloatSlider(min=1.05, max=10.0, step=0.05, description="distance",
                                                           **slider), "matview-light-distance")
-        self.orbit = _styled(widgets.ToggleButton(description="Orbit", icon="refresh",
+        self.orbit = styled(widgets.ToggleButton(description="Orbit", icon="refresh",
                                                   tooltip="animate the light around the material"), "matview-orbit")
-        self.light_box = _styled(widgets.HBox([self.azimuth, self.elevation, self.light_distance, self.orbit]),
+        self.light_box = styled(widgets.HBox([self.azimuth, self.elevation, self.light_distance, self.orbit]),
                                  "matview-light")
 
-        self.display = _styled(widgets.ToggleButtons(options=[(_DISPLAY_LABELS[m], m) for m in DISPLAY_MODES],
+        self.display = styled(widgets.ToggleButtons(options=[(_DISPLAY_LABELS[m], m) for m in DISPLAY_MODES],
                                                      description="show"), "matview-display")
-        self.show_input = _styled(widgets.Checkbox(description="input photo"), "matview-show-input")
-        self.sort = _styled(widgets.ToggleButtons(options=[("by rank", "rank"), ("by seed", "seed")],
+        self.show_input = styled(widgets.Checkbox(description="input photo"), "matview-show-input")
+        self.sort = styled(widgets.ToggleButtons(options=[("by rank", "rank"), ("by seed", "seed")],
                                                   description="sort"), "matview-sort")
         self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input])])
-        self.input_image = _styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
+        self.input_image = styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
                                    "matview-input")
         self.input_box = widgets.VBox([widgets.HTML("<b>input photo</b>"), self.input_image],
                                       layout=widgets.Layout(display="none"))
-        self.grid = _styled(widgets.GridBox(layout=widgets.Layout(
-            grid_template_columns=f"repeat(auto-fill, {CARD_PIXELS + 14}px)", grid_gap="6px")), "matview-grid")
+        self.grid = styled(widgets.VBox(), "matview-grid", "matview-rows")
 
-        self.preview_image = _styled(widgets.Image(format="png", layout=widgets.Layout(width="320px", display="none")),
+        self.preview_image = styled(widgets.Image(format="png", layout=widgets.Layout(width="320px", display="none")),
                                      "matview-preview3d")
-        self.preview_status = _styled(widgets.HTML(), "matview-preview3d-status")
-        self.preview_button = _styled(widgets.Button(description="3D preview", icon="cube", disabled=True,
+        self.preview_status = styled(widgets.HTML(), "matview-preview3d-status")
+        self.preview_button = styled(widgets.Button(description="3D preview", icon="cube", disabled=True,
                                                      tooltip="render the picked material as a displaced 3D surface under the current light"),
                                       "matview-preview3d-button")
         self.preview_box = widgets.VBox([widgets.HBox([self.preview_button, self.preview_status]), self.preview_image])
-        self.stats = _styled(widgets.HTML(), "matview-stats")
-        self.stats_refresh = _styled(widgets.Button(description="Refresh", icon="refresh"), "matview-stats-refresh")
+        self.stats = styled(widgets.HTML(), "matview-stats")
+        self.stats_refresh = styled(widgets.Button(description="Refresh", icon="refresh"), "matview-stats-refresh")
         self.stats_box = widgets.VBox([widgets.HBox([widgets.HTML("<b>agreement with the ranking</b>"),
                                                      self.stats_refresh]), self.stats])
-        self.log_area = _styled(widgets.Textarea(disabled=True, layout=widgets.Layout(width="100%", height="90px")),
+        self.log_area = styled(widgets.Textarea(disabled=True, layout=widgets.Layout(width="100%", height="90px")),
                            "matview-log")
         self.log_box = widgets.VBox([widgets.HTML("<b>log</b>"), self.log_area])
 
@@ -238,7 +179,7 @@ class Explorer(widgets.VBox):
         self.stats_refresh.on_click(lambda _: self._refresh_stats())
         self.preview_button.on_click(lambda _: self._start_preview3d())
         s.observe(self._rebuild_cards, names="cards")
-        s.observe(self._reorder_cards, names="sort_order")
+        s.observe(self._layout_rows, names="sort_order")
         s.observe(self._running_changed, names=["running", "status"])
         s.observe(self._log_changed, names="log")
         s.observe(self._selection_changed, names="selection")
@@ -254,26 +195,35 @@ class Explorer(widgets.VBox):
     def _rebuild_cards(self, change=None) -> None:
         with self._views_lock:
             old = self._card_views
-            self._card_views = {}
+            self._card_views = {card.seed: CardView(card, self._pick) for card in self.state.cards}
             for card in self.state.cards:
-                view = CardView(card, self._pick, self._pointer)
                 card.observe(self._card_changed, names=["version", "rank"])
-                self._card_views[card.seed] = view
             for view in old.values():
                 view.card.unobserve(self._card_changed, names=["version", "rank"])
-                view.close()
             self._frame_state["uploaded"] = None
-        self._reorder_cards()
+            self._layout_rows(force=True)
+            for view in old.values():
+                view.close()
         self._redraw()
 
-    def _reorder_cards(self, change=None) -> None:
+    def _layout_rows(self, change=None, force: bool = False) -> None:
+        """Rows of `columns` cards in the state's sort order (rebuilt when the order changes)."""
         with self._views_lock:
-            self.grid.children = [self._card_views[card.seed].box for card in self.state.ordered_cards()
-                                  if card.seed in self._card_views]
+            ordered = [self._card_views[c.seed] for c in self.state.ordered_cards() if c.seed in self._card_views]
+            layout = [[v.card.seed for v in ordered[i:i + self.columns]] for i in range(0, len(ordered), self.columns)]
+            if not force and [row.seeds for row in self._rows] == layout:
+                return
+            old = self._rows
+            self._rows = [CardRow(ordered[i:i + self.columns], self._pointer)
+                          for i in range(0, len(ordered), self.columns)]
+            self.grid.children = [row.box for row in self._rows]
+            for row in old:
+                row.close()
+        self._redraw()
 
     def _card_changed(self, change) -> None:
         if change.name == "rank":
-            self._reorder_cards()
+            self._layout_rows()
         self._redraw()
 
     def _running_changed(self, change=None) -> None:
@@ -359,9 +309,9 @@ class Explorer(widgets.VBox):
     def _pick(self, seed: int) -> None:
         self._guarded(f"pick of seed {seed}", self.state.pick, seed)
 
-    def _pointer(self, event: dict) -> None:
-        """ipyevents handler shared by all card images: drag (or click) moves the light, the
-        wheel changes its distance."""
+    def _pointer(self, event: dict, index: int, u: float, v: float) -> None:
+        """ipyevents handler of the card strips: a drag (or click) on card `index` of a row at
+        (u, v) of its image moves the light, the wheel changes its distance."""
         kind = event.get("type")
         if kind == "wheel":
             step = 1.1 if event.get("deltaY", 0) > 0 else 1 / 1.1
@@ -369,9 +319,6 @@ class Explorer(widgets.VBox):
             return
         if kind == "mousemove" and not (event.get("buttons", 0) & 1):
             return
-        width, height = event.get("boundingRectWidth") or 1, event.get("boundingRectHeight") or 1
-        u = float(np.clip(event.get("relativeX", 0) / width, 0.0, 1.0))
-        v = float(np.clip(event.get("relativeY", 0) / height, 0.0, 1.0))
         self.state.point_light_at(u, v)
 
     # ---- frames ---------------------------------------------------------------------------
@@ -386,9 +333,9 @@ class Explorer(widgets.VBox):
         now = time.perf_counter()
         self.state.advance_orbit(min(now - self._last_tick, 0.1))
         self._last_tick = now
-        self._sync_light_sliders()
         with self._views_lock:
             views = [self._card_views[c.seed] for c in self.state.cards if c.seed in self._card_views]
+            rows = list(self._rows)
         mode = self.state.display
         if mode == "relit":
             light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
@@ -396,29 +343,26 @@ class Explorer(widgets.VBox):
             light_key = (mode, tuple(self.state.photos), self.state.variant, self.state.camera_distance)
         keys = {view.card.seed: (light_key, view.card.version) if view.card.maps is not None else "placeholder"
                 for view in views}
-        stale = [view for view in views if keys[view.card.seed] != view.shown_key]
+        stale = [row for row in rows if tuple(keys.get(seed) for seed in row.seeds) != row.shown_key]
+        sliders_behind = self._sync_light_sliders(now)
         if not stale:
-            return self.state.orbit
-        ready = [view for view in views if view.card.maps is not None]
+            return self.state.orbit or sliders_behind
+        ready = [view.card for view in views if view.card.maps is not None]
         images: dict[int, np.ndarray] = {}
         if ready and mode == "relit":
-            renders = self._relight([view.card for view in ready])
-            images = {view.card.seed: image for view, image in zip(ready, renders)}
+            images = dict(zip([card.seed for card in ready], self._relight(ready)))
         elif ready and mode == "capture":
-            renders = self._capture_renders([view.card for view in ready])
-            images = {view.card.seed: image for view, image in zip(ready, renders)}
+            images = dict(zip([card.seed for card in ready], self._capture_renders(ready)))
         elif ready:
-            images = {view.card.seed: imaging.map_image(view.card.maps, mode) for view in stale if view in ready}
-        for view in stale:
-            image = images.get(view.card.seed)
-            if image is None:
-                image = imaging.placeholder(self._frame_state["size"] or 32)
-            view.image.value = imaging.data_url(image)
-            view.shown_key = keys[view.card.seed]
+            images = {card.seed: imaging.map_image(card.maps, mode) for card in ready}
+        size = next(iter(images.values())).shape[0] if images else 32
+        for row in stale:
+            tiles = [images[seed] if seed in images else imaging.placeholder(size) for seed in row.seeds]
+            row.show(tiles, tuple(keys.get(seed) for seed in row.seeds))
         self.frames_sent += 1
         self.frame_stats["drawn_s"] += time.perf_counter() - now
         self._frame_pushed()
-        return self.state.orbit
+        return self.state.orbit or sliders_behind
 
     # Flow control: ipywidgets has no back-pressure, and frames sent faster than the browser
     # shows them cancel each other's image loads (fewer frames shown, not more). After each frame
@@ -454,11 +398,17 @@ class Explorer(widgets.VBox):
         return [("light_azimuth", self.azimuth), ("light_elevation", self.elevation),
                 ("light_distance", self.light_distance)]
 
-    def _sync_light_sliders(self) -> None:
-        for trait, widget in self._light_sliders():
-            value = getattr(self.state, trait)
-            if abs(widget.value - value) > 1e-9:
+    def _sync_light_sliders(self, now: float) -> bool:
+        """Move the light sliders to the state's light, at most every SLIDER_SYNC_S (a slider
+        redraw costs the browser about as much as a frame of cards). True while they lag behind."""
+        behind = [(widget, getattr(self.state, trait)) for trait, widget in self._light_sliders()
+                  if abs(widget.value - getattr(self.state, trait)) > 1e-9]
+        if behind and now - self._sliders_synced >= SLIDER_SYNC_S:
+            for widget, value in behind:
                 widget.value = value
+            self._sliders_synced = now
+            return False
+        return bool(behind)
 
     def _capture_renders(self, cards: list[ReplicateCard]) -> np.ndarray:
         """(N, H, W, 3) uint8: the cards' maps re-rendered under the capture lighting, as the
@@ -505,6 +455,20 @@ class Explorer(widgets.VBox):
     def _frame_error(self, error: BaseException) -> None:
         self.state.log_message(f"drawing the cards failed: {type(error).__name__}: {error}")
 
+    def shown_tile(self, seed: int) -> np.ndarray:
+        """(S, S, 3) uint8: the image the browser was last sent for the card of `seed`."""
+        with self._views_lock:
+            for row in self._rows:
+                if seed in row.seeds and row.shown_tiles:
+                    return row.shown_tiles[row.seeds.index(seed)]
+        raise ValueError(f"no image has been sent for seed {seed} yet")
+
+    def images_ready(self) -> bool:
+        """True once every card's image shows its maps (not the placeholder of a card still waiting)."""
+        with self._views_lock:
+            return bool(self._rows) and all(row.shown_key is not None and "placeholder" not in row.shown_key
+                                            for row in self._rows)
+
     # ---- 3D preview -----------------------------------------------------------------------
 
     def _start_preview3d(self) -> None:
@@ -548,9 +512,11 @@ class Explorer(widgets.VBox):
         for link in self._links:
             link.unlink()
         with self._views_lock:
+            for row in self._rows:
+                row.close()
             for view in self._card_views.values():
                 view.close()
-            self._card_views = {}
+            self._card_views, self._rows = {}, []
         super().close()
 
 

@@ -1,0 +1,125 @@
+"""Replicate cards of the explorer view: one `CardView` (progress, label, Pick) per replicate,
+grouped into `CardRow`s whose card images travel as one strip image per row.
+
+A strip per row rather than an image per card: every image message costs the browser a
+message dispatch and an image load, which at 10 cards × 30 fps saturates it long before the
+kernel (measured: 2.8x less browser CPU per shown frame with 5-card strips). The strip sits
+right above its cards, tile k over card k, so each card still shows its own image.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import ipywidgets as widgets
+import numpy as np
+from ipyevents import Event
+
+from matview.app import imaging
+from matview.app.state import ReplicateCard
+
+CARD_PIXELS = 192
+POINTER_THROTTLE_MS = 33  # one light move per frame at 30 fps: each event is a kernel request
+CSS = f"""
+<style>
+.matview-card-row {{ gap: 0; margin: 0; }}
+.matview-card {{ width: {CARD_PIXELS}px; box-sizing: border-box; margin: 0; padding: 4px;
+  border: 1px solid #ccc; border-top: none; }}
+.matview-card.matview-picked {{ border: 2px solid #2a7; border-top: none; }}
+img.matview-card-image {{ image-rendering: pixelated; cursor: crosshair; user-select: none;
+  -webkit-user-drag: none; margin: 0; display: block; }}
+.matview-rows {{ gap: 8px; }}
+.matview-log textarea {{ font-family: monospace; font-size: 11px; }}
+</style>
+"""
+
+
+def styled(widget: widgets.Widget, *classes: str) -> widgets.Widget:
+    for name in classes:
+        widget.add_class(name)
+    return widget
+
+
+class CardView:
+    """Progress, label and Pick button of one replicate, kept in step with its `ReplicateCard`."""
+
+    WATCHED = ["step", "progress", "render_error", "rank", "done", "picked"]
+
+    def __init__(self, card: ReplicateCard, on_pick: Callable[[int], None]):
+        self.card = card
+        self.progress = styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width=f"{CARD_PIXELS - 12}px")),
+                               "matview-card-progress")
+        self.label = styled(widgets.HTML(), "matview-card-label")
+        self.pick_button = styled(widgets.Button(description="Pick", button_style="success",
+                                                 tooltip="record this replicate as the best match and export it"),
+                                  "matview-pick")
+        self.pick_button.on_click(lambda _: on_pick(card.seed))
+        self.box = styled(widgets.VBox([self.progress, self.label, self.pick_button],
+                                       layout=widgets.Layout(width=f"{CARD_PIXELS}px", margin="0")),
+                          "matview-card", f"matview-seed-{card.seed}")
+        card.observe(self._update, names=self.WATCHED)
+        self._update()
+
+    def _update(self, change=None) -> None:
+        card = self.card
+        title = f"<b>seed {card.seed}</b>" + (f" · rank {card.rank}" if card.rank is not None else "")
+        detail = f"error {card.render_error:.3f}" if card.render_error is not None else ""
+        if not card.done:
+            detail = f"step {card.step}/{card.steps}"
+        with self.progress.hold_sync():
+            self.progress.value = card.progress
+            self.progress.bar_style = "success" if card.done else ""
+        self.label.value = f"{title}<br>{detail}"
+        self.pick_button.disabled = not card.done
+        if card.picked:
+            self.box.add_class("matview-picked")
+        else:
+            self.box.remove_class("matview-picked")
+
+    def close(self) -> None:
+        self.card.unobserve(self._update, names=self.WATCHED)
+        for widget in (self.progress, self.label, self.pick_button, self.box):
+            widget.close()
+
+
+class CardRow:
+    """A row of cards: one strip image (tile k shows card k) above the cards' controls. Drags
+    and wheel turns on the strip call `on_pointer(event, card_index, u, v)` with (u, v) in
+    [0, 1]² of that card's tile (top-left origin)."""
+
+    def __init__(self, cards: list[CardView], on_pointer: Callable[[dict, int, float, float], None]):
+        self.cards = cards
+        width = CARD_PIXELS * len(cards)
+        self.image = styled(widgets.Image(format="url", value=b"",
+                                          layout=widgets.Layout(width=f"{width}px", height=f"{CARD_PIXELS}px", margin="0")),
+                            "matview-card-image")
+        self.controls = styled(widgets.HBox([c.box for c in cards], layout=widgets.Layout(margin="0")), "matview-card-row")
+        self.box = styled(widgets.VBox([self.image, self.controls], layout=widgets.Layout(margin="0", width=f"{width + 2}px")),
+                          "matview-row")
+        self.drag = Event(source=self.image, watched_events=["mousemove", "wheel"], prevent_default_action=True,
+                          throttle_or_debounce="throttle", wait=POINTER_THROTTLE_MS)
+        self.press = Event(source=self.image, watched_events=["mousedown"], prevent_default_action=True)
+        self.drag.on_dom_event(lambda event: self._pointer(event, on_pointer))
+        self.press.on_dom_event(lambda event: self._pointer(event, on_pointer))
+        self.shown_key: Any = None
+        self.shown_tiles: list[np.ndarray] = []
+
+    @property
+    def seeds(self) -> list[int]:
+        return [view.card.seed for view in self.cards]
+
+    def _pointer(self, event: dict, on_pointer: Callable[[dict, int, float, float], None]) -> None:
+        width, height = event.get("boundingRectWidth") or 1, event.get("boundingRectHeight") or 1
+        x = float(np.clip(event.get("relativeX", 0) / width, 0.0, 1.0 - 1e-9)) * len(self.cards)
+        index = int(x)
+        v = float(np.clip(event.get("relativeY", 0) / height, 0.0, 1.0))
+        on_pointer(event, index, x - index, v)
+
+    def show(self, tiles: list[np.ndarray], key: Any) -> None:
+        """Send the strip of `tiles` ((S, S, 3) uint8 each, in card order) as one image."""
+        self.image.value = imaging.data_url(np.concatenate(tiles, axis=1))
+        self.shown_key, self.shown_tiles = key, tiles
+
+    def close(self) -> None:
+        for widget in (self.drag, self.press, self.image, self.controls, self.box):
+            widget.close()
