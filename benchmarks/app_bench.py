@@ -12,6 +12,10 @@ Two figures, both taken with page JavaScript in the browser:
   continuously over the cards for `--drag-seconds` (button-held mousemove events dispatched by
   page JS at `--pointer-rate` per second, like a real mouse; Playwright's own mouse needs a
   round trip per move); goal ≥ 15. The view paces frames at 30 fps: that is the ceiling.
+  `orbit_fps` is the same with the light orbiting by itself (no pointer events).
+* cpu_ms_per_frame: CPU time of all processes involved (kernel, JupyterLab server, chromium)
+  per shown frame, from /proc. Unlike the rates it does not depend on what else the machine
+  runs: on an idle 2-core machine about 2000 / cpu_ms_per_frame frames per second fit.
 The model is a freshly built (untrained) `--preset` network saved to a temporary folder: the
 timings depend on its size, not on its training. Prints JSON.
 """
@@ -188,6 +192,18 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
                 "load_average_1min": os.getloadavg()[0],
                 "kernel_ms_waiting_per_frame": round(1000 * waited / max(pushed, 1), 1),
             }
+            # The same frames without pointer traffic: the light orbits on its own.
+            page.click(".matview-orbit")
+            time.sleep(0.5)
+            cpu_before = descendants_cpu_seconds()
+            page.evaluate("() => { const m = window.__matview; m.loads = 0; m.counting = true; m.t0 = performance.now(); }")
+            time.sleep(drag_seconds)
+            loads, elapsed_ms = page.evaluate(
+                "() => { const m = window.__matview; m.counting = false; return [m.loads, performance.now() - m.t0]; }")
+            cpu = descendants_cpu_seconds() - cpu_before
+            page.click(".matview-orbit")
+            figures["orbit_fps"] = round(loads / strips / (elapsed_ms / 1000.0), 1)
+            figures["orbit_cpu_ms_per_frame"] = round(1000 * cpu / max(loads / strips, 1), 1)
     return figures
 
 

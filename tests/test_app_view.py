@@ -216,23 +216,25 @@ def test_frame_loop_animates_while_draw_asks_for_more():
     assert len(count) == 5
 
 
-def test_frames_wait_for_the_browser_to_acknowledge(app):
-    from matview.app.view import ACK_TIMEOUT_S, FRAMES_IN_FLIGHT
+def test_frames_wait_for_the_browser_to_acknowledge(app, monkeypatch):
+    from matview.app import view
+    from matview.app.view import ACK_EVERY, FRAMES_IN_FLIGHT
 
     state = app.state
     state.start_sampling()
     assert state.wait(10)
-    time.sleep(4 * ACK_TIMEOUT_S)                      # let the frames of the run go out (they time out unacked)
-    app._frame_in.value = app._frame_out.value         # the browser has caught up
+    time.sleep(4 * view.ACK_TIMEOUT_S)                 # let the frames of the run go out (they time out unacked)
+    monkeypatch.setattr(view, "ACK_TIMEOUT_S", 30.0)   # a slow browser rather than none
+    app._frame_in.value = app._frames_pushed           # the browser has caught up
     start = app.frames_sent
-    for k in range(40):                                # a fast drag, nobody acknowledging
-        state.light_azimuth = 3.0 * k
-        time.sleep(0.005)
-    time.sleep(0.15)
+    for k in range(100):                               # a fast drag, nobody acknowledging
+        state.light_azimuth = 1.0 * k
+        time.sleep(0.01)
+    time.sleep(0.1)
     assert app.frames_sent - start == FRAMES_IN_FLIGHT
-    assert app._frame_out.value == app._frame_in.value + FRAMES_IN_FLIGHT  # each frame is numbered for the echo
-    app._frame_in.value = app._frame_out.value         # the echo of the jsdlink arrives: the newest light goes out
-    wait_for(lambda: app.frames_sent - start == FRAMES_IN_FLIGHT + 1, timeout=2)
-    time.sleep(0.2)
+    assert app._frame_out.value % ACK_EVERY == 0 and app._frame_out.value > app._frame_in.value
+    app._frame_in.value = app._frame_out.value         # the echo of the jsdlink arrives: more frames go out
+    wait_for(lambda: app.frames_sent - start > FRAMES_IN_FLIGHT, timeout=2)
+    time.sleep(0.3)
     assert app.frames_sent - start == FRAMES_IN_FLIGHT + 1        # coalesced: one frame for the last position
     assert app._frame_link.source == (app._frame_out, "value") and app._frame_link.target == (app._frame_in, "value")

@@ -21,7 +21,8 @@ from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled
 from matview.app.frames import FrameLoop
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
 
-FRAMES_IN_FLIGHT = 2
+ACK_EVERY = 8  # ~4 echoes a second at 30 fps
+FRAMES_IN_FLIGHT = 2 * ACK_EVERY  # the browser is never more than ~0.5 s of frames behind
 ACK_TIMEOUT_S = 0.5
 SLIDER_SYNC_S = 0.2
 DEFAULT_COLUMNS = 5
@@ -365,17 +366,22 @@ class Explorer(widgets.VBox):
         return self.state.orbit or sliders_behind
 
     # Flow control: ipywidgets has no back-pressure, and frames sent faster than the browser
-    # shows them cancel each other's image loads (fewer frames shown, not more). After each frame
-    # the kernel bumps `_frame_out`; a jsdlink copies it into `_frame_in` in the browser, whose
-    # change comes back to the kernel once the browser has handled everything sent before it.
-    # At most FRAMES_IN_FLIGHT frames go unacknowledged; without a browser (nbclient, a closed
-    # tab) each wait ends after ACK_TIMEOUT_S.
+    # shows them cancel each other's image loads (fewer frames shown, not more). The FrameLoop's
+    # pacing (30 fps) is the main throttle; the echo below is the safety net for a browser that
+    # falls behind (a busy machine, a background tab) or is gone. Every
+    # ACK_EVERY-th frame the kernel writes its number into `_frame_out`; a jsdlink copies it into
+    # `_frame_in` in the browser, whose change comes back to the kernel once the browser has
+    # handled everything sent before it. At most FRAMES_IN_FLIGHT frames go unacknowledged;
+    # without a browser (nbclient, a closed tab) a wait ends after ACK_TIMEOUT_S. Not every
+    # frame: each echo is a kernel request, and JupyterLab redraws its toolbar's kernel status
+    # for every request (busy, then idle), which cost as much browser time as the frame itself.
 
     def _frame_pushed(self) -> None:
         with self._acks:
             self._frames_pushed += 1
             number = self._frames_pushed
-        self._frame_out.value = number
+        if number % ACK_EVERY == 0:
+            self._frame_out.value = number
 
     def _frame_acked(self, change) -> None:
         with self._acks:
