@@ -247,8 +247,12 @@ def test_export_ema_writes_a_loadable_matview_checkpoint(tmp_path):
     assert provenance["steps"] == 4 and provenance["samples_seen"] == 16
     assert provenance["run"]["command"] == ["test"] and provenance["export_command"] == ["export", "test"]
     run(tmp_path / "run", 6)
-    loop.export_ema(tmp_path / "run", dest)  # replaces the export in place
-    assert models.load(dest).provenance["steps"] == 6
+    loop.export_ema(tmp_path / "run", dest, dtype=torch.float16)  # replaces the export in place
+    half = models.load(dest)
+    assert half.provenance["steps"] == 6 and half.provenance["export_dtype"] == "float16"
+    shadow = final_state(tmp_path / "run")["ema"]["shadow"]
+    for name, value in half.state_dict().items():
+        assert value.dtype == torch.float32 and torch.equal(value, shadow[name].half().float()), name
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model", "run"]
 
 

@@ -293,16 +293,21 @@ class _StopRequest:
             signal.signal(signum, handler)
 
 
-def export_ema(run_dir: str | Path, dest: str | Path, *, command: list[str] | None = None) -> Path:
+def export_ema(run_dir: str | Path, dest: str | Path, *, dtype: torch.dtype = torch.float32,
+               command: list[str] | None = None) -> Path:
     """Write the EMA weights of `run_dir`'s newest checkpoint as a matview checkpoint at `dest`.
 
-    dest gets config.json + model.safetensors (`matview.models.save`), with provenance: the
-    run's config and command, steps and samples trained, the checkpoint it came from.
+    dest gets config.json + model.safetensors (`matview.models.save`; weights stored as
+    `dtype`, e.g. float16 to halve the file — loading upcasts to float32), with provenance:
+    the run's config and command, steps and samples trained, the checkpoint it came from.
     """
     from matview import models
 
+    if not dtype.is_floating_point:
+        raise ValueError(f"export dtype must be a floating-point type, got {dtype}")
     run_dir = Path(run_dir)
     model, record, state, source = _ema_model(run_dir)
+    model = model.to(dtype)
     provenance = {
         "trained_by": "training.loop.training_loop",
         "run": record,
@@ -311,6 +316,7 @@ def export_ema(run_dir: str | Path, dest: str | Path, *, command: list[str] | No
         "checkpoint": source.name,
         "ema_half_life_samples": state["ema"]["half_life_samples"],
         "export_command": command if command is not None else list(sys.argv),
+        "export_dtype": str(dtype).removeprefix("torch."),
     }
     models.save(model, dest, provenance=provenance)
     return Path(dest)

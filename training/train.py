@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--export", metavar="DEST", default=None,
                         help="do not train: write the run's EMA weights as a matview checkpoint folder DEST "
                         "(config.json + model.safetensors; an existing checkpoint there is replaced)")
+    parser.add_argument("--export-dtype", choices=("float32", "float16", "bfloat16"), default="float32",
+                        help="weight type of --export (float16 halves the file; loading upcasts)")
     for field in dataclasses.fields(TrainingConfig):
         if field.name in _SPECIAL:
             continue
@@ -79,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
 
     command = ["python", "-m", "training.train", *argv]
     if args.export:
-        dest = export_ema(config.run_dir, args.export, command=command)
+        import torch
+
+        dest = export_ema(config.run_dir, args.export, dtype=getattr(torch, args.export_dtype), command=command)
         print(f"exported the EMA of {config.run_dir} to {dest}")
         return 0
     training_loop(
