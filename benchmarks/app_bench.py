@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/app_bench.py [--preset tiny] [--seeds 10] [--resolution 64] [--steps 8]
 
 Two figures, both taken with page JavaScript in the browser:
-* first_preview_s: from the click on Sample to the first card image showing a live x0 estimate
+* first_preview_s: from the click on Sample (once the app reports "ready": torch and the
+  capture pipeline imported) to the first card image showing a live x0 estimate
   (the first card `load` event whose pixels are not the flat placeholder); goal ≤ 1 s with a
   small model. `kernel_first_preview_s` is the same span seen by the kernel (start_sampling to
   the first sampler callback).
@@ -149,6 +150,7 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
         with lab_tools.jupyterlab(workdir, jupyter_root, photo=photo, env=env) as lab, \
                 lab_tools.chromium_page(viewport=(1600, 1400)) as page:
             lab_tools.open_and_run_all(page, lab)
+            page.wait_for_selector(".matview-status:has-text('ready')", timeout=120_000)  # imports done
             page.evaluate(JS_WATCH)
             page.click(".matview-sample")
             deadline = time.monotonic() + 600

@@ -288,3 +288,10 @@ def test_picks_survive_a_restart(tmp_path, photo):
 def test_the_default_sampler_is_matview_capture(tmp_path, photo):
     state = ExplorerState(photo=photo, workdir=tmp_path)
     assert state.sampler.__module__ == "matview.app.state" and state.sampler.__name__ == "_capture"
+    deadline = time.monotonic() + 60
+    while state.status != "ready":                             # the pipeline is imported in the background
+        assert time.monotonic() < deadline, state.status
+        time.sleep(0.05)
+    import sys
+
+    assert "matview.capture" in sys.modules and "matview.ranking" in sys.modules

@@ -198,8 +198,6 @@ class ExplorerState(HasTraits):
         else:
             self.fov = fov_from_distance(self.camera_distance)
         self.sampler = sampler or _capture
-        if sampler is None:
-            threading.Thread(target=_import_capture, name="matview-warm-up", daemon=True).start()
         self._lock = threading.RLock()
         self._run_id = 0
         self._cancel = threading.Event()
@@ -209,6 +207,9 @@ class ExplorerState(HasTraits):
         self._db_path: str | None = None
         self._session_id: int | None = None
         self._recorded: tuple[Any, int] | None = None  # (CaptureResult, its capture id in the DB)
+        if sampler is None:
+            self.status = "loading the capture pipeline"
+            threading.Thread(target=self._warm_up, name="matview-warm-up", daemon=True).start()
 
     # ---- settings -------------------------------------------------------------------------
 
@@ -272,6 +273,15 @@ class ExplorerState(HasTraits):
             if isinstance(value, (str, os.PathLike)) and str(value):
                 return str(value)
         return type(self.model).__name__
+
+    def _warm_up(self) -> None:
+        try:
+            _import_capture()
+        except Exception as error:  # sampling will report it again, with its context
+            self.log_message(f"loading the capture pipeline failed: {type(error).__name__}: {error}")
+        with self._lock:
+            if self.status == "loading the capture pipeline":
+                self.status = "ready"
 
     # ---- light ----------------------------------------------------------------------------
 
