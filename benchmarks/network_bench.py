@@ -1,6 +1,6 @@
 """U-Net speed on this machine's CPU: the paper forward and small-preset training rates.
 
-    python benchmarks/network_bench.py paper [--size 256] [--repeats 2] [--compile]
+    python benchmarks/network_bench.py paper [--size 256] [--repeats 2] [--compat]
     python benchmarks/network_bench.py train [--presets small,tiny] [--size 128] [--batch 8]
     python benchmarks/network_bench.py flops
 
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from contextlib import contextmanager
 
@@ -63,7 +64,7 @@ def forward_flops(config: UNetConfig, size: int, batch: int = 1, *, reference: b
     return counter.get_total_flops()
 
 
-def paper_forward(size: int = 256, repeats: int = 2, *, compile: bool = False, num_threads: int | None = 2,
+def paper_forward(size: int = 256, repeats: int = 2, *, num_threads: int | None = 2,
                   compat: bool = False, seed: int = 0) -> dict:
     """Time the paper preset (16 inputs), batch 1, fp32, no_grad, channels-last.
 
@@ -79,26 +80,18 @@ def paper_forward(size: int = 256, repeats: int = 2, *, compile: bool = False, n
         net = UNet(config).eval().to(memory_format=torch.channels_last)
         x = torch.randn(1, 16, size, size).contiguous(memory_format=torch.channels_last)
         t = torch.tensor([500.0])
-        run = net
-        compile_seconds = None
-        if compile:
-            import torch._inductor.config as inductor_config
-
-            inductor_config.freezing = True
-            run = torch.compile(net)
-            compile_seconds = _seconds(lambda: run(x, t))
-        first = _seconds(lambda: run(x, t))
+        first = _seconds(lambda: net(x, t))
         rates, seconds = [sgemm_rate()], []
         for _ in range(repeats):
-            seconds.append(_seconds(lambda: run(x, t)))
+            seconds.append(_seconds(lambda: net(x, t)))
             rates.append(sgemm_rate())
     around = [(a + b) / 2 for a, b in zip(rates, rates[1:])]
     return {
-        "preset": "paper", "size": size, "batch": 1, "dtype": "float32", "channels_last": True,
-        "compile": compile, "compat_swapped_heads": compat, "threads": num_threads or torch.get_num_threads(),
+        "preset": "paper", "size": size, "load_average_before": os.getloadavg()[0], "batch": 1, "dtype": "float32", "channels_last": True,
+        "compat_swapped_heads": compat, "threads": num_threads or torch.get_num_threads(),
         "parameters": count_parameters(net),
         "nominal_gflop": nominal / 1e9, "executed_gflop": executed / 1e9,
-        "compile_s": compile_seconds, "first_forward_s": first,
+        "first_forward_s": first,
         "forward_s": seconds, "best_forward_s": min(seconds),
         "sgemm_gflops": rates,
         "nominal_gflops": [nominal / s / 1e9 for s in seconds],
@@ -131,7 +124,7 @@ def training_rate(config: UNetConfig, size: int = 128, batch: int = 8, steps: in
     return {
         "widths": list(config.widths), "attention_levels": list(config.attention_levels),
         "block": config.block, "parameters": count_parameters(net), "size": size, "batch": batch,
-        "step_s": seconds, "samples_per_s": batch / min(seconds),
+        "step_s": seconds, "samples_per_s": batch / min(seconds), "load_average": os.getloadavg()[0],
         "gflop_per_sample_forward": forward_flops(config, size) / 1e9,
     }
 
@@ -141,7 +134,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("what", choices=("paper", "train", "flops"))
     parser.add_argument("--size", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--compile", action="store_true")
     parser.add_argument("--compat", action="store_true", help="time the released swapped-head attention")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--presets", default="small,tiny")
@@ -149,8 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=3)
     args = parser.parse_args(argv)
     if args.what == "paper":
-        result = paper_forward(args.size or 256, args.repeats, compile=args.compile,
-                               num_threads=args.threads, compat=args.compat)
+        result = paper_forward(args.size or 256, args.repeats, num_threads=args.threads, compat=args.compat)
     elif args.what == "train":
         result = {name: training_rate(PRESETS[name], args.size or 128, args.batch, args.steps, args.threads)
                   for name in args.presets.split(",")}

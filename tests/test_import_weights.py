@@ -13,6 +13,7 @@ from safetensors.torch import load_file, save_file
 
 import matview.models as models
 from matview.cli import main
+from matview.diffusion.schedule import sampling_mode
 from matview.diffusion.network import UNet, count_parameters, timestep_embedding
 from matview.weights_import import (
     convert_state_dict,
@@ -95,6 +96,10 @@ def test_imported_checkpoint_records_compat_settings(imported):
     assert config["unet"]["timestep_scale"] == pytest.approx(1e-3)
     assert config["schedule"]["sampler_compat"] == "jax"
     assert config["provenance"]["wrong_heads"] is True
+    # the schedule module samples it like the reference JAX Euler-ancestral; our own models
+    # sample on their zero-SNR training schedule
+    assert sampling_mode(models.load(imported)) == "jax"
+    assert sampling_mode(models.build("tiny", "colocated")) == "matview"
 
 
 def test_no_compat_imports_spatial_attention(tmp_path):

@@ -147,15 +147,17 @@ class UNetConfig:
 
 
 PRESETS: dict[str, UNetConfig] = {
-    # The paper model (DESIGN §5): 256,069,770 parameters with 16 input channels.
+    # The paper model (DESIGN §5): 256,069,770 parameters with 16 input channels. The
+    # released weights use 8-channel heads instead (attention_head_dim=8; see weights_import).
     "paper": UNetConfig(),
-    # Small models that train on a CPU at 128² (figures in the task report / network_bench).
+    # CPU-trainable models for 128² (benchmarks/network_bench.py train): 4 levels, 128² → 16²,
+    # the paper's blocks; attention at 32² and 16² (small) or only 16² (tiny) and in the middle.
     "small": UNetConfig(
-        widths=(32, 64, 128, 128), attention_levels=(2,), attention_heads=4,
+        widths=(32, 64, 128, 128), attention_levels=(2, 3), attention_heads=4,
         norm_groups=8, time_channels=32, time_embed_dim=128,
     ),
     "tiny": UNetConfig(
-        widths=(16, 32, 64, 64), attention_levels=(2,), attention_heads=2,
+        widths=(16, 32, 64, 64), attention_levels=(3,), attention_heads=2,
         norm_groups=8, time_channels=16, time_embed_dim=64,
     ),
 }
@@ -180,20 +182,44 @@ def _channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
-def pointwise(x: torch.Tensor, conv: nn.Conv2d, extra_bias: torch.Tensor | None = None) -> torch.Tensor:
-    """1×1 `conv` of x (B, C, H, W) as one matrix product over channels-last pixels (plus
-    `extra_bias` (out,) if given). Returns channels-last (B, out, H, W)."""
-    bias = conv.bias if extra_bias is None else conv.bias + extra_bias
-    return F.linear(x.permute(0, 2, 3, 1), conv.weight.flatten(1), bias).permute(0, 3, 1, 2)
+def _onednn_linear_available() -> bool:
+    try:
+        torch.ops.mkldnn._linear_pointwise.binary  # noqa: B018 (probe)
+    except (AttributeError, RuntimeError):
+        return False
+    return torch.backends.mkldnn.is_available()
 
 
-def pointwise_accumulate(out: torch.Tensor, x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
-    """out += 1×1 `conv` of x without its bias, in place inside the matrix product;
-    out (B, O, H, W) must be a channels-last tensor of our own (not a view of an input)."""
-    flat_out = out.permute(0, 2, 3, 1).view(-1, out.shape[1])
-    flat_x = x.permute(0, 2, 3, 1).reshape(-1, x.shape[1])
-    flat_out.addmm_(flat_x, conv.weight.flatten(1).t())
+# oneDNN's matmul runs the tall-skinny (pixels × channels) products of this network faster
+# than the BLAS sgemm behind F.linear on CPU; it has no autograd, so it serves inference only.
+ONEDNN_LINEAR = _onednn_linear_available()
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+           residual: torch.Tensor | None = None) -> torch.Tensor:
+    """x (..., I) @ weight (O, I).T + bias (+ residual (..., O)) -> (..., O), contiguous."""
+    if ONEDNN_LINEAR and not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.float32:
+        flat = x.reshape(-1, x.shape[-1])
+        if residual is None:
+            out = torch.ops.mkldnn._linear_pointwise(flat, weight, bias, "none", [], "")
+        else:
+            out = torch.ops.mkldnn._linear_pointwise.binary(
+                flat, residual.reshape(flat.shape[0], -1), weight, bias, "add")
+        return out.view(*x.shape[:-1], weight.shape[0])
+    out = F.linear(x, weight, bias)
+    if residual is not None:
+        out += residual
     return out
+
+
+def pointwise(x: torch.Tensor, conv: nn.Conv2d, *, bias: torch.Tensor | None = None,
+              residual: torch.Tensor | None = None) -> torch.Tensor:
+    """1×1 `conv` of x (B, C, H, W) as one matrix product over channels-last pixels, with
+    `bias` in place of the conv's if given, plus `residual` (B, O, H, W) if given.
+    Returns channels-last (B, O, H, W)."""
+    out = linear(x.permute(0, 2, 3, 1), conv.weight.flatten(1), conv.bias if bias is None else bias,
+                 None if residual is None else residual.permute(0, 2, 3, 1))
+    return out.permute(0, 3, 1, 2)
 
 
 def group_norm(config: UNetConfig, channels: int) -> nn.GroupNorm:
@@ -233,13 +259,8 @@ class ConvNextBlock(nn.Module):
         h += self.time_proj(temb)[:, :, None, None]
         h = _group_norm(h, self.norm)
         h = _activate_(pointwise(h, self.expand), self.activation)
-        if self.shortcut is None:
-            out = pointwise(h, self.project)
-            out += x
-            return out
-        # shortcut(x) + project(h): one GEMM accumulates into the other, biases folded
-        out = pointwise(x, self.shortcut, extra_bias=self.project.bias)
-        return pointwise_accumulate(out, h, self.project)
+        skip = x if self.shortcut is None else pointwise(x, self.shortcut)
+        return pointwise(h, self.project, residual=skip)
 
 
 class ResNetBlock(nn.Module):
@@ -288,7 +309,7 @@ class SelfAttention(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, h, w = x.shape
         tokens = _group_norm(x, self.norm).permute(0, 2, 3, 1).reshape(b, h * w, c)
-        q, k, v = (proj(tokens).view(b, h * w, self.heads, c // self.heads)
+        q, k, v = (linear(tokens, proj.weight, proj.bias).view(b, h * w, self.heads, c // self.heads)
                    for proj in (self.to_q, self.to_k, self.to_v))
         if self.swapped_heads:
             # (B, pixels, heads, d): SDPA attends over the heads axis, per pixel. The released
@@ -298,9 +319,8 @@ class SelfAttention(nn.Module):
             out = F.scaled_dot_product_attention(
                 q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
             ).transpose(1, 2)
-        out = self.to_out(out.reshape(b, h, w, c)).permute(0, 3, 1, 2)
-        out += x
-        return out
+        out = linear(out.reshape(b, h, w, c), self.to_out.weight, self.to_out.bias, residual=x.permute(0, 2, 3, 1))
+        return out.permute(0, 3, 1, 2)
 
 
 class Downsample(nn.Module):
