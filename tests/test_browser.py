@@ -67,8 +67,9 @@ def test_open_run_sample_drag_pick(tmp_path, tiny_model):
             assert len(before) == 2 * 32 * 32 * 4                   # one strip: both cards' 32² images
             lab_tools.drag(page, image, [(0.5, 0.5), (0.85, 0.3), (0.95, 0.1)])
             wait_until(lambda: lab_tools.card_pixels(page) != before, 20, "the card image to change")
-            azimuth = float(page.locator(".matview-azimuth .widget-readout").inner_text())
-            assert 20 < azimuth < 70, azimuth                        # the light leans to the upper right
+            readout = page.locator(".matview-azimuth .widget-readout")
+            wait_until(lambda: 20 < float(readout.inner_text()) < 70, 10,   # the light leans to the upper right
+                       "the azimuth slider to follow the drag")
 
             card = page.locator(".matview-card").first
             seed = int(next(c for c in card.get_attribute("class").split() if c.startswith("matview-seed-"))[13:])
@@ -77,6 +78,7 @@ def test_open_run_sample_drag_pick(tmp_path, tiny_model):
             picks = wait_until(lambda: lab_tools.picks_in(database), 20, "the pick in the database")
         except Exception:
             page.screenshot(path=str(tmp_path / "failure.png"))
+            print(f"screenshot: {tmp_path / 'failure.png'}\nexplorer log:\n{lab_tools.log_text(page)}")
             print(lab_tools.server_log(jupyter_root))
             raise
     assert [pick[1] for pick in picks] == [seed]
