@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import io
 import threading
 import time
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from matview.app.frames import FrameLoop
 from matview.app.imaging import decode_data_url
@@ -238,3 +240,31 @@ def test_frames_wait_for_the_browser_to_acknowledge(app, monkeypatch):
     time.sleep(0.3)
     assert app.frames_sent - start == FRAMES_IN_FLIGHT + 1        # coalesced: one frame for the last position
     assert app._frame_link.source == (app._frame_out, "value") and app._frame_link.target == (app._frame_in, "value")
+
+
+def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
+    import datetime
+
+    state = app.state
+    data = (tmp_path / "flash.png").read_bytes()
+    app.upload.value = ({"name": "phone shot.png", "type": "image/png", "size": len(data), "content": memoryview(data),
+                         "last_modified": datetime.datetime.now(datetime.timezone.utc)},)
+    uploaded = tmp_path / "matview-uploads" / "phone shot.png"
+    assert state.photos == [str(uploaded)] and uploaded.read_bytes() == data
+    assert app.photo_path.value == str(uploaded)
+    app.show_input.value = True
+    assert state.show_input and app.input_box.layout.display == ""
+    shown = np.asarray(Image.open(io.BytesIO(bytes(app.input_image.value))).convert("RGB"))
+    assert shown.shape == (256, 256, 3)
+
+    assert "no picks" in app.stats.value
+    state.start_sampling()
+    assert state.wait(10)
+    best = state.ordered_cards()[0]
+    app._card_views[best.seed].pick_button.click()
+    assert state.selection == best.seed and "matview-picked" in app._card_views[best.seed].box._dom_classes
+    assert "100%" in app.stats.value                                 # the one pick was rank 1
+    wait_for(lambda: bool(app.preview_image.value), timeout=60)
+    preview = np.asarray(Image.open(io.BytesIO(bytes(app.preview_image.value))).convert("RGB"))
+    assert preview.shape == (240, 320, 3) and app.preview_image.layout.display == ""
+    assert "under the current light" in app.preview_status.value

@@ -1,9 +1,10 @@
 """The explorer's ipywidgets view: builds widgets and binds them to an `ExplorerState`.
 
 All card images come from one `FrameLoop` thread that owns the moderngl renderer: it uploads
-the replicates when their maps change, relights them under the shared point light, encodes
-and pushes the images at most `fps` times a second (ipywidgets has no back-pressure, so
-sending more only delays the newest frame). Every widget carries a `matview-*` CSS class.
+the replicates when their maps change, relights them under the shared point light and sends
+one strip image per row of cards (`matview.app.cards`), at most `fps` times a second and never
+far ahead of the browser (see "Flow control" below). Every widget carries a `matview-*` CSS
+class (matview-sample, matview-cancel, matview-card, matview-card-image, matview-pick, ...).
 """
 
 from __future__ import annotations
@@ -263,7 +264,7 @@ class Explorer(widgets.VBox):
             return
         try:
             stats = self.state.stats()
-        except Exception:
+        except Exception:  # already in the log (ExplorerState.stats logs its errors)
             return
         self.stats.value = _stats_html(stats)
 
