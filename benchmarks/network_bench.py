@@ -37,18 +37,25 @@ def threads(count: int | None):
         torch.set_num_threads(before)
 
 
-def sgemm_rate(n: int = 2048, repeats: int = 3) -> float:
-    """Best fp32 n×n×n matmul rate over `repeats` runs, GFLOP/s."""
+def sgemm_rate(n: int = 2048, repeats: int = 3) -> dict:
+    """fp32 n×n×n matmul rate, best of `repeats` runs: {"gflops": per wall second,
+    "gflops_per_cpu_s": per second of this process's CPU time}."""
     a, b = torch.randn(n, n), torch.randn(n, n)
     a @ b
-    best = min(_seconds(lambda: a @ b) for _ in range(repeats))
-    return 2 * n**3 / best / 1e9
+    runs = [_timed(lambda: a @ b) for _ in range(repeats)]
+    flop = 2 * n**3 / 1e9
+    return {"gflops": flop / min(w for w, _ in runs), "gflops_per_cpu_s": flop / min(c for _, c in runs)}
+
+
+def _timed(fn) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process) of fn()."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 def _seconds(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
+    return _timed(fn)[0]
 
 
 def forward_flops(config: UNetConfig, size: int, batch: int = 1, *, reference: bool = True) -> int:
@@ -72,6 +79,7 @@ def paper_forward(size: int = 256, repeats: int = 2, *, num_threads: int | None 
     counts and the achieved fractions (nominal and executed FLOP/s over the sgemm rate).
     """
     keep_large_allocations()
+    load_before = os.getloadavg()[0]
     config = PRESETS["paper"].replace(in_channels=16, compat_swapped_heads=compat)
     nominal = forward_flops(config, size, reference=True)
     executed = forward_flops(config, size, reference=False)
@@ -81,22 +89,29 @@ def paper_forward(size: int = 256, repeats: int = 2, *, num_threads: int | None 
         x = torch.randn(1, 16, size, size).contiguous(memory_format=torch.channels_last)
         t = torch.tensor([500.0])
         first = _seconds(lambda: net(x, t))
-        rates, seconds = [sgemm_rate()], []
+        rates, runs = [sgemm_rate()], []
         for _ in range(repeats):
-            seconds.append(_seconds(lambda: net(x, t)))
+            runs.append(_timed(lambda: net(x, t)))
             rates.append(sgemm_rate())
-    around = [(a + b) / 2 for a, b in zip(rates, rates[1:])]
+    seconds = [wall for wall, _ in runs]
+    # sgemm rate around each forward (mean of the runs before and after it)
+    around = [(a["gflops"] + b["gflops"]) / 2 for a, b in zip(rates, rates[1:])]
+    around_cpu = [(a["gflops_per_cpu_s"] + b["gflops_per_cpu_s"]) / 2 for a, b in zip(rates, rates[1:])]
     return {
-        "preset": "paper", "size": size, "load_average_before": os.getloadavg()[0], "batch": 1, "dtype": "float32", "channels_last": True,
+        "preset": "paper", "size": size, "batch": 1, "dtype": "float32", "channels_last": True,
         "compat_swapped_heads": compat, "threads": num_threads or torch.get_num_threads(),
+        "load_average_before": load_before, "load_average_after": os.getloadavg()[0],
         "parameters": count_parameters(net),
         "nominal_gflop": nominal / 1e9, "executed_gflop": executed / 1e9,
         "first_forward_s": first,
-        "forward_s": seconds, "best_forward_s": min(seconds),
-        "sgemm_gflops": rates,
+        "forward_s": seconds, "forward_cpu_s": [cpu for _, cpu in runs], "best_forward_s": min(seconds),
+        "sgemm_gflops": [r["gflops"] for r in rates],
+        "sgemm_gflops_per_cpu_s": [r["gflops_per_cpu_s"] for r in rates],
         "nominal_gflops": [nominal / s / 1e9 for s in seconds],
         "nominal_fraction_of_sgemm": [nominal / s / 1e9 / r for s, r in zip(seconds, around)],
         "executed_fraction_of_sgemm": [executed / s / 1e9 / r for s, r in zip(seconds, around)],
+        # the same ratio per CPU second: insensitive to how much of the machine others take
+        "nominal_fraction_of_sgemm_cpu": [nominal / c / 1e9 / r for (_, c), r in zip(runs, around_cpu)],
     }
 
 
@@ -120,11 +135,17 @@ def training_rate(config: UNetConfig, size: int = 128, batch: int = 8, steps: in
             optimiser.step()
 
         step()
-        seconds = [_seconds(step) for _ in range(steps)]
+        sgemm = sgemm_rate()
+        runs = [_timed(step) for _ in range(steps)]
     return {
         "widths": list(config.widths), "attention_levels": list(config.attention_levels),
         "block": config.block, "parameters": count_parameters(net), "size": size, "batch": batch,
-        "step_s": seconds, "samples_per_s": batch / min(seconds), "load_average": os.getloadavg()[0],
+        "threads": num_threads or torch.get_num_threads(), "load_average": os.getloadavg()[0],
+        "step_s": [wall for wall, _ in runs], "step_cpu_s": [cpu for _, cpu in runs],
+        "samples_per_s": batch / min(wall for wall, _ in runs),
+        # what the step would take with the cores to itself: CPU seconds / threads
+        "samples_per_s_if_unshared": batch * (num_threads or torch.get_num_threads()) / min(c for _, c in runs),
+        "sgemm_gflops": sgemm["gflops"], "sgemm_gflops_per_cpu_s": sgemm["gflops_per_cpu_s"],
         "gflop_per_sample_forward": forward_flops(config, size) / 1e9,
     }
 

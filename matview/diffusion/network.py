@@ -390,10 +390,15 @@ class Upsample(nn.Module):
         # (B, 4·O, H+1, W+1): block (a, b) at position (i + a, j + b) is output (2i + a, 2j + b)
         y = F.conv2d(_channels_last(x), kernel, bias, padding=1).permute(0, 2, 3, 1)
         y = y.reshape(b, h + 1, w + 1, 2, 2, out_channels)
-        sb, sh, sw, sa, sbb, so = y.stride()
-        interleaved = y.as_strided((b, h, 2, w, 2, out_channels), (sb, sh, sh + sa, sw, sw + sbb, so))
-        out = interleaved.contiguous().view(b, 2 * h, 2 * w, out_channels)
-        return out.permute(0, 3, 1, 2)
+        if torch.is_grad_enabled():
+            # slices and a stack: cheap to differentiate (an as_strided backward is not)
+            parts = torch.stack([y[:, a:a + h, bb:bb + w, a, bb] for a in (0, 1) for bb in (0, 1)], 3)
+            out = parts.view(b, h, w, 2, 2, out_channels).permute(0, 1, 3, 2, 4, 5)
+        else:
+            # one gather: output (2i + a, 2j + b) is y[i + a, j + b, a, b]
+            sb, sh, sw, sa, sbb, so = y.stride()
+            out = y.as_strided((b, h, 2, w, 2, out_channels), (sb, sh, sh + sa, sw, sw + sbb, so))
+        return out.reshape(b, 2 * h, 2 * w, out_channels).permute(0, 3, 1, 2)
 
 
 def timestep_embedding(t: torch.Tensor, channels: int, max_period: float) -> torch.Tensor:
