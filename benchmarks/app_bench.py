@@ -18,7 +18,8 @@ Two figures, both taken with page JavaScript in the browser:
   per shown frame, from /proc. Unlike the rates it does not depend on what else the machine
   runs: on an idle 2-core machine about 2000 / cpu_ms_per_frame frames per second fit.
 The model is a freshly built (untrained) `--preset` network saved to a temporary folder: the
-timings depend on its size, not on its training. Prints JSON.
+timings depend on its size, not on its training. JupyterLab, its kernel and chromium run as in
+tests/test_browser.py (hermetic Jupyter folders, OMP_NUM_THREADS=1 unless set). Prints JSON.
 """
 
 from __future__ import annotations
