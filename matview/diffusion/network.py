@@ -212,12 +212,10 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
     return out
 
 
-def pointwise(x: torch.Tensor, conv: nn.Conv2d, *, bias: torch.Tensor | None = None,
-              residual: torch.Tensor | None = None) -> torch.Tensor:
-    """1×1 `conv` of x (B, C, H, W) as one matrix product over channels-last pixels, with
-    `bias` in place of the conv's if given, plus `residual` (B, O, H, W) if given.
-    Returns channels-last (B, O, H, W)."""
-    out = linear(x.permute(0, 2, 3, 1), conv.weight.flatten(1), conv.bias if bias is None else bias,
+def pointwise(x: torch.Tensor, conv: nn.Conv2d, residual: torch.Tensor | None = None) -> torch.Tensor:
+    """1×1 `conv` of x (B, C, H, W) as one matrix product over channels-last pixels, plus
+    `residual` (B, O, H, W) if given. Returns channels-last (B, O, H, W)."""
+    out = linear(x.permute(0, 2, 3, 1), conv.weight.flatten(1), conv.bias,
                  None if residual is None else residual.permute(0, 2, 3, 1))
     return out.permute(0, 3, 1, 2)
 
