@@ -194,6 +194,15 @@ def test_configs_that_do_not_fit_are_rejected(tmp_path, changes, message):
         import_weights(src, tmp_path / "out")
 
 
+def test_missing_config_key_is_named(tmp_path):
+    src = _copy_tiny(tmp_path)
+    config = json.loads((src / "config.json").read_text())
+    del config["layers_per_block"]
+    (src / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="config.json: missing key 'layers_per_block'"):
+        import_weights(src, tmp_path / "out")
+
+
 def test_missing_key_is_named(tmp_path):
     src = _copy_tiny(tmp_path)
     tensors = load_file(src / "diffusion_pytorch_model.safetensors")
