@@ -12,7 +12,8 @@ Two figures, both taken with page JavaScript in the browser:
   image, see matview.app.cards) while the light is dragged
   continuously over the cards for `--drag-seconds` (button-held mousemove events dispatched by
   page JS at `--pointer-rate` per second, like a real mouse; Playwright's own mouse needs a
-  round trip per move); goal ≥ 15. The view paces frames at 30 fps: that is the ceiling.
+  round trip per move); goal ≥ 15. The view forwards at most 20 pointer events a second
+  (matview.app.cards.POINTER_THROTTLE_MS) and paces frames at 30 fps: 20 is the ceiling.
   `orbit_fps` is the same with the light orbiting by itself (no pointer events).
 * cpu_ms_per_frame: CPU time of all processes involved (kernel, JupyterLab server, chromium)
   per shown frame, from /proc. Unlike the rates it does not depend on what else the machine

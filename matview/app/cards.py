@@ -19,7 +19,10 @@ from matview.app import imaging
 from matview.app.state import ReplicateCard
 
 CARD_PIXELS = 192
-POINTER_THROTTLE_MS = 33  # one light move per frame at 30 fps: each event is a kernel request
+# At most 20 light moves a second while dragging. Each pointer event is a kernel request, and
+# JupyterLab redraws its kernel-status toolbar twice per request: on a busy 2-core machine a
+# 50 ms throttle showed more frames during a drag than 33 ms did (15.7/12.9 vs 12.0/4.8 fps).
+POINTER_THROTTLE_MS = 50
 CSS = f"""
 <style>
 .matview-card-row {{ gap: 0; margin: 0; }}
