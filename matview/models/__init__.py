@@ -135,26 +135,20 @@ class MatviewModel(nn.Module):
                  provenance: dict[str, Any] | None = None):
         super().__init__()
         self.unet = unet
-        self.config = CheckpointConfig(
-            unet=unet.config, variant=variant,
-            schedule={**default_schedule(), **(schedule or {})}, provenance=dict(provenance or {}),
-        )
+        self.variant = variant
+        self.schedule = {**default_schedule(), **(schedule or {})}
+        self.provenance = dict(provenance or {})
+        _ = self.config  # raises if the variant does not fit the U-Net's input channels
 
     @property
-    def variant(self) -> str:
-        return self.config.variant
+    def config(self) -> CheckpointConfig:
+        """What save() writes: the U-Net config, variant, schedule and provenance."""
+        return CheckpointConfig(unet=self.unet.config, variant=self.variant,
+                                schedule=self.schedule, provenance=self.provenance)
 
     @property
     def condition_channels(self) -> int:
-        return self.config.condition_channels
-
-    @property
-    def schedule(self) -> dict[str, Any]:
-        return self.config.schedule
-
-    @property
-    def provenance(self) -> dict[str, Any]:
-        return self.config.provenance
+        return VARIANTS[self.variant]
 
     def forward(self, x: torch.Tensor, t: torch.Tensor | float, cond: torch.Tensor | None = None) -> torch.Tensor:
         k = self.condition_channels
