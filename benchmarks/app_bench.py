@@ -81,52 +81,33 @@ JS_KERNEL_EXEC = """(code) => window.jupyterapp.shell.currentWidget.sessionConte
 
 
 def descendants_cpu_by_process() -> dict[str, float]:
-    """CPU seconds of every process below this one, by pid and command name."""
+    """User + system CPU seconds of every process below this one (the JupyterLab server, its
+    kernel, Playwright's driver and chromium), keyed by "pid command", from /proc."""
     children: dict[int, list[int]] = {}
     stats: dict[int, tuple[str, list[str]]] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             try:
                 text = open(f"/proc/{entry}/stat").read()
-                cmd = open(f"/proc/{entry}/cmdline").read().replace("\0", " ")[:80]
+                command = open(f"/proc/{entry}/cmdline").read().replace("\0", " ")[:80]
             except OSError:
                 continue
             fields = text[text.rindex(")") + 2:].split()
-            stats[int(entry)] = (cmd, fields)
+            stats[int(entry)] = (command, fields)
             children.setdefault(int(fields[1]), []).append(int(entry))
-    out, stack = {}, list(children.get(os.getpid(), []))
+    seconds, stack = {}, list(children.get(os.getpid(), []))
     while stack:
         pid = stack.pop()
         if pid in stats:
-            cmd, fields = stats[pid]
-            out[f"{pid} {cmd}"] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            command, fields = stats[pid]
+            seconds[f"{pid} {command}"] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
         stack.extend(children.get(pid, []))
-    return out
+    return seconds
 
 
 def descendants_cpu_seconds() -> float:
-    """User + system CPU seconds of every process below this one (the JupyterLab server, its
-    kernel, Playwright's driver and chromium), from /proc: a figure other users' load does not
-    change, unlike wall-clock rates."""
-    children: dict[int, list[int]] = {}
-    stats: dict[int, list[str]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                text = open(f"/proc/{entry}/stat").read()
-            except OSError:
-                continue
-            fields = text[text.rindex(")") + 2:].split()
-            stats[int(entry)] = fields
-            children.setdefault(int(fields[1]), []).append(int(entry))
-    ticks, stack = 0, list(children.get(os.getpid(), []))
-    while stack:
-        pid = stack.pop()
-        fields = stats.get(pid)
-        if fields:
-            ticks += int(fields[11]) + int(fields[12])
-        stack.extend(children.get(pid, []))
-    return ticks / os.sysconf("SC_CLK_TCK")
+    """Total CPU seconds below this process: a figure other users' load does not change, unlike wall-clock rates."""
+    return sum(descendants_cpu_by_process().values())
 
 
 def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, steps: int = 8,
@@ -167,20 +148,24 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
             first = page.evaluate("() => window.__matview.firstPreview - window.__matview.click")
             log = lab_tools.log_text(page)
             kernel_first = float(log.split("first live estimate after ")[1].split()[0])
-            counter = workdir / "frames-pushed.txt"
-            kernel_frames = lambda: (page.evaluate(JS_KERNEL_EXEC, f"open({str(counter)!r}, 'w').write(repr((app.frames_sent, app.frames_acked, app.frame_stats['waited_s'], app.frame_stats['drawn_s'])))")  # noqa: E731
-                                     or eval(counter.read_text()))
-            cpu_before = descendants_cpu_seconds()
+            counter = workdir / "frames-pushed.json"
+            kernel_code = (f"import json; open({str(counter)!r}, 'w').write(json.dumps([app.frames_sent, "
+                           "app.frames_acked, app.frame_stats['waited_s'], app.frame_stats['drawn_s']]))")
+
+            def kernel_frames() -> list:
+                page.evaluate(JS_KERNEL_EXEC, kernel_code)
+                return json.loads(counter.read_text())
+
             by_before = descendants_cpu_by_process()
             pushed_before = kernel_frames()
             loads, elapsed_ms, moves = page.evaluate(JS_DRAG, {"seconds": drag_seconds, "rate": pointer_rate})
             pushed_after = kernel_frames()
-            cpu = descendants_cpu_seconds() - cpu_before
             by_after = descendants_cpu_by_process()
-            if os.environ.get("MATVIEW_BENCH_DEBUG"):
+            cpu = sum(by_after.values()) - sum(by_before.get(key, 0.0) for key in by_after)
+            if os.environ.get("MATVIEW_BENCH_DEBUG"):  # CPU seconds of each process during the drag
                 for key in by_after:
                     print(round(by_after[key] - by_before.get(key, 0.0), 2), key, file=sys.stderr)
-            pushed, acked, waited, drawn = (after - before for after, before in zip(pushed_after, pushed_before))
+            pushed, _, waited, drawn = (after - before for after, before in zip(pushed_after, pushed_before))
             figures = {
                 "preset": preset, "seeds": seeds, "resolution": resolution, "steps": steps,
                 "first_preview_s": round(first / 1000.0, 3),
@@ -189,9 +174,8 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
                 "pointer_events_per_s": round(moves / (elapsed_ms / 1000.0), 1),
                 "card_image_loads": loads,
                 "frames_pushed_per_s": round(pushed / (elapsed_ms / 1000.0), 1),
-                "frames_acked_per_s": round(acked / (elapsed_ms / 1000.0), 1),
                 "kernel_ms_per_frame": round(1000 * drawn / max(pushed, 1), 1),
-                "cpu_ms_per_frame": round(1000 * cpu / max(acked, 1), 1),
+                "cpu_ms_per_frame": round(1000 * cpu / max(loads / strips, 1), 1),
                 "cpu_cores_busy": round(cpu / (elapsed_ms / 1000.0), 2),
                 "load_average_1min": os.getloadavg()[0],
                 "kernel_ms_waiting_per_frame": round(1000 * waited / max(pushed, 1), 1),
