@@ -361,8 +361,9 @@ class ExplorerState(HasTraits):
             settings = dict(variant=self.variant, seeds=seeds, steps=steps, model=self.model,
                             camera_distance=self.camera_distance, resolution=self.resolution,
                             batch_size=self.batch_size, device=self.device)
+            cards = {card.seed: card for card in self.cards}
             thread = threading.Thread(target=self._run, name=f"matview-capture-{run_id}", daemon=True,
-                                      args=(run_id, cancel, previous, photos, settings, time.perf_counter()))
+                                      args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter()))
             self._thread = thread
         self.log_message(f"sampling seeds {seeds[0]}..{seeds[-1]} with model {self.model_id}, {steps} steps")
         thread.start()
@@ -384,10 +385,9 @@ class ExplorerState(HasTraits):
         return True
 
     def _run(self, run_id: int, cancel: threading.Event, previous: threading.Thread | None,
-             photos: list[Path], settings: dict, started: float) -> None:
+             cards: dict[int, ReplicateCard], photos: list[Path], settings: dict, started: float) -> None:
         if previous is not None:
             previous.join()
-        cards = {card.seed: card for card in self.cards}
 
         def on_step(info: dict) -> None:
             if cancel.is_set():
