@@ -293,3 +293,16 @@ def test_sigterm_finishes_the_step_checkpoints_and_a_rerun_continues(tmp_path):
     run(tmp_path / "stopped", 6, checkpoint_every=100)
     run(tmp_path / "straight", 6, checkpoint_every=100)
     assert_bit_equal(final_state(tmp_path / "stopped")["network"], final_state(tmp_path / "straight")["network"])
+
+
+def test_resume_and_export_rebuild_the_recorded_network_when_the_preset_changes(tmp_path, monkeypatch):
+    from matview import models
+    from matview.diffusion import network
+
+    run(tmp_path / "run", 2, unet_overrides={"widths": [16, 32, 32, 64]})
+    recorded = json.loads((tmp_path / "run" / "run.json").read_text())["unet"]
+    assert recorded["widths"] == [16, 32, 32, 64]
+    monkeypatch.setitem(network.PRESETS, "tiny", network.PRESETS["tiny"].replace(widths=(8, 16, 16, 16)))
+    assert run(tmp_path / "run", 3, unet_overrides={"widths": [16, 32, 32, 64]})["step"] == 3
+    exported = models.load(loop.export_ema(tmp_path / "run", tmp_path / "model"))
+    assert list(exported.unet.config.widths) == [16, 32, 32, 64]

@@ -47,6 +47,7 @@ def training_loop(
     data: DataSpec,
     max_steps: int,
     model_preset: str = "small",
+    unet_overrides: dict | None = None,
     variant: str = "unconditional",
     init_from: str | Path | None = None,
     batch_size: int = 32,
@@ -78,7 +79,9 @@ def training_loop(
             keywords and returning an iterator of {"x0": (b,10,H,W) model space,
             "cond": (b,k,H,W) or None} with state_dict()/load_state_dict().
         max_steps: optimiser steps to reach (a resumed run stops there too).
-        model_preset: network preset name (`matview.diffusion.network.PRESETS`).
+        model_preset: network preset name (`matview.diffusion.network.PRESETS`);
+            unet_overrides: UNetConfig fields to override in it. run.json records the resolved network, and a
+            resumed run or an export rebuilds that one, whatever the presets say by then.
         variant: "unconditional", "colocated", "natural" or "flash-no-flash".
         init_from: start a fresh run from these weights: a matview checkpoint (folder or
             embedded name) or another training run folder (its EMA). A backbone is widened
@@ -124,6 +127,7 @@ def training_loop(
             data=data,
             max_steps=max_steps,
             model_preset=model_preset,
+            unet_overrides=dict(unet_overrides or {}),
             variant=variant,
             init_from=init_from,
             batch_size=batch_size,
@@ -147,16 +151,28 @@ def training_loop(
         distributed.stop(processes)
 
 
-def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, model_preset, variant,
+def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, model_preset, unet_overrides, variant,
            init_from, batch_size, lr, warmup_steps, weight_decay, adam_betas, ema_half_life_samples,
            ema_rampup, grad_clip, checkpoint_every, keep_checkpoints, log_every, seed,
            precision, progress, config, command) -> dict:
     device = processes.device
     resume_from = checkpoint.latest_checkpoint(run_dir)
+    _seed_everything(seed)  # every rank builds the same initial network
+    if resume_from is not None:
+        saved = _read_json(run_dir / RUN_FILE)
+        model = _run_network(saved)
+        _warn_if_not_preset(processes, model, model_preset, unet_overrides, f"{run_dir} (resumed)")
+    else:
+        model = _initial_model(model_preset, unet_overrides, variant, init_from)
+        if init_from is not None:
+            _warn_if_not_preset(processes, model, model_preset, unet_overrides, f"init_from {init_from}")
     run_record = {
         "model_preset": model_preset,
+        "unet_overrides": unet_overrides,
+        "unet": model.unet.config.to_dict(),
         "variant": variant,
         "init_from": None if init_from is None else str(init_from),
+        "init_provenance": None if init_from is None or resume_from is not None else model.provenance,
         "batch_size": batch_size,
         "seed": seed,
         "world_size": processes.world_size,
@@ -168,8 +184,6 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
     elif processes.is_main:
         _write_json_atomic(run_dir / RUN_FILE, run_record)
 
-    _seed_everything(seed)  # every rank builds the same initial network
-    model = _initial_model(model_preset, variant, None if resume_from is not None else init_from)
     network = model.to(device).train()
     alphas_cumprod = _training_alphas_cumprod(network).to(device)
     ema = EMA(network, half_life_samples=ema_half_life_samples, rampup=ema_rampup)
@@ -328,7 +342,7 @@ def _ema_model(run_dir: Path):
     if source is None:
         raise ValueError(f"{run_dir}: no checkpoint-*.safetensors; not a training run folder (or not started)")
     record = _read_json(run_dir / RUN_FILE)
-    model = _build(record["model_preset"], record["variant"])
+    model = _run_network(record)
     state = checkpoint.load_checkpoint(source)
     ema = EMA(model, half_life_samples=state["ema"]["half_life_samples"])
     ema.load_state_dict(state["ema"])
@@ -339,27 +353,56 @@ def _ema_model(run_dir: Path):
 # --- the model and the loss (matview's own pieces) ----------------------------------------
 
 
-def _build(preset: str, variant: str) -> nn.Module:
+def _build(preset: str, variant: str, overrides: dict | None = None) -> nn.Module:
     from matview import models
 
-    return models.build(preset, variant)
+    return models.build(preset, variant, **_tuples(overrides or {}))
 
 
-def _initial_model(preset: str, variant: str, init_from: str | Path | None) -> nn.Module:
-    """A fresh model, or `init_from`'s weights widened to `variant` when starting a finetune."""
-    if init_from is None:
-        return _build(preset, variant)
-    from matview import models
+def _run_network(record: dict) -> nn.Module:
+    """A fresh network of the architecture a run.json records (its resolved U-Net config)."""
+    from matview.diffusion.network import UNetConfig
 
+    if "unet" not in record:  # a run.json without the resolved network: its preset as named
+        return _build(record["model_preset"], record["variant"], record.get("unet_overrides"))
+    return _build(UNetConfig.from_dict(record["unet"]), record["variant"])
+
+
+def _tuples(overrides: dict) -> dict:
+    return {key: tuple(value) if isinstance(value, list) else value for key, value in overrides.items()}
+
+
+def _warn_if_not_preset(processes, model: nn.Module, preset: str, overrides: dict | None, what: str) -> None:
+    """Say so when a run's network differs from what preset + overrides give today."""
+    wanted = _build_config(preset, model.variant, overrides)
+    if processes.is_main and wanted is not None and wanted != model.unet.config:
+        differing = [key for key, value in wanted.to_dict().items() if model.unet.config.to_dict()[key] != value]
+        print(f"note: {what} has a network that differs from preset {preset!r} + overrides today in "
+              f"{differing}; training that network as recorded", file=sys.stderr)
+
+
+def _build_config(preset: str, variant: str, overrides: dict | None):
     from matview.diffusion.network import PRESETS
+    from matview.models import SVBRDF_CHANNELS, VARIANTS
+
+    if preset not in PRESETS:
+        return None
+    return PRESETS[preset].replace(in_channels=SVBRDF_CHANNELS + VARIANTS[variant], out_channels=SVBRDF_CHANNELS,
+                                   **_tuples(overrides or {}))
+
+
+def _initial_model(preset: str, overrides: dict | None, variant: str, init_from: str | Path | None) -> nn.Module:
+    """A fresh model, or `init_from`'s weights widened to `variant` when starting a finetune
+    (the finetune keeps init_from's architecture)."""
+    if init_from is None:
+        return _build(preset, variant, overrides)
+    from matview import models
 
     source = Path(init_from)
     if source.is_dir() and checkpoint.latest_checkpoint(source) is not None:
         start = _ema_model(source)[0]
     else:
         start = models.load(init_from)
-    if preset in PRESETS and start.unet.config.replace(in_channels=10) != PRESETS[preset].replace(in_channels=10):
-        raise ValueError(f"init_from {init_from}: its network is not the {preset!r} preset this run trains")
     if start.variant != variant:
         start = models.widen_input(start, variant)
     return start

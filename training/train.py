@@ -21,7 +21,7 @@ import typing
 from training.configs import CONFIGS, TrainingConfig, resolve_config
 
 #: fields set through dedicated options, not generated ones
-_SPECIAL = {"name", "description", "data", "adam_betas"}
+_SPECIAL = {"name", "description", "data", "adam_betas", "unet_overrides"}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -36,6 +36,7 @@ class TrainingConfig:
     description: str = _help("what this config trains", "")
     run_dir: str = _help("run folder (checkpoints, logs); default runs/<name>", "")
     model_preset: str = _help("network preset (matview.diffusion.network.PRESETS)", "small")
+    unet_overrides: dict = _help("UNetConfig fields to override in the preset", None, compare=False)
     variant: str = _help("unconditional | colocated | natural | flash-no-flash", "unconditional")
     init_from: str | None = _help("backbone to finetune from: matview model name/folder or run folder", None)
     data: dict = _help("keyword arguments for training.pipeline.TrainingBatches", None,
@@ -61,6 +62,7 @@ class TrainingConfig:
         if not self.run_dir:
             object.__setattr__(self, "run_dir", str(Path("runs") / self.name))
         object.__setattr__(self, "data", dict(self.data or {}))
+        object.__setattr__(self, "unet_overrides", dict(self.unet_overrides or {}))
         object.__setattr__(self, "adam_betas", tuple(self.adam_betas))
 
     def to_dict(self) -> dict:
@@ -101,7 +103,10 @@ def _paper_data(variant: str) -> dict:
     return data
 
 
-_SMALL = dict(model_preset="small", batch_size=8, lr=2e-4, warmup_steps=50, num_threads=2, device="cpu",
+# The shipped small models were trained on the small preset as it stood when their runs began
+# (widths 32-64-96-128, attention only in the middle; the preset has changed since): pinned so
+# these commands keep reproducing them.
+_SMALL = dict(model_preset="small", unet_overrides={"widths": [32, 64, 96, 128], "attention_levels": []}, batch_size=8, lr=2e-4, warmup_steps=50, num_threads=2, device="cpu",
               ema_half_life_samples=10_000, checkpoint_every=10, log_every=1)
 # DESIGN §6: AdamW lr 2e-5 with linear warm-up, batch 32, EMA; backbone 50 epochs, finetunes 19,
 # over the INRIA set (199,068) + 16 crops of 1,877 CC0 maps (30,032): 229,100 samples per epoch.
