@@ -20,7 +20,6 @@ def check_valid(maps: torch.Tensor, size: int) -> None:
     assert maps[9].min() > 0
 
 
-@pytest.mark.skipif(not SHARED_MATERIALS.is_dir(), reason="needs ../shared/data/materials")
 def test_shared_materials_load_as_is():
     folder = MaterialFolder(SHARED_MATERIALS, 32)
     expected = sorted(p.name for p in SHARED_MATERIALS.iterdir() if p.is_dir())

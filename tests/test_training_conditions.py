@@ -127,7 +127,6 @@ def test_procedural_sky_is_a_valid_environment():
         assert envmap.radiance.min() >= 0 and envmap.radiance.max() > 0.1
 
 
-@pytest.mark.skipif(not SHARED_ENVMAPS.is_dir(), reason="needs ../shared/data/envmaps")
 def test_environment_map_folder_from_settings(materials):
     envmaps = load_environment_maps(SHARED_ENVMAPS)
     assert len(envmaps) == len(list(SHARED_ENVMAPS.rglob("*.exr")))
