@@ -5,7 +5,7 @@ of each area); this module only calls them, each guarded, and adds the machine d
 
 | name     | module                     | figures |
 |----------|----------------------------|---------|
-| network  | benchmarks.network_bench   | forward time per preset at 256², GFLOP/s, fp32 matmul rate, fraction |
+| network  | benchmarks.network_bench   | paper forward time at 256², GFLOP/s, fp32 matmul rate, fraction |
 | render   | benchmarks.render_bench    | torch dome render time, GL live-relight fps (and GL dome time) |
 | capture  | benchmarks.capture_bench   | 10-replicate × 20-step capture time, end to end |
 | data     | benchmarks.data_bench      | data-pipeline samples/s |
@@ -123,7 +123,7 @@ def _app(module: ModuleType, quick: bool) -> Any:
 
 
 MEASUREMENTS: tuple[Measurement, ...] = (
-    Measurement("network", "benchmarks.network_bench", "forward time per preset at 256², GFLOP/s vs the fp32 matmul rate", _network),
+    Measurement("network", "benchmarks.network_bench", "paper forward time at 256², GFLOP/s vs the fp32 matmul rate", _network),
     Measurement("render", "benchmarks.render_bench", "torch dome render time, GL relight fps", _render),
     Measurement("capture", "benchmarks.capture_bench", "10-replicate capture time", _capture),
     Measurement("data", "benchmarks.data_bench", "data-pipeline samples/s", _data),

@@ -11,8 +11,8 @@ DESCRIPTION = """\
 Measure the project's performance figures and print them as JSON, with the machine they were
 measured on (CPU model, cores, torch version, device):
 
-  network  forward time per U-Net preset at 256² and achieved GFLOP/s next to the fp32
-           matmul rate measured in the same run
+  network  paper U-Net forward time at 256² and achieved GFLOP/s next to the fp32 matmul
+           rate measured in the same run
   render   torch dome render time, GL live-relight frames per second
   capture  10 replicates × 20 steps capture time, end to end
   data     data-pipeline samples per second
@@ -21,8 +21,9 @@ measured on (CPU model, cores, torch version, device):
 
 Each measurement is guarded: one that fails is reported with its error ("status": "error"),
 one whose benchmark module does not exist yet as "missing"; the others still run. The full
-set takes minutes on a CPU (the paper preset's forward pass alone ~1 min); --quick runs
-every measurement at small sizes in seconds (for tests; not the figures to report)."""
+set takes long on a small CPU (about an hour on 2 busy cores: the 10-replicate capture alone
+~12 min, the data pipeline ~28 min); --quick runs every measurement at small sizes in
+seconds (for tests; not the figures to report)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
