@@ -156,18 +156,10 @@ def sample_ddim(
 ) -> Tensor:
     """DDIM: x ← x0 + σ_down·n̂ + σ_up·ε with n̂ = (x − x0)/σ_from the predicted unit noise.
 
-    eta = 0 is deterministic DDIM; eta = 1 is DDPM-like ancestral sampling.
+    eta = 0 is deterministic DDIM; eta = 1 is DDPM-like ancestral sampling. In σ space this is
+    exactly the Euler-ancestral update (x0 + σ_down·n̂ = x + n̂·(σ_down − σ_from)), so it is one.
     """
-    values = _check_sigmas(sigmas, x)
-    for i, (sigma_from, sigma_to) in enumerate(zip(values, values[1:])):
-        denoised = denoiser(x, _sigma(x, sigma_from), cond)
-        _report(callback, i, sigma_from, x, denoised)
-        sigma_down, sigma_up = ancestral_step(sigma_from, sigma_to, eta)
-        predicted_noise = (x - denoised) / sigma_from
-        x = denoised + sigma_down * predicted_noise
-        if sigma_to > 0.0 and sigma_up > 0.0:
-            x = x + _draw(noise, x) * sigma_up
-    return x
+    return sample_euler_ancestral(denoiser, x, sigmas, eta=eta, noise=noise, callback=callback, cond=cond)
 
 
 @torch.no_grad()
