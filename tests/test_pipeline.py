@@ -79,11 +79,11 @@ def test_weights_choose_the_sources(red_folder):
 
 
 def test_accepts_the_training_configs_data_settings(red_folder):
-    data = dict(CONFIGS["colocated-small"].data, material_dirs=[str(red_folder)], resolution=SIZE, num_workers=0)
+    data = dict(CONFIGS["colocated-small"].data, material_dirs=[str(red_folder)] * 2, resolution=SIZE, num_workers=0)
     batches = TrainingBatches(**dict(data, variant="colocated"), batch_size=2, seed=0, rank=0, world_size=1)
     batch = next(batches)
     assert batch["x0"].shape == (2, 10, SIZE, SIZE) and batch["cond"].shape == (2, 6, SIZE, SIZE)
-    assert len(batches.sources) == 2  # procedural + the folder
+    assert len(batches.sources) == 3  # procedural + the folder twice
 
 
 def test_bad_arguments_raise(tmp_path):

@@ -27,6 +27,8 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
+from matview.diffusion.network import keep_large_allocations
+
 from training import checkpoint, distributed
 from training.ema import EMA
 from training.lr import learning_rate
@@ -118,6 +120,8 @@ def training_loop(
         torch.set_num_threads(num_threads)
     run_dir = Path(run_dir)
     processes = distributed.start(device)
+    if processes.device.type == "cpu":
+        keep_large_allocations()
     try:
         if batch_size % processes.world_size:
             raise ValueError(f"batch_size {batch_size} does not split evenly over {processes.world_size} processes")

@@ -20,6 +20,8 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_MATERIALS = str(REPO_ROOT.parent / "shared" / "data" / "materials")
 #: and environment maps for the natural and flash/no-flash conditions: ../shared/data/envmaps
 DEFAULT_ENVMAPS = str(REPO_ROOT.parent / "shared" / "data" / "envmaps")
+#: the material sets of DEFAULT_MATERIALS the small configs train on (materialgan-* is the eval set)
+HELD_IN_MATERIALS = ("pypbr-rocks", "pypbr-tiles")
 
 
 def _help(text: str, default: Any = dataclasses.MISSING, **kwargs):
@@ -88,8 +90,12 @@ class TrainingConfig:
 
 
 def _small_data(variant: str) -> dict:
-    """Procedural materials and the material folder, half each, at 128²; one loader worker."""
-    data = {"resolution": 128, "material_dirs": [DEFAULT_MATERIALS], "num_workers": 1}
+    """Procedural materials (3/5) and the two pypbr sets (1/5 each) at 64², one loader worker.
+
+    The materialgan-* materials of ../shared/data/materials are held out: they are the
+    evaluation set (`matview eval`). Folders are cached at 256² so that crops vary."""
+    data = {"resolution": 64, "folder_size": 256, "material_dirs": [str(Path(DEFAULT_MATERIALS) / name) for name in HELD_IN_MATERIALS],
+            "weights": [3, 1, 1], "num_workers": 1}
     if variant in ("natural", "flash-no-flash"):
         data.update(envmap_dir=DEFAULT_ENVMAPS, conditions={"env_samples": 8})
     return data
@@ -103,11 +109,11 @@ def _paper_data(variant: str) -> dict:
     return data
 
 
-# The shipped small models were trained on the small preset as it stood when their runs began
-# (widths 32-64-96-128, attention only in the middle; the preset has changed since): pinned so
-# these commands keep reproducing them.
-_SMALL = dict(model_preset="small", unet_overrides={"widths": [32, 64, 96, 128], "attention_levels": []}, batch_size=8, lr=2e-4, warmup_steps=50, num_threads=2, device="cpu",
-              ema_half_life_samples=10_000, checkpoint_every=10, log_every=1)
+# The shipped small models: the small preset with pinned widths 32-64-96-128 and attention only in
+# the middle (the preset itself has changed since), so these commands keep reproducing them.
+# One thread per process: they run as `torchrun --nproc-per-node 2` on a 2-core machine.
+_SMALL = dict(model_preset="small", unet_overrides={"widths": [32, 64, 96, 128], "attention_levels": []}, batch_size=16, lr=3e-4, warmup_steps=100, num_threads=1, device="cpu",
+              ema_half_life_samples=10_000, checkpoint_every=50, log_every=5)
 # DESIGN §6: AdamW lr 2e-5 with linear warm-up, batch 32, EMA; backbone 50 epochs, finetunes 19,
 # over the INRIA set (199,068) + 16 crops of 1,877 CC0 maps (30,032): 229,100 samples per epoch.
 _PAPER = dict(model_preset="paper", batch_size=32, lr=2e-5, warmup_steps=5_000, device="cuda",
