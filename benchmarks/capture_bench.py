@@ -1,11 +1,12 @@
 """Capture performance for `matview bench`: 10 replicates × 20 Euler-A steps at 256², end to end.
 
-    .venv/bin/python -m benchmarks.capture_bench [--preset small] [--seeds 10] [--steps 20] [--resolution 256]
+    .venv/bin/python -m benchmarks.capture_bench [--preset small-colocated] [--seeds 10] [--steps 20] [--resolution 256]
 
 End to end = `matview.capture.capture` on a photo file: loading and resizing the photo, the
 condition, sampling every replicate, converting to maps and ranking by render error (LPIPS).
-The network is a freshly built (untrained) `preset` model; its weights do not change the cost.
-Goal: ≤ 10 s with the small preset. Prints JSON.
+`preset` is an installed model (default the embedded small-colocated, what `matview capture`
+runs) or a network preset, built fresh (untrained: weights do not change the cost).
+Goal: ≤ 10 s with the small model at 256². Prints JSON.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import time
 from pathlib import Path
 
 import torch
+
+from matview.diffusion.network import PRESETS
 
 GOAL_SECONDS = 10.0
 
@@ -36,7 +39,7 @@ def _photo_file(folder: Path, size: int) -> Path:
 
 def capture_time(
     *,
-    preset: str = "small",
+    preset: str = "small-colocated",
     variant: str = "colocated",
     num_seeds: int = 10,
     steps: int = 20,
@@ -55,7 +58,8 @@ def capture_time(
         torch.set_num_threads(threads)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(0)
-    model = models.build(preset, variant)
+    model = models.build(preset, variant) if preset in PRESETS else models.load(preset)
+    variant = model.variant
     with tempfile.TemporaryDirectory() as folder:
         photo = _photo_file(Path(folder), resolution)
         settings = dict(variant=variant, model=model, resolution=resolution, sampler=sampler, device=device, progress=False)
@@ -103,13 +107,14 @@ def capture_time(
 
 
 def run_all() -> list[dict]:
-    """The capture benchmark at its default settings (10 × 20 Euler-A steps, 256², small)."""
-    return [capture_time()]
+    """The capture benchmark at its default settings (10 × 20 Euler-A steps, 256², the embedded
+    small-colocated model), and at 128², the embedded models' default replicate size."""
+    return [capture_time(), capture_time(resolution=128)]
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="small")
+    parser.add_argument("--preset", default="small-colocated", help="installed model or network preset")
     parser.add_argument("--variant", default="colocated")
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--steps", type=int, default=20)

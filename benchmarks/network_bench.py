@@ -1,12 +1,15 @@
-"""U-Net speed on this machine's CPU: the paper forward and small-preset training rates.
+"""U-Net speed on this machine's CPU: the paper forward, small-model forwards and training rates.
 
     python benchmarks/network_bench.py paper [--size 256] [--repeats 2] [--compat]
+    python benchmarks/network_bench.py forward [--presets small-colocated,small,tiny] [--size 256] [--batch 10]
     python benchmarks/network_bench.py train [--presets small,tiny] [--size 128] [--batch 8]
     python benchmarks/network_bench.py flops
 
-Each prints a JSON dict. The paper forward is timed with the fp32 matmul (sgemm) rate
-measured right before and after every forward, so the achieved fraction of the machine's
-matmul rate stays meaningful on a shared CPU. FLOPs are counted with torch's FlopCounterMode:
+Each prints a JSON dict. The paper forward is timed with the fp32 matmul rate measured right
+before and after every forward, so the achieved fraction of the machine's matmul rate stays
+meaningful on a shared CPU. That rate is the better of two kernel libraries doing the same
+multiply-adds: torch.mm (BLAS sgemm) and a 1×1 convolution (oneDNN, which runs the network's
+convolutions and, on AMD CPUs, can beat MKL's sgemm). FLOPs are counted with torch's FlopCounterMode:
 "nominal" for the reference formulation (nearest ×2 then 3×3 conv), "executed" for what our
 network runs (the upsample conv as four 2×2 convs, 4/9 of the multiply-adds).
 """
@@ -38,13 +41,33 @@ def threads(count: int | None):
 
 
 def sgemm_rate(n: int = 2048, repeats: int = 3) -> dict:
-    """fp32 n×n×n matmul rate, best of `repeats` runs: {"gflops": per wall second,
-    "gflops_per_cpu_s": per second of this process's CPU time}."""
+    """fp32 n×n×n torch.mm (BLAS sgemm) rate, best of `repeats` runs: {"gflops": per wall
+    second, "gflops_per_cpu_s": per second of this process's CPU time}."""
     a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    runs = [_timed(lambda: a @ b) for _ in range(repeats)]
-    flop = 2 * n**3 / 1e9
-    return {"gflops": flop / min(w for w, _ in runs), "gflops_per_cpu_s": flop / min(c for _, c in runs)}
+    return _best_rate(lambda: a @ b, 2 * n**3, repeats)
+
+
+def conv1x1_rate(n: int = 2048, repeats: int = 3) -> dict:
+    """The same n×n×n multiply-adds as a channels-last 1×1 convolution (n pixels, n → n
+    channels; oneDNN on CPU): {"gflops", "gflops_per_cpu_s"}."""
+    x = torch.randn(1, n, 32, n // 32).contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(n, n, 1, 1).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        return _best_rate(lambda: torch.nn.functional.conv2d(x, weight), 2 * n**3, repeats)
+
+
+def matmul_rate(n: int = 2048, repeats: int = 3) -> dict:
+    """This machine's fp32 matmul rate: the better of sgemm and the 1×1 convolution.
+    {"gflops", "gflops_per_cpu_s", "sgemm_gflops", "conv1x1_gflops"}."""
+    sgemm, conv = sgemm_rate(n, repeats), conv1x1_rate(n, repeats)
+    best = max(sgemm, conv, key=lambda rate: rate["gflops"])
+    return {**best, "sgemm_gflops": sgemm["gflops"], "conv1x1_gflops": conv["gflops"]}
+
+
+def _best_rate(fn, flop: int, repeats: int) -> dict:
+    fn()
+    runs = [_timed(fn) for _ in range(repeats)]
+    return {"gflops": flop / 1e9 / min(w for w, _ in runs), "gflops_per_cpu_s": flop / 1e9 / min(c for _, c in runs)}
 
 
 def _timed(fn) -> tuple[float, float]:
@@ -75,8 +98,8 @@ def paper_forward(size: int = 256, repeats: int = 2, *, num_threads: int | None 
                   compat: bool = False, seed: int = 0) -> dict:
     """Time the paper preset (16 inputs), batch 1, fp32, no_grad, channels-last.
 
-    Returns the forward seconds, the sgemm rate measured around each forward, the FLOP
-    counts and the achieved fractions (nominal and executed FLOP/s over the sgemm rate).
+    Returns the forward seconds, the matmul rate (`matmul_rate`) measured around each forward,
+    the FLOP counts and the achieved fractions (nominal and executed FLOP/s over that rate).
     """
     keep_large_allocations()
     load_before = os.getloadavg()[0]
@@ -89,12 +112,12 @@ def paper_forward(size: int = 256, repeats: int = 2, *, num_threads: int | None 
         x = torch.randn(1, 16, size, size).contiguous(memory_format=torch.channels_last)
         t = torch.tensor([500.0])
         first = _seconds(lambda: net(x, t))
-        rates, runs = [sgemm_rate()], []
+        rates, runs = [matmul_rate()], []
         for _ in range(repeats):
             runs.append(_timed(lambda: net(x, t)))
-            rates.append(sgemm_rate())
+            rates.append(matmul_rate())
     seconds = [wall for wall, _ in runs]
-    # sgemm rate around each forward (mean of the runs before and after it)
+    # matmul rate around each forward (mean of the runs before and after it)
     around = [(a["gflops"] + b["gflops"]) / 2 for a, b in zip(rates, rates[1:])]
     around_cpu = [(a["gflops_per_cpu_s"] + b["gflops_per_cpu_s"]) / 2 for a, b in zip(rates, rates[1:])]
     return {
@@ -105,13 +128,52 @@ def paper_forward(size: int = 256, repeats: int = 2, *, num_threads: int | None 
         "nominal_gflop": nominal / 1e9, "executed_gflop": executed / 1e9,
         "first_forward_s": first,
         "forward_s": seconds, "forward_cpu_s": [cpu for _, cpu in runs], "best_forward_s": min(seconds),
-        "sgemm_gflops": [r["gflops"] for r in rates],
-        "sgemm_gflops_per_cpu_s": [r["gflops_per_cpu_s"] for r in rates],
+        "matmul_gflops": [r["gflops"] for r in rates],
+        "matmul_gflops_per_cpu_s": [r["gflops_per_cpu_s"] for r in rates],
+        "sgemm_gflops": [r["sgemm_gflops"] for r in rates],
+        "conv1x1_gflops": [r["conv1x1_gflops"] for r in rates],
         "nominal_gflops": [nominal / s / 1e9 for s in seconds],
-        "nominal_fraction_of_sgemm": [nominal / s / 1e9 / r for s, r in zip(seconds, around)],
-        "executed_fraction_of_sgemm": [executed / s / 1e9 / r for s, r in zip(seconds, around)],
+        "nominal_fraction_of_matmul": [nominal / s / 1e9 / r for s, r in zip(seconds, around)],
+        "executed_fraction_of_matmul": [executed / s / 1e9 / r for s, r in zip(seconds, around)],
         # the same ratio per CPU second: insensitive to how much of the machine others take
-        "nominal_fraction_of_sgemm_cpu": [nominal / c / 1e9 / r for (_, c), r in zip(runs, around_cpu)],
+        "nominal_fraction_of_matmul_cpu": [nominal / c / 1e9 / r for (_, c), r in zip(runs, around_cpu)],
+    }
+
+
+def model_config(name: str) -> UNetConfig:
+    """A network preset's config, or an installed matview model's (e.g. "small-colocated")."""
+    if name in PRESETS:
+        return PRESETS[name]
+    from matview import models
+
+    return models.load(name).unet.config
+
+
+def forward_rate(name: str, size: int = 256, batch: int = 10, repeats: int = 2,
+                 num_threads: int | None = 2, seed: int = 0) -> dict:
+    """Inference forward of a preset or installed model (`model_config`) at `size`², `batch`
+    replicates, fp32, no_grad, channels-last: seconds (best of `repeats` after a warm-up),
+    GFLOP and GFLOP/s, and what one 20-step sampling of the batch costs at that rate."""
+    keep_large_allocations()
+    config = model_config(name)
+    flop = forward_flops(config, size, batch, reference=False)
+    torch.manual_seed(seed)
+    with threads(num_threads), torch.no_grad():
+        net = UNet(config).eval().to(memory_format=torch.channels_last)
+        x = torch.randn(batch, config.in_channels, size, size).contiguous(memory_format=torch.channels_last)
+        t = torch.full((batch,), 500.0)
+        net(x, t)
+        runs = [_timed(lambda: net(x, t)) for _ in range(repeats)]
+        rate = matmul_rate()
+    best = min(wall for wall, _ in runs)
+    return {
+        "model": name, "widths": list(config.widths), "attention_levels": list(config.attention_levels),
+        "mid_attention": config.mid_attention, "parameters": count_parameters(net), "size": size, "batch": batch,
+        "threads": num_threads or torch.get_num_threads(), "load_average": os.getloadavg()[0],
+        "forward_s": [wall for wall, _ in runs], "forward_cpu_s": [cpu for _, cpu in runs],
+        "gflop": flop / 1e9, "gflops": flop / 1e9 / best, "matmul_gflops": rate["gflops"],
+        "fraction_of_matmul": flop / 1e9 / best / rate["gflops"],
+        "twenty_steps_s": 20 * best,
     }
 
 
@@ -135,7 +197,7 @@ def training_rate(config: UNetConfig, size: int = 128, batch: int = 8, steps: in
             optimiser.step()
 
         step()
-        sgemm = sgemm_rate()
+        rate = matmul_rate()
         runs = [_timed(step) for _ in range(steps)]
     return {
         "widths": list(config.widths), "attention_levels": list(config.attention_levels),
@@ -145,27 +207,33 @@ def training_rate(config: UNetConfig, size: int = 128, batch: int = 8, steps: in
         "samples_per_s": batch / min(wall for wall, _ in runs),
         # what the step would take with the cores to itself: CPU seconds / threads
         "samples_per_s_if_unshared": batch * (num_threads or torch.get_num_threads()) / min(c for _, c in runs),
-        "sgemm_gflops": sgemm["gflops"], "sgemm_gflops_per_cpu_s": sgemm["gflops_per_cpu_s"],
+        "matmul_gflops": rate["gflops"], "matmul_gflops_per_cpu_s": rate["gflops_per_cpu_s"],
         "gflop_per_sample_forward": forward_flops(config, size) / 1e9,
     }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("paper", "train", "flops"))
+    parser.add_argument("what", choices=("paper", "forward", "train", "flops"))
     parser.add_argument("--size", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--compat", action="store_true", help="time the released swapped-head attention")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--presets", default="small,tiny")
-    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--presets", default=None,
+                        help="comma-separated presets or installed models (forward: small-colocated,small,tiny; "
+                        "train: small,tiny)")
+    parser.add_argument("--batch", type=int, default=None, help="forward: 10; train: 8")
     parser.add_argument("--steps", type=int, default=3)
     args = parser.parse_args(argv)
     if args.what == "paper":
         result = paper_forward(args.size or 256, args.repeats, num_threads=args.threads, compat=args.compat)
+    elif args.what == "forward":
+        names = (args.presets or "small-colocated,small,tiny").split(",")
+        result = {name: forward_rate(name, args.size or 256, args.batch or 10, args.repeats, args.threads)
+                  for name in names}
     elif args.what == "train":
-        result = {name: training_rate(PRESETS[name], args.size or 128, args.batch, args.steps, args.threads)
-                  for name in args.presets.split(",")}
+        result = {name: training_rate(model_config(name), args.size or 128, args.batch or 8, args.steps, args.threads)
+                  for name in (args.presets or "small,tiny").split(",")}
     else:
         size = args.size or 256
         result = {

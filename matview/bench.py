@@ -5,7 +5,7 @@ of each area); this module only calls them, each guarded, and adds the machine d
 
 | name     | module                     | figures |
 |----------|----------------------------|---------|
-| network  | benchmarks.network_bench   | paper forward time at 256², GFLOP/s, fp32 matmul rate, fraction |
+| network  | benchmarks.network_bench   | paper forward at 256² vs the fp32 matmul rate; embedded-model forward, 10 replicates |
 | render   | benchmarks.render_bench    | torch dome render time, GL live-relight fps (and GL dome time) |
 | capture  | benchmarks.capture_bench   | 10-replicate × 20-step capture time, end to end |
 | data     | benchmarks.data_bench      | data-pipeline samples/s |
@@ -85,8 +85,9 @@ def _network(module: ModuleType, quick: bool) -> Any:
     if hasattr(module, "run_all"):
         return _run_all(module, quick)
     if quick:
-        return [module.paper_forward(size=32, repeats=1)]
-    return [module.paper_forward(size=256, repeats=2)]
+        return [module.paper_forward(size=32, repeats=1), module.forward_rate("tiny", size=32, batch=2, repeats=1)]
+    return [module.paper_forward(size=256, repeats=2), module.forward_rate("small-colocated", size=256, batch=10),
+            module.forward_rate("small-colocated", size=128, batch=10)]
 
 
 def _data(module: ModuleType, quick: bool) -> Any:
@@ -123,7 +124,7 @@ def _app(module: ModuleType, quick: bool) -> Any:
 
 
 MEASUREMENTS: tuple[Measurement, ...] = (
-    Measurement("network", "benchmarks.network_bench", "paper forward time at 256², GFLOP/s vs the fp32 matmul rate", _network),
+    Measurement("network", "benchmarks.network_bench", "paper forward at 256² vs the fp32 matmul rate; small-model forwards", _network),
     Measurement("render", "benchmarks.render_bench", "torch dome render time, GL relight fps", _render),
     Measurement("capture", "benchmarks.capture_bench", "10-replicate capture time", _capture),
     Measurement("data", "benchmarks.data_bench", "data-pipeline samples/s", _data),

@@ -157,9 +157,10 @@ def _resolve_null_model(model: Any):
     return model.eval()
 
 
-def training_resolution(model: Any) -> int:
-    """The resolution a model was trained at, from its provenance (a "resolution" entry,
-    searched recursively), else DEFAULT_RESOLUTION."""
+def default_resolution(model: Any) -> int:
+    """The replicate size captures with `model` default to: its provenance's top-level
+    "resolution" (set at export), else the first "resolution" entry deeper in it (the
+    training resolution), else DEFAULT_RESOLUTION."""
 
     def find(value: Any) -> int | None:
         if isinstance(value, dict):
@@ -289,8 +290,9 @@ def capture(
         A given model is moved to `device`.
     camera_distance: camera/flash distance, material spanning [−1, 1]² (2.414 ≈ 45° fov).
     batch_size: replicates per sampler batch (default: all that fit); results do not depend on it.
-    device: torch device (default cuda if available, else cpu); bf16 autocast on CUDA.
-    resolution: replicate size (default: the model's training resolution).
+    device: torch device (default cuda if available, else cpu); bf16 autocast on CUDA. On CPU
+        the process keeps freed large blocks for reuse (`keep_large_allocations`).
+    resolution: replicate size (default: `default_resolution(model)`).
     callback: called per sampler step with {"i", "sigma", "x", "denoised" (model space,
         the batch's x0 estimates), "seeds" (the batch's seeds), "batch", "num_batches", "steps"}.
     progress: tqdm progress bar on stderr.
@@ -301,6 +303,7 @@ def capture(
         embedded unconditional model).
     """
     from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
+    from matview.diffusion.network import keep_large_allocations
     from matview.diffusion.samplers import SeedNoise, get_sampler
     from matview.diffusion.schedule import sampler_sigmas
     from matview.maps import from_model_space
@@ -317,7 +320,9 @@ def capture(
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
     network, model_label = _resolve_model(model, variant)
     network = network.to(device)
-    resolution = training_resolution(network) if resolution is None else resolution
+    if device.type == "cpu":
+        keep_large_allocations()
+    resolution = default_resolution(network) if resolution is None else resolution
     _check_resolution(network, resolution)
     sigmas = sampler_sigmas(network, steps)
     inputs = _load_photos(photo_list, variant, resolution)

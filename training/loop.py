@@ -312,17 +312,20 @@ class _StopRequest:
 
 
 def export_ema(run_dir: str | Path, dest: str | Path, *, dtype: torch.dtype = torch.float32,
-               command: list[str] | None = None) -> Path:
+               command: list[str] | None = None, resolution: int | None = None) -> Path:
     """Write the EMA weights of `run_dir`'s newest checkpoint as a matview checkpoint at `dest`.
 
     dest gets config.json + model.safetensors (`matview.models.save`; weights stored as
     `dtype`, e.g. float16 to halve the file — loading upcasts to float32), with provenance:
-    the run's config and command, steps and samples trained, the checkpoint it came from.
+    the run's config and command, steps and samples trained, the checkpoint it came from, and
+    `resolution`: the replicate size captures default to (None: the training resolution).
     """
     from matview import models
 
     if not dtype.is_floating_point:
         raise ValueError(f"export dtype must be a floating-point type, got {dtype}")
+    if resolution is not None and (not isinstance(resolution, int) or resolution < 8):
+        raise ValueError(f"export resolution must be an integer >= 8, got {resolution!r}")
     run_dir = Path(run_dir)
     model, record, state, source = _ema_model(run_dir)
     model = model.to(dtype)
@@ -336,6 +339,8 @@ def export_ema(run_dir: str | Path, dest: str | Path, *, dtype: torch.dtype = to
         "export_command": command if command is not None else list(sys.argv),
         "export_dtype": str(dtype).removeprefix("torch."),
     }
+    if resolution is not None:
+        provenance = {"resolution": resolution, **provenance}
     models.save(model, dest, provenance=provenance)
     return Path(dest)
 

@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(config.json + model.safetensors; an existing checkpoint there is replaced)")
     parser.add_argument("--export-dtype", choices=("float32", "float16", "bfloat16"), default="float32",
                         help="weight type of --export (float16 halves the file; loading upcasts)")
+    parser.add_argument("--export-resolution", type=int, default=None, metavar="S",
+                        help="the replicate size `matview capture` defaults to with the exported model "
+                        "(default: the run's training resolution)")
     for field in dataclasses.fields(TrainingConfig):
         if field.name in _SPECIAL:
             continue
@@ -83,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.export:
         import torch
 
-        dest = export_ema(config.run_dir, args.export, dtype=getattr(torch, args.export_dtype), command=command)
+        dest = export_ema(config.run_dir, args.export, dtype=getattr(torch, args.export_dtype), command=command,
+                          resolution=args.export_resolution)
         print(f"exported the EMA of {config.run_dir} to {dest}")
         return 0
     training_loop(

@@ -92,7 +92,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           help="the camera's full field of view across the cropped square, in degrees "
                           "(instead of --camera-distance; distance = 1/tan(fov/2))")
     parser.add_argument("--resolution", type=_positive_int, default=None, metavar="S",
-                        help="replicate size in pixels (default: the model's training resolution)")
+                        help="replicate size in pixels (default: the model's own, recorded at export; "
+                        "the embedded models: 128)")
     parser.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
     parser.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
