@@ -225,7 +225,7 @@ def run(only: Sequence[str] = NAMES, *, quick: bool = False, log: Callable[[str]
 
 def write_report(path: str | os.PathLike, report: dict[str, Any]) -> Path:
     """Write the report as JSON atomically (temp file in the same folder + os.replace)."""
-    from matview.evaluate import write_text_atomic
+    from matview.io import write_text_atomic
 
     path = Path(path)
     write_text_atomic(path, json.dumps(report, indent=2) + "\n")

@@ -31,7 +31,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -42,6 +41,7 @@ import torch
 from torch import Tensor
 
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_variant
+from matview.io import write_text_atomic
 
 METRICS = ("lpips_dome", "lpips_input", "rmse_diffuse", "rmse_specular", "rmse_roughness", "rmse_normals", "normal_angle_deg")
 SELECTIONS = ("fixed_seed", "render_error", "oracle", "replicate_mean")
@@ -336,23 +336,6 @@ def resolve_model(model: Any, variant: str) -> tuple[Any, str]:
     if isinstance(model, (str, os.PathLike)):
         return models.load(model), str(model)
     return model.eval(), "given model"
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write `text` to `path` atomically (temp file in the same folder + os.replace), with the
-    permissions of a newly created file (0666 less the umask)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w") as file:
-            file.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temp, 0o666 & ~umask)
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
 
 
 def _write_json(path: Path, data: Any) -> None:

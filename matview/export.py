@@ -30,7 +30,6 @@ import base64
 import json
 import os
 import re
-import tempfile
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -38,7 +37,7 @@ import numpy as np
 import torch
 
 from matview import __version__
-from matview.io import write_image
+from matview.io import write_image, write_text_atomic
 from matview.maps import SVBRDF, diffuse_specular_to_metal_rough, normalize_normals
 
 TEXTURES = ("baseColor", "metallicRoughness", "normal")
@@ -82,7 +81,7 @@ def export_gltf(svbrdf: torch.Tensor | SVBRDF, path: str | os.PathLike) -> Path:
     maps = _check_svbrdf(svbrdf)
     textures = write_textures(maps, path.parent, path.stem)
     document = gltf_document(path.stem, {kind: p.name for kind, p in textures.items()}, maps.size)
-    _write_text_atomically(path, json.dumps(document, indent=2) + "\n")
+    write_text_atomic(path, json.dumps(document, indent=2) + "\n")
     return path
 
 
@@ -90,7 +89,7 @@ def export_materialx(svbrdf: torch.Tensor | SVBRDF, path: str | os.PathLike) -> 
     """Write `path` (.mtlx, a standard_surface material) and its textures beside it; returns `path`."""
     path = _check_target(path, ".mtlx")
     textures = write_textures(svbrdf, path.parent, path.stem)
-    _write_text_atomically(path, materialx_document(path.stem, {kind: p.name for kind, p in textures.items()}))
+    write_text_atomic(path, materialx_document(path.stem, {kind: p.name for kind, p in textures.items()}))
     return path
 
 
@@ -101,9 +100,9 @@ def export_material(svbrdf: torch.Tensor | SVBRDF, folder: str | os.PathLike, na
     gltf = _check_target(Path(folder) / f"{name}.gltf", ".gltf")
     textures = write_textures(maps, gltf.parent, name)
     names = {kind: p.name for kind, p in textures.items()}
-    _write_text_atomically(gltf, json.dumps(gltf_document(name, names, maps.size), indent=2) + "\n")
+    write_text_atomic(gltf, json.dumps(gltf_document(name, names, maps.size), indent=2) + "\n")
     mtlx = gltf.with_suffix(".mtlx")
-    _write_text_atomically(mtlx, materialx_document(name, names))
+    write_text_atomic(mtlx, materialx_document(name, names))
     return {"gltf": gltf, "mtlx": mtlx, **textures}
 
 
@@ -230,19 +229,3 @@ def _check_target(path: str | os.PathLike, suffix: str) -> Path:
         raise ValueError(f"{path}: use letters, digits, '_', '-' and '.' in the name (it also names the textures)")
     path.parent.mkdir(parents=True, exist_ok=True)
     return path
-
-
-def _write_text_atomically(path: Path, text: str) -> None:
-    descriptor, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
-    try:
-        with os.fdopen(descriptor, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temp_name, 0o666 & ~umask)
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -153,17 +155,27 @@ def write_image(path: str | os.PathLike, hwc: np.ndarray | torch.Tensor, bits: D
         spec.attribute("tiff:write_exif", 0)
     elif extension in (".jpg", ".jpeg"):
         spec.attribute("Compression", "jpeg:95")
+    with atomic_path(path) as temp_name:
+        image_output = oiio.ImageOutput.create(str(path))
+        if image_output is None:
+            raise MaterialError(f"{path}: cannot create a writer ({_oiio_message(None)})")
+        ok = image_output.open(str(temp_name), spec) and image_output.write_image(pixels)
+        ok = image_output.close() and ok
+        if not ok:
+            raise MaterialError(f"{path}: writing failed ({_oiio_message(image_output)})")
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside `path` to write to; on success it replaces `path` in one
+    rename (with a new file's permissions, 0666 less the umask), on error it is removed, so
+    `path` is never half-written. Creates the parent folder."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     descriptor, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
     os.close(descriptor)
     try:
-        image_output = oiio.ImageOutput.create(str(path))
-        if image_output is None:
-            raise MaterialError(f"{path}: cannot create a writer ({_oiio_message(None)})")
-        ok = image_output.open(temp_name, spec) and image_output.write_image(pixels)
-        ok = image_output.close() and ok
-        if not ok:
-            raise MaterialError(f"{path}: writing failed ({_oiio_message(image_output)})")
+        yield Path(temp_name)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(temp_name, 0o666 & ~umask)
@@ -171,6 +183,14 @@ def write_image(path: str | os.PathLike, hwc: np.ndarray | torch.Tensor, bits: D
     except BaseException:
         Path(temp_name).unlink(missing_ok=True)
         raise
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write UTF-8 `text` to `path` atomically (`atomic_path`), flushed to disk first."""
+    with atomic_path(path) as temp_name, open(temp_name, "w", encoding="utf-8") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
 
 
 def load_photo(path: str | os.PathLike, size: int, *, linearize: bool = True) -> torch.Tensor:
