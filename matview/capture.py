@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -108,9 +109,10 @@ def _load_photos(photos: list[PhotoInput], variant: str, resolution: int) -> lis
     return loaded
 
 
-def _resolve_model(model: Any, variant: str) -> tuple[Any, str]:
+def _resolve_model(model: Any, variant: str, warn: Callable[[str], None] | None = None) -> tuple[Any, str]:
     """(MatviewModel for `variant`, a label for it): the given one, one loaded by name/path,
-    the embedded default, or (no embedded default yet) an untrained small preset with a warning."""
+    the embedded default, or (no embedded default yet) an untrained small preset with a warning
+    (to `warn`, else `warnings.warn`)."""
     from matview import models
 
     label = str(model) if isinstance(model, (str, os.PathLike)) else "given model"
@@ -120,11 +122,12 @@ def _resolve_model(model: Any, variant: str) -> tuple[Any, str]:
         if name in models.available():
             model = models.load(name)
         else:
-            warnings.warn(
-                f"no embedded {variant} model ({name!r}) is installed: using a freshly built, UNTRAINED "
-                "'small' network, whose replicates are noise-like; pass model=NAME|PATH (--model) for real results",
-                stacklevel=3,
-            )
+            message = (f"no embedded {variant} model ({name!r}) is installed: using a freshly built, UNTRAINED "
+                       "'small' network, whose replicates are noise-like; pass model=NAME|PATH (--model) for real results")
+            if warn is not None:
+                warn(message)
+            else:
+                warnings.warn(message, stacklevel=3)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)
                 model = models.build("small", variant)
@@ -235,7 +238,9 @@ def _write_json_atomic(path: Path, data: Any) -> None:
 
 def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str = "png") -> Path:
     """Write `OUT/seed-NNNN/` (MatFusion layout) per replicate and `OUT/ranking.json`, each
-    atomically. Returns OUT."""
+    atomically. A capture written over an earlier one replaces it: the earlier ranking's seed
+    folders that this capture does not have are removed (after the new ranking is in place);
+    nothing else in OUT is touched. Returns OUT."""
     from matview.io import MaterialError
     from matview.materials import save_material
 
@@ -243,11 +248,24 @@ def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str 
     if out.exists() and not out.is_dir():
         raise MaterialError(f"{out}: exists and is not a folder; choose another output folder (-o)")
     out.mkdir(parents=True, exist_ok=True)
+    earlier = _ranked_seed_folders(out / RANKING_FILE)
     for seed, maps in zip(result.seeds, result.replicates):
         save_material(maps, out / seed_folder_name(seed), format=format)
     _write_json_atomic(out / RANKING_FILE, result.ranking())
+    current = {seed_folder_name(seed) for seed in result.seeds}
+    for name in sorted(earlier - current):
+        shutil.rmtree(out / name, ignore_errors=True)
     result.out = out
     return out
+
+
+def _ranked_seed_folders(ranking_file: Path) -> set[str]:
+    """The seed folder names an earlier ranking.json lists (none if absent or unreadable)."""
+    try:
+        rows = json.loads(ranking_file.read_text())
+        return {seed_folder_name(row["seed"]) for row in rows if isinstance(row["seed"], int) and row["seed"] >= 0}
+    except (OSError, ValueError, TypeError, KeyError):
+        return set()
 
 
 def capture(
@@ -269,6 +287,7 @@ def capture(
     format: str = "png",
     guidance_scale: float = 1.0,
     null_model: Any = None,
+    on_warning: Callable[[str], None] | None = None,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -293,6 +312,7 @@ def capture(
         x0 = null + s·(cond − null); 1 (the paper's setting) is plain conditional sampling.
     null_model: the unconditional backbone for guidance (model, name or path; default the
         embedded unconditional model).
+    on_warning: receives capture's warnings (e.g. an app's log) instead of `warnings.warn`.
     """
     from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
     from matview.diffusion.network import keep_large_allocations
@@ -310,7 +330,7 @@ def capture(
     if not camera_distance > 0:
         raise ValueError(f"camera distance must be positive, got {camera_distance}")
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
-    network, model_label = _resolve_model(model, variant)
+    network, model_label = _resolve_model(model, variant, on_warning)
     network = network.to(device)
     if device.type == "cpu":
         keep_large_allocations()

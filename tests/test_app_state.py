@@ -35,14 +35,17 @@ class FakeSampler:
     calls back with a flat model-space x0 estimate per seed; render error = |level - 0.5| of
     the final diffuse level, so the ranks are known in advance."""
 
-    def __init__(self, step_delay: float = 0.0, fail: Exception | None = None, gate: threading.Event | None = None):
-        self.step_delay, self.fail, self.gate = step_delay, fail, gate
+    def __init__(self, step_delay: float = 0.0, fail: Exception | None = None, gate: threading.Event | None = None,
+                 warning: str | None = None):
+        self.step_delay, self.fail, self.gate, self.warning = step_delay, fail, gate, warning
         self.calls: list[dict] = []
         self.steps_seen: list[tuple[int, tuple[int, ...]]] = []
 
     def __call__(self, photos, *, variant, seeds=None, num_seeds=None, steps=20, sampler=None, model=None,
                  camera_distance=2.414, batch_size=None, device=None, resolution=None, callback=None,
-                 progress=True, out=None):
+                 progress=True, out=None, on_warning=None):
+        if self.warning is not None:
+            on_warning(self.warning)
         self.calls.append(dict(photos=photos, variant=variant, seeds=list(seeds), steps=steps, model=model,
                                camera_distance=camera_distance, batch_size=batch_size, progress=progress))
         if self.gate is not None:
@@ -219,6 +222,13 @@ def test_errors_reach_the_log(tmp_path, photo):
     with pytest.raises(FileNotFoundError):
         state.start_sampling()
     assert "missing.png" in state.log[-1]
+
+
+def test_capture_warnings_reach_the_log(tmp_path, photo):
+    state = make_state(tmp_path, photo, FakeSampler(warning="no embedded colocated model is installed"))
+    run(state)
+    assert state.status == "done"
+    assert any(line.endswith("no embedded colocated model is installed") for line in state.log)
 
 
 def read_rows(path: Path) -> dict[str, list[tuple]]:

@@ -89,6 +89,18 @@ def test_cli_writes_ranked_replicates(model_dirs, photo_path, tmp_path, capsys):
     torch.testing.assert_close(result.render_errors, render_errors(result.replicates, result.inputs, "colocated"))
 
 
+def test_a_capture_over_an_earlier_one_replaces_its_seed_folders(model_dirs, photo_path, tmp_path):
+    out = tmp_path / "out"
+    common = dict(variant="colocated", steps=1, model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu",
+                  progress=False, out=out)
+    capture(photo_path, seeds=[0, 1, 2], **common)
+    (out / "notes.txt").write_text("mine")
+    (out / "seed-0099").mkdir()  # not listed by the earlier ranking: not the capture's to remove
+    capture(photo_path, seeds=[2, 5], **common)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "ranking.json", "seed-0002", "seed-0005", "seed-0099"]
+    assert sorted(row["seed"] for row in json.loads((out / "ranking.json").read_text())) == [2, 5]
+
+
 def test_seed_reproducible_across_batch_sizes(model_dirs, photo_path):
     common = dict(variant="colocated", steps=3, model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False)
     together = capture(photo_path, seeds=[5, 1, 9], batch_size=3, **common)
@@ -152,6 +164,9 @@ def test_fallback_to_an_untrained_model_warns(photo_path, monkeypatch):
     with pytest.warns(UserWarning, match="UNTRAINED"):
         result = capture(photo_path, num_seeds=1, steps=1, resolution=SIZE, device="cpu", progress=False)
     assert result.settings["model"] == "untrained small preset"
+    messages = []
+    capture(photo_path, num_seeds=1, steps=1, resolution=SIZE, device="cpu", progress=False, on_warning=messages.append)
+    assert len(messages) == 1 and "UNTRAINED" in messages[0]
 
 
 def test_errors_are_clear(model_dirs, photo_path, tmp_path, capsys):

@@ -410,7 +410,7 @@ class ExplorerState(HasTraits):
         try:
             if cancel.is_set():
                 raise SamplingCancelled()
-            result = self.sampler(photo_arg, callback=on_step, progress=False, **kwargs)
+            result = self.sampler(photo_arg, callback=on_step, progress=False, on_warning=self.log_message, **kwargs)
         except SamplingCancelled:
             self._finish(run_id, "cancelled", "sampling cancelled")
             return

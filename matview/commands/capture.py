@@ -13,7 +13,8 @@ with a MatFusion-style diffusion model. One replicate is sampled per seed; each 
 under the capture lighting and ranked by its LPIPS render error against the photo (1 = best).
 
 Writes OUT/seed-NNNN/{diffuse,specular,roughness,normals}.png per replicate (MatFusion layout)
-and OUT/ranking.json: a list of {"seed", "render_error", "rank"} ordered by rank.
+and OUT/ranking.json: a list of {"seed", "render_error", "rank"} ordered by rank. A capture
+into the folder of an earlier one replaces it (the earlier ranking's other seed folders go).
 
 Variants and their photos:
   colocated       one photo taken with the flash next to the lens (a phone's flash)
