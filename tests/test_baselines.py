@@ -8,22 +8,10 @@ import torch
 from matview import baselines
 from matview.maps import SVBRDF
 from matview.render import render_colocated
+from synthetic_materials import smooth_material
 
 SIZE = 32
 DISTANCE = 2.414
-
-
-def smooth_material(seed: int, size: int = SIZE) -> torch.Tensor:
-    """(10, size, size) smooth random SVBRDF with tilted unit normals."""
-    generator = torch.Generator().manual_seed(seed)
-    coarse = torch.rand(1, 10, 4, 4, generator=generator)
-    maps = torch.nn.functional.interpolate(coarse, size=(size, size), mode="bicubic", align_corners=False)[0].clamp(0, 1)
-    maps[3:6] = maps[3:6] * 0.3
-    maps[6] = maps[6] * 0.7 + 0.2
-    normal = maps[7:10] * 0.6 - 0.3
-    normal[2] = 1.0
-    maps[7:10] = normal / normal.norm(dim=0, keepdim=True)
-    return maps
 
 
 def assert_flat_dielectric(maps: torch.Tensor) -> None:

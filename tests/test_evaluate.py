@@ -14,20 +14,9 @@ from matview.io import MaterialError, write_image
 from matview.lpips import lpips_distance
 from matview.materials import save_material
 from matview.render import DOME_RADIUS, colocated, dome_lights, render, render_colocated
+from synthetic_materials import smooth_material
 
 SIZE = 32
-
-
-def smooth_material(seed: int, size: int = SIZE) -> torch.Tensor:
-    generator = torch.Generator().manual_seed(seed)
-    coarse = torch.rand(1, 10, 4, 4, generator=generator)
-    maps = torch.nn.functional.interpolate(coarse, size=(size, size), mode="bicubic", align_corners=False)[0].clamp(0, 1)
-    maps[3:6] = maps[3:6] * 0.3
-    maps[6] = maps[6] * 0.7 + 0.2
-    normal = maps[7:10] * 0.6 - 0.3
-    normal[2] = 1.0
-    maps[7:10] = normal / normal.norm(dim=0, keepdim=True)
-    return maps
 
 
 def flat(size: int = SIZE) -> torch.Tensor:
