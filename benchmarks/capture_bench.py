@@ -48,6 +48,7 @@ def capture_time(
     device: str | None = None,
     threads: int | None = None,
     warmup: bool = True,
+    precision: str = "auto",
 ) -> dict:
     """Seconds for one capture of `num_seeds` replicates × `steps` steps at `resolution`², split
     into sampling (first to last sampler step) and the rest (photo, maps, ranking)."""
@@ -62,7 +63,8 @@ def capture_time(
     variant = model.variant
     with tempfile.TemporaryDirectory() as folder:
         photo = _photo_file(Path(folder), resolution)
-        settings = dict(variant=variant, model=model, resolution=resolution, sampler=sampler, device=device, progress=False)
+        settings = dict(variant=variant, model=model, resolution=resolution, sampler=sampler, device=device, progress=False,
+                        precision=precision)
         if warmup:  # first-call costs (LPIPS weights, allocator, kernels) are not per capture
             capture(photo, num_seeds=1, steps=1, **settings)
         step_times: list[float] = []
@@ -91,6 +93,7 @@ def capture_time(
         "resolution": resolution,
         "batch_size": result.settings["batch_size"],
         "device": str(result.settings["device"]),
+        "precision": result.settings["precision"],
         "device_name": torch.cuda.get_device_name() if device.startswith("cuda") else "cpu",
         "threads": torch.get_num_threads(),
         "parameters": sum(p.numel() for p in model.parameters()),
@@ -108,8 +111,9 @@ def capture_time(
 
 def run_all() -> list[dict]:
     """The capture benchmark at its default settings (10 × 20 Euler-A steps, 256², the embedded
-    small-colocated model), and at 128², the embedded models' default replicate size."""
-    return [capture_time(), capture_time(resolution=128)]
+    small-colocated model) in float32 and bf16 autocast, and at 128², the embedded models'
+    default replicate size."""
+    return [capture_time(), capture_time(precision="bf16"), capture_time(resolution=128)]
 
 
 if __name__ == "__main__":
@@ -122,7 +126,8 @@ if __name__ == "__main__":
     parser.add_argument("--sampler", default="euler_a")
     parser.add_argument("--device", default=None)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
     args = parser.parse_args()
     print(json.dumps(capture_time(preset=args.preset, variant=args.variant, num_seeds=args.seeds, steps=args.steps,
                                   resolution=args.resolution, sampler=args.sampler, device=args.device,
-                                  threads=args.threads), indent=2))
+                                  threads=args.threads, precision=args.precision), indent=2))

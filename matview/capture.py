@@ -217,15 +217,27 @@ def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.d
     return max(1, min(num_seeds, int(free // 4 // per_item)))
 
 
-class _AutocastModel:
-    """The network under bf16 autocast on CUDA (the sampler's arithmetic stays float32)."""
+PRECISIONS = ("auto", "fp32", "bf16")
 
-    def __init__(self, model: Any, device: torch.device) -> None:
-        self.model, self.device = model, device
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The network's autocast type: "auto" is bf16 on CUDA and float32 (None) elsewhere."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "bf16" or (precision == "auto" and device.type == "cuda"):
+        return torch.bfloat16
+    return None
+
+
+class _AutocastModel:
+    """The network under autocast to `dtype` (None: as is); the sampler's arithmetic stays float32."""
+
+    def __init__(self, model: Any, device: torch.device, dtype: torch.dtype | None) -> None:
+        self.model, self.device, self.dtype = model, device, dtype
 
     def __call__(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
-        if self.device.type == "cuda":
-            with torch.autocast("cuda", dtype=torch.bfloat16):
+        if self.dtype is not None:
+            with torch.autocast(self.device.type, dtype=self.dtype):
                 return self.model(y, t, cond).float()
         return self.model(y, t, cond)
 
@@ -288,6 +300,7 @@ def capture(
     guidance_scale: float = 1.0,
     null_model: Any = None,
     on_warning: Callable[[str], None] | None = None,
+    precision: str = "auto",
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -301,8 +314,10 @@ def capture(
         A given model is moved to `device`.
     camera_distance: camera/flash distance, material spanning [−1, 1]² (2.414 ≈ 45° fov).
     batch_size: replicates per sampler batch (default: all that fit); results do not depend on it.
-    device: torch device (default cuda if available, else cpu); bf16 autocast on CUDA. On CPU
-        the process keeps freed large blocks for reuse (`keep_large_allocations`).
+    device: torch device (default cuda if available, else cpu). On CPU the process keeps freed
+        large blocks for reuse (`keep_large_allocations`).
+    precision: the network's arithmetic: "auto" (bf16 autocast on CUDA, float32 on CPU), "fp32",
+        or "bf16" (autocast; on CPUs with bf16 instructions ~1.5× faster, replicates differ slightly).
     resolution: replicate size (default: `default_resolution(model)`).
     callback: called per sampler step with {"i", "sigma", "x", "denoised" (model space,
         the batch's x0 estimates), "seeds" (the batch's seeds), "batch", "num_batches", "steps"}.
@@ -330,6 +345,7 @@ def capture(
     if not camera_distance > 0:
         raise ValueError(f"camera distance must be positive, got {camera_distance}")
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+    network_dtype = autocast_dtype(precision, device)
     network, model_label = _resolve_model(model, variant, on_warning)
     network = network.to(device)
     if device.type == "cpu":
@@ -345,10 +361,10 @@ def capture(
         batch_size = auto_batch_size(network, resolution, len(seed_list), device)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
-    denoiser = VDenoiser.for_model(_AutocastModel(network, device), network.schedule)
+    denoiser = VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule)
     if guidance_scale != 1.0:
         backbone = _resolve_null_model(null_model).to(device)
-        null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device), network.schedule)
+        null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
@@ -385,6 +401,7 @@ def capture(
         settings={
             "variant": variant, "steps": steps, "sampler": sampler, "camera_distance": float(camera_distance),
             "resolution": resolution, "batch_size": batch_size, "device": str(device),
+            "precision": "fp32" if network_dtype is None else "bf16",
             "model": model_label,
             "guidance_scale": float(guidance_scale),
             "schedule": dict(network.schedule),

@@ -101,6 +101,22 @@ def test_a_capture_over_an_earlier_one_replaces_its_seed_folders(model_dirs, pho
     assert sorted(row["seed"] for row in json.loads((out / "ranking.json").read_text())) == [2, 5]
 
 
+def test_bf16_precision_on_cpu(model_dirs, photo_path):
+    common = dict(variant="colocated", seeds=[3], steps=2, model=str(model_dirs["colocated"]), resolution=SIZE,
+                  device="cpu", progress=False)
+    full = capture(photo_path, **common)
+    half = capture(photo_path, precision="bf16", **common)
+    assert full.settings["precision"] == "fp32" and half.settings["precision"] == "bf16"
+    assert half.replicates.dtype == torch.float32
+    difference = (full.replicates - half.replicates).abs()
+    # bf16 arithmetic: close to, but not the same as, float32 (normals renormalise, so single
+    # pixels whose raw normal is near zero can turn; this untrained network has many)
+    assert 0 < difference[:, :7].max() < 0.02
+    assert difference[:, 7:].mean() < 0.02
+    with pytest.raises(ValueError, match="precision must be one of auto, fp32, bf16"):
+        capture(photo_path, precision="fp16", **common)
+
+
 def test_seed_reproducible_across_batch_sizes(model_dirs, photo_path):
     common = dict(variant="colocated", steps=3, model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False)
     together = capture(photo_path, seeds=[5, 1, 9], batch_size=3, **common)

@@ -61,6 +61,7 @@ def _positive_float(text: str) -> float:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from matview.capture import PRECISIONS
     from matview.diffusion.samplers import SAMPLERS
     from matview.materials import SAVE_FORMATS
 
@@ -98,6 +99,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
     parser.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
+    parser.add_argument("--precision", default="auto", choices=list(PRECISIONS),
+                        help="network arithmetic: auto = bf16 autocast on CUDA, float32 on CPU; bf16 on a CPU "
+                        "with bf16 instructions is ~1.5x faster and changes replicates slightly")
     parser.add_argument("--guidance-scale", type=float, default=1.0, metavar="S",
                         help="classifier-free guidance against an unconditional backbone (default: 1, i.e. off, "
                         "the paper's setting)")
@@ -155,4 +159,5 @@ def _capture(capture, args: argparse.Namespace, distance: float):
         format=args.format,
         guidance_scale=args.guidance_scale,
         null_model=args.null_model,
+        precision=args.precision,
     )
