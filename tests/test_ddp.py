@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -16,12 +18,12 @@ from training.configs import CONFIGS
 REPO = Path(__file__).resolve().parents[1]
 
 
-def tiny_config(tmp_path) -> Path:
+def tiny_config(tmp_path, **changes) -> Path:
     config = {
         "name": "ddp-test", "model_preset": "tiny", "variant": "unconditional",
         "data": {"resolution": 32, "num_workers": 0},  # procedural materials at 32²
         "batch_size": 4, "lr": 1e-3, "warmup_steps": 2, "checkpoint_every": 1, "log_every": 1,
-        "device": "cpu", "num_threads": 1,
+        "device": "cpu", "num_threads": 1, **changes,
     }
     path = tmp_path / "ddp-test.json"
     path.write_text(json.dumps(config))
@@ -79,3 +81,27 @@ def test_torchrun_two_processes_train_checkpoint_and_resume(tmp_path):
     assert exported.variant == "unconditional" and exported.provenance["steps"] == 3
     assert exported.provenance["samples_seen"] == 12
     assert torch.equal(exported.state_dict()["unet.conv_in.weight"], resumed["ema"]["shadow"]["unet.conv_in.weight"])
+
+
+def test_sigterm_to_torchrun_checkpoints_the_last_step(tmp_path):
+    """torchrun passes SIGTERM to each worker's whole process group, data-loader workers
+    included: training must still finish its step and write that step's checkpoint."""
+    config = tiny_config(tmp_path, checkpoint_every=1000, data={"resolution": 32, "num_workers": 1})
+    run_dir = tmp_path / "run"
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
+               "-m", "training.train", str(config), "--max-steps", "100000", "--run-dir", str(run_dir), "--no-progress"]
+    launcher = subprocess.Popen(command, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not (run_dir / loop.LOG_FILE).is_file() or len(loop.read_log(run_dir)) < 3:
+            assert launcher.poll() is None and time.monotonic() < deadline, launcher.stdout.read()[-3000:]
+            time.sleep(0.2)
+        launcher.send_signal(signal.SIGTERM)
+        output, _ = launcher.communicate(timeout=120)
+    finally:
+        launcher.kill()
+    logged = loop.read_log(run_dir)[-1]["step"]
+    saved = checkpoint.latest_checkpoint(run_dir)
+    assert saved is not None, output[-3000:]
+    assert checkpoint.load_checkpoint(saved)["step"] == logged >= 3, output[-3000:]

@@ -18,6 +18,7 @@ workers); the stream is then still a function of (seed, rank, step), but a diffe
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 
@@ -119,7 +120,12 @@ def _collate(items):
 
 
 def _worker_init(_):
+    """A loader worker: one thread; it ignores SIGTERM and SIGINT, which torchrun sends to the
+    whole process group on shutdown, so the training process can finish its step and write
+    its checkpoint (the loader stops the worker when that process ends)."""
     torch.set_num_threads(1)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class TrainingBatches:
