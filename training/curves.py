@@ -7,10 +7,9 @@ small PNG; `--table` prints a Markdown table of the smoothed loss at a few steps
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
 from pathlib import Path
 
+from matview.io import atomic_path
 from training.loop import read_log
 
 
@@ -47,12 +46,9 @@ def plot(run_dirs: list[Path], dest: Path, *, window: int = 20) -> Path:
     axes.legend()
     figure.tight_layout()
     dest = Path(dest)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=dest.parent)
-    os.close(fd)
-    figure.savefig(tmp, format="png")
-    os.chmod(tmp, 0o644)
+    with atomic_path(dest) as temporary:
+        figure.savefig(temporary, format="png")
     plt.close(figure)
-    os.replace(tmp, dest)
     return dest
 
 
