@@ -242,18 +242,12 @@ class _AutocastModel:
         return self.model(y, t, cond)
 
 
-def _write_json_atomic(path: Path, data: Any) -> None:
-    from matview.io import write_text_atomic
-
-    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
-
-
 def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str = "png") -> Path:
     """Write `OUT/seed-NNNN/` (MatFusion layout) per replicate and `OUT/ranking.json`, each
     atomically. A capture written over an earlier one replaces it: the earlier ranking's seed
     folders that this capture does not have are removed (after the new ranking is in place);
     nothing else in OUT is touched. Returns OUT."""
-    from matview.io import MaterialError
+    from matview.io import MaterialError, write_text_atomic
     from matview.materials import save_material
 
     out = Path(out)
@@ -263,7 +257,7 @@ def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str 
     earlier = _ranked_seed_folders(out / RANKING_FILE)
     for seed, maps in zip(result.seeds, result.replicates):
         save_material(maps, out / seed_folder_name(seed), format=format)
-    _write_json_atomic(out / RANKING_FILE, result.ranking())
+    write_text_atomic(out / RANKING_FILE, json.dumps(result.ranking(), indent=2) + "\n")
     current = {seed_folder_name(seed) for seed in result.seeds}
     for name in sorted(earlier - current):
         shutil.rmtree(out / name, ignore_errors=True)

@@ -12,17 +12,18 @@ Measure the project's performance figures and print them as JSON, with the machi
 measured on (CPU model, cores, torch version, device):
 
   network  paper U-Net forward time at 256² and achieved GFLOP/s next to the fp32 matmul
-           rate measured in the same run
+           rate measured in the same run; the embedded small-colocated network's forward
+           for 10 replicates at 256² and 128²
   render   torch dome render time, GL live-relight frames per second
-  capture  10 replicates × 20 steps capture time, end to end
+  capture  10 replicates × 20 steps capture time, end to end (256² fp32 and bf16, 128²)
   data     data-pipeline samples per second
   train    training samples per second with 1 and 2 DDP processes
   app      explorer time to first preview and relight fps in a browser
 
 Each measurement is guarded: one that fails is reported with its error ("status": "error"),
 one whose benchmark module does not exist yet as "missing"; the others still run. The full
-set takes long on a small CPU (about an hour on 2 busy cores: the 10-replicate capture alone
-~12 min, the data pipeline ~28 min); --quick runs every measurement at small sizes in
+set takes long on a small CPU (about an hour on 2 busy cores, mostly the data pipeline;
+network and capture together 2.5 min on 2 idle cores); --quick runs every measurement at small sizes in
 seconds (for tests; not the figures to report)."""
 
 
