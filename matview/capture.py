@@ -295,6 +295,7 @@ def capture(
     null_model: Any = None,
     on_warning: Callable[[str], None] | None = None,
     precision: str = "auto",
+    photo_guidance: float = 0.0,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -322,6 +323,8 @@ def capture(
     null_model: the unconditional backbone for guidance (model, name or path; default the
         embedded unconditional model).
     on_warning: receives capture's warnings (e.g. an app's log) instead of `warnings.warn`.
+    photo_guidance: strength of the photo-consistency step on every x0 estimate
+        (`matview.photo_guidance`); 0 samples the model as the paper does.
     """
     from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
     from matview.diffusion.network import keep_large_allocations
@@ -338,6 +341,10 @@ def capture(
     seed_list = _check_seeds(seeds, num_seeds)
     if not camera_distance > 0:
         raise ValueError(f"camera distance must be positive, got {camera_distance}")
+    if not photo_guidance >= 0:
+        raise ValueError(f"photo guidance must be >= 0 (0: off), got {photo_guidance}")
+    if photo_guidance and variant == "unconditional":
+        raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
     network_dtype = autocast_dtype(precision, device)
     network, model_label = _resolve_model(model, variant, on_warning)
@@ -360,6 +367,11 @@ def capture(
         backbone = _resolve_null_model(null_model).to(device)
         null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
+    if photo_guidance:
+        from matview.photo_guidance import PhotoConsistentDenoiser
+
+        denoiser = PhotoConsistentDenoiser(denoiser, [photo.to(device) for photo in inputs], variant,
+                                           camera_distance=camera_distance, strength=photo_guidance)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     from tqdm.auto import tqdm
@@ -398,6 +410,7 @@ def capture(
             "precision": "fp32" if network_dtype is None else "bf16",
             "model": model_label,
             "guidance_scale": float(guidance_scale),
+            "photo_guidance": float(photo_guidance),
             "schedule": dict(network.schedule),
         },
     )

@@ -282,6 +282,9 @@ class EvalSettings:
     lpips_gamma: float = 1.0
     dome_lights: int = 128
     optimise_steps: int = 200
+    optimise_smoothness: float = 0.02
+    photo_guidance: float = 0.0
+    guidance_scale: float = 1.0
     dome_renderer: str = "auto"
     batch_size: int | None = None
     device: str | None = None
@@ -367,7 +370,8 @@ def evaluate_material(
     result = capture([photo.cpu() for photo in photos], variant=settings.variant, num_seeds=settings.num_seeds,
                      steps=settings.steps, sampler=settings.sampler, model=model,
                      camera_distance=settings.camera_distance, batch_size=settings.batch_size, device=device,
-                     resolution=settings.size, callback=keep_first_step, progress=False)
+                     resolution=settings.size, callback=keep_first_step, progress=False,
+                     photo_guidance=settings.photo_guidance, guidance_scale=settings.guidance_scale)
     sampling_seconds = time.perf_counter() - started
     dome = DomeScorer(reference, num_lights=settings.dome_lights, gamma=settings.lpips_gamma, renderer=dome_renderer)
 
@@ -397,7 +401,7 @@ def evaluate_material(
         else:
             with torch.enable_grad():
                 fitted = baselines.optimise(photos, variant=settings.variant, camera_distance=settings.camera_distance,
-                                            steps=settings.optimise_steps)
+                                            steps=settings.optimise_steps, smoothness=settings.optimise_smoothness)
             maps = fitted.svbrdf
             extra = {"render_loss_start": fitted.losses[0], "render_loss_end": fitted.losses[-1]}
         methods[name] = {**score_all(maps[None].to(device))[0], **extra,

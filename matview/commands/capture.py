@@ -107,6 +107,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "the paper's setting)")
     parser.add_argument("--null-model", default=None, metavar="NAME|PATH",
                         help="unconditional backbone for --guidance-scale (default: the embedded one)")
+    parser.add_argument("--photo-guidance", type=float, default=0.0, metavar="S",
+                        help="pull every x0 estimate towards maps that re-render to the photo (strength S, "
+                        "1 recommended; default 0: the model sampled as the paper does). Better fits, "
+                        "about twice the time per step; see matview.photo_guidance")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
@@ -160,4 +164,5 @@ def _capture(capture, args: argparse.Namespace, distance: float):
         guidance_scale=args.guidance_scale,
         null_model=args.null_model,
         precision=args.precision,
+        photo_guidance=args.photo_guidance,
     )

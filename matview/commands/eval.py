@@ -63,6 +63,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="renderer of the dome images: gl (OpenGL, same formulas, faster on a CPU), torch, or "
                              "auto (gl when an OpenGL context can be made; default)")
     parser.add_argument("--optimise-steps", type=int, default=200, help="Adam steps of the optimisation baseline (default 200)")
+    parser.add_argument("--optimise-smoothness", type=float, default=0.02, metavar="W",
+                        help="weight of the optimisation baseline's total-variation prior (default 0.02)")
+    parser.add_argument("--photo-guidance", type=float, default=0.0, metavar="S",
+                        help="strength of the photo-consistency step on the model's x0 estimates "
+                             "(matview.photo_guidance; default 0: the model sampled as the paper does)")
+    parser.add_argument("--guidance-scale", type=float, default=1.0, metavar="S",
+                        help="classifier-free guidance against the embedded unconditional backbone (default 1: off)")
     parser.add_argument("--batch-size", type=int, default=None, help="replicates per sampler batch (default: all that fit)")
     parser.add_argument("--device", default=None, help="torch device (default cuda if available, else cpu)")
     parser.add_argument("--no-figures", action="store_true", help="skip the bar chart and the grid images")
@@ -79,8 +86,10 @@ def run(args: argparse.Namespace) -> int:
     settings = EvalSettings(
         variant=args.variant, num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler, size=args.size,
         baselines=baselines, limit=args.limit, camera_distance=args.camera_distance, lpips_gamma=args.lpips_gamma,
-        dome_lights=args.dome_lights, optimise_steps=args.optimise_steps, dome_renderer=args.dome_renderer,
-        batch_size=args.batch_size, device=args.device,
+        dome_lights=args.dome_lights, optimise_steps=args.optimise_steps,
+        optimise_smoothness=args.optimise_smoothness, dome_renderer=args.dome_renderer,
+        batch_size=args.batch_size, device=args.device, photo_guidance=args.photo_guidance,
+        guidance_scale=args.guidance_scale,
     )
     envmap = None
     if args.envmap is not None:

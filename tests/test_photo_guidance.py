@@ -1,0 +1,101 @@
+"""Photo-consistency guidance: the corrected x0 re-renders closer to the photo, off means off,
+it works inside the sampler's inference mode, and capture/CLI pass it through."""
+
+import pytest
+import torch
+
+from matview import models
+from matview.capture import capture
+from matview.cli import main
+from matview.io import write_image
+from matview.maps import from_model_space, to_model_space
+from matview.photo_guidance import PhotoConsistentDenoiser, per_replicate_render_loss
+from matview.ranking import capture_lighting_renders
+from matview.render import render_colocated
+from tests.test_capture import smooth_svbrdf
+
+SIZE = 32
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def grey_denoiser(x, sigma, cond):
+    """A stand-in network that always answers the same grey, flat, half-rough material."""
+    grey = torch.cat([torch.full((6, SIZE, SIZE), 0.0), torch.zeros(1, SIZE, SIZE), torch.zeros(2, SIZE, SIZE),
+                      torch.ones(1, SIZE, SIZE)])
+    return grey.expand(x.shape[0], -1, -1, -1).clone()
+
+
+def render_loss_of(model_space, photo):
+    renders, target = capture_lighting_renders(from_model_space(model_space), [photo], "colocated")
+    return per_replicate_render_loss(renders, target)
+
+
+def test_the_corrected_estimate_re_renders_closer_to_the_photo():
+    truth = smooth_svbrdf(SIZE, seed=3)
+    photo = render_colocated(truth, 2.414).clamp(0, 1)
+    x = torch.randn(2, 10, SIZE, SIZE)
+    guided = PhotoConsistentDenoiser(grey_denoiser, [photo], "colocated")
+    with torch.inference_mode():  # as in capture
+        plain_x0 = grey_denoiser(x, torch.tensor([0.5, 0.5]), None)
+        guided_x0 = guided(x, torch.tensor([0.5, 0.5]), None)
+    before, after = render_loss_of(plain_x0, photo), render_loss_of(guided_x0, photo)
+    assert (after < 0.5 * before).all(), (before, after)
+    # the diffuse moved towards the truth's, the normals stayed valid maps
+    diffuse_error = lambda x0: (from_model_space(x0)[:, 0:3] - truth[0:3]).abs().mean()
+    assert diffuse_error(guided_x0) < diffuse_error(plain_x0)
+
+
+def test_proximity_keeps_late_steps_near_the_network():
+    photo = render_colocated(smooth_svbrdf(SIZE, seed=4), 2.414).clamp(0, 1)
+    x = torch.zeros(1, 10, SIZE, SIZE)
+    guided = PhotoConsistentDenoiser(grey_denoiser, [photo], "colocated", proximity=50.0)
+    moved = lambda sigma: (guided(x, torch.tensor([sigma]), None) - grey_denoiser(x, None, None)).abs().mean()
+    assert moved(0.05) < 0.5 * moved(50.0)
+
+
+def test_strength_zero_is_the_plain_denoiser():
+    photo = torch.rand(3, SIZE, SIZE)
+    x = torch.randn(1, 10, SIZE, SIZE)
+    off = PhotoConsistentDenoiser(grey_denoiser, [photo], "colocated", strength=0.0)
+    torch.testing.assert_close(off(x, torch.tensor([1.0]), None), grey_denoiser(x, None, None), rtol=0, atol=0)
+
+
+def test_bad_settings_are_named():
+    photo = torch.rand(3, SIZE, SIZE)
+    with pytest.raises(ValueError, match="smoothness must be >= 0"):
+        PhotoConsistentDenoiser(grey_denoiser, [photo], "colocated", smoothness=-1)
+    with pytest.raises(ValueError, match="iterations must be a positive integer"):
+        PhotoConsistentDenoiser(grey_denoiser, [photo], "colocated", iterations=0)
+    with pytest.raises(ValueError, match="takes 2 photos"):
+        PhotoConsistentDenoiser(grey_denoiser, [photo], "flash-no-flash")
+    with pytest.raises(ValueError, match="conditional variant"):
+        PhotoConsistentDenoiser(grey_denoiser, [], "unconditional")
+
+
+def test_capture_and_cli_pass_photo_guidance(tmp_path):
+    torch.manual_seed(0)
+    model = models.save(models.build("tiny", "colocated"), tmp_path / "model")
+    photo = render_colocated(smooth_svbrdf(SIZE, seed=5), 2.414).clamp(0, 1)
+    common = dict(variant="colocated", seeds=[0, 1], steps=3, model=str(model), resolution=SIZE, device="cpu",
+                  progress=False)
+    plain = capture(photo, **common)
+    guided = capture(photo, photo_guidance=1.0, **common)
+    assert guided.settings["photo_guidance"] == 1.0 and plain.settings["photo_guidance"] == 0.0
+    # an untrained network's replicates are noise; guided ones re-render close to the photo
+    assert (guided.render_errors < plain.render_errors).all()
+    assert (render_loss_of(to_model_space(guided.replicates), photo)
+            < 0.5 * render_loss_of(to_model_space(plain.replicates), photo)).all()
+    with pytest.raises(ValueError, match="photo guidance must be >= 0"):
+        capture(photo, photo_guidance=-1.0, **common)
+    path = tmp_path / "flash.png"
+    write_image(path, photo.pow(1 / 2.2).permute(1, 2, 0))
+    code = main(["capture", str(path), "--model", str(model), "--resolution", str(SIZE), "--num-seeds", "1",
+                 "--steps", "2", "--photo-guidance", "1", "--quiet", "--device", "cpu", "-o", str(tmp_path / "out")])
+    assert code == 0 and (tmp_path / "out" / "seed-0000" / "diffuse.png").is_file()
