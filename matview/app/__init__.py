@@ -22,6 +22,7 @@ ENVIRONMENT = {
     "MATVIEW_RESOLUTION": ("resolution", int),
     "MATVIEW_CAMERA_DISTANCE": ("camera_distance", float),
     "MATVIEW_DEVICE": ("device", str),
+    "MATVIEW_PHOTO_GUIDANCE": ("photo_guidance", float),
     "MATVIEW_SESSION": ("session_path", str),
     "MATVIEW_EXPORT_DIR": ("export_dir", str),
 }

@@ -150,6 +150,7 @@ class ExplorerState(HasTraits):
     resolution = Int(None, allow_none=True, help="replicate size; None: the model's own")
     batch_size = Int(None, allow_none=True)
     device = Unicode(None, allow_none=True)
+    photo_guidance = Float(0.0, help="strength of capture's photo-consistency step (0: off; see matview.photo_guidance)")
 
     light_azimuth = Float(45.0)
     light_elevation = Float(60.0)
@@ -217,6 +218,12 @@ class ExplorerState(HasTraits):
     def _positive_distance(self, proposal):
         if not proposal.value > 1.0:
             raise traitlets.TraitError(f"{proposal.trait.name} must be > 1 (the material spans [-1, 1]²), got {proposal.value}")
+        return proposal.value
+
+    @traitlets.validate("photo_guidance")
+    def _non_negative_guidance(self, proposal):
+        if not proposal.value >= 0:
+            raise traitlets.TraitError(f"photo_guidance must be >= 0 (0: off), got {proposal.value}")
         return proposal.value
 
     @traitlets.validate("fov")
@@ -360,7 +367,8 @@ class ExplorerState(HasTraits):
             self.status = f"sampling {len(seeds)} seed(s), {steps} steps"
             settings = dict(variant=self.variant, seeds=seeds, steps=steps, model=self.model,
                             camera_distance=self.camera_distance, resolution=self.resolution,
-                            batch_size=self.batch_size, device=self.device)
+                            batch_size=self.batch_size, device=self.device,
+                            photo_guidance=self.photo_guidance or None)
             cards = {card.seed: card for card in self.cards}
             thread = threading.Thread(target=self._run, name=f"matview-capture-{run_id}", daemon=True,
                                       args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter()))
