@@ -431,13 +431,23 @@ def aggregate(materials: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]
     return out
 
 
+def _guidance_note(settings: dict[str, Any]) -> str:
+    notes = []
+    if settings.get("photo_guidance"):
+        notes.append(f"photo guidance {settings['photo_guidance']:g}")
+    if settings.get("guidance_scale", 1.0) != 1.0:
+        notes.append(f"classifier-free guidance {settings['guidance_scale']:g}")
+    return "".join(f", {note}" for note in notes)
+
+
 def markdown_table(report: dict[str, Any]) -> str:
     """The aggregate table (one row per method) as Markdown, with a header line naming the
     model, variant, materials and settings."""
     settings = report["settings"]
     header = (f"Model: {report['model']}; variant {settings['variant']}; {report['aggregate_count']} materials "
               f"({report['inputs']['photo']} real photos, {report['inputs']['rendered']} rendered inputs); "
-              f"{settings['num_seeds']} seeds × {settings['steps']} {settings['sampler']} steps at {settings['size']}²; "
+              f"{settings['num_seeds']} seeds × {settings['steps']} {settings['sampler']} steps at {settings['size']}²"
+              f"{_guidance_note(settings)}; "
               f"camera distance {settings['camera_distance']}; LPIPS on {'linear' if settings['lpips_gamma'] == 1.0 else 'gamma ' + str(settings['lpips_gamma'])} "
               f"clipped renders, {settings['dome_lights']} dome lights ({report.get('dome_renderer', 'torch')} renderer).")
     columns = ["method", "LPIPS dome", "LPIPS input", "RMSE diffuse", "RMSE specular", "RMSE roughness",
