@@ -25,8 +25,8 @@ import torch
 from torch import Tensor
 
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_count, normalize_photo
-from matview.maps import SVBRDF
-from matview.ranking import capture_lighting_renders
+from matview.maps import SVBRDF, total_variation
+from matview.ranking import capture_lighting_renders, display_mse
 
 BASELINE_SPECULAR = 0.04
 BASELINE_ROUGHNESS = 0.5
@@ -102,11 +102,6 @@ class OptimisationResult:
     losses: list[float]
 
 
-def _total_variation(maps: Tensor) -> Tensor:
-    """Mean absolute difference of horizontal and vertical neighbours of (C, H, W)."""
-    return (maps[:, 1:, :] - maps[:, :-1, :]).abs().mean() + (maps[:, :, 1:] - maps[:, :, :-1]).abs().mean()
-
-
 def _maps_from_parameters(diffuse: Tensor, specular: Tensor, roughness: Tensor, slopes: Tensor) -> Tensor:
     normals = torch.cat([slopes, torch.ones_like(slopes[:1])], dim=0)
     normals = normals / normals.norm(dim=0, keepdim=True)
@@ -116,7 +111,7 @@ def _maps_from_parameters(diffuse: Tensor, specular: Tensor, roughness: Tensor, 
 def render_loss(renders: Tensor, photo: Tensor) -> Tensor:
     """Mean squared difference of renders and photo after display gamma 2.2 (so dark and bright
     regions weigh alike): (..., 3, H, W) × (3, H, W) → ()."""
-    return ((renders + 1e-4).pow(1 / 2.2) - (photo + 1e-4).pow(1 / 2.2)).square().mean()
+    return display_mse(renders, photo).mean()
 
 
 def optimise(
@@ -172,7 +167,7 @@ def optimise(
         renders, target = capture_lighting_renders(maps[None], photo_list, variant, camera_distance=camera_distance)
         loss = render_loss(renders[0], target)
         losses.append(float(loss.detach()))
-        prior = sum(_total_variation(p) for p in (maps[0:3], maps[3:6], maps[6:7], parameters[3]))
+        prior = sum(total_variation(p) for p in (maps[0:3], maps[3:6], maps[6:7], parameters[3]))
         optimiser.zero_grad(set_to_none=True)
         (loss + smoothness * prior).backward()
         optimiser.step()

@@ -157,6 +157,13 @@ def from_model_space(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([values, normalize_normals(x[..., NORMALS, :, :])], dim=-3)
 
 
+def total_variation(maps: torch.Tensor) -> torch.Tensor:
+    """Mean absolute difference of horizontal and vertical neighbours, per map stack:
+    (..., C, H, W) → (...)."""
+    return ((maps[..., 1:, :] - maps[..., :-1, :]).abs().mean(dim=(-3, -2, -1))
+            + (maps[..., :, 1:] - maps[..., :, :-1]).abs().mean(dim=(-3, -2, -1)))
+
+
 def metal_rough_to_diffuse_specular(
     base: torch.Tensor, metallic: torch.Tensor, f0: float = DEFAULT_F0
 ) -> tuple[torch.Tensor, torch.Tensor]:

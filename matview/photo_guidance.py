@@ -8,9 +8,9 @@ replicate,
 
     strength · render_loss(z) + proximity · w(σ) · mean((z − x0)²) + smoothness · TV(z[3:])
 
-render_loss: mean squared difference of the render under the capture lighting
-    (`matview.ranking.capture_lighting_renders`, what the render-error ranking compares) and
-    the photo, both after display gamma 2.2;
+render_loss: `matview.ranking.display_mse` of the render under the capture lighting
+    (`capture_lighting_renders`, what the render-error ranking compares) and the photo, the
+    optimisation baseline's loss;
 w(σ) = σ_d² / (σ² + σ_d²), σ_d = 0.5: near 0 at high noise, where the network's estimate is a
     blurry mean and the photo decides; near 1 in the last steps, where the sample should stay
     the network's own;
@@ -36,19 +36,6 @@ from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_co
 Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
 
 SIGMA_DATA = 0.5  # typical spread of model-space maps: where the proximity weight turns over
-
-
-def per_replicate_render_loss(renders: Tensor, photo: Tensor) -> Tensor:
-    """Mean squared difference after display gamma 2.2 (dark and bright regions weigh alike),
-    per replicate: renders (N, 3, H, W), photo (3, H, W) → (N,)."""
-    difference = (renders + 1e-4).pow(1 / 2.2) - (photo + 1e-4).pow(1 / 2.2)
-    return difference.square().mean(dim=(1, 2, 3))
-
-
-def total_variation(maps: Tensor) -> Tensor:
-    """Mean absolute difference of horizontal and vertical neighbours per item: (N, C, H, W) → (N,)."""
-    return ((maps[..., 1:, :] - maps[..., :-1, :]).abs().mean(dim=(1, 2, 3))
-            + (maps[..., :, 1:] - maps[..., :, :-1]).abs().mean(dim=(1, 2, 3)))
 
 
 class PhotoConsistentDenoiser:
@@ -103,8 +90,8 @@ class PhotoConsistentDenoiser:
 
     def corrected(self, estimate: Tensor, sigma: Tensor) -> Tensor:
         """The photo-consistent x0: estimate (N, 10, H, W) model space, sigma (N,) → (N, 10, H, W)."""
-        from matview.maps import from_model_space
-        from matview.ranking import capture_lighting_renders
+        from matview.maps import from_model_space, total_variation
+        from matview.ranking import capture_lighting_renders, display_mse
 
         photos = [photo.to(estimate.device) for photo in self.photos]
         closeness = self.proximity * SIGMA_DATA**2 / (sigma.float() ** 2 + SIGMA_DATA**2)
@@ -113,7 +100,7 @@ class PhotoConsistentDenoiser:
         for _ in range(self.iterations):
             renders, photo = capture_lighting_renders(from_model_space(maps), photos, self.variant,
                                                       camera_distance=self.camera_distance)
-            loss = (self.strength * per_replicate_render_loss(renders, photo)
+            loss = (self.strength * display_mse(renders, photo)
                     + closeness * (maps - estimate).square().mean(dim=(1, 2, 3))
                     + self.smoothness * total_variation(maps[:, 3:]))
             optimiser.zero_grad(set_to_none=True)

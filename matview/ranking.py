@@ -66,6 +66,14 @@ def capture_lighting_renders(
     return renders, photo
 
 
+def display_mse(renders: Tensor, photo: Tensor) -> Tensor:
+    """Mean squared difference of renders and photo after display gamma 2.2 (so dark and bright
+    regions weigh alike), per image: (..., 3, H, W) × (3, H, W) → (...). Unclipped, so it stays
+    differentiable for fitting (the optimisation baseline, photo guidance)."""
+    difference = (renders + 1e-4).pow(1 / DISPLAY_GAMMA) - (photo + 1e-4).pow(1 / DISPLAY_GAMMA)
+    return difference.square().mean(dim=(-3, -2, -1))
+
+
 def to_display(linear: Tensor) -> Tensor:
     """Linear [0, 1] → display values clip(x)^(1/2.2)."""
     return linear.clamp(0.0, 1.0).pow(1.0 / DISPLAY_GAMMA)

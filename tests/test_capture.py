@@ -17,12 +17,7 @@ from matview.render import render_colocated
 SIZE = 32
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def smooth_svbrdf(size=SIZE, seed=0):

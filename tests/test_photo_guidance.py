@@ -9,20 +9,15 @@ from matview.capture import capture
 from matview.cli import main
 from matview.io import write_image
 from matview.maps import from_model_space, to_model_space
-from matview.photo_guidance import PhotoConsistentDenoiser, per_replicate_render_loss
-from matview.ranking import capture_lighting_renders
+from matview.photo_guidance import PhotoConsistentDenoiser
+from matview.ranking import capture_lighting_renders, display_mse
 from matview.render import render_colocated
-from tests.test_capture import smooth_svbrdf
+from synthetic_materials import smooth_material
 
 SIZE = 32
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def grey_denoiser(x, sigma, cond):
@@ -34,11 +29,11 @@ def grey_denoiser(x, sigma, cond):
 
 def render_loss_of(model_space, photo):
     renders, target = capture_lighting_renders(from_model_space(model_space), [photo], "colocated")
-    return per_replicate_render_loss(renders, target)
+    return display_mse(renders, target)
 
 
 def test_the_corrected_estimate_re_renders_closer_to_the_photo():
-    truth = smooth_svbrdf(SIZE, seed=3)
+    truth = smooth_material(3, SIZE)
     photo = render_colocated(truth, 2.414).clamp(0, 1)
     x = torch.randn(2, 10, SIZE, SIZE)
     guided = PhotoConsistentDenoiser(grey_denoiser, [photo], "colocated")
@@ -53,7 +48,7 @@ def test_the_corrected_estimate_re_renders_closer_to_the_photo():
 
 
 def test_proximity_keeps_late_steps_near_the_network():
-    photo = render_colocated(smooth_svbrdf(SIZE, seed=4), 2.414).clamp(0, 1)
+    photo = render_colocated(smooth_material(4, SIZE), 2.414).clamp(0, 1)
     x = torch.zeros(1, 10, SIZE, SIZE)
     guided = PhotoConsistentDenoiser(grey_denoiser, [photo], "colocated", proximity=50.0)
     moved = lambda sigma: (guided(x, torch.tensor([sigma]), None) - grey_denoiser(x, None, None)).abs().mean()
@@ -82,7 +77,7 @@ def test_bad_settings_are_named():
 def test_capture_and_cli_pass_photo_guidance(tmp_path):
     torch.manual_seed(0)
     model = models.save(models.build("tiny", "colocated"), tmp_path / "model")
-    photo = render_colocated(smooth_svbrdf(SIZE, seed=5), 2.414).clamp(0, 1)
+    photo = render_colocated(smooth_material(5, SIZE), 2.414).clamp(0, 1)
     common = dict(variant="colocated", seeds=[0, 1], steps=3, model=str(model), resolution=SIZE, device="cpu",
                   progress=False)
     plain = capture(photo, **common)

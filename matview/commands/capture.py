@@ -110,7 +110,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--photo-guidance", type=float, default=0.0, metavar="S",
                         help="pull every x0 estimate towards maps that re-render to the photo (strength S, "
                         "1 recommended; default 0: the model sampled as the paper does). Better fits, "
-                        "about twice the time per step; see matview.photo_guidance")
+                        "about 1.7x the sampling time on a CPU; see matview.photo_guidance")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
