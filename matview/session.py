@@ -1,7 +1,8 @@
 """The session database: manual picks among ranked replicates, in one SQLite file (WAL mode).
 
 Layout: a *session* (one sitting of a user) holds *captures*; a capture is one run of the
-model on one or two input photos (variant, model id, sampler steps, camera distance) with its
+model on one or two input photos (variant, model id, sampler steps, camera distance, photo-guidance
+strength: 0 for the paper's plain sampling) with its
 replicates (seed, render error, rank; rank 1 = lowest render error); a *pick* is the user's
 choice of one replicate of a capture, with a timestamp. A capture may be picked several times.
 
@@ -73,7 +74,12 @@ CREATE TABLE picks (
 CREATE INDEX picks_by_capture ON picks(capture_id);
 CREATE INDEX captures_by_session ON captures(session_id);
 """
-MIGRATIONS = (SCHEMA_V1,)  # MIGRATIONS[v] takes a database from version v to v + 1
+# Version 2 records the photo-consistency guidance strength (matview.photo_guidance); captures
+# recorded before it had none, so they read as 0.
+SCHEMA_V2 = """
+ALTER TABLE captures ADD COLUMN photo_guidance REAL NOT NULL DEFAULT 0 CHECK (photo_guidance >= 0);
+"""
+MIGRATIONS = (SCHEMA_V1, SCHEMA_V2)  # MIGRATIONS[v] takes a database from version v to v + 1
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -101,6 +107,7 @@ class CaptureRecord:
     model_id: str
     steps: int
     camera_distance: float
+    photo_guidance: float  # 0: the paper's plain sampling
     inputs: tuple[InputRecord, ...]
     replicates: tuple[Replicate, ...]  # ordered by rank
 
@@ -225,20 +232,22 @@ class SessionDB:
         steps: int,
         camera_distance: float,
         replicates: Iterable[Replicate | Mapping],
+        photo_guidance: float = 0.0,
     ) -> int:
         """Record a capture: its input photo file(s) (copied into the database), settings and
         every replicate (Replicate or {"seed", "render_error", "rank"}, e.g. ranking.json's
-        entries). Returns the capture id."""
+        entries). photo_guidance: the sampler's photo-consistency strength (0: off). Returns
+        the capture id."""
         photos = [_read_input(path) for path in _check_inputs(inputs)]
         checked = _check_replicates(replicates)
-        _check_settings(variant, model_id, steps, camera_distance)
+        _check_settings(variant, model_id, steps, camera_distance, photo_guidance)
         with self._write():
             if self._db.execute("SELECT 1 FROM sessions WHERE id = ?", (session_id,)).fetchone() is None:
                 raise ValueError(f"{self.path}: no session with id {session_id}")
             capture_id = self._db.execute(
-                "INSERT INTO captures (session_id, created_at, variant, model_id, steps, camera_distance) "
-                "VALUES (?, ?, ?, ?, ?, ?)",
-                (session_id, now_utc(), variant, model_id, int(steps), float(camera_distance)),
+                "INSERT INTO captures (session_id, created_at, variant, model_id, steps, camera_distance, photo_guidance) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (session_id, now_utc(), variant, model_id, int(steps), float(camera_distance), float(photo_guidance)),
             ).lastrowid
             for position, (path, digest, data) in enumerate(photos):
                 self._db.execute(
@@ -279,7 +288,8 @@ class SessionDB:
     def captures(self, session_id: int | None = None) -> list[CaptureRecord]:
         where, parameters = ("WHERE session_id = ?", (session_id,)) if session_id is not None else ("", ())
         rows = self._read(
-            f"SELECT id, session_id, created_at, variant, model_id, steps, camera_distance FROM captures {where} ORDER BY id",
+            "SELECT id, session_id, created_at, variant, model_id, steps, camera_distance, photo_guidance "
+            f"FROM captures {where} ORDER BY id",
             parameters,
         )
         records = []
@@ -361,7 +371,7 @@ def _read_input(path: Path) -> tuple[str, str, bytes]:
     return str(path.resolve()), hashlib.sha256(data).hexdigest(), data
 
 
-def _check_settings(variant: str, model_id: str, steps: int, camera_distance: float) -> None:
+def _check_settings(variant: str, model_id: str, steps: int, camera_distance: float, photo_guidance: float) -> None:
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
     if not isinstance(model_id, str) or not model_id:
@@ -370,6 +380,8 @@ def _check_settings(variant: str, model_id: str, steps: int, camera_distance: fl
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
     if not isinstance(camera_distance, numbers.Real) or not math.isfinite(camera_distance) or camera_distance <= 0:
         raise ValueError(f"camera_distance must be a positive number, got {camera_distance!r}")
+    if not isinstance(photo_guidance, numbers.Real) or not math.isfinite(photo_guidance) or photo_guidance < 0:
+        raise ValueError(f"photo_guidance must be a finite number >= 0 (0: off), got {photo_guidance!r}")
 
 
 def _check_replicates(replicates: Iterable[Replicate | Mapping]) -> list[Replicate]:

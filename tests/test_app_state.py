@@ -175,6 +175,12 @@ def test_photo_guidance_reaches_the_capture(tmp_path, photo):
     state.photo_guidance = 1.5
     state.start_sampling()
     assert state.wait(20) and state.sampler.calls[-1]["photo_guidance"] == 1.5
+    record = state.pick(state.cards[0].seed)                  # the session and the export record it
+    assert record["photo_guidance"] == 1.5
+    from matview.session import SessionDB
+
+    with SessionDB(state.session_path, create=False) as db:
+        assert db.captures()[-1].photo_guidance == 1.5
     with pytest.raises(traitlets.TraitError, match="photo_guidance must be >= 0"):
         state.photo_guidance = -1.0
 
@@ -258,8 +264,8 @@ def test_pick_records_the_capture_and_exports_the_maps(tmp_path, photo):
     record = state.pick(other.seed)
     rows = read_rows(tmp_path / "matview-session.sqlite")      # written at once, readable by anyone
     assert len(rows["captures"]) == 1 and len(rows["picks"]) == 1
-    _, _, _, variant, model_id, steps, distance = rows["captures"][0]
-    assert (variant, model_id, steps, distance) == ("colocated", "tiny-test", 2, pytest.approx(2.414))
+    _, _, _, variant, model_id, steps, distance, guidance = rows["captures"][0]
+    assert (variant, model_id, steps, distance, guidance) == ("colocated", "tiny-test", 2, pytest.approx(2.414), 0.0)
     (_, _, path, digest), = rows["capture_inputs"]
     assert Path(path) == photo.resolve() and digest == hashlib.sha256(photo.read_bytes()).hexdigest()
     assert rows["inputs"][0][1] == photo.read_bytes()           # the image copy

@@ -67,6 +67,8 @@ def test_controls_and_state_are_linked(app):
     assert state.resolution is None                                  # 0: the model's own size
     app.export_format.value = "materialx"
     assert state.export_format == "materialx"
+    app.photo_guidance.value = 1.0
+    assert state.photo_guidance == 1.0
     app.model.value = "some/model"
     assert state.model == "some/model"
     app.photo_path.value = "/elsewhere.png"

@@ -51,7 +51,7 @@ def test_records_everything_and_reads_it_back_after_reopening(tmp_path, photo):
         assert [(s[0], s[1]) for s in db.sessions()] == [(session, "bench")]
         (record,) = db.captures()
         assert (record.id, record.session_id, record.variant, record.model_id) == (capture, session, "colocated", "matfusion-colocated")
-        assert (record.steps, record.camera_distance) == (20, 2.414)
+        assert (record.steps, record.camera_distance, record.photo_guidance) == (20, 2.414, 0.0)
         assert record.replicates == (Replicate(1, 0.1, 1), Replicate(2, 0.2, 2), Replicate(0, 0.3, 3))
         (stored,) = record.inputs
         assert stored.path == str(photo.resolve())
@@ -119,6 +119,8 @@ def test_stats_of_an_empty_database(tmp_path):
         ({"steps": 0}, "steps must be a positive integer"),
         ({"camera_distance": -1.0}, "camera_distance must be a positive number"),
         ({"model_id": ""}, "model_id"),
+        ({"photo_guidance": -0.5}, "photo_guidance must be a finite number >= 0"),
+        ({"photo_guidance": float("inf")}, "photo_guidance must be a finite number >= 0"),
         ({"replicates": [{"seed": 1, "render_error": 0.1, "rank": 2}]}, r"ranks must be 1\.\.1"),
         ({"replicates": [{"seed": 1, "render_error": 0.1, "rank": 1}, {"seed": 1, "render_error": 0.2, "rank": 2}]}, "distinct"),
         ({"replicates": [{"seed": 1, "rank": 1}]}, "lacks render_error"),
@@ -235,6 +237,42 @@ def test_a_writer_killed_mid_write_leaves_a_consistent_database(tmp_path, photo)
         picks = db.picks()
         assert len(captures) - 2 <= len(picks) <= len(captures)  # at most the last capture lacks its pick
         assert db.stats().overall.count == len(picks)
+
+
+def test_records_the_photo_guidance_strength(tmp_path, photo):
+    with SessionDB(tmp_path / "s.sqlite") as db:
+        session = db.start_session()
+        add(db, session, photo, photo_guidance=1.5)
+        add(db, session, photo)
+        assert [record.photo_guidance for record in db.captures()] == [1.5, 0.0]
+
+
+def test_a_version_1_database_migrates_and_keeps_its_captures(tmp_path, photo):
+    """A file written before photo guidance was recorded reads its captures as unguided."""
+    from matview.session import SCHEMA_V1
+
+    path = tmp_path / "v1.sqlite"
+    raw = sqlite3.connect(path)
+    raw.executescript(SCHEMA_V1)
+    digest = hashlib.sha256(b"old photo").hexdigest()
+    raw.executescript(f"""
+        INSERT INTO inputs VALUES ('{digest}', x'6f6c642070686f746f', 9);
+        INSERT INTO sessions VALUES (1, 'old', '2026-01-01T00:00:00+00:00');
+        INSERT INTO captures VALUES (1, 1, '2026-01-01T00:00:01+00:00', 'natural', 'm', 12, 3.0);
+        INSERT INTO capture_inputs VALUES (1, 0, '/photos/old.png', '{digest}');
+        INSERT INTO replicates VALUES (1, 7, 0.25, 1);
+        INSERT INTO picks VALUES (1, 1, 7, '2026-01-01T00:00:02+00:00');
+        PRAGMA user_version = 1;
+    """)
+    raw.close()
+    with SessionDB(path) as db:
+        assert db.schema_version == SCHEMA_VERSION == 2
+        (old,) = db.captures()
+        assert (old.variant, old.steps, old.camera_distance, old.photo_guidance) == ("natural", 12, 3.0, 0.0)
+        assert db.input_bytes(digest) == b"old photo"
+        assert [(p.capture_id, p.seed, p.rank) for p in db.picks()] == [(1, 7, 1)]
+        new = add(db, db.start_session(), photo, photo_guidance=1.0)
+        assert db.captures()[-1].id == new and db.captures()[-1].photo_guidance == 1.0
 
 
 def test_refuses_newer_schema_and_non_databases(tmp_path):

@@ -362,7 +362,8 @@ class ExplorerState(HasTraits):
             self.first_preview_seconds = None
             self.cards = [ReplicateCard(seed=seed, steps=steps) for seed in seeds]
             self._run_settings = dict(inputs=[str(p.resolve()) for p in photos], variant=self.variant,
-                                      model_id=self.model_id, steps=steps, camera_distance=float(self.camera_distance))
+                                      model_id=self.model_id, steps=steps, camera_distance=float(self.camera_distance),
+                                      photo_guidance=float(self.photo_guidance))
             self.running = True
             self.status = f"sampling {len(seeds)} seed(s), {steps} steps"
             settings = dict(variant=self.variant, seeds=seeds, steps=steps, model=self.model,

@@ -96,6 +96,11 @@ class Explorer(widgets.VBox):
                                  "matview-num-seeds")
         self.first_seed = styled(widgets.IntText(description="first seed", layout=narrow), "matview-first-seed")
         self.steps = styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow), "matview-steps")
+        self.photo_guidance = styled(widgets.BoundedFloatText(
+            min=0.0, max=100.0, step=0.5, description="photo fit", layout=narrow,
+            tooltip="photo-consistency guidance: 0 samples as the paper does; 1 pulls every step's "
+                    "estimate towards re-rendering the photo (sharper, truer colours, ~1.7x the time)"),
+            "matview-photo-guidance")
         self.model = styled(widgets.Text(description="model", placeholder="default", layout=widgets.Layout(width="420px")),
                              "matview-model")
         self.resolution = styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
@@ -111,7 +116,7 @@ class Explorer(widgets.VBox):
         self.controls = styled(widgets.VBox([
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
-            widgets.HBox([self.num_seeds, self.first_seed, self.steps]),
+            widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance]),
             widgets.HBox([self.model, self.resolution, self.export_format]),
             widgets.HBox([self.sample_button, self.cancel_button, self.status]),
         ]), "matview-controls")
@@ -159,6 +164,7 @@ class Explorer(widgets.VBox):
         s = self.state
         for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance), ("fov", self.fov),
                               ("num_seeds", self.num_seeds), ("first_seed", self.first_seed), ("steps", self.steps),
+                              ("photo_guidance", self.photo_guidance),
                               ("orbit", self.orbit), ("display", self.display), ("show_input", self.show_input),
                               ("sort_order", self.sort), ("export_format", self.export_format)]:
             self._links.append(widgets.link((s, trait), (widget, "value")))
