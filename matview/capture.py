@@ -296,6 +296,7 @@ def capture(
     on_warning: Callable[[str], None] | None = None,
     precision: str = "auto",
     photo_guidance: float = 0.0,
+    photo_guidance_iterations: int | None = None,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -325,6 +326,8 @@ def capture(
     on_warning: receives capture's warnings (e.g. an app's log) instead of `warnings.warn`.
     photo_guidance: strength of the photo-consistency step on every x0 estimate
         (`matview.photo_guidance`); 0 samples the model as the paper does.
+    photo_guidance_iterations: Adam steps of that step per sampler step (default 32; fewer is
+        faster and fits the photo less closely).
     """
     from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
     from matview.diffusion.network import keep_large_allocations
@@ -343,6 +346,10 @@ def capture(
         raise ValueError(f"camera distance must be positive, got {camera_distance}")
     if not photo_guidance >= 0:
         raise ValueError(f"photo guidance must be >= 0 (0: off), got {photo_guidance}")
+    if photo_guidance_iterations is not None and (isinstance(photo_guidance_iterations, bool)
+                                                  or not isinstance(photo_guidance_iterations, int)
+                                                  or photo_guidance_iterations < 1):
+        raise ValueError(f"photo guidance iterations must be a positive integer, got {photo_guidance_iterations!r}")
     if photo_guidance and variant == "unconditional":
         raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -368,10 +375,11 @@ def capture(
         null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
     if photo_guidance:
-        from matview.photo_guidance import PhotoConsistentDenoiser
+        from matview.photo_guidance import DEFAULT_ITERATIONS, PhotoConsistentDenoiser
 
         denoiser = PhotoConsistentDenoiser(denoiser, [photo.to(device) for photo in inputs], variant,
-                                           camera_distance=camera_distance, strength=photo_guidance)
+                                           camera_distance=camera_distance, strength=photo_guidance,
+                                           iterations=photo_guidance_iterations or DEFAULT_ITERATIONS)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     from tqdm.auto import tqdm
@@ -411,9 +419,17 @@ def capture(
             "model": model_label,
             "guidance_scale": float(guidance_scale),
             "photo_guidance": float(photo_guidance),
+            "photo_guidance_iterations": _guidance_iterations(photo_guidance, photo_guidance_iterations),
             "schedule": dict(network.schedule),
         },
     )
     if out is not None:
         write_capture(result, out, format=format)
     return result
+
+
+def _guidance_iterations(strength: float, iterations: int | None) -> int | None:
+    """The photo-guidance iterations a capture used (None when guidance was off)."""
+    from matview.photo_guidance import DEFAULT_ITERATIONS
+
+    return (iterations or DEFAULT_ITERATIONS) if strength else None

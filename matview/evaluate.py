@@ -284,6 +284,7 @@ class EvalSettings:
     optimise_steps: int = 200
     optimise_smoothness: float = 0.02
     photo_guidance: float = 0.0
+    photo_guidance_iterations: int | None = None  # None: matview.photo_guidance.DEFAULT_ITERATIONS
     guidance_scale: float = 1.0
     dome_renderer: str = "auto"
     batch_size: int | None = None
@@ -371,7 +372,8 @@ def evaluate_material(
                      steps=settings.steps, sampler=settings.sampler, model=model,
                      camera_distance=settings.camera_distance, batch_size=settings.batch_size, device=device,
                      resolution=settings.size, callback=keep_first_step, progress=False,
-                     photo_guidance=settings.photo_guidance, guidance_scale=settings.guidance_scale)
+                     photo_guidance=settings.photo_guidance, guidance_scale=settings.guidance_scale,
+                     photo_guidance_iterations=settings.photo_guidance_iterations)
     sampling_seconds = time.perf_counter() - started
     dome = DomeScorer(reference, num_lights=settings.dome_lights, gamma=settings.lpips_gamma, renderer=dome_renderer)
 
@@ -434,7 +436,12 @@ def aggregate(materials: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]
 def _guidance_note(settings: dict[str, Any]) -> str:
     notes = []
     if settings.get("photo_guidance"):
-        notes.append(f"photo guidance {settings['photo_guidance']:g}")
+        from matview.photo_guidance import DEFAULT_ITERATIONS
+
+        note = f"photo guidance {settings['photo_guidance']:g}"
+        if "photo_guidance_iterations" in settings:  # reports before it was a setting ran 8
+            note += f" ({settings['photo_guidance_iterations'] or DEFAULT_ITERATIONS} iterations)"
+        notes.append(note)
     if settings.get("guidance_scale", 1.0) != 1.0:
         notes.append(f"classifier-free guidance {settings['guidance_scale']:g}")
     return "".join(f", {note}" for note in notes)

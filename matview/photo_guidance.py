@@ -19,9 +19,11 @@ TV(z[3:]): total variation of the specular, roughness and normal channels, which
     shows as glitter under other lights).
 
 The sampler then steps with the corrected estimate. Defaults (strength 1, proximity 1,
-smoothness 0.1, 8 iterations at lr 0.05) are the best of the settings tried on four held-out
-materials (benchmarks/README.md). It runs with autograd even inside the sampler's inference mode
-and roughly doubles the cost of a sampler step of the small models on a CPU.
+smoothness 0.1, 32 iterations at lr 0.05) are the best of the settings tried on four held-out
+materials (benchmarks/README.md): more iterations keep helping up to ~32 (8: 0.324, 16: 0.313,
+32: 0.302, 64: 0.301 dome LPIPS there), a larger lr or strength does not. It runs with autograd
+even inside the sampler's inference mode; at 32 iterations a capture of the small models takes
+about 3× as long as plain sampling on a CPU (8 iterations: 1.7×).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_co
 Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
 
 SIGMA_DATA = 0.5  # typical spread of model-space maps: where the proximity weight turns over
+DEFAULT_ITERATIONS = 32
 
 
 class PhotoConsistentDenoiser:
@@ -59,7 +62,7 @@ class PhotoConsistentDenoiser:
         strength: float = 1.0,
         proximity: float = 1.0,
         smoothness: float = 0.1,
-        iterations: int = 8,
+        iterations: int = DEFAULT_ITERATIONS,
         lr: float = 0.05,
     ) -> None:
         if variant == "unconditional":

@@ -217,11 +217,12 @@ def test_photo_guided_eval_records_and_names_its_settings(cli_report, tmp_path):
     code = main(["eval", str(root / "data"), "--variant", "colocated", "--num-seeds", "1", "--steps", "2",
                  "--model", str(model), "--size", str(SIZE), "--dome-lights", "2", "--baselines", "optimise",
                  "--optimise-steps", "3", "--optimise-smoothness", "0.5", "--photo-guidance", "1",
-                 "--no-figures", "-o", str(out)])
+                 "--photo-guidance-iterations", "6", "--no-figures", "-o", str(out)])
     assert code == 0
     report = json.loads(out.read_text())
     assert report["settings"]["photo_guidance"] == 1.0 and report["settings"]["optimise_smoothness"] == 0.5
-    assert ", photo guidance 1;" in out.with_suffix(".md").read_text()
+    assert report["settings"]["photo_guidance_iterations"] == 6
+    assert ", photo guidance 1 (6 iterations);" in out.with_suffix(".md").read_text()
     # the untrained model's replicates are noise; guided, they re-render close to the input
     plain = json.loads(plain_out.read_text())
     guided_input = report["aggregate"]["render_error"]["lpips_input"]

@@ -83,12 +83,21 @@ def test_capture_and_cli_pass_photo_guidance(tmp_path):
     plain = capture(photo, **common)
     guided = capture(photo, photo_guidance=1.0, **common)
     assert guided.settings["photo_guidance"] == 1.0 and plain.settings["photo_guidance"] == 0.0
+    assert guided.settings["photo_guidance_iterations"] == 32 and plain.settings["photo_guidance_iterations"] is None
     # an untrained network's replicates are noise; guided ones re-render close to the photo
     assert (guided.render_errors < plain.render_errors).all()
     assert (render_loss_of(to_model_space(guided.replicates), photo)
             < 0.5 * render_loss_of(to_model_space(plain.replicates), photo)).all()
     with pytest.raises(ValueError, match="photo guidance must be >= 0"):
         capture(photo, photo_guidance=-1.0, **common)
+    # fewer iterations: a looser fit to the photo
+    light = capture(photo, photo_guidance=1.0, photo_guidance_iterations=1, **common)
+    assert light.settings["photo_guidance_iterations"] == 1
+    assert (render_loss_of(to_model_space(guided.replicates), photo)
+            < render_loss_of(to_model_space(light.replicates), photo)).all()
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="photo guidance iterations must be a positive integer"):
+            capture(photo, photo_guidance=1.0, photo_guidance_iterations=bad, **common)
     path = tmp_path / "flash.png"
     write_image(path, photo.pow(1 / 2.2).permute(1, 2, 0))
     code = main(["capture", str(path), "--model", str(model), "--resolution", str(SIZE), "--num-seeds", "1",

@@ -99,7 +99,7 @@ class Explorer(widgets.VBox):
         self.photo_guidance = styled(widgets.BoundedFloatText(
             min=0.0, max=100.0, step=0.5, description="photo fit", layout=narrow,
             tooltip="photo-consistency guidance: 0 samples as the paper does; 1 pulls every step's "
-                    "estimate towards re-rendering the photo (sharper, truer colours, ~1.7x the time)"),
+                    "estimate towards re-rendering the photo (sharper, truer colours, ~3x the time)"),
             "matview-photo-guidance")
         self.model = styled(widgets.Text(description="model", placeholder="default", layout=widgets.Layout(width="420px")),
                              "matview-model")

@@ -110,7 +110,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--photo-guidance", type=float, default=0.0, metavar="S",
                         help="pull every x0 estimate towards maps that re-render to the photo (strength S, "
                         "1 recommended; default 0: the model sampled as the paper does). Better fits, "
-                        "about 1.7x the sampling time on a CPU; see matview.photo_guidance")
+                        "about 3x the sampling time on a CPU; see matview.photo_guidance")
+    parser.add_argument("--photo-guidance-iterations", type=int, default=None, metavar="N",
+                        help="Adam steps of the photo-consistency step per sampler step (default 32; "
+                        "8 takes about 1.7x the plain sampling time and fits the photo less closely)")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
@@ -165,4 +168,5 @@ def _capture(capture, args: argparse.Namespace, distance: float):
         null_model=args.null_model,
         precision=args.precision,
         photo_guidance=args.photo_guidance,
+        photo_guidance_iterations=args.photo_guidance_iterations,
     )

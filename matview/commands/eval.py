@@ -68,6 +68,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--photo-guidance", type=float, default=0.0, metavar="S",
                         help="strength of the photo-consistency step on the model's x0 estimates "
                              "(matview.photo_guidance; default 0: the model sampled as the paper does)")
+    parser.add_argument("--photo-guidance-iterations", type=int, default=None, metavar="N",
+                        help="Adam steps of that step per sampler step (default 32)")
     parser.add_argument("--guidance-scale", type=float, default=1.0, metavar="S",
                         help="classifier-free guidance against the embedded unconditional backbone (default 1: off)")
     parser.add_argument("--batch-size", type=int, default=None, help="replicates per sampler batch (default: all that fit)")
@@ -89,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         dome_lights=args.dome_lights, optimise_steps=args.optimise_steps,
         optimise_smoothness=args.optimise_smoothness, dome_renderer=args.dome_renderer,
         batch_size=args.batch_size, device=args.device, photo_guidance=args.photo_guidance,
-        guidance_scale=args.guidance_scale,
+        guidance_scale=args.guidance_scale, photo_guidance_iterations=args.photo_guidance_iterations,
     )
     envmap = None
     if args.envmap is not None:
