@@ -109,8 +109,7 @@ def _maps_from_parameters(diffuse: Tensor, specular: Tensor, roughness: Tensor, 
 
 
 def render_loss(renders: Tensor, photo: Tensor) -> Tensor:
-    """Mean squared difference of renders and photo after display gamma 2.2 (so dark and bright
-    regions weigh alike): (..., 3, H, W) × (3, H, W) → ()."""
+    """`matview.ranking.display_mse` averaged over every render: (..., 3, H, W) × (3, H, W) → ()."""
     return display_mse(renders, photo).mean()
 
 

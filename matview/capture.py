@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, PHOTO_ROLES, build_condition, check_photo_count, check_variant
+from matview.photo_guidance import DEFAULT_ITERATIONS, check_iterations
 
 DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
 DEFAULT_RESOLUTION = 256
@@ -346,10 +347,7 @@ def capture(
         raise ValueError(f"camera distance must be positive, got {camera_distance}")
     if not photo_guidance >= 0:
         raise ValueError(f"photo guidance must be >= 0 (0: off), got {photo_guidance}")
-    if photo_guidance_iterations is not None and (isinstance(photo_guidance_iterations, bool)
-                                                  or not isinstance(photo_guidance_iterations, int)
-                                                  or photo_guidance_iterations < 1):
-        raise ValueError(f"photo guidance iterations must be a positive integer, got {photo_guidance_iterations!r}")
+    guidance_iterations = DEFAULT_ITERATIONS if photo_guidance_iterations is None else check_iterations(photo_guidance_iterations)
     if photo_guidance and variant == "unconditional":
         raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -375,11 +373,11 @@ def capture(
         null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
     if photo_guidance:
-        from matview.photo_guidance import DEFAULT_ITERATIONS, PhotoConsistentDenoiser
+        from matview.photo_guidance import PhotoConsistentDenoiser
 
         denoiser = PhotoConsistentDenoiser(denoiser, [photo.to(device) for photo in inputs], variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
-                                           iterations=photo_guidance_iterations or DEFAULT_ITERATIONS)
+                                           iterations=guidance_iterations)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     from tqdm.auto import tqdm
@@ -419,17 +417,10 @@ def capture(
             "model": model_label,
             "guidance_scale": float(guidance_scale),
             "photo_guidance": float(photo_guidance),
-            "photo_guidance_iterations": _guidance_iterations(photo_guidance, photo_guidance_iterations),
+            "photo_guidance_iterations": guidance_iterations if photo_guidance else None,
             "schedule": dict(network.schedule),
         },
     )
     if out is not None:
         write_capture(result, out, format=format)
     return result
-
-
-def _guidance_iterations(strength: float, iterations: int | None) -> int | None:
-    """The photo-guidance iterations a capture used (None when guidance was off)."""
-    from matview.photo_guidance import DEFAULT_ITERATIONS
-
-    return (iterations or DEFAULT_ITERATIONS) if strength else None

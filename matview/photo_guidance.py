@@ -41,6 +41,13 @@ SIGMA_DATA = 0.5  # typical spread of model-space maps: where the proximity weig
 DEFAULT_ITERATIONS = 32
 
 
+def check_iterations(iterations: int) -> int:
+    """`iterations` if it is a positive integer, else a ValueError naming it."""
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"photo guidance iterations must be a positive integer, got {iterations!r}")
+    return iterations
+
+
 class PhotoConsistentDenoiser:
     """``denoiser(x, sigma, cond) -> x0`` whose estimates are pulled towards the photo (module doc).
 
@@ -71,8 +78,7 @@ class PhotoConsistentDenoiser:
         for name, value in (("strength", strength), ("proximity", proximity), ("smoothness", smoothness), ("lr", lr)):
             if not value >= 0:
                 raise ValueError(f"photo guidance {name} must be >= 0, got {value}")
-        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-            raise ValueError(f"photo guidance iterations must be a positive integer, got {iterations!r}")
+        check_iterations(iterations)
         self.denoiser = denoiser
         self.photos = [photo.detach().to(torch.float32) for photo in photos]
         self.variant = variant
