@@ -179,8 +179,7 @@ def default_resolution(model: Any) -> int:
 
 
 def _check_resolution(model: Any, resolution: int) -> None:
-    levels = len(model.unet.config.widths) if hasattr(model, "unet") else 1
-    multiple = 2 ** (levels - 1)
+    multiple = model.unet.config.size_multiple if hasattr(model, "unet") else 1
     if not isinstance(resolution, int) or resolution < MIN_RESOLUTION or resolution % multiple:
         raise ValueError(
             f"resolution must be an integer ≥ {MIN_RESOLUTION} and a multiple of {multiple} for this network, got {resolution!r}"
@@ -206,8 +205,10 @@ def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.d
     """Replicates per sampler batch: all of them unless the activations would not fit in
     about a quarter of the free memory (a rough estimate: 40 live feature maps of the widest
     full-resolution level per replicate)."""
-    widths = model.unet.config.widths if hasattr(model, "unet") else (128,)
-    per_item = 40 * max(widths[0] * resolution**2, widths[-1] * (resolution // 2 ** (len(widths) - 1)) ** 2) * 4
+    config = model.unet.config if hasattr(model, "unet") else None
+    widths = config.widths if config else (128,)
+    top = resolution // (config.patch_size if config else 1)
+    per_item = 40 * max(widths[0] * top**2, widths[-1] * (top // 2 ** (len(widths) - 1)) ** 2) * 4
     if device.type == "cuda":
         free = torch.cuda.mem_get_info(device)[0]
     else:

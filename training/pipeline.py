@@ -30,23 +30,28 @@ from matview.maps import from_model_space, to_model_space
 from training.augment import Augmentations, mix_materials, mixture_count
 from training.conditions import ConditionRenderer, ConditionSettings
 from training.datasets import MaterialFolder
+from training.photo_albedo import PhotoAlbedoMaterials
 from training.procedural import ProceduralMaterials, material_seed
 
 __all__ = ["TrainingBatches", "build_sources"]
 
 PROCEDURAL = "procedural"
+PHOTO_ALBEDO = "photo-albedo:"
 PROCEDURAL_CROP_SCALE = (0.8, 1.0)  # procedural maps are made at the output size and tile
 
 
 def build_sources(sources: Sequence, size: int, seed: int, folder_size: int, cache: bool) -> list:
     """Source specs → source objects. A spec is "procedural", "procedural:FAMILY,FAMILY",
-    a folder path (→ MaterialFolder at `folder_size`), a ProceduralMaterials, or any sized,
-    indexable collection of (10, H, W) SVBRDFs."""
+    "photo-albedo:GLOB[;GLOB...]" (→ PhotoAlbedoMaterials at `folder_size`), a folder path
+    (→ MaterialFolder at `folder_size`), a ProceduralMaterials, or any sized, indexable
+    collection of (10, H, W) SVBRDFs."""
     built = []
     for spec in sources:
         if isinstance(spec, str) and (spec == PROCEDURAL or spec.startswith(PROCEDURAL + ":")):
             families = spec.split(":", 1)[1].split(",") if ":" in spec else None
             built.append(ProceduralMaterials(seed=seed, size=size, families=families))
+        elif isinstance(spec, str) and spec.startswith(PHOTO_ALBEDO):
+            built.append(PhotoAlbedoMaterials(spec[len(PHOTO_ALBEDO):].split(";"), folder_size, seed))
         elif isinstance(spec, (str, os.PathLike)):
             built.append(MaterialFolder(spec, folder_size, cache=cache))
         elif isinstance(spec, ProceduralMaterials) or (hasattr(spec, "__getitem__") and hasattr(spec, "__len__")):

@@ -3,7 +3,9 @@
 `UNet(config)(x, t)` maps x (B, in_channels, H, W) and timesteps t ((B,) or scalar, in
 0…999 timestep units) to (B, out_channels, H, W). The network sees `t * timestep_scale`.
 
-Layout: `conv_in`; per level i (resolution H/2^i, width widths[i]) `blocks_down` blocks, each
+Layout: an optional space-to-depth stem (`patch_size` p > 1: pixel-unshuffle, so level 0 runs
+at H/p with p² times the input channels, and a pixel-shuffle after the head); `conv_in`; per
+level i (resolution H/(p·2^i), width widths[i]) `blocks_down` blocks, each
 followed by self-attention when i is in `attention_levels`, then a stride-2 downsample except
 at the last level; a middle of block → attention → block; per level from the bottom up
 `blocks_up` blocks on [x, skip] concatenations, then a nearest ×2 upsample except at level 0;
@@ -68,6 +70,7 @@ class UNetConfig:
     downsample_padding: int = 0
     compat_swapped_heads: bool = False
     timestep_scale: float = 1.0
+    patch_size: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -101,6 +104,8 @@ class UNetConfig:
                 "UNetConfig.downsample_padding must be 0 (pad right/bottom by one, as released) "
                 f"or 1 (symmetric), got {self.downsample_padding}"
             )
+        if self.patch_size not in (1, 2, 4):
+            raise ValueError(f"UNetConfig.patch_size must be 1, 2 or 4, got {self.patch_size}")
         if self.time_channels <= 0 or self.time_channels % 2:
             raise ValueError(f"UNetConfig.time_channels must be even and positive, got {self.time_channels}")
         for i in self.attention_levels:
@@ -120,6 +125,12 @@ class UNetConfig:
                 f"(attention_heads={self.attention_heads}, attention_head_dim={self.attention_head_dim})"
             )
         return heads
+
+    @property
+    def size_multiple(self) -> int:
+        """Input height and width must be multiples of this: the patch size times the
+        downsampling of every level below the first."""
+        return self.patch_size * 2 ** (len(self.widths) - 1)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict (tuples become lists)."""
@@ -465,7 +476,8 @@ class UNet(nn.Module):
         levels = len(widths)
         block = BLOCKS[config.block]
 
-        self.conv_in = nn.Conv2d(config.in_channels, widths[0], 3, padding=1)
+        patch_pixels = config.patch_size ** 2
+        self.conv_in = nn.Conv2d(config.in_channels * patch_pixels, widths[0], 3, padding=1)
         self.time_embed = TimeEmbedding(config)
         skips = [widths[0]]
         channels = widths[0]
@@ -500,7 +512,7 @@ class UNet(nn.Module):
         self.up = nn.ModuleList(reversed(up))
 
         self.norm_out = group_norm(config, widths[0])
-        self.conv_out = nn.Conv2d(widths[0], config.out_channels, 3, padding=1)
+        self.conv_out = nn.Conv2d(widths[0], config.out_channels * patch_pixels, 3, padding=1)
 
     def network_time(self, t: torch.Tensor | float, batch: int, device: torch.device) -> torch.Tensor:
         """Timesteps (scalar or (B,)) -> (B,) float32 values the embedding sees (t · scale)."""
@@ -519,12 +531,14 @@ class UNet(nn.Module):
             raise ValueError(
                 f"UNet: expected input (B, {config.in_channels}, H, W), got {tuple(x.shape)}"
             )
-        factor = 2 ** (len(config.widths) - 1)
+        factor = config.size_multiple
         if x.shape[2] % factor or x.shape[3] % factor:
             raise ValueError(
                 f"UNet: height and width must be multiples of {factor}, got {tuple(x.shape[2:])}"
             )
         temb = self.time_embed(self.network_time(t, x.shape[0], x.device))
+        if config.patch_size > 1:
+            x = F.pixel_unshuffle(x, config.patch_size)
         x = self.conv_in(_channels_last(x))
         skips = [x]
         for level in self.down:
@@ -544,8 +558,10 @@ class UNet(nn.Module):
                     x = level.attentions[j](x)
             if level.resample is not None:
                 x = level.resample(x)
-        x = _activate_(_group_norm(x, self.norm_out), config.activation)
-        return self.conv_out(x).contiguous()
+        x = self.conv_out(_activate_(_group_norm(x, self.norm_out), config.activation))
+        if config.patch_size > 1:
+            x = F.pixel_shuffle(x, config.patch_size)
+        return x.contiguous()
 
 
 def keep_large_allocations() -> bool:

@@ -22,6 +22,11 @@ DEFAULT_MATERIALS = str(REPO_ROOT.parent / "shared" / "data" / "materials")
 DEFAULT_ENVMAPS = str(REPO_ROOT.parent / "shared" / "data" / "envmaps")
 #: the material sets of DEFAULT_MATERIALS the small configs train on (materialgan-* is the eval set)
 HELD_IN_MATERIALS = ("pypbr-rocks", "pypbr-tiles")
+#: real metal-rough sets for training (CC0; ../shared/data/cc0-materials, provenance in its TSV)
+DEFAULT_CC0_MATERIALS = str(REPO_ROOT.parent / "shared" / "data" / "cc0-materials")
+#: flash photos whose albedos the v2 configs train on: the 49 henzler-0*.jpg; the 29
+#: henzler-2*.jpg stay out, as real photos for testing outside the evaluation set
+DEFAULT_ALBEDO_PHOTOS = str(REPO_ROOT.parent / "shared" / "data" / "photos" / "henzler-0*.jpg")
 
 
 def _help(text: str, default: Any = dataclasses.MISSING, **kwargs):
@@ -101,6 +106,20 @@ def _small_data(variant: str) -> dict:
     return data
 
 
+def _v2_data(variant: str) -> dict:
+    """128² crops of procedural materials (3), the pypbr sets (1 each), the 37 CC0 sets (4) and
+    synthetic materials on real albedos (3: the training flash photos with the falloff divided
+    out and the CC0 basecolors, under albedo-correlated specular, roughness and normals;
+    `training.photo_albedo`), folders cached at 256². materialgan-* stays out (the eval set)."""
+    albedos = f"{DEFAULT_ALBEDO_PHOTOS};{Path(DEFAULT_CC0_MATERIALS) / '*' / 'basecolor.png'}"
+    data = {"resolution": 128, "folder_size": 256, "sources": ["procedural", "photo-albedo:" + albedos],
+            "material_dirs": [str(Path(DEFAULT_MATERIALS) / name) for name in HELD_IN_MATERIALS] + [DEFAULT_CC0_MATERIALS],
+            "weights": [3, 3, 1, 1, 4], "num_workers": 1}
+    if variant in ("natural", "flash-no-flash"):
+        data.update(envmap_dir=DEFAULT_ENVMAPS, conditions={"env_samples": 8})
+    return data
+
+
 def _paper_data(variant: str) -> dict:
     """The user's INRIA set and CC0 crops at 256² (folders relative to the current folder)."""
     data = {"resolution": 256, "sources": [], "material_dirs": ["data/inria", "data/cc0"], "num_workers": 8}
@@ -114,6 +133,11 @@ def _paper_data(variant: str) -> dict:
 # One thread per process: they run as `torchrun --nproc-per-node 2` on a 2-core machine.
 _SMALL = dict(model_preset="small", unet_overrides={"widths": [32, 64, 96, 128], "attention_levels": []}, batch_size=16, lr=3e-4, warmup_steps=100, num_threads=1, device="cpu",
               ema_half_life_samples=10_000, checkpoint_every=50, log_every=5)
+# Model v2 for CPUs (benchmarks/README.md "Model v2 architecture"): a 4×4 space-to-depth stem,
+# so level 0 runs at a quarter of the resolution, widths 64-96-128-192, ConvNeXt expansion 2,
+# attention only in the middle; 3.0 GFLOP per forward at 256². Trained from scratch at 128².
+V2_UNET = {"widths": [64, 96, 128, 192], "attention_levels": [], "patch_size": 4, "convnext_mult": 2}
+_V2 = dict(_SMALL, unet_overrides=V2_UNET, warmup_steps=200)
 # DESIGN §6: AdamW lr 2e-5 with linear warm-up, batch 32, EMA; backbone 50 epochs, finetunes 19,
 # over the INRIA set (199,068) + 16 crops of 1,877 CC0 maps (30,032): 229,100 samples per epoch.
 _PAPER = dict(model_preset="paper", batch_size=32, lr=2e-5, warmup_steps=5_000, device="cuda",
@@ -135,6 +159,11 @@ def _configs() -> list[TrainingConfig]:
             name=f"{variant}-small", variant=variant, init_from=small_backbone, data=_small_data(variant),
             max_steps=20_000, description=f"{variant} small model finetuned from the embedded "
             f"{small_backbone} backbone; embedded as small-{variant}", **_SMALL))
+    for variant in ("colocated", "natural", "flash-no-flash"):
+        out.append(TrainingConfig(
+            name=f"{variant}-v2", variant=variant, data=_v2_data(variant), max_steps=200_000,
+            description=f"{variant} model v2 (space-to-depth stem) from scratch at 128² on a CPU, "
+            f"procedural + pypbr + CC0 + photo albedos; embedded as v2-{variant}", **_V2))
     out.append(TrainingConfig(
         name="backbone-paper", variant="unconditional", data=_paper_data("unconditional"),
         max_steps=50 * _PAPER_EPOCH_STEPS, description="the paper's backbone (DESIGN §5-6) at 256² on GPUs: "
