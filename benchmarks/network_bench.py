@@ -4,6 +4,7 @@
     python benchmarks/network_bench.py forward [--presets small-colocated,small,tiny] [--size 256] [--batch 10]
     python benchmarks/network_bench.py train [--presets small,tiny] [--size 128] [--batch 8]
     python benchmarks/network_bench.py flops
+    python benchmarks/network_bench.py candidates [--presets v1,p2-32,p4-64-128,p4-64-96-m2]
 
 Each prints a JSON dict. The paper forward is timed with the fp32 matmul rate measured right
 before and after every forward, so the achieved fraction of the machine's matmul rate stays
@@ -140,10 +141,24 @@ def paper_forward(size: int = 256, repeats: int = 2, *, num_threads: int | None 
     }
 
 
+_COLOCATED_SMALL = PRESETS["small"].replace(in_channels=16, widths=(32, 64, 96, 128), attention_levels=())
+#: the model v2 architecture candidates (benchmarks/README.md "Model v2 architecture"), colocated:
+#: v1 is today's embedded small network; the others add a space-to-depth stem of 2 or 4.
+CANDIDATES = {
+    "v1": _COLOCATED_SMALL,
+    "p2-32": _COLOCATED_SMALL.replace(patch_size=2),
+    "p4-64-128": _COLOCATED_SMALL.replace(patch_size=4, widths=(64, 128, 192, 256)),
+    "p4-64-96-m2": _COLOCATED_SMALL.replace(patch_size=4, widths=(64, 96, 128, 192), convnext_mult=2),
+}
+
+
 def model_config(name: str) -> UNetConfig:
-    """A network preset's config, or an installed matview model's (e.g. "small-colocated")."""
+    """A network preset's or v2 candidate's config, or an installed matview model's (e.g.
+    "small-colocated")."""
     if name in PRESETS:
         return PRESETS[name]
+    if name in CANDIDATES:
+        return CANDIDATES[name]
     from matview import models
 
     return models.load(name).unet.config
@@ -214,7 +229,7 @@ def training_rate(config: UNetConfig, size: int = 128, batch: int = 8, steps: in
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("paper", "forward", "train", "flops"))
+    parser.add_argument("what", choices=("paper", "forward", "train", "flops", "candidates"))
     parser.add_argument("--size", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--compat", action="store_true", help="time the released swapped-head attention")
@@ -234,6 +249,10 @@ def main(argv: list[str] | None = None) -> int:
     elif args.what == "train":
         result = {name: training_rate(model_config(name), args.size or 128, args.batch or 8, args.steps, args.threads)
                   for name in (args.presets or "small,tiny").split(",")}
+    elif args.what == "candidates":
+        result = {name: {"forward_256": forward_rate(name, 256, 10, args.repeats, args.threads),
+                         "train_128_one_thread": training_rate(model_config(name), 128, 8, args.steps, 1)}
+                  for name in (args.presets or ",".join(CANDIDATES)).split(",")}
     else:
         size = args.size or 256
         result = {

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -17,6 +18,7 @@ from matview.render import DOME_RADIUS, colocated, dome_lights, render, render_c
 from synthetic_materials import smooth_material
 
 SIZE = 32
+SHARED_ENVMAPS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "envmaps"
 
 
 def flat(size: int = SIZE) -> torch.Tensor:
@@ -227,3 +229,31 @@ def test_photo_guided_eval_records_and_names_its_settings(cli_report, tmp_path):
     plain = json.loads(plain_out.read_text())
     guided_input = report["aggregate"]["render_error"]["lpips_input"]
     assert guided_input < plain["aggregate"]["render_error"]["lpips_input"]
+
+
+@pytest.mark.parametrize("variant", ["natural", "flash-no-flash"])
+def test_eval_of_the_environment_lit_variants_end_to_end(dataset, tmp_path, variant):
+    """Inputs rendered from the references under a bundled environment map (and the flash):
+    the model and the naive baselines are scored like the colocated ones."""
+    from matview import models
+
+    root, _ = dataset
+    torch.manual_seed(0)
+    model = models.save(models.build("tiny", variant), tmp_path / "tiny")
+    envmap = SHARED_ENVMAPS / "pmndrs" / "apartment.exr"
+    out = tmp_path / "report.json"
+    code = main(["eval", str(root / "data"), "--variant", variant, "--num-seeds", "2", "--steps", "2",
+                 "--model", str(model), "--size", str(SIZE), "--dome-lights", "4", "--baselines", "flat,photo",
+                 "--envmap", str(envmap), "-o", str(out)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert report["settings"]["variant"] == variant
+    assert [m["input"] for m in report["materials"]] == ["rendered", "rendered"]  # real photos are colocated only
+    for name in ("render_error", "flat", "photo"):
+        assert report["aggregate"][name]["count"] == 2
+        assert 0 < report["aggregate"][name]["lpips_dome"] < 1
+    for material in report["materials"]:
+        # input LPIPS re-renders under the capture lighting's stand-in (natural: uniform light),
+        # so the reference maps score near zero, below the untrained model
+        reference, model = material["methods"]["reference"], material["methods"]["render_error"]
+        assert reference["lpips_input"] < min(0.02, model["lpips_input"])
