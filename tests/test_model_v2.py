@@ -58,12 +58,13 @@ def test_v2_config_is_a_cpu_sized_network():
     config = CONFIGS["colocated-v2"]
     assert config.unet_overrides == V2_UNET and config.init_from is None
     assert config.data["resolution"] == 128
-    model = models.build(config.model_preset, "colocated", **{k: tuple(v) if isinstance(v, list) else v
-                                                                for k, v in config.unet_overrides.items()})
+    with torch.device("meta"):  # on the CPU, inference runs oneDNN ops that the counter cannot see
+        model = models.build(config.model_preset, "colocated", **{k: tuple(v) if isinstance(v, list) else v
+                                                                    for k, v in config.unet_overrides.items()})
+        with torch.no_grad(), FlopCounterMode(display=False) as flops:
+            model(torch.empty(1, 10, 256, 256), torch.tensor([500.0]), torch.empty(1, 6, 256, 256))
     assert model.unet.config.patch_size == 4
-    with torch.no_grad(), FlopCounterMode(display=False) as flops:
-        model(torch.randn(1, 10, 256, 256), 500.0, torch.randn(1, 6, 256, 256))
-    assert flops.get_total_flops() <= 5e9  # issue 14's budget per replicate-forward at 256²
+    assert 4e9 < flops.get_total_flops() <= 5e9  # issue 14's budget per replicate-forward at 256²
 
 
 def test_v2_network_trains_exports_and_captures(tmp_path):
