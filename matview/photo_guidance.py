@@ -21,8 +21,12 @@ TV(z[3:]): total variation of the specular, roughness and normal channels, which
 The sampler then steps with the corrected estimate. Defaults (strength 1, proximity 1,
 smoothness 0.1, 32 iterations at lr 0.05) are the best of the settings tried on four held-out
 materials (benchmarks/README.md): more iterations keep helping up to ~32 (8: 0.324, 16: 0.313,
-32: 0.302, 64: 0.301 dome LPIPS there), a larger lr or strength does not. It runs with autograd
-even inside the sampler's inference mode; at 32 iterations a capture of the small models takes
+32: 0.302, 64: 0.301 dome LPIPS there), a larger lr or strength does not. Two options aim
+at cheaper, truer guidance and are not yet measured on the eval set (so off by default):
+`warm_start` carries each step's correction and Adam moments into the next step, and
+`fit_exposure` fits one brightness factor per replicate between photo and render (clipped photo
+pixels only bound the render from below). It runs with autograd even inside the sampler's
+inference mode; at 32 iterations a capture of the small models takes
 about 3× as long as plain sampling on a CPU (8 iterations: 1.7×).
 """
 
@@ -39,6 +43,7 @@ Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
 
 SIGMA_DATA = 0.5  # typical spread of model-space maps: where the proximity weight turns over
 DEFAULT_ITERATIONS = 32
+SATURATED = 0.99  # photo values at or above this (any channel) are taken as clipped
 
 
 def check_iterations(iterations: int) -> int:
@@ -57,6 +62,11 @@ class PhotoConsistentDenoiser:
     proximity: weight of staying near the network's estimate, w(σ)-scaled.
     smoothness: weight of the total-variation prior on specular, roughness and normals.
     iterations, lr: Adam steps on the model-space maps per sampler step, their learning rate.
+    warm_start: start each sampler step's iterations from the previous step's correction and
+        optimiser moments instead of from the network's estimate (fewer iterations suffice).
+    fit_exposure: fit one brightness factor per replicate between the photo and the render
+        (real flash photos are 0.5–3× brighter than the assumed light), so that the maps keep
+        the network's brightness and the factor takes the photo's (`exposures` after a step).
     """
 
     def __init__(
@@ -71,6 +81,8 @@ class PhotoConsistentDenoiser:
         smoothness: float = 0.1,
         iterations: int = DEFAULT_ITERATIONS,
         lr: float = 0.05,
+        warm_start: bool = False,
+        fit_exposure: bool = False,
     ) -> None:
         if variant == "unconditional":
             raise ValueError("photo guidance needs a conditional variant (colocated, natural or flash-no-flash)")
@@ -88,6 +100,10 @@ class PhotoConsistentDenoiser:
         self.smoothness = float(smoothness)
         self.iterations = iterations
         self.lr = float(lr)
+        self.warm_start = bool(warm_start)
+        self.fit_exposure = bool(fit_exposure)
+        self._carried: _Carried | None = None
+        self.exposures: Tensor | None = None  # (N,) photo brightness over the maps' render, last step
 
     def __call__(self, x: Tensor, sigma: Tensor | float, cond: Tensor | None = None) -> Tensor:
         estimate = self.denoiser(x, sigma, cond)
@@ -104,15 +120,52 @@ class PhotoConsistentDenoiser:
 
         photos = [photo.to(estimate.device) for photo in self.photos]
         closeness = self.proximity * SIGMA_DATA**2 / (sigma.float() ** 2 + SIGMA_DATA**2)
-        maps = estimate.clone().requires_grad_(True)
-        optimiser = torch.optim.Adam([maps], lr=self.lr)
+        carried = self._carried if self.warm_start else None
+        if carried is not None and not carried.continues(estimate, sigma):
+            carried = None
+        start = estimate if carried is None else estimate + carried.offset
+        maps = start.clone().requires_grad_(True)
+        log_exposure = (torch.zeros(len(estimate), device=estimate.device) if carried is None
+                        else carried.log_exposure.clone()).requires_grad_(self.fit_exposure)
+        optimiser = torch.optim.Adam([maps, log_exposure] if self.fit_exposure else [maps], lr=self.lr)
+        if carried is not None:
+            optimiser.load_state_dict(carried.optimiser)
         for _ in range(self.iterations):
             renders, photo = capture_lighting_renders(from_model_space(maps), photos, self.variant,
                                                       camera_distance=self.camera_distance)
+            if self.fit_exposure:
+                photo = self._at_render_exposure(photo, renders, log_exposure)
             loss = (self.strength * display_mse(renders, photo)
                     + closeness * (maps - estimate).square().mean(dim=(1, 2, 3))
                     + self.smoothness * total_variation(maps[:, 3:]))
             optimiser.zero_grad(set_to_none=True)
             loss.sum().backward()
             optimiser.step()
-        return maps.detach()
+        corrected = maps.detach()
+        self.exposures = torch.exp(log_exposure.detach())
+        if self.warm_start:
+            self._carried = _Carried(corrected - estimate, log_exposure.detach(), sigma.detach(),
+                                     optimiser.state_dict())
+        return corrected
+
+
+    @staticmethod
+    def _at_render_exposure(photo: Tensor, renders: Tensor, log_exposure: Tensor) -> Tensor:
+        """The photo (3, H, W) divided by each replicate's exposure -> (N, 3, H, W). Where the
+        photo is saturated it only bounds the render from below: there the target is the
+        render itself when that is brighter."""
+        scaled = photo[None] * torch.exp(-log_exposure)[:, None, None, None]
+        saturated = (photo >= SATURATED).any(dim=0)[None, None]
+        return torch.where(saturated, torch.maximum(scaled, renders.detach()), scaled).clamp(0.0, 1.0)
+
+
+class _Carried:
+    """What a warm start carries from one sampler step to the next: the correction the previous
+    step made (corrected − estimate), the exposures and the optimiser's moments. A sampler runs
+    σ downwards; a batch of another shape or a σ that rises is a new run and starts cold."""
+
+    def __init__(self, offset: Tensor, log_exposure: Tensor, sigma: Tensor, optimiser: dict):
+        self.offset, self.log_exposure, self.sigma, self.optimiser = offset, log_exposure, sigma, optimiser
+
+    def continues(self, estimate: Tensor, sigma: Tensor) -> bool:
+        return self.offset.shape == estimate.shape and bool((sigma <= self.sigma).all())

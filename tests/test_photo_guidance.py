@@ -103,3 +103,42 @@ def test_capture_and_cli_pass_photo_guidance(tmp_path):
     code = main(["capture", str(path), "--model", str(model), "--resolution", str(SIZE), "--num-seeds", "1",
                  "--steps", "2", "--photo-guidance", "1", "--quiet", "--device", "cpu", "-o", str(tmp_path / "out")])
     assert code == 0 and (tmp_path / "out" / "seed-0000" / "diffuse.png").is_file()
+
+
+def test_warm_start_continues_the_previous_steps_optimisation():
+    """Two warm-started calls of N iterations at one σ are one optimisation of 2N; a rising σ
+    (a new sampling run) starts cold again."""
+    photo = render_colocated(smooth_material(3, SIZE), 2.414).clamp(0, 1)
+    x, sigma = torch.zeros(1, 10, SIZE, SIZE), torch.tensor([0.3])
+
+    def run(iterations, *, warm, sigmas):
+        guided = PhotoConsistentDenoiser(grey_denoiser, [photo], "colocated", iterations=iterations, warm_start=warm)
+        return [guided(x, s, None) for s in sigmas][-1]
+
+    twice_warm = run(4, warm=True, sigmas=[sigma, sigma])
+    assert torch.allclose(twice_warm, run(8, warm=False, sigmas=[sigma]), atol=1e-5)
+    assert not torch.allclose(twice_warm, run(4, warm=False, sigmas=[sigma]), atol=1e-3)
+    restarted = run(4, warm=True, sigmas=[sigma, sigma * 3])
+    assert torch.allclose(restarted, run(4, warm=False, sigmas=[sigma * 3]), atol=1e-5)
+
+
+@pytest.mark.parametrize("brightness", [0.6, 1.8])
+def test_exposure_fit_recovers_a_known_photo_brightness(brightness):
+    """A photo brighter or darker than the light the maps assume (1.8×: its highlight clips):
+    with the exposure fitted, the factor takes the difference and the maps stay the (here
+    exact) network estimate's; without, the diffuse map moves to explain it."""
+    truth = smooth_material(4, SIZE)
+    photo = (brightness * render_colocated(truth, 2.414)).clamp(0, 1)
+    exact = to_model_space(truth)[None]
+
+    def exact_denoiser(x, sigma, cond):
+        return exact.expand(x.shape[0], -1, -1, -1).clone()
+
+    fitted = PhotoConsistentDenoiser(exact_denoiser, [photo], "colocated", iterations=150, fit_exposure=True)
+    plain = PhotoConsistentDenoiser(exact_denoiser, [photo], "colocated", iterations=150)
+    x, sigma = torch.zeros(1, 10, SIZE, SIZE), torch.tensor([0.05])
+    with torch.inference_mode():
+        kept, moved = fitted(x, sigma, None), plain(x, sigma, None)
+    assert fitted.exposures.item() == pytest.approx(brightness, rel=0.03)
+    diffuse_shift = lambda x0: abs(float(from_model_space(x0)[0, 0:3].mean() - truth[0:3].mean()))
+    assert diffuse_shift(kept) < 0.005 < diffuse_shift(moved)
