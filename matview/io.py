@@ -8,7 +8,11 @@ values). Formats follow the file extension: .png (8/16), .jpg/.jpeg (8), .tif/.t
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import io
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -155,42 +159,204 @@ def write_image(path: str | os.PathLike, hwc: np.ndarray | torch.Tensor, bits: D
         spec.attribute("tiff:write_exif", 0)
     elif extension in (".jpg", ".jpeg"):
         spec.attribute("Compression", "jpeg:95")
-    with atomic_path(path) as temp_name:
-        image_output = oiio.ImageOutput.create(str(path))
-        if image_output is None:
-            raise MaterialError(f"{path}: cannot create a writer ({_oiio_message(None)})")
-        ok = image_output.open(str(temp_name), spec) and image_output.write_image(pixels)
-        ok = image_output.close() and ok
-        if not ok:
-            raise MaterialError(f"{path}: writing failed ({_oiio_message(image_output)})")
+    try:
+        with atomic_path(path) as temp_name:
+            if extension in (".jpg", ".jpeg"):
+                _write_jpeg(temp_name, pixels)
+            else:
+                _write_oiio(path, temp_name, pixels, spec)
+    except OSError as error:
+        raise _write_error(path, error.strerror or str(error)) from None
+
+
+def _write_oiio(path: Path, temp_name: Path, pixels: np.ndarray, spec) -> None:
+    """Write with OpenImageIO, then read the file back in full: its PNG writer reports success
+    on a full disk while leaving an empty or truncated file."""
+    image_output = oiio.ImageOutput.create(str(path))
+    if image_output is None:
+        raise MaterialError(f"{path}: cannot create a writer ({_oiio_message(None)})")
+    ok = image_output.open(str(temp_name), spec) and image_output.write_image(pixels)
+    ok = image_output.close() and ok
+    if not ok:
+        raise _write_error(path, _oiio_message(image_output))
+    check = oiio.ImageInput.open(str(temp_name))
+    if check is None:
+        raise _write_error(path, f"the written file does not read back: {_oiio_message(None)}")
+    try:
+        written = check.spec()
+        same_shape = (written.width, written.height, written.nchannels) == (spec.width, spec.height, spec.nchannels)
+        complete = same_shape and check.read_image(0, 0, 0, written.nchannels, "float") is not None and not check.has_error
+        message = "" if complete else (_oiio_message(check) if same_shape else "wrong size")
+    finally:
+        check.close()
+    if not complete:
+        raise _write_error(path, f"the written file is truncated or damaged: {message}")
+
+
+def _write_jpeg(temp_name: Path, pixels: np.ndarray) -> None:
+    """JPEG through Pillow into memory, then an ordinary file write: libjpeg inside
+    OpenImageIO ends the process when a write fails. Grey (+alpha) -> grey, RGB(A) -> RGB."""
+    from PIL import Image
+
+    channels = pixels.shape[2]
+    image = Image.fromarray(pixels[:, :, 0] if channels <= 2 else pixels[:, :, :3], mode="L" if channels <= 2 else "RGB")
+    buffer = io.BytesIO()
+    image.save(buffer, format="JPEG", quality=95)
+    Path(temp_name).write_bytes(buffer.getbuffer())
+
+
+def _write_error(path: Path, detail: str) -> MaterialError:
+    try:
+        usage = os.statvfs(path.parent)
+        free = f"; {usage.f_bavail * usage.f_frsize:,} bytes free on its disk"
+    except OSError:
+        free = ""
+    return MaterialError(f"{path}: writing failed ({detail}){free}; the earlier file, if any, is unchanged")
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def _temporary_prefix(path: Path, kind: str = "tmp") -> str:
+    return f".{path.name}.{kind}-{os.getpid()}-"
+
+
+def _fsync(path: Path) -> None:
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside `path` to write to; on success it replaces `path` in one
-    rename (with a new file's permissions, 0666 less the umask), on error it is removed, so
-    `path` is never half-written. Creates the parent folder."""
+def atomic_path(path: str | os.PathLike, *, folder: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside `path` to write to; on success it replaces `path`, on
+    error it is removed, so `path` is never half-written. Creates the parent folder.
+
+    A file is flushed to disk and renamed over `path` (with a new file's permissions, 0666
+    less the umask). With `folder=True` the temporary is an empty folder, swapped with an
+    existing `path` in one atomic exchange (`replace_folder`; the earlier folder's mode is
+    kept) and the earlier folder is then deleted. Temporaries are named `.NAME.tmp-PID-*`
+    (earlier folders on their way out `.NAME.old-PID-*`); `remove_stale_temporaries` clears
+    those of dead processes and is called before a folder is written.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
-    os.close(descriptor)
+    if folder:
+        remove_stale_temporaries(path)
+        temp = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temporary_prefix(path)))
+    else:
+        descriptor, temp_name = tempfile.mkstemp(dir=path.parent, prefix=_temporary_prefix(path), suffix=path.suffix)
+        os.close(descriptor)
+        temp = Path(temp_name)
     try:
-        yield Path(temp_name)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temp_name, 0o666 & ~umask)
-        os.replace(temp_name, path)
+        yield temp
+        if folder:
+            os.chmod(temp, path.stat().st_mode & 0o7777 if path.is_dir() else 0o777 & ~_umask())
+            replace_folder(temp, path)
+        else:
+            _fsync(temp)
+            os.chmod(temp, 0o666 & ~_umask())
+            os.replace(temp, path)
     except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
+        if temp.is_dir() and not temp.is_symlink():
+            shutil.rmtree(temp, ignore_errors=True)
+        else:
+            temp.unlink(missing_ok=True)
         raise
 
 
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+def replace_folder(new: Path, path: Path) -> None:
+    """Put the folder `new` at `path` (a sibling), replacing the folder there, and delete the
+    earlier one. Where the file system cannot exchange two names in one step, `path` is
+    missing for the instant between two renames; `remove_stale_temporaries` puts the earlier
+    folder back if a process dies there."""
+    if not path.exists() and not path.is_symlink():
+        os.rename(new, path)
+        return
+    if _exchange(new, path):
+        shutil.rmtree(new, ignore_errors=True)
+        return
+    retired = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temporary_prefix(path, "old")))
+    os.rmdir(retired)
+    os.rename(path, retired)
+    try:
+        os.rename(new, path)
+    except BaseException:
+        os.rename(retired, path)
+        raise
+    shutil.rmtree(retired, ignore_errors=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Delete the `.NAME.tmp-PID-*` / `.NAME.old-PID-*` temporaries of `path` left by processes
+    that died (a kill -9). If `path` is missing because one died between the two renames of
+    `replace_folder`, its earlier folder is put back first. Returns what was removed."""
+    path = Path(path)
+    stale: dict[str, list[Path]] = {"tmp": [], "old": []}
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return []
+    for entry in entries:
+        for kind, found in stale.items():
+            prefix = f".{path.name}.{kind}-"
+            pid = entry.name[len(prefix):].split("-", 1)[0] if entry.name.startswith(prefix) else ""
+            if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
+                found.append(entry)
+    if stale["old"] and not path.exists() and not path.is_symlink():
+        earlier = max(stale["old"], key=lambda entry: entry.stat().st_mtime)
+        os.rename(earlier, path)
+        stale["old"].remove(earlier)
+    removed = stale["tmp"] + stale["old"]
+    for entry in removed:
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+    return removed
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write UTF-8 `text` to `path` atomically (`atomic_path`), flushed to disk first."""
-    with atomic_path(path) as temp_name, open(temp_name, "w", encoding="utf-8") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
+    """Write UTF-8 `text` to `path` atomically (`atomic_path`); MaterialError naming `path`
+    if the disk is full or not writable."""
+    try:
+        with atomic_path(path) as temp_name, open(temp_name, "w", encoding="utf-8") as handle:
+            handle.write(text)
+    except OSError as error:
+        raise _write_error(Path(path), error.strerror or str(error)) from None
 
 
 def load_photo(path: str | os.PathLike, size: int, *, linearize: bool = True) -> torch.Tensor:

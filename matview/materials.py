@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -41,7 +39,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from matview.io import MaterialError, image_size, is_float_depth, read_image_and_depth, write_image
+from matview.io import MaterialError, atomic_path, image_size, is_float_depth, read_image_and_depth, write_image
 from matview.maps import (
     SVBRDF,
     flip_normal_convention,
@@ -359,35 +357,9 @@ def save_material(
             "(choose a new folder or empty this one)"
         )
     extension, depth = SAVE_FORMATS[format]
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.tmp-"))
-    try:
+    with atomic_path(folder, folder=True) as staging:
         for name, values in _encoded_maps(svbrdf, depth).items():
             write_image(staging / f"{name}{extension}", values, bits=depth)
-        os.chmod(staging, 0o777 & ~_umask())
-        _swap_into_place(staging, folder)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return folder
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _swap_into_place(staging: Path, folder: Path) -> None:
-    if not folder.exists():
-        os.rename(staging, folder)
-        return
-    retired = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.old-"))
-    os.rmdir(retired)
-    os.rename(folder, retired)
-    try:
-        os.rename(staging, folder)
-    except BaseException:
-        os.rename(retired, folder)
-        raise
-    shutil.rmtree(retired, ignore_errors=True)

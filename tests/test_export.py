@@ -15,7 +15,7 @@ import torch
 
 from matview import export
 from matview.export import export_gltf, export_material, export_materialx, linear_to_srgb
-from matview.io import read_image
+from matview.io import MaterialError, read_image
 from matview.maps import metal_rough_to_diffuse_specular
 
 H, W = 32, 48
@@ -214,7 +214,7 @@ def test_rewriting_is_atomic_and_a_failed_write_keeps_the_old_files(tmp_path, mi
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", refuse)  # every atomic write's last step fails
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(MaterialError, match=r"m_baseColor.png: writing failed \(disk full\)"):
         export_gltf(darker, path)
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # old files intact, no temp files
     monkeypatch.undo()

@@ -18,8 +18,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +28,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from matview.diffusion.network import PRESETS, UNet, UNetConfig
-from matview.io import MaterialError
+from matview.io import MaterialError, atomic_path, write_text_atomic
 
 FORMAT = "matview-checkpoint"
 VERSION = 1
@@ -228,36 +226,14 @@ def save(model: MatviewModel, path: str | Path, *, provenance: dict[str, Any] | 
     path = Path(path)
     if path.exists() and not _replaceable(path):
         raise CheckpointError(f"{path}: exists and is not a matview checkpoint folder; refusing to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
     config = dataclasses.replace(model.config, provenance={**model.provenance, **(provenance or {})})
     state = {name: tensor.detach().to("cpu").contiguous() for name, tensor in model.unet.state_dict().items()}
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
+    with atomic_path(path, folder=True) as staging:
         save_file(state, str(staging / WEIGHTS_FILE), metadata={"format": "pt", "matview": FORMAT})
-        (staging / CONFIG_FILE).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-        umask = _umask()
-        for name in (WEIGHTS_FILE, CONFIG_FILE):
-            with open(staging / name, "rb") as handle:
-                os.fsync(handle.fileno())
-            os.chmod(staging / name, 0o666 & ~umask)
-        os.chmod(staging, 0o777 & ~umask)
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
-            os.replace(path, old / path.name)
-            os.replace(staging, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(staging, path)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging, ignore_errors=True)
+        write_text_atomic(staging / CONFIG_FILE, json.dumps(config.to_dict(), indent=2) + "\n")
+        with open(staging / WEIGHTS_FILE, "rb") as handle:
+            os.fsync(handle.fileno())
     return path
-
-
-def _umask() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return umask
 
 
 def _replaceable(path: Path) -> bool:

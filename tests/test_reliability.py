@@ -1,0 +1,128 @@
+"""Fault tests (issue 12): full disks, decompression bombs, interrupted captures, foreign and
+concurrent session databases, hostile config.json files and bad CLI arguments.
+
+Full-disk tests mount a small tmpfs (the machines and CI run as root); without the right to
+mount they are reported as skipped, never as passed."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from matview.io import MaterialError, read_image, write_image
+
+REPO = Path(__file__).resolve().parents[1]
+FORMATS = {".png": (8, 16), ".tif": (8, 16, "half", "float"), ".exr": ("half", "float"), ".jpg": (8,)}
+
+
+def noise_image(size=256, channels=3, seed=0):
+    """Incompressible pixels: a PNG of this is far larger than the full disk's free space."""
+    return np.random.default_rng(seed).random((size, size, channels), dtype=np.float32)
+
+
+def run_python(code: str, **kwargs) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120, **kwargs)
+
+
+def fill(folder: Path) -> None:
+    """Fill the file system holding `folder` to the last byte."""
+    with open(folder / "filler", "wb", buffering=0) as handle:
+        for block in (4096, 1):
+            try:
+                while True:
+                    handle.write(b"\0" * block)
+            except OSError:
+                pass
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 256 KiB tmpfs (unmounted afterwards); call `fill(path)` to make it full."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("full-disk tests mount a tmpfs, which needs root")
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)], capture_output=True, text=True)
+    if result.returncode:
+        pytest.skip(f"cannot mount a tmpfs here: {result.stderr.strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=True)
+
+
+def hidden(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+# --- defects 1 and 3: a full disk -------------------------------------------------------------
+
+@pytest.mark.parametrize("extension, bits", [(e, b) for e, depths in FORMATS.items() for b in depths if e != ".jpg"])
+def test_full_disk_write_fails_naming_the_file_and_keeps_the_earlier_one(small_disk, extension, bits):
+    path = small_disk / f"map{extension}"
+    write_image(path, np.full((4, 4, 3), 0.5, np.float32), bits=bits)
+    earlier = path.read_bytes()
+    fill(small_disk)
+    with pytest.raises(MaterialError, match=rf"{path}: writing failed"):
+        write_image(path, noise_image(), bits=bits)
+    assert path.read_bytes() == earlier
+    assert hidden(small_disk) == []
+
+
+def test_full_disk_jpeg_write_is_an_error_not_an_exit(small_disk):
+    path = small_disk / "photo.jpg"
+    write_image(path, np.full((4, 4, 3), 0.5, np.float32))
+    earlier = path.read_bytes()
+    fill(small_disk)
+    result = run_python(
+        "import numpy as np\nfrom matview.io import MaterialError, write_image\n"
+        f"try:\n    write_image({str(path)!r}, np.random.default_rng(0).random((256, 256, 3), dtype=np.float32))\n"
+        "except MaterialError as error:\n    print('MaterialError:', error)\n"
+    )
+    assert result.returncode == 0, result.stderr
+    assert f"MaterialError: {path}: writing failed" in result.stdout
+    assert path.read_bytes() == earlier
+    assert hidden(small_disk) == []
+
+
+def test_jpeg_round_trip_and_channels(tmp_path):
+    image = noise_image(32, 3) * 0 + np.linspace(0, 1, 32, dtype=np.float32)[None, :, None]
+    for channels, read_channels in ((1, 1), (2, 1), (3, 3), (4, 3)):
+        path = tmp_path / f"c{channels}.jpg"
+        write_image(path, np.repeat(image[:, :, :1], channels, axis=2))
+        back = read_image(path)
+        assert back.shape == (32, 32, read_channels)
+        np.testing.assert_allclose(back[:, :, 0], image[:, :, 0], atol=0.02)
+
+
+def test_render_cli_on_a_full_disk_fails_clearly(small_disk, capsys):
+    from matview.cli import main
+
+    fill(small_disk)
+    out = small_disk / "r.png"
+    code = main(["render", str(REPO / "matview/samples/material"), "--size", "256", "-o", str(out)])
+    captured = capsys.readouterr()
+    assert code == 1
+    assert "wrote" not in captured.out
+    assert f"{out}: writing failed" in captured.err
+    assert not out.exists() and hidden(small_disk) == []
+
+
+def test_export_on_a_full_disk_keeps_the_earlier_export(small_disk):
+    import torch
+
+    from matview.export import export_gltf
+
+    generator = torch.Generator().manual_seed(0)
+    small = torch.rand(10, 8, 8, generator=generator)
+    export_gltf(small, small_disk / "m.gltf")
+    before = {p.name: p.read_bytes() for p in small_disk.iterdir()}
+    fill(small_disk)
+    with pytest.raises(MaterialError, match="writing failed"):
+        export_gltf(torch.rand(10, 256, 256, generator=generator), small_disk / "m.gltf")
+    (small_disk / "filler").unlink()
+    assert {p.name: p.read_bytes() for p in small_disk.iterdir()} == before
