@@ -22,11 +22,16 @@ import numpy as np
 import OpenImageIO as oiio
 import torch
 
-from matview.maps import center_crop_square, resize
+from matview.maps import resample_weights
 
 Depth = int | str
 MIN_PHOTO_SIDE = 16
 PHOTO_GAMMA = 2.2
+
+DEFAULT_MAX_IMAGE_PIXELS = 1 << 28
+MAX_PIXELS_VARIABLE = "MATVIEW_MAX_IMAGE_PIXELS"
+MAX_CHANNELS = 64
+PHOTO_STRIP_ROWS = 256
 
 _INTEGER_DEPTHS = {"uint8": 8, "uint16": 16}
 _FLOAT_DEPTHS = {"half": "half", "float": "float", "double": "float"}
@@ -52,18 +57,31 @@ def is_float_depth(depth: Depth) -> bool:
 
 
 def _oiio_message(handle) -> str:
-    message = (handle.geterror() if handle is not None else "") or oiio.geterror()
+    message = (_decoded(handle.geterror) if handle is not None else "") or _decoded(oiio.geterror)
     return " ".join(message.split()) or "unknown OpenImageIO error"
 
 
-def read_image_and_depth(path: str | os.PathLike) -> tuple[np.ndarray, Depth]:
-    """Read the first subimage of `path` -> ((H, W, C) float32, depth).
+def _decoded(geterror) -> str:
+    """OpenImageIO's error text; it may quote undecodable bytes of a corrupt file."""
+    try:
+        return geterror()
+    except UnicodeDecodeError as error:
+        return error.object.decode("utf-8", "replace")
 
-    8/16-bit integer files come back in [0, 1]; half/float files as stored (raw).
-    Raises MaterialError naming the file for a missing file, an unreadable, truncated or
-    unsupported file, and NaN/Inf values.
-    """
-    path = Path(path)
+
+def max_image_pixels() -> int:
+    """The largest width x height decoded: $MATVIEW_MAX_IMAGE_PIXELS, else 2^28 (16384²)."""
+    text = os.environ.get(MAX_PIXELS_VARIABLE)
+    if text is None:
+        return DEFAULT_MAX_IMAGE_PIXELS
+    value = int(text) if text.strip().isdigit() else 0
+    if value < 1:
+        raise ValueError(f"{MAX_PIXELS_VARIABLE}={text!r}: expected a positive integer (pixels per image)")
+    return value
+
+
+def _open_image(path: Path):
+    """(ImageInput, spec, depth) of an image file whose declared size is within the limit."""
     if not path.exists():
         raise MaterialError(f"{path}: no such file")
     if not path.is_file():
@@ -71,8 +89,34 @@ def read_image_and_depth(path: str | os.PathLike) -> tuple[np.ndarray, Depth]:
     image_input = oiio.ImageInput.open(str(path))
     if image_input is None:
         raise MaterialError(f"{path}: cannot read as an image: not an image, an unsupported format or a truncated file ({_oiio_message(None)})")
+    spec = image_input.spec()
+    limit = max_image_pixels()
+    type_name = str(spec.format)
+    problem = None
+    if spec.width * spec.height * max(spec.depth, 1) > limit:
+        problem = (f"declares {spec.width}x{spec.height} px, past the decoding limit of {limit:,} px "
+                   f"(set {MAX_PIXELS_VARIABLE} to allow larger images)")
+    elif spec.nchannels > MAX_CHANNELS:
+        problem = f"has {spec.nchannels} channels; at most {MAX_CHANNELS} are read"
+    elif type_name not in _INTEGER_DEPTHS and type_name not in _FLOAT_DEPTHS:
+        problem = f"unsupported pixel type {type_name} (expected 8/16-bit unsigned, half or float)"
+    if problem:
+        image_input.close()
+        raise MaterialError(f"{path}: {problem}")
+    return image_input, spec, _INTEGER_DEPTHS.get(type_name) or _FLOAT_DEPTHS[type_name]
+
+
+def read_image_and_depth(path: str | os.PathLike) -> tuple[np.ndarray, Depth]:
+    """Read the first subimage of `path` -> ((H, W, C) float32, depth).
+
+    8/16-bit integer files come back in [0, 1]; half/float files as stored (raw).
+    Raises MaterialError naming the file for a missing file, an unreadable, truncated or
+    unsupported file, a declared size past `max_image_pixels()` (checked before decoding)
+    and NaN/Inf values.
+    """
+    path = Path(path)
+    image_input, spec, depth = _open_image(path)
     try:
-        spec = image_input.spec()
         pixels = image_input.read_image(0, 0, 0, spec.nchannels, "float")
         failed = pixels is None or image_input.has_error
         message = _oiio_message(image_input) if failed else ""
@@ -80,13 +124,6 @@ def read_image_and_depth(path: str | os.PathLike) -> tuple[np.ndarray, Depth]:
         image_input.close()
     if failed:
         raise MaterialError(f"{path}: unreadable or truncated image ({message})")
-    type_name = str(spec.format)
-    if type_name in _INTEGER_DEPTHS:
-        depth: Depth = _INTEGER_DEPTHS[type_name]
-    elif type_name in _FLOAT_DEPTHS:
-        depth = _FLOAT_DEPTHS[type_name]
-    else:
-        raise MaterialError(f"{path}: unsupported pixel type {type_name} (expected 8/16-bit unsigned, half or float)")
     pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
     if not np.isfinite(pixels).all():
         bad = int((~np.isfinite(pixels)).sum())
@@ -365,22 +402,44 @@ def load_photo(path: str | os.PathLike, size: int, *, linearize: bool = True) ->
     8/16-bit files are linearised with v^2.2 (the reference's convention; `linearize=False`
     keeps the stored values), float files are taken as linear. Grey images become 3 equal
     channels, alpha is dropped. The photo is centre-cropped to a square and resized with
-    area averaging when shrinking (bilinear when enlarging). Raises MaterialError for
-    files that are not images or smaller than 16 px on a side.
+    area averaging when shrinking (bilinear when enlarging), decoded in strips so a large
+    photo needs little memory. Raises MaterialError for files that are not images, smaller
+    than 16 px on a side or past `max_image_pixels()`.
     """
     if not isinstance(size, int) or size < 1:
         raise ValueError(f"load_photo: size must be a positive int, got {size!r}")
-    pixels, depth = read_image_and_depth(path)
-    height, width, channels = pixels.shape
+    path = Path(path)
+    image_input, spec, depth = _open_image(path)
+    try:
+        return _read_photo(path, image_input, spec, linearize and not is_float_depth(depth), size)
+    finally:
+        image_input.close()
+
+
+def _read_photo(path: Path, image_input, spec, linearize: bool, size: int) -> torch.Tensor:
+    """Decode the centre square in strips of PHOTO_STRIP_ROWS rows, each resampled at once
+    (`resize` is separable), so memory stays near one strip whatever the photo's size."""
+    width, height, channels = spec.width, spec.height, spec.nchannels
     if min(height, width) < MIN_PHOTO_SIDE:
         raise MaterialError(f"{path}: photo is {width}x{height} px; need at least {MIN_PHOTO_SIDE} px on each side")
-    if channels in (1, 2):
-        rgb = np.repeat(pixels[:, :, :1], 3, axis=2)
-    elif channels in (3, 4):
-        rgb = pixels[:, :, :3]
-    else:
+    if channels > 4:
         raise MaterialError(f"{path}: photo has {channels} channels; expected grey, RGB or RGBA")
-    if linearize and not is_float_depth(depth):
-        rgb = np.power(rgb, PHOTO_GAMMA)
-    photo = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)
-    return resize(center_crop_square(photo), size).contiguous()
+    side = min(height, width)
+    top, left = (height - side) // 2, (width - side) // 2
+    rows = resample_weights(side, size).to(torch.float32)
+    cols = resample_weights(side, size).to(torch.float32).T.contiguous()
+    photo = torch.zeros(3, size, size)
+    for start in range(0, side, PHOTO_STRIP_ROWS):
+        end = min(start + PHOTO_STRIP_ROWS, side)
+        first = spec.y + top + start
+        strip = image_input.read_scanlines(0, 0, first, first + end - start, 0, 0, channels, "float")
+        if strip is None or image_input.has_error:
+            raise MaterialError(f"{path}: unreadable or truncated image ({_oiio_message(image_input)})")
+        strip = np.asarray(strip, dtype=np.float32).reshape(end - start, width, channels)[:, left : left + side]
+        if not np.isfinite(strip).all():
+            raise MaterialError(f"{path}: NaN/Inf values in the image")
+        rgb = np.repeat(strip[:, :, :1], 3, axis=2) if channels <= 2 else strip[:, :, :3]
+        if linearize:
+            rgb = np.power(rgb, PHOTO_GAMMA)
+        photo += rows[:, start:end] @ (torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1) @ cols)
+    return photo

@@ -338,7 +338,8 @@ def _bilinear_weights(n_in: int, n_out: int) -> torch.Tensor:
     return weights
 
 
-def _resample_weights(n_in: int, n_out: int) -> torch.Tensor:
+def resample_weights(n_in: int, n_out: int) -> torch.Tensor:
+    """(n_out, n_in) float64 weights of `resize` along one axis: resize(t) = R_h @ t @ R_w.T."""
     if n_out == n_in:
         return torch.eye(n_in, dtype=torch.float64)
     return _area_weights(n_in, n_out) if n_out < n_in else _bilinear_weights(n_in, n_out)
@@ -357,8 +358,8 @@ def resize(maps: torch.Tensor, size: int | tuple[int, int]) -> torch.Tensor:
     if (out_h, out_w) == (in_h, in_w):
         return maps
     dtype = maps.dtype if maps.is_floating_point() else torch.float32
-    rows = _resample_weights(in_h, out_h).to(device=maps.device, dtype=dtype)
-    cols = _resample_weights(in_w, out_w).to(device=maps.device, dtype=dtype)
+    rows = resample_weights(in_h, out_h).to(device=maps.device, dtype=dtype)
+    cols = resample_weights(in_w, out_w).to(device=maps.device, dtype=dtype)
     return rows @ maps.to(dtype) @ cols.T
 
 

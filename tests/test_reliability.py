@@ -126,3 +126,78 @@ def test_export_on_a_full_disk_keeps_the_earlier_export(small_disk):
         export_gltf(torch.rand(10, 256, 256, generator=generator), small_disk / "m.gltf")
     (small_disk / "filler").unlink()
     assert {p.name: p.read_bytes() for p in small_disk.iterdir()} == before
+
+
+# --- defect 2: decompression bombs ---------------------------------------------------------
+
+def png_bomb(path: Path, width: int, height: int) -> Path:
+    """A valid 1-bit grey PNG of `width` x `height` black pixels: a decompression bomb, tiny on
+    disk (20000²: 48 KB) and huge decoded (matview reads pixels as float32)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    compressor, rows = zlib.compressobj(9), b"\0" * ((1 + (width + 7) // 8) * 100)
+    parts = [compressor.compress(rows) for _ in range(height // 100)]
+    parts.append(compressor.compress(b"\0" * (1 + (width + 7) // 8) * (height % 100)) + compressor.flush())
+    header = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", b"".join(parts)) + chunk(b"IEND", b""))
+    return path
+
+
+def test_a_declared_size_past_the_limit_is_refused_before_decoding(tmp_path):
+    from matview.io import image_size, load_photo
+
+    bomb = png_bomb(tmp_path / "bomb.png", 20000, 20000)
+    assert bomb.stat().st_size < 100_000 and image_size(bomb) == (20000, 20000)  # the header alone is fine
+    for read in (read_image, lambda path: load_photo(path, 64)):
+        with pytest.raises(MaterialError, match=rf"{bomb}: declares 20000x20000 px, past the decoding limit of 268,435,456 px .*MATVIEW_MAX_IMAGE_PIXELS"):
+            read(bomb)
+
+
+def test_the_pixel_limit_is_configurable(tmp_path, monkeypatch):
+    from matview.io import load_photo
+
+    bomb = png_bomb(tmp_path / "bomb.png", 2000, 1000)
+    assert bomb.stat().st_size < 20_000
+    monkeypatch.setenv("MATVIEW_MAX_IMAGE_PIXELS", "1000000")
+    with pytest.raises(MaterialError, match="declares 2000x1000 px"):
+        load_photo(bomb, 64)
+    monkeypatch.setenv("MATVIEW_MAX_IMAGE_PIXELS", "2000000")
+    assert load_photo(bomb, 64).abs().max() == 0
+    monkeypatch.setenv("MATVIEW_MAX_IMAGE_PIXELS", "lots")
+    with pytest.raises(ValueError, match="MATVIEW_MAX_IMAGE_PIXELS='lots': expected a positive integer"):
+        load_photo(bomb, 64)
+
+
+def test_a_capture_of_a_bomb_fails_fast_in_little_memory(tmp_path):
+    """A 48 KB PNG of 20000² took 11.6 GB (and minutes) before the limit."""
+    bomb = png_bomb(tmp_path / "bomb.png", 20000, 20000)
+    result = run_python(
+        "import resource, sys\nfrom matview.cli import main\n"
+        f"code = main(['capture', {str(bomb)!r}, '--quiet', '--device', 'cpu', '-o', {str(tmp_path / 'out')!r}])\n"
+        "print('peak_mb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)\nsys.exit(code)\n"
+    )
+    assert result.returncode == 1
+    assert "declares 20000x20000 px" in result.stderr
+    assert int(result.stdout.split("peak_mb")[1]) < 1500
+    assert not (tmp_path / "out").exists()
+
+
+# --- defect 6: undecodable OpenImageIO messages ----------------------------------------------
+
+def test_a_corrupt_exr_header_names_the_file(tmp_path, capsys):
+    from matview.cli import main
+
+    good = tmp_path / "good.exr"
+    write_image(good, np.full((8, 8, 3), 0.5, np.float32))
+    data = bytearray(good.read_bytes())
+    data[15] = 0xFF  # inside an attribute's type name: OpenImageIO's message is not UTF-8
+    bad = tmp_path / "bad.exr"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(MaterialError, match=rf"^{bad}: "):
+        read_image(bad)
+    assert main(["lpips", str(bad), str(good)]) == 1
+    assert f"error: {bad}: " in capsys.readouterr().err
