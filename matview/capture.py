@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import warnings
 from collections.abc import Callable, Sequence
@@ -244,35 +245,101 @@ class _AutocastModel:
 
 
 def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str = "png") -> Path:
-    """Write `OUT/seed-NNNN/` (MatFusion layout) per replicate and `OUT/ranking.json`, each
-    atomically. A capture written over an earlier one replaces it: the earlier ranking's seed
-    folders that this capture does not have are removed (after the new ranking is in place);
-    nothing else in OUT is touched. Returns OUT."""
-    from matview.io import MaterialError, write_text_atomic
-    from matview.materials import save_material
+    """Write `OUT/seed-NNNN/` (MatFusion layout) per replicate and `OUT/ranking.json` as one
+    atomic replacement of OUT: the new capture is written into a temporary sibling folder that
+    then takes OUT's place in one exchange, so OUT always holds either the earlier capture or
+    this one, whole. Everything else in OUT is carried over (hard links): the user's files and
+    folders, and the earlier capture's seed folders that hold files of the user's. The earlier
+    capture's other seed folders and ranking go. Refusals (`check_capture_output`) come before
+    anything is written. Returns OUT."""
+    from matview.io import atomic_path, write_text_atomic
+    from matview.materials import foreign_files, save_material
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise MaterialError(f"{out}: exists and is not a folder; choose another output folder (-o)")
-    out.mkdir(parents=True, exist_ok=True)
-    earlier = _ranked_seed_folders(out / RANKING_FILE)
-    for seed, maps in zip(result.seeds, result.replicates):
-        save_material(maps, out / seed_folder_name(seed), format=format)
-    write_text_atomic(out / RANKING_FILE, json.dumps(result.ranking(), indent=2) + "\n")
+    out = check_capture_output(out, result.seeds)
+    earlier = _earlier_seed_folders(out)
     current = {seed_folder_name(seed) for seed in result.seeds}
-    for name in sorted(earlier - current):
-        shutil.rmtree(out / name, ignore_errors=True)
+    with atomic_path(out, folder=True) as staging:
+        for seed, maps in zip(result.seeds, result.replicates):
+            save_material(maps, staging / seed_folder_name(seed), format=format)
+        write_text_atomic(staging / RANKING_FILE, json.dumps(result.ranking(), indent=2) + "\n")
+        for entry in sorted(out.iterdir()) if out.is_dir() else []:
+            replaced = entry.name in (RANKING_FILE, *current) or _CAPTURE_TEMPORARY.match(entry.name)
+            dropped = entry.name in earlier and entry.is_dir() and not entry.is_symlink() and not foreign_files(entry)
+            if not replaced and not dropped:
+                _link_copy(entry, staging / entry.name)
     result.out = out
     return out
 
 
-def _ranked_seed_folders(ranking_file: Path) -> set[str]:
-    """The seed folder names an earlier ranking.json lists (none if absent or unreadable)."""
-    try:
-        rows = json.loads(ranking_file.read_text())
-        return {seed_folder_name(row["seed"]) for row in rows if isinstance(row["seed"], int) and row["seed"] >= 0}
-    except (OSError, ValueError, TypeError, KeyError):
+# Temporaries of seed folders and rankings (this version's and earlier ones'), never carried over.
+_CAPTURE_TEMPORARY = re.compile(r"^\.(seed-\d+|ranking)\.(.*\.)?(tmp|old)")
+
+
+def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
+    """The folder a capture of `seeds` will replace, checked before any work. MaterialError
+    naming the problem if OUT is a file or lies under one, its parent cannot be written (a
+    read-only disk, no permission), it holds a ranking.json that is not matview's, or one of
+    this capture's seed folders holds other files. Clears what killed captures left behind.
+    Returns OUT with symlinks resolved."""
+    from matview.io import MaterialError, remove_stale_temporaries
+    from matview.materials import check_replaceable
+
+    out = Path(os.path.realpath(out))
+    existing = out
+    while not existing.exists():
+        existing = existing.parent
+    if existing == out and not out.is_dir():
+        raise MaterialError(f"{out}: exists and is not a folder; choose another output folder (-o)")
+    if not existing.is_dir():
+        raise MaterialError(f"{out}: {existing} is a file, not a folder; choose another output folder (-o)")
+    writable = out.parent if existing == out else existing
+    if not os.access(writable, os.W_OK | os.X_OK):
+        raise MaterialError(f"{out}: cannot write in {writable} (read-only or no permission); choose another output folder (-o)")
+    if out.is_dir():
+        remove_stale_temporaries(out)
+        _earlier_seed_folders(out)
+        for seed in seeds:
+            check_replaceable(out / seed_folder_name(seed))
+    return out
+
+
+def _earlier_seed_folders(out: Path) -> set[str]:
+    """The seed folder names the ranking.json in OUT lists (none if OUT has none); MaterialError
+    if that file is not a matview ranking, so it is never overwritten."""
+    from matview.io import MaterialError
+
+    path = out / RANKING_FILE
+    if not path.exists() and not path.is_symlink():
         return set()
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))
+        ours = isinstance(rows, list) and all(
+            isinstance(row, dict) and set(row) == {"seed", "render_error", "rank"}
+            and isinstance(row["seed"], int) and row["seed"] >= 0 for row in rows)
+    except (OSError, ValueError, RecursionError):
+        ours = False
+    if not ours:
+        raise MaterialError(f"{path}: not a matview ranking (a list of {{seed, render_error, rank}}); refusing to "
+                            "overwrite it: move it away or choose another output folder (-o)")
+    return {seed_folder_name(row["seed"]) for row in rows}
+
+
+def _link_copy(source: Path, target: Path) -> None:
+    """Hard-link `source` (a file, a symlink or a folder tree) at `target`, copying where a
+    link cannot be made."""
+    if source.is_symlink():
+        os.symlink(os.readlink(source), target)
+    elif source.is_dir():
+        shutil.copytree(source, target, symlinks=True, copy_function=_link_or_copy)
+    else:
+        _link_or_copy(source, target)
+
+
+def _link_or_copy(source: str | os.PathLike, target: str | os.PathLike) -> None:
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
 
 
 def capture(
@@ -343,6 +410,8 @@ def capture(
     check_photo_count(variant, len(photo_list))
     sample = get_sampler(sampler)
     seed_list = _check_seeds(seeds, num_seeds)
+    if out is not None:
+        check_capture_output(out, seed_list)
     if not camera_distance > 0:
         raise ValueError(f"camera distance must be positive, got {camera_distance}")
     if not photo_guidance >= 0:

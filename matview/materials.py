@@ -310,12 +310,27 @@ def load_material(
 # --- saving --------------------------------------------------------------------------
 
 
-def _is_replaceable(folder: Path) -> bool:
-    """Only a folder holding nothing but MatFusion map files may be replaced."""
-    return all(
-        entry.is_file() and entry.stem.lower() in MATFUSION_PARTS and entry.suffix.lower() in MATFUSION_EXTENSIONS
-        for entry in folder.iterdir()
+def foreign_files(folder: str | os.PathLike) -> list[str]:
+    """Names in `folder` that are not MatFusion map files (sorted); only a folder without
+    any may be replaced by `save_material`."""
+    return sorted(
+        entry.name for entry in Path(folder).iterdir()
+        if not (entry.is_file() and entry.stem.lower() in MATFUSION_PARTS and entry.suffix.lower() in MATFUSION_EXTENSIONS)
     )
+
+
+def check_replaceable(folder: str | os.PathLike) -> None:
+    """MaterialError unless `folder` is absent or a folder of MatFusion map files only."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise MaterialError(f"{folder}: exists and is not a folder")
+    foreign = foreign_files(folder) if folder.is_dir() else []
+    if foreign:
+        listed = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise MaterialError(
+            f"{folder}: exists and holds files other than MatFusion maps ({listed}); refusing to replace it "
+            "(choose a new folder or empty this one)"
+        )
 
 
 def _encoded_maps(svbrdf: SVBRDF, depth) -> dict[str, np.ndarray]:
@@ -349,13 +364,7 @@ def save_material(
     if svbrdf.tensor.dim() != 3:
         raise ValueError(f"save_material: expected one SVBRDF (10, H, W), got shape {tuple(svbrdf.tensor.shape)}")
     folder = Path(folder)
-    if folder.exists() and not folder.is_dir():
-        raise MaterialError(f"{folder}: exists and is not a folder")
-    if folder.is_dir() and not _is_replaceable(folder):
-        raise MaterialError(
-            f"{folder}: exists and holds files other than MatFusion maps; refusing to replace it "
-            "(choose a new folder or empty this one)"
-        )
+    check_replaceable(folder)
     extension, depth = SAVE_FORMATS[format]
     with atomic_path(folder, folder=True) as staging:
         for name, values in _encoded_maps(svbrdf, depth).items():

@@ -201,3 +201,104 @@ def test_a_corrupt_exr_header_names_the_file(tmp_path, capsys):
         read_image(bad)
     assert main(["lpips", str(bad), str(good)]) == 1
     assert f"error: {bad}: " in capsys.readouterr().err
+
+
+# --- defect 4: a capture folder is replaced as a whole ------------------------------------------
+
+def fake_capture(seeds, value):
+    """A CaptureResult of constant maps (no sampling): cheap to write again and again."""
+    import torch
+
+    from matview.capture import CaptureResult
+
+    maps = torch.full((len(seeds), 10, 16, 16), value)
+    maps[:, 7:9], maps[:, 9] = 0, 1
+    errors = torch.arange(len(seeds), dtype=torch.float32)
+    return CaptureResult(replicates=maps, seeds=list(seeds), render_errors=errors, ranks=torch.arange(1, len(seeds) + 1),
+                         inputs=[], variant="colocated")
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every visible file under `folder`, by relative path."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and not any(part.startswith(".") for part in p.relative_to(folder).parts)}
+
+
+def test_kill_9_during_a_capture_over_an_earlier_one_leaves_it_wholly_old_or_wholly_new(tmp_path):
+    """A child process writes capture B over A, A over B, … until it is killed at a random
+    moment; every kill must leave one whole capture (and the user's own file) in place."""
+    import random
+    import signal
+
+    from matview.capture import write_capture
+
+    captures = {"A": fake_capture([0, 1, 2], 0.25), "B": fake_capture([1, 3], 0.75)}
+    expected = {}
+    for name, result in captures.items():
+        write_capture(result, tmp_path / f"reference-{name}")
+        expected[name] = snapshot(tmp_path / f"reference-{name}")
+    out = tmp_path / "out"
+    write_capture(captures["A"], out)
+    (out / "notes.txt").write_text("mine")
+    random.seed(12)
+    outcomes = {"A": 0, "B": 0}
+    interrupted = 0
+    for _ in range(24):
+        pid = os.fork()
+        if pid == 0:  # the child: write captures in turn until killed
+            try:
+                while True:
+                    for name in ("B", "A"):
+                        write_capture(captures[name], out)
+            finally:
+                os._exit(1)
+        import time
+
+        time.sleep(random.uniform(0.02, 0.4))
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        state = snapshot(out)
+        assert state.pop("notes.txt") == b"mine"
+        matches = [name for name, files in expected.items() if state == files]
+        assert matches, f"a mixed capture: {sorted(state)}"
+        outcomes[matches[0]] += 1
+        interrupted += bool(hidden(tmp_path))
+    assert min(outcomes.values()) > 0 and interrupted > 0, (outcomes, interrupted)
+    write_capture(captures["B"], out)  # the next run clears what the killed ones left
+    assert hidden(tmp_path) == [] and hidden(out) == []
+    print(f"kill -9 outcomes: {outcomes}, temporaries left by {interrupted} of 24 kills")
+
+
+def test_a_refusal_is_found_before_anything_is_written(tmp_path):
+    from matview.capture import write_capture
+
+    out = tmp_path / "out"
+    write_capture(fake_capture([0, 1], 0.25), out)
+    (out / "seed-0001" / "my-notes.txt").write_text("mine")
+    before = snapshot(out)
+    with pytest.raises(MaterialError, match=r"seed-0001: exists and holds files other than MatFusion maps \(my-notes.txt\)"):
+        write_capture(fake_capture([0, 1], 0.75), out)
+    assert snapshot(out) == before and hidden(tmp_path) == []
+
+
+def test_an_earlier_seed_folder_holding_user_files_is_kept(tmp_path):
+    from matview.capture import write_capture
+
+    out = tmp_path / "out"
+    write_capture(fake_capture([0, 1], 0.25), out)
+    (out / "seed-0001" / "my-notes.txt").write_text("mine")
+    write_capture(fake_capture([0, 5], 0.75), out)
+    assert sorted(p.name for p in out.iterdir()) == ["ranking.json", "seed-0000", "seed-0001", "seed-0005"]
+    assert (out / "seed-0001" / "my-notes.txt").read_text() == "mine"
+
+
+def test_a_users_own_ranking_json_is_not_overwritten(tmp_path):
+    from matview.capture import write_capture
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "ranking.json").write_text('{"my": "league table"}')
+    with pytest.raises(MaterialError, match=r"ranking.json: not a matview ranking .* refusing to overwrite it"):
+        write_capture(fake_capture([0], 0.25), out)
+    assert (out / "ranking.json").read_text() == '{"my": "league table"}'
+    assert sorted(p.name for p in out.iterdir()) == ["ranking.json"]

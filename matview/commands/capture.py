@@ -14,7 +14,9 @@ under the capture lighting and ranked by its LPIPS render error against the phot
 
 Writes OUT/seed-NNNN/{diffuse,specular,roughness,normals}.png per replicate (MatFusion layout)
 and OUT/ranking.json: a list of {"seed", "render_error", "rank"} ordered by rank. A capture
-into the folder of an earlier one replaces it (the earlier ranking's other seed folders go).
+into the folder of an earlier one replaces it as a whole, in one step: an interruption leaves
+the earlier capture or the new one, never a mix. Other files in OUT are kept; a ranking.json
+that is not matview's, or a seed folder holding other files, is refused before sampling.
 
 Variants and their photos:
   colocated       one photo taken with the flash next to the lens (a phone's flash)
