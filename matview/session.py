@@ -18,12 +18,17 @@ from __future__ import annotations
 import hashlib
 import math
 import numbers
+import os
+import random
 import sqlite3
 import threading
+import time
 from collections.abc import Iterable, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
+from urllib.parse import quote
 
 DEFAULT_FILENAME = "matview-session.sqlite"
 VARIANTS = ("colocated", "natural", "flash-no-flash")
@@ -79,7 +84,8 @@ CREATE INDEX captures_by_session ON captures(session_id);
 SCHEMA_V2 = """
 ALTER TABLE captures ADD COLUMN photo_guidance REAL NOT NULL DEFAULT 0 CHECK (photo_guidance >= 0);
 """
-MIGRATIONS = (SCHEMA_V1, SCHEMA_V2)  # MIGRATIONS[v] takes a database from version v to v + 1
+MIGRATIONS = (SCHEMA_V1, SCHEMA_V2)
+MATVIEW_TABLES = {"inputs", "sessions", "captures", "capture_inputs", "replicates", "picks"}  # MIGRATIONS[v] takes a database from version v to v + 1
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -163,26 +169,80 @@ def now_utc() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="microseconds")
 
 
+class SessionError(ValueError):
+    """A session database that cannot be opened or written; the message names the file."""
+
+
 class SessionDB:
     """The session database at `path` (default `./matview-session.sqlite`).
 
-    `create=False` refuses to make a new file (FileNotFoundError). Safe to share between
+    `create=False` refuses to make a new file (FileNotFoundError). `readonly=True` opens an
+    existing file for reading only (nothing is written, so a read-only file, folder or disk
+    works). A file that is not a matview session database is refused and left as it is
+    (SessionError, a ValueError, as for a full or read-only disk). Safe to share between
     threads; use one SessionDB per process. Close it, or use it as a context manager.
     """
 
-    def __init__(self, path: str | Path | None = None, *, create: bool = True):
+    def __init__(self, path: str | Path | None = None, *, create: bool = True, readonly: bool = False):
         self.path = Path(path) if path is not None else Path.cwd() / DEFAULT_FILENAME
-        if not create and not self.path.is_file():
+        self.readonly = readonly
+        if self.path.is_dir():
+            raise SessionError(f"{self.path}: is a folder, not a session database file")
+        if (readonly or not create) and not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: no session database there")
+        if not readonly and not all(os.access(p, os.W_OK) for p in (self.path, self.path.parent) if p.exists()):
+            raise SessionError(f"{self.path}: read-only (the file, its folder or its disk cannot be written); "
+                               "picks cannot be recorded there (reading works: SessionDB(path, readonly=True))")
         self._lock = threading.Lock()
         try:
-            self._db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False)
-            self._db.execute("PRAGMA foreign_keys = ON")
-            self._db.execute("PRAGMA journal_mode = WAL")
-            self._db.execute("PRAGMA synchronous = FULL")
-            self._migrate()
-        except sqlite3.DatabaseError as error:
-            raise ValueError(f"{self.path}: not a usable matview session database ({error})") from error
+            self._db = self._connect()
+        except sqlite3.Error as error:
+            raise _session_error(self.path, error) from error
+        try:
+            self._version = self._check_ours()
+            if not readonly:
+                _retry_while_locked(lambda: self._db.execute("PRAGMA journal_mode = WAL"))
+                self._db.execute("PRAGMA synchronous = FULL")
+                self._migrate()
+        except BaseException as error:
+            self._db.close()
+            if isinstance(error, sqlite3.Error):
+                raise _session_error(self.path, error) from error
+            raise
+
+    def _connect(self) -> sqlite3.Connection:
+        options = dict(timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False)
+        if not self.readonly:
+            db = sqlite3.connect(self.path, **options)
+            db.execute("PRAGMA foreign_keys = ON")
+            return db
+        uri = f"file:{quote(str(self.path.resolve()))}?mode=ro"
+        if not os.access(self.path.parent, os.W_OK):
+            uri += "&immutable=1"  # a read-only folder or disk: nothing can change the file
+        return sqlite3.connect(uri, uri=True, **options)
+
+    def _check_ours(self) -> int:
+        """The schema version of a matview database (0: a new, empty file); SessionError for
+        anything else, before anything is written."""
+        rows = self._db.execute(  # one statement: one snapshot, whoever is creating the tables meanwhile
+            "SELECT (SELECT user_version FROM pragma_user_version), name FROM sqlite_master WHERE type = 'table' "
+            "UNION ALL SELECT (SELECT user_version FROM pragma_user_version), NULL"
+        ).fetchall()
+        version = rows[0][0]
+        tables = {name for _, name in rows if name is not None}
+        if version > SCHEMA_VERSION:
+            raise SessionError(
+                f"{self.path}: session database schema version {version} is newer than this matview's "
+                f"({SCHEMA_VERSION}); upgrade matview"
+            )
+        if (version == 0 and tables) or (version > 0 and not MATVIEW_TABLES <= tables):
+            raise SessionError(
+                f"{self.path}: not a usable matview session database: an SQLite database of something else "
+                f"(tables: {', '.join(sorted(tables)) or 'none'}; schema version {version}); refusing to modify it"
+            )
+        if version == 0 and self.readonly:
+            raise SessionError(f"{self.path}: not a usable matview session database: it is empty")
+        return version
 
     def close(self) -> None:
         with self._lock:
@@ -199,21 +259,27 @@ class SessionDB:
         return self._read("PRAGMA user_version")[0][0]
 
     def _migrate(self) -> None:
+        if self._version == SCHEMA_VERSION:
+            return
         with self._write():
             version = self._db.execute("PRAGMA user_version").fetchone()[0]
-            if version > SCHEMA_VERSION:
-                raise ValueError(
-                    f"{self.path}: session database schema version {version} is newer than this matview's "
-                    f"({SCHEMA_VERSION}); upgrade matview"
-                )
             for step in MIGRATIONS[version:]:
                 for statement in step.split(";"):
                     if statement.strip():
                         self._db.execute(statement)
             self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        self._version = SCHEMA_VERSION
 
+    @contextmanager
     def _write(self):
-        return _Transaction(self._db, self._lock)
+        """One write transaction; SessionError naming the file for a full or read-only disk."""
+        if self.readonly:
+            raise SessionError(f"{self.path}: opened read-only; nothing was recorded")
+        try:
+            with _Transaction(self._db, self._lock):
+                yield
+        except sqlite3.OperationalError as error:
+            raise _session_error(self.path, error) from error
 
     # --- writing -----------------------------------------------------------------------------
 
@@ -287,8 +353,9 @@ class SessionDB:
 
     def captures(self, session_id: int | None = None) -> list[CaptureRecord]:
         where, parameters = ("WHERE session_id = ?", (session_id,)) if session_id is not None else ("", ())
+        guidance = "photo_guidance" if self._version >= 2 else "0"  # a version-1 file opened read-only
         rows = self._read(
-            "SELECT id, session_id, created_at, variant, model_id, steps, camera_distance, photo_guidance "
+            f"SELECT id, session_id, created_at, variant, model_id, steps, camera_distance, {guidance} "
             f"FROM captures {where} ORDER BY id",
             parameters,
         )
@@ -332,6 +399,37 @@ class SessionDB:
             overall=AgreementStats.of([(rank, n) for _, rank, n in rows]),
             by_variant={v: AgreementStats.of([(rank, n) for variant, rank, n in rows if variant == v]) for v in variants},
         )
+
+
+def _retry_while_locked(statement, timeout: float = BUSY_TIMEOUT_S):
+    """Run `statement()`, retrying while another connection holds a lock SQLite will not wait
+    for (switching to WAL while another connection creates the tables)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return statement()
+        except sqlite3.OperationalError as error:
+            if getattr(error, "sqlite_errorcode", None) not in (sqlite3.SQLITE_BUSY, sqlite3.SQLITE_LOCKED) \
+                    or time.monotonic() > deadline:
+                raise
+            time.sleep(random.uniform(0.005, 0.05))
+
+
+def _session_error(path: Path, error: sqlite3.Error) -> SessionError:
+    name = getattr(error, "sqlite_errorname", "")
+    if name.startswith("SQLITE_FULL"):
+        problem = "the disk is full; nothing was recorded (free some space and try again)"
+    elif name.startswith("SQLITE_READONLY"):
+        problem = "read-only (the file, its folder or its disk cannot be written); nothing was recorded"
+    elif name.startswith(("SQLITE_BUSY", "SQLITE_LOCKED")):
+        problem = f"locked by another process for more than {BUSY_TIMEOUT_S:g} s"
+    elif name.startswith("SQLITE_NOTADB"):
+        problem = "not a usable matview session database: not an SQLite database file"
+    elif name.startswith("SQLITE_CANTOPEN"):
+        problem = "cannot be opened (a missing folder or no permission)"
+    else:
+        problem = f"not a usable matview session database ({error})"
+    return SessionError(f"{path}: {problem}")
 
 
 class _Transaction:

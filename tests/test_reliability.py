@@ -302,3 +302,149 @@ def test_a_users_own_ranking_json_is_not_overwritten(tmp_path):
         write_capture(fake_capture([0], 0.25), out)
     assert (out / "ranking.json").read_text() == '{"my": "league table"}'
     assert sorted(p.name for p in out.iterdir()) == ["ranking.json"]
+
+
+# --- defect 5: session databases -------------------------------------------------------------
+
+def session_with_a_pick(path: Path, photo: Path) -> None:
+    from matview.session import SessionDB
+
+    with SessionDB(path) as db:
+        capture = db.add_capture(db.start_session("s"), inputs=[photo], variant="colocated", model_id="m", steps=4,
+                                 camera_distance=2.4, replicates=[{"seed": 0, "render_error": 0.1, "rank": 1},
+                                                                  {"seed": 1, "render_error": 0.2, "rank": 2}])
+        db.record_pick(capture, 1)
+
+
+@pytest.fixture
+def photo_file(tmp_path):
+    path = tmp_path / "photo.png"
+    write_image(path, np.full((16, 16, 3), 0.5, np.float32))
+    return path
+
+
+def test_session_stats_opens_the_database_read_only(tmp_path, photo_file, capsys):
+    from matview.cli import main
+
+    path = tmp_path / "s.sqlite"
+    session_with_a_pick(path, photo_file)
+    before = path.read_bytes(), path.stat().st_mtime_ns
+    assert main(["session", "stats", str(path), "--json"]) == 0
+    assert '"count": 1' in capsys.readouterr().out
+    assert (path.read_bytes(), path.stat().st_mtime_ns) == before
+
+
+def test_a_foreign_sqlite_file_is_refused_untouched(tmp_path, capsys):
+    import sqlite3
+
+    from matview.cli import main
+    from matview.session import SessionDB
+
+    path = tmp_path / "accounts.sqlite"
+    raw = sqlite3.connect(path)
+    raw.execute("CREATE TABLE accounts (name TEXT, balance REAL)")
+    raw.execute("INSERT INTO accounts VALUES ('ann', 12.5)")
+    raw.commit()
+    raw.close()
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match=r"accounts.sqlite: not a usable matview session database: .*tables: accounts.*refusing to modify it"):
+        SessionDB(path)
+    assert main(["session", "stats", str(path)]) == 1
+    assert "not a usable matview session database" in capsys.readouterr().err
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["accounts.sqlite"]
+
+
+def test_a_session_database_on_a_read_only_disk(small_disk, photo_file, capsys):
+    from matview.cli import main
+    from matview.session import SessionDB
+
+    path = small_disk / "s.sqlite"
+    session_with_a_pick(path, photo_file)
+    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    assert main(["session", "stats", str(path), "--json"]) == 0
+    assert '"count": 1' in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"s.sqlite: read-only"):
+        SessionDB(path)
+    with pytest.raises(ValueError, match=r"is a folder, not a session database file"):
+        SessionDB(small_disk)
+
+
+def test_a_pick_on_a_full_disk_is_a_clear_error_and_loses_nothing(small_disk, photo_file):
+    from matview.session import SessionDB
+
+    path = small_disk / "s.sqlite"
+    session_with_a_pick(path, photo_file)
+    with SessionDB(path) as db:
+        capture = db.captures()[0].id
+        fill(small_disk)
+        with pytest.raises(ValueError, match=r"s.sqlite: the disk is full; nothing was recorded"):
+            for _ in range(1000):
+                db.record_pick(capture, 0)
+        (small_disk / "filler").unlink()
+        db.record_pick(capture, 0)
+        assert [p.seed for p in db.picks()][:2] == [1, 0]
+
+
+def test_opening_while_another_connection_creates_the_tables(tmp_path):
+    """The deterministic form of the race below: "database is locked" at once, before."""
+    import sqlite3
+    import threading
+    import time
+
+    from matview import session
+
+    path = tmp_path / "s.sqlite"
+    creator = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    creator.execute("BEGIN IMMEDIATE")
+    for statement in "".join(session.MIGRATIONS).split(";"):
+        if statement.strip():
+            creator.execute(statement)
+    creator.execute(f"PRAGMA user_version = {session.SCHEMA_VERSION}")
+    threading.Timer(0.3, creator.execute, ("COMMIT",)).start()
+    start = time.perf_counter()
+    with session.SessionDB(path) as db:
+        assert db.start_session() == 1
+    assert time.perf_counter() - start >= 0.25
+    creator.close()
+
+
+def test_concurrent_creation_of_one_session_database(tmp_path):
+    """Several processes creating the same new database at once: all succeed (about 1 in 100
+    failed with "database is locked" at PRAGMA journal_mode = WAL before)."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("fork")
+    failures = []
+    for round_ in range(6):
+        path = tmp_path / f"s{round_}.sqlite"
+        barrier = context.Barrier(4)
+        results = context.Queue()
+        workers = [context.Process(target=create_and_start, args=(path, barrier, results, delay / 1000))
+                   for delay in (0, 1, 2, 3)]
+        for worker in workers:
+            worker.start()
+        outcomes = [results.get(timeout=60) for _ in workers]
+        for worker in workers:
+            worker.join()
+        failures += [outcome for outcome in outcomes if outcome != "ok"]
+        from matview.session import SessionDB
+
+        with SessionDB(path, readonly=True) as db:
+            assert len(db.sessions()) == 4
+    assert failures == []
+
+
+def create_and_start(path, barrier, results, delay):
+    import time
+
+    from matview.session import SessionDB
+
+    try:
+        barrier.wait()
+        time.sleep(delay)  # staggered, so some open while another is creating the tables
+        with SessionDB(path) as db:
+            db.start_session()
+        results.put("ok")
+    except Exception as error:  # reported to the parent, which fails the test
+        results.put(f"{type(error).__name__}: {error}")

@@ -34,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_stats(args: argparse.Namespace) -> int:
-    with SessionDB(args.db, create=False) as db:
+    with SessionDB(args.db, readonly=True) as db:
         stats = db.stats()
     if args.json:
         print(json.dumps(stats.to_dict(), indent=2))
