@@ -23,12 +23,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from matview.models import MAX_RESOLUTION, MIN_RESOLUTION
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, PHOTO_ROLES, build_condition, check_photo_count, check_variant
 from matview.photo_guidance import DEFAULT_ITERATIONS, check_iterations
 
 DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
 DEFAULT_RESOLUTION = 256
-MIN_RESOLUTION = 32  # LPIPS (AlexNet) needs at least 31 px to rank
 RANKING_FILE = "ranking.json"
 # Variants whose models train on white-point-normalised photos (see matview.diffusion.conditions).
 EXPOSURE_NORMALIZED_VARIANTS = ("natural", "flash-no-flash")
@@ -162,29 +162,22 @@ def _resolve_null_model(model: Any):
 
 
 def default_resolution(model: Any) -> int:
-    """The replicate size captures with `model` default to: its provenance's top-level
-    "resolution" (set at export), else the first "resolution" entry deeper in it (the
-    training resolution), else DEFAULT_RESOLUTION."""
+    """The replicate size captures with `model` default to: the resolution its provenance
+    records (`models.recorded_resolution`: set at export, else the training resolution),
+    else DEFAULT_RESOLUTION."""
+    from matview.models import recorded_resolution
 
-    def find(value: Any) -> int | None:
-        if isinstance(value, dict):
-            if isinstance(value.get("resolution"), int):
-                return value["resolution"]
-            for item in value.values():
-                found = find(item)
-                if found is not None:
-                    return found
-        return None
-
-    return find(getattr(model, "provenance", {}) or {}) or DEFAULT_RESOLUTION
+    return recorded_resolution(getattr(model, "provenance", {}) or {}) or DEFAULT_RESOLUTION
 
 
 def _check_resolution(model: Any, resolution: int) -> None:
     levels = len(model.unet.config.widths) if hasattr(model, "unet") else 1
     multiple = 2 ** (levels - 1)
-    if not isinstance(resolution, int) or resolution < MIN_RESOLUTION or resolution % multiple:
+    if isinstance(resolution, bool) or not isinstance(resolution, int) or not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION \
+            or resolution % multiple:
         raise ValueError(
-            f"resolution must be an integer ≥ {MIN_RESOLUTION} and a multiple of {multiple} for this network, got {resolution!r}"
+            f"resolution must be an integer in {MIN_RESOLUTION}..{MAX_RESOLUTION} and a multiple of {multiple} "
+            f"for this network, got {resolution!r}"
         )
 
 

@@ -448,3 +448,100 @@ def create_and_start(path, barrier, results, delay):
         results.put("ok")
     except Exception as error:  # reported to the parent, which fails the test
         results.put(f"{type(error).__name__}: {error}")
+
+
+# --- defect 7: hostile config.json ----------------------------------------------------------
+
+HOSTILE_VALUES = [0, -1, 1, 3, 7, 100000, 10**30, 1e300, -1e-9, 0.5, float("nan"), float("inf"), True, False, None,
+                  "x", "", [], [0], [-5], [1] * 50, {}, {"a": 1}]
+ISSUE_CASES = [
+    {"unet": {"attention_head_dim": 0, "attention_heads": None}},
+    {"unet": {"norm_groups": 0}},
+    {"unet": {"widths": [-16, 32, 64, 64]}},
+    {"unet": {"blocks_down": 100000, "blocks_up": 100001}},
+    {"schedule": {"name": "cosine"}},
+    {"schedule": {"num_timesteps": 0}},
+    {"schedule": {"beta_start": "x"}},
+    {"schedule": {"sampler_compat": "k-diffusion"}},
+    {"schedule": {"zero_snr": "no"}},
+    {"schedule": {"warp": 2}},
+    {"provenance": {"resolution": 36}},
+    {"provenance": {"resolution": True}},
+    {"provenance": {"run": {"data": {"resolution": 0}}}},
+    {"unet": {"norm_eps": 0}},
+    {"unet": {"timestep_scale": float("nan")}},
+    {"unet": {"time_max_period": -1}},
+    {"unet": {"norm_groups": 7}},
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    import torch
+
+    from matview import models
+
+    torch.manual_seed(0)
+    return models.save(models.build("tiny", "colocated"), tmp_path_factory.mktemp("models") / "tiny",
+                       provenance={"resolution": 32})
+
+
+def hostile_configs(base: dict, count: int, seed: int = 0):
+    """The issue's cases, then `count` random ones: a field of unet/schedule/provenance (or the
+    whole file) replaced by a hostile value, or the text broken."""
+    import copy
+    import json
+    import random
+
+    rng = random.Random(seed)
+    for case in ISSUE_CASES:
+        config = copy.deepcopy(base)
+        for section, fields in case.items():
+            config[section].update(fields)
+        yield json.dumps(config)
+    yield "[" * 100000 + "]" * 100000
+    yield json.dumps(base)[:-7]
+    yield json.dumps({**base, "provenance": {"resolution": 32, "deep": json.loads("[" * 900 + "]" * 900)}})
+    for _ in range(count):
+        config = copy.deepcopy(base)
+        section = rng.choice(["unet", "unet", "unet", "schedule", "top", "provenance"])
+        value = rng.choice(HOSTILE_VALUES)
+        if section == "top":
+            key = rng.choice([*base, "extra"])
+            config = value if rng.random() < 0.2 else {**config, key: value}
+        elif section == "provenance":
+            config["provenance"]["resolution"] = rng.choice([value, 64, 32])
+        else:
+            config[section][rng.choice([*base[section], "extra"])] = value
+        yield json.dumps(config)
+
+
+def test_fuzzed_config_json_is_refused_clearly_or_works(tiny_checkpoint, tmp_path):
+    import json
+    import time
+
+    import torch
+
+    from matview import models
+    from matview.capture import capture
+
+    base = json.loads((tiny_checkpoint / "config.json").read_text())
+    folder = tmp_path / "hostile"
+    folder.mkdir()
+    os.link(tiny_checkpoint / "model.safetensors", folder / "model.safetensors")
+    photo = torch.rand(3, 32, 32)
+    refused = worked = 0
+    for text in hostile_configs(base, count=150):
+        (folder / "config.json").write_text(text)
+        start = time.perf_counter()
+        try:
+            model = models.load(folder)
+        except models.CheckpointError as error:
+            assert str(error).startswith((str(folder / "config.json"), str(folder / "model.safetensors"))), error
+            refused += 1
+        else:
+            result = capture(photo, model=model, seeds=[0], steps=1, progress=False, device="cpu")
+            assert torch.isfinite(result.replicates).all() and torch.isfinite(result.render_errors).all(), text
+            worked += 1
+        assert time.perf_counter() - start < 5, text[:200]
+    assert refused > 50 and worked > 10, (refused, worked)

@@ -70,11 +70,30 @@ class UNetConfig:
     timestep_scale: float = 1.0
 
     def __post_init__(self):
+        for name, (low, high) in _INTEGER_BOUNDS.items():
+            value = getattr(self, name)
+            if not (value is None and name in ("attention_heads", "attention_head_dim")):
+                _check_integer(name, value, low, high)
+        for name in ("norm_eps", "time_max_period", "timestep_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
+                raise ValueError(f"UNetConfig.{name} must be a positive finite number, got {value!r}")
+        for name in ("mid_attention", "block_time_activation", "compat_swapped_heads"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"UNetConfig.{name} must be true or false, got {getattr(self, name)!r}")
+        for name, (length, low, high) in _LIST_BOUNDS.items():
+            values = getattr(self, name)
+            if not isinstance(values, (list, tuple)) or not length[0] <= len(values) <= length[1]:
+                raise ValueError(f"UNetConfig.{name} must be a list of {length[0]}..{length[1]} integers, got {values!r}")
+            for value in values:
+                _check_integer(name, value, low, high)
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "attention_levels", tuple(int(i) for i in self.attention_levels))
         levels = len(self.widths)
-        if levels == 0 or any(w <= 0 for w in self.widths):
-            raise ValueError(f"UNetConfig.widths must be positive integers, got {self.widths}")
+        if len(set(self.attention_levels)) != len(self.attention_levels):
+            raise ValueError(f"UNetConfig.attention_levels must not repeat a level, got {list(self.attention_levels)}")
+        if any(width % self.norm_groups for width in self.widths):
+            raise ValueError(f"UNetConfig.norm_groups={self.norm_groups} does not divide every width {list(self.widths)}")
         if self.blocks_down < 1 or self.blocks_up != self.blocks_down + 1:
             raise ValueError(
                 f"UNetConfig needs blocks_up == blocks_down + 1 >= 2 (each decoder level consumes "
@@ -144,6 +163,21 @@ class UNetConfig:
 
     def replace(self, **changes: Any) -> UNetConfig:
         return dataclasses.replace(self, **changes)
+
+
+# Bounds of UNetConfig's integer fields (inclusive): wide enough for any model worth
+# training, narrow enough that a hostile config.json cannot make building one hang.
+_INTEGER_BOUNDS = {
+    "in_channels": (1, 64), "out_channels": (1, 64), "blocks_down": (1, 8), "blocks_up": (2, 9),
+    "attention_heads": (1, 256), "attention_head_dim": (1, 4096), "norm_groups": (1, 4096),
+    "time_channels": (2, 4096), "time_embed_dim": (1, 8192), "convnext_mult": (1, 16), "downsample_padding": (0, 1),
+}
+_LIST_BOUNDS = {"widths": ((1, 8), 1, 4096), "attention_levels": ((0, 8), 0, 7)}  # (length), value range
+
+
+def _check_integer(name: str, value: Any, low: int, high: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"UNetConfig.{name} must be an integer in {low}..{high}, got {value!r}")
 
 
 PRESETS: dict[str, UNetConfig] = {

@@ -63,6 +63,71 @@ def _check_variant(variant: str) -> int:
     return VARIANTS[variant]
 
 
+MIN_RESOLUTION = 32  # LPIPS (AlexNet) needs at least 31 px to rank
+MAX_RESOLUTION = 4096
+MAX_PROVENANCE_DEPTH = 64
+_SCHEDULE_TYPES = {"name": str, "num_timesteps": int, "beta_start": float, "beta_end": float, "zero_snr": bool}
+
+
+def _check_schedule(schedule: Any) -> None:
+    """Every schedule field is used or refused: this matview samples the linear DDPM schedule
+    of DESIGN §4 only, so other names, lengths or betas are errors, not silently ignored."""
+    from matview.diffusion.schedule import sampling_mode
+
+    if not isinstance(schedule, dict):
+        raise ValueError(f"schedule must be a JSON object, got {schedule!r}")
+    known = default_schedule()
+    unknown = sorted(set(schedule) - set(known))
+    if unknown:
+        raise ValueError(f"unknown schedule keys {unknown}; expected {sorted(known)}")
+    for key, kind in _SCHEDULE_TYPES.items():
+        value = schedule.get(key, known[key])
+        well_typed = type(value) is kind or (kind is float and type(value) is int)
+        if not well_typed or (key != "zero_snr" and value != known[key]):
+            supported = "true or false" if kind is bool else repr(known[key])
+            raise ValueError(f"schedule {key} {value!r} is not supported: this matview implements {supported} "
+                             f"(the linear schedule of T = {known['num_timesteps']} steps)")
+    sampling_mode(schedule)  # ValueError for an unknown sampler_compat
+
+
+def recorded_resolution(provenance: dict[str, Any]) -> int | None:
+    """The replicate size a checkpoint records: its provenance's top-level "resolution" (set at
+    export), else the first "resolution" entry deeper in it (the training resolution)."""
+    if isinstance(provenance.get("resolution"), int):
+        return provenance["resolution"]
+    for value in provenance.values():
+        found = recorded_resolution(value) if isinstance(value, dict) else None
+        if found is not None:
+            return found
+    return None
+
+
+def _check_provenance(provenance: Any, unet: UNetConfig) -> None:
+    if not isinstance(provenance, dict):
+        raise ValueError(f"provenance must be a JSON object, got {provenance!r}")
+    if _depth(provenance) > MAX_PROVENANCE_DEPTH:
+        raise ValueError(f"provenance is nested more than {MAX_PROVENANCE_DEPTH} levels deep")
+    if "resolution" in provenance and (isinstance(provenance["resolution"], bool) or not isinstance(provenance["resolution"], int)):
+        raise ValueError(f"provenance resolution must be an integer (the replicate size), got {provenance['resolution']!r}")
+    resolution = recorded_resolution(provenance)
+    multiple = 2 ** (len(unet.widths) - 1)
+    if resolution is not None and (isinstance(resolution, bool) or not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION
+                                   or resolution % multiple):
+        raise ValueError(f"provenance resolution {resolution!r} must be an integer in {MIN_RESOLUTION}..{MAX_RESOLUTION} "
+                         f"and a multiple of {multiple} for this network")
+
+
+def _depth(value: Any) -> int:
+    """Nesting depth of JSON data, counted without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list)):
+            deepest = max(deepest, depth)
+            stack.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
+    return deepest
+
+
 @dataclass(frozen=True)
 class CheckpointConfig:
     """The typed content of a checkpoint's config.json."""
@@ -74,6 +139,8 @@ class CheckpointConfig:
 
     def __post_init__(self):
         k = _check_variant(self.variant)
+        _check_schedule(self.schedule)
+        _check_provenance(self.provenance, self.unet)
         if self.unet.in_channels != SVBRDF_CHANNELS + k:
             raise ValueError(
                 f"variant {self.variant!r} needs {SVBRDF_CHANNELS + k} U-Net input channels "
@@ -272,9 +339,11 @@ def read_config(path_or_name: str | Path) -> CheckpointConfig:
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path}: not found (a matview checkpoint folder holds {CONFIG_FILE} and {WEIGHTS_FILE})")
     try:
-        data = json.loads(config_path.read_text())
-    except json.JSONDecodeError as error:
+        data = json.loads(config_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CheckpointError(f"{config_path}: not valid JSON ({error})") from None
+    except RecursionError:
+        raise CheckpointError(f"{config_path}: not a checkpoint config (JSON nested too deeply)") from None
     return CheckpointConfig.from_dict(data, source=str(config_path))
 
 
