@@ -274,20 +274,10 @@ def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
     read-only disk, no permission), it holds a ranking.json that is not matview's, or one of
     this capture's seed folders holds other files. Clears what killed captures left behind.
     Returns OUT with symlinks resolved."""
-    from matview.io import MaterialError, remove_stale_temporaries
+    from matview.io import check_writable, remove_stale_temporaries
     from matview.materials import check_replaceable
 
-    out = Path(os.path.realpath(out))
-    existing = out
-    while not existing.exists():
-        existing = existing.parent
-    if existing == out and not out.is_dir():
-        raise MaterialError(f"{out}: exists and is not a folder; choose another output folder (-o)")
-    if not existing.is_dir():
-        raise MaterialError(f"{out}: {existing} is a file, not a folder; choose another output folder (-o)")
-    writable = out.parent if existing == out else existing
-    if not os.access(writable, os.W_OK | os.X_OK):
-        raise MaterialError(f"{out}: cannot write in {writable} (read-only or no permission); choose another output folder (-o)")
+    out = check_writable(os.path.realpath(out), folder=True)
     if out.is_dir():
         remove_stale_temporaries(out)
         _earlier_seed_folders(out)
@@ -405,10 +395,12 @@ def capture(
     seed_list = _check_seeds(seeds, num_seeds)
     if out is not None:
         check_capture_output(out, seed_list)
-    if not camera_distance > 0:
-        raise ValueError(f"camera distance must be positive, got {camera_distance}")
-    if not photo_guidance >= 0:
-        raise ValueError(f"photo guidance must be >= 0 (0: off), got {photo_guidance}")
+    if not 0 < camera_distance < math.inf:
+        raise ValueError(f"camera distance must be a positive finite number, got {camera_distance}")
+    if not 0 <= photo_guidance < math.inf:
+        raise ValueError(f"photo guidance must be a finite number >= 0 (0: off), got {photo_guidance}")
+    if not math.isfinite(guidance_scale):
+        raise ValueError(f"guidance scale must be a finite number (1: off), got {guidance_scale}")
     guidance_iterations = DEFAULT_ITERATIONS if photo_guidance_iterations is None else check_iterations(photo_guidance_iterations)
     if photo_guidance and variant == "unconditional":
         raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")

@@ -386,6 +386,26 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
     return removed
 
 
+def check_writable(path: str | os.PathLike, *, folder: bool = False) -> Path:
+    """Check, before any work, that `path` (a file, or with `folder=True` a folder) can be
+    written by `atomic_path`: MaterialError naming the problem if it is the wrong kind (a
+    folder where a file goes, or the reverse), lies under a file, or its folder is read-only
+    or not ours to write. Returns `path`."""
+    path = Path(path)
+    if path.is_dir() and not folder:
+        raise MaterialError(f"{path}: is a folder; name an image file to write")
+    if path.exists() and folder and not path.is_dir():
+        raise MaterialError(f"{path}: exists and is not a folder; choose another output folder (-o)")
+    existing = path.parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise MaterialError(f"{path}: {existing} is a file, not a folder; choose another output path (-o)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise MaterialError(f"{path}: cannot write in {existing} (read-only or no permission); choose another output path (-o)")
+    return path
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write UTF-8 `text` to `path` atomically (`atomic_path`); MaterialError naming `path`
     if the disk is full or not writable."""

@@ -92,7 +92,7 @@ def test_size_resamples_the_material(fixture, tmp_path):
         (["--light=1,2"], "X,Y,Z"),
         (["--light=0,0,-1"], "above the material"),
         (["--fov", "45", "--camera-distance", "2"], "not allowed with"),
-        (["--size", "0"], "positive"),
+        (["--size", "0"], "expected an integer in 1..8192"),
     ],
 )
 def test_bad_arguments_are_usage_errors(tmp_path, capsys, argv, message):

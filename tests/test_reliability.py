@@ -545,3 +545,105 @@ def test_fuzzed_config_json_is_refused_clearly_or_works(tiny_checkpoint, tmp_pat
             worked += 1
         assert time.perf_counter() - start < 5, text[:200]
     assert refused > 50 and worked > 10, (refused, worked)
+
+
+# --- defect 8: command-line arguments are checked before any work ----------------------------
+
+SAMPLE_MATERIAL = REPO / "matview/samples/material"
+SAMPLE_PHOTO = REPO / "matview/samples/flash.png"
+
+
+def bad_arguments(tmp_path):
+    """(argv, the message expected): every one must fail at once with that message."""
+    a_file = tmp_path / "a-file.txt"
+    a_file.write_text("mine")
+    capture = ["capture", str(SAMPLE_PHOTO), "--steps", "1"]
+    render = ["render", str(SAMPLE_MATERIAL)]
+    out = ["-o", str(tmp_path / "out")]
+    return [
+        (capture + ["--device", "bogus", *out], "--device: expected a torch device"),
+        (capture + ["--device", "cuda:99", *out], "--device: cuda:99 is not available"),
+        (capture + ["--resolution", "100000", *out], "--resolution: expected an integer in 1..4096"),
+        (capture + ["--num-seeds", "1000000000", *out], "--num-seeds: expected an integer in 1..1000"),
+        (capture + ["--seeds", "1,99999999999999999999", *out], "--seeds wants comma-separated"),
+        (capture + ["--camera-distance", "inf", *out], "--camera-distance: expected a finite number"),
+        (capture + ["--camera-distance", "1e300", *out], "--camera-distance: expected a finite number in"),
+        (capture + ["--fov", "1e-300", *out], "--fov: expected a finite number in"),
+        (capture + ["--guidance-scale", "nan", *out], "--guidance-scale: expected a finite number"),
+        (capture + ["--guidance-scale", "inf", *out], "--guidance-scale: expected a finite number"),
+        (capture + ["--photo-guidance", "inf", *out], "--photo-guidance: expected a finite number"),
+        (capture + ["-o", str(a_file)], "a-file.txt: exists and is not a folder"),
+        (capture + ["-o", str(a_file / "out")], "a-file.txt is a file, not a folder"),
+        (render + ["--size", "100000", "-o", str(tmp_path / "r.png")], "--size: expected an integer in 1..8192"),
+        (render + ["--camera-distance", "1e300", "-o", str(tmp_path / "r.png")], "--camera-distance: expected a finite number in"),
+        (render + ["--light=1e39,0,1", "-o", str(tmp_path / "r.png")], "coordinates within ±10000"),
+        (render + ["--device", "bogus", "-o", str(tmp_path / "r.png")], "--device: expected a torch device"),
+        (render + ["-o", str(a_file / "r.png")], "a-file.txt is a file, not a folder"),
+        (render + ["-o", str(tmp_path)], "is a folder; name an image file"),
+        (["lpips", str(SAMPLE_PHOTO), str(SAMPLE_PHOTO), "--device", "bogus"], "--device: expected a torch device"),
+        (["eval", str(SAMPLE_MATERIAL), "--variant", "colocated", "--num-seeds", "0", "-o", str(tmp_path / "r.json")],
+         "--num-seeds: expected an integer in 1..1000"),
+        (["eval", str(SAMPLE_MATERIAL), "--variant", "colocated", "--camera-distance", "nan", "-o", str(tmp_path / "r.json")],
+         "--camera-distance: expected a finite number"),
+        (["eval", str(SAMPLE_MATERIAL), "--variant", "colocated", "-o", str(a_file / "r.json")], "a-file.txt is a file"),
+    ]
+
+
+def test_bad_cli_arguments_fail_at_once_with_one_clear_error(tmp_path, capsys):
+    import time
+
+    from matview.cli import main
+
+    for argv, message in bad_arguments(tmp_path):
+        start = time.perf_counter()
+        try:
+            code = main(argv)
+        except SystemExit as exit:
+            code = exit.code
+        err = capsys.readouterr().err
+        assert code in (1, 2), argv
+        assert message in err and "Traceback" not in err, (argv, err)
+        assert time.perf_counter() - start < 3, argv  # before any model is loaded or sample drawn
+        assert not (tmp_path / "out").exists() and not (tmp_path / "r.png").exists()
+
+
+def test_plain_cuda_is_accepted_only_where_there_is_a_gpu():
+    import argparse
+
+    import torch
+
+    from matview.commands.arguments import device
+
+    if torch.cuda.is_available():
+        assert device("cuda") == "cuda"
+    else:
+        with pytest.raises(argparse.ArgumentTypeError, match="cuda is not available on this machine"):
+            device("cuda")
+    assert device("cpu") == "cpu"
+
+
+def test_an_unwritable_output_is_found_before_sampling(small_disk, capsys):
+    from matview.cli import main
+
+    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    for argv in (["capture", str(SAMPLE_PHOTO), "-o", str(small_disk / "out")],
+                 ["render", str(SAMPLE_MATERIAL), "-o", str(small_disk / "r.png")]):
+        try:
+            code = main(argv)
+        except SystemExit as exit:
+            code = exit.code
+        assert code in (1, 2)
+        assert f"cannot write in {small_disk} (read-only or no permission)" in capsys.readouterr().err
+
+
+def test_capture_checks_its_output_before_sampling(tmp_path):
+    import torch
+
+    from matview.capture import capture
+
+    a_file = tmp_path / "a-file.txt"
+    a_file.write_text("mine")
+    steps = []
+    with pytest.raises(MaterialError, match="exists and is not a folder"):
+        capture(torch.rand(3, 32, 32), seeds=[0], steps=1, out=a_file, callback=steps.append, progress=False, device="cpu")
+    assert steps == [] and a_file.read_text() == "mine"

@@ -125,13 +125,15 @@ def assert_bit_equal(a, b, where="state"):
         assert a == b, where
 
 
-def test_six_steps_equal_three_plus_three_resumed(tmp_path):
+def test_six_steps_equal_three_plus_three_resumed(tmp_path, capsys):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     run(straight, 6)
     first = run(resumed, 3, checkpoint_every=100)  # only the final checkpoint, at step 3
     assert first["step"] == 3 and checkpoint.list_checkpoints(resumed)[-1][0] == 3
+    assert "resuming" not in capsys.readouterr().out
     out = run(resumed, 6)
     assert out == {"step": 6, "samples_seen": 24, "run_dir": str(resumed)}
+    assert "resuming from checkpoint checkpoint-00000003.safetensors (step 3)" in capsys.readouterr().out
     a, b = final_state(straight), final_state(resumed)
     assert a["step"] == b["step"] == 6
     for part in ("network", "ema", "optimizer"):

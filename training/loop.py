@@ -216,6 +216,7 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
         _set_rng_state(rank_state["rng"])
         step = int(state["step"])
         if processes.is_main:
+            print(f"resuming from checkpoint {resume_from.name} (step {step})", flush=True)
             _truncate_log(run_dir / LOG_FILE, step)
 
     trained = DistributedDataParallel(network, device_ids=[device.index] if device.type == "cuda" else None) \

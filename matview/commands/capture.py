@@ -7,6 +7,16 @@ import sys
 import warnings
 from pathlib import Path
 
+from matview.commands.arguments import (
+    MAX_SEED,
+    MAX_SEEDS,
+    device,
+    integer,
+    number,
+    output_folder,
+    positive_distance,
+)
+
 DESCRIPTION = """\
 Estimate SVBRDFs (diffuse, specular, roughness, normal maps) of a flat material from a photo
 with a MatFusion-style diffusion model. One replicate is sampled per seed; each is re-rendered
@@ -36,34 +46,17 @@ def _seed_list(text: str) -> list[int]:
     try:
         seeds = [int(part) for part in text.split(",") if part.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--seeds wants comma-separated non-negative integers like 3,7,11, got {text!r}") from None
-    if not seeds or any(seed < 0 for seed in seeds):
-        raise argparse.ArgumentTypeError(f"--seeds wants comma-separated non-negative integers like 3,7,11, got {text!r}")
+        seeds = []
+    if not seeds or any(not 0 <= seed <= MAX_SEED for seed in seeds) or len(seeds) > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(
+            f"--seeds wants comma-separated non-negative integers like 3,7,11 (at most {MAX_SEEDS} seeds, each "
+            f"below 2^63), got {text!r}")
     return seeds
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from matview.capture import PRECISIONS
+    from matview.models import MAX_RESOLUTION
     from matview.diffusion.samplers import SAMPLERS
     from matview.materials import SAVE_FORMATS
 
@@ -75,45 +68,45 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("photos", nargs="+", type=Path, metavar="PHOTO",
                         help="the photo (flash-no-flash: the flash photo, then the no-flash photo)")
-    parser.add_argument("-o", "--out", type=Path, required=True, metavar="OUT",
+    parser.add_argument("-o", "--out", type=output_folder, required=True, metavar="OUT",
                         help="output folder for seed-NNNN/ replicate folders and ranking.json")
     parser.add_argument("--variant", default="colocated", choices=["colocated", "natural", "flash-no-flash"],
                         help="how the photo was lit (default: colocated, i.e. a flash next to the lens)")
     seeds = parser.add_mutually_exclusive_group()
-    seeds.add_argument("--num-seeds", type=_positive_int, default=10, metavar="N",
+    seeds.add_argument("--num-seeds", type=integer(1, MAX_SEEDS), default=10, metavar="N",
                        help="number of replicates, seeds 0..N-1 (default: 10)")
     seeds.add_argument("--seeds", type=_seed_list, metavar="A,B,...", help="explicit replicate seeds, e.g. 3,7,11")
-    parser.add_argument("--steps", type=_positive_int, default=20, help="sampler steps (default: 20)")
+    parser.add_argument("--steps", type=integer(1, 1000), default=20, help="sampler steps (default: 20)")
     parser.add_argument("--sampler", default="euler_a", choices=list(SAMPLERS),
                         help="sampler (default: euler_a, the paper's Euler-ancestral)")
     parser.add_argument("--model", default=None, metavar="NAME|PATH",
                         help="embedded model name or checkpoint folder (default: the embedded model for the variant)")
     geometry = parser.add_mutually_exclusive_group()
-    geometry.add_argument("--camera-distance", type=_positive_float, default=None, metavar="D",
+    geometry.add_argument("--camera-distance", type=positive_distance, default=None, metavar="D",
                           help="camera (and flash) distance in units of half the photographed width "
                           "(default: 2.414, i.e. a 45° field of view)")
-    geometry.add_argument("--fov", type=_positive_float, default=None, metavar="DEG",
+    geometry.add_argument("--fov", type=number(0.01, 179), default=None, metavar="DEG",
                           help="the camera's full field of view across the cropped square, in degrees "
                           "(instead of --camera-distance; distance = 1/tan(fov/2))")
-    parser.add_argument("--resolution", type=_positive_int, default=None, metavar="S",
+    parser.add_argument("--resolution", type=integer(1, MAX_RESOLUTION), default=None, metavar="S",
                         help="replicate size in pixels (default: the model's own, recorded at export; "
                         "the embedded models: 128)")
-    parser.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
+    parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
-    parser.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
+    parser.add_argument("--device", type=device, default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
     parser.add_argument("--precision", default="auto", choices=list(PRECISIONS),
                         help="network arithmetic: auto = bf16 autocast on CUDA, float32 on CPU; bf16 on a CPU "
                         "with bf16 instructions is ~1.5x faster and changes replicates slightly")
-    parser.add_argument("--guidance-scale", type=float, default=1.0, metavar="S",
+    parser.add_argument("--guidance-scale", type=number(-100, 100), default=1.0, metavar="S",
                         help="classifier-free guidance against an unconditional backbone (default: 1, i.e. off, "
                         "the paper's setting)")
     parser.add_argument("--null-model", default=None, metavar="NAME|PATH",
                         help="unconditional backbone for --guidance-scale (default: the embedded one)")
-    parser.add_argument("--photo-guidance", type=float, default=0.0, metavar="S",
+    parser.add_argument("--photo-guidance", type=number(0, 100), default=0.0, metavar="S",
                         help="pull every x0 estimate towards maps that re-render to the photo (strength S, "
                         "1 recommended; default 0: the model sampled as the paper does). Better fits, "
                         "about 3x the sampling time on a CPU; see matview.photo_guidance")
-    parser.add_argument("--photo-guidance-iterations", type=int, default=None, metavar="N",
+    parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
                         help="Adam steps of the photo-consistency step per sampler step (default 32; "
                         "8 takes about 1.7x the plain sampling time and fits the photo less closely)")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
@@ -128,8 +121,6 @@ def run(args: argparse.Namespace) -> int:
     from matview.render import fov_to_distance
 
     if args.fov is not None:
-        if not args.fov < 180:
-            raise ValueError(f"--fov must be below 180 degrees, got {args.fov}")
         distance = fov_to_distance(args.fov)
     else:
         distance = args.camera_distance if args.camera_distance is not None else DEFAULT_CAMERA_DISTANCE

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from matview.commands.arguments import MAX_SEEDS, device, integer, number, output_file, positive_distance
+
 DESCRIPTION = """\
 Score SVBRDF estimates against reference materials like the MatFusion paper (DESIGN §6).
 
@@ -32,6 +34,8 @@ differ from the render geometry, which shows in the input LPIPS of the reference
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from matview.models import MAX_RESOLUTION, MIN_RESOLUTION
+
     parser = subparsers.add_parser(
         "eval",
         help="score a model and baselines on a folder of reference materials (JSON + Markdown + figures)",
@@ -41,41 +45,41 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("dataset", type=Path, metavar="DATASET", help="folder of reference material folders")
     parser.add_argument("--variant", required=True, choices=["colocated", "natural", "flash-no-flash"],
                         help="model variant (which input the model takes)")
-    parser.add_argument("--num-seeds", type=int, default=10, help="replicates per material, seeds 0..N-1 (default 10)")
-    parser.add_argument("--steps", type=int, default=20, help="sampler steps (default 20)")
+    parser.add_argument("--num-seeds", type=integer(1, MAX_SEEDS), default=10, help="replicates per material, seeds 0..N-1 (default 10)")
+    parser.add_argument("--steps", type=integer(1, 1000), default=20, help="sampler steps (default 20)")
     parser.add_argument("--model", default=None,
                         help="model name or checkpoint folder (default: the embedded model of the variant; "
                              "an untrained small network, said so in the report, while none is embedded)")
     parser.add_argument("--sampler", default="euler_a", help="sampler name (default euler_a)")
-    parser.add_argument("--size", type=int, default=256, help="evaluation resolution, maps and photos (default 256)")
+    parser.add_argument("--size", type=integer(MIN_RESOLUTION, MAX_RESOLUTION), default=256, help="evaluation resolution, maps and photos (default 256)")
     parser.add_argument("--baselines", default="all",
                         help="comma-separated subset of flat,photo,first-step,optimise, or all, or none (default all)")
-    parser.add_argument("--limit", type=int, default=None, help="evaluate only the first K materials (by name)")
-    parser.add_argument("--camera-distance", type=float, default=2.414,
+    parser.add_argument("--limit", type=integer(1, 10**9), default=None, help="evaluate only the first K materials (by name)")
+    parser.add_argument("--camera-distance", type=positive_distance, default=2.414,
                         help="camera (and flash) distance, material spanning [-1, 1]² (default 2.414 ≈ 45°)")
     parser.add_argument("--envmap", type=Path, default=None,
                         help="equirectangular HDR (EXR) lighting the rendered inputs of the natural and flash-no-flash variants")
-    parser.add_argument("--lpips-gamma", type=float, default=1.0,
+    parser.add_argument("--lpips-gamma", type=number(0.1, 10), default=1.0,
                         help="LPIPS compares clip(render)^(1/gamma); 1 (default) compares linear renders like the "
                              "reference score.py, 2.2 display-encoded ones")
-    parser.add_argument("--dome-lights", type=int, default=128, help="evaluation dome lights (default 128, the paper's)")
+    parser.add_argument("--dome-lights", type=integer(1, 4096), default=128, help="evaluation dome lights (default 128, the paper's)")
     parser.add_argument("--dome-renderer", choices=["auto", "gl", "torch"], default="auto",
                         help="renderer of the dome images: gl (OpenGL, same formulas, faster on a CPU), torch, or "
                              "auto (gl when an OpenGL context can be made; default)")
-    parser.add_argument("--optimise-steps", type=int, default=200, help="Adam steps of the optimisation baseline (default 200)")
-    parser.add_argument("--optimise-smoothness", type=float, default=0.02, metavar="W",
+    parser.add_argument("--optimise-steps", type=integer(0, 100000), default=200, help="Adam steps of the optimisation baseline (default 200)")
+    parser.add_argument("--optimise-smoothness", type=number(0, 1e6), default=0.02, metavar="W",
                         help="weight of the optimisation baseline's total-variation prior (default 0.02)")
-    parser.add_argument("--photo-guidance", type=float, default=0.0, metavar="S",
+    parser.add_argument("--photo-guidance", type=number(0, 100), default=0.0, metavar="S",
                         help="strength of the photo-consistency step on the model's x0 estimates "
                              "(matview.photo_guidance; default 0: the model sampled as the paper does)")
-    parser.add_argument("--photo-guidance-iterations", type=int, default=None, metavar="N",
+    parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
                         help="Adam steps of that step per sampler step (default 32)")
-    parser.add_argument("--guidance-scale", type=float, default=1.0, metavar="S",
+    parser.add_argument("--guidance-scale", type=number(-100, 100), default=1.0, metavar="S",
                         help="classifier-free guidance against the embedded unconditional backbone (default 1: off)")
-    parser.add_argument("--batch-size", type=int, default=None, help="replicates per sampler batch (default: all that fit)")
-    parser.add_argument("--device", default=None, help="torch device (default cuda if available, else cpu)")
+    parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, help="replicates per sampler batch (default: all that fit)")
+    parser.add_argument("--device", type=device, default=None, help="torch device (default cuda if available, else cpu)")
     parser.add_argument("--no-figures", action="store_true", help="skip the bar chart and the grid images")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="REPORT.json", help="report file to write")
+    parser.add_argument("-o", "--output", type=output_file, required=True, metavar="REPORT.json", help="report file to write")
     parser.set_defaults(run=run)
 
 

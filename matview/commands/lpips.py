@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from matview.commands.arguments import device
+
 DESCRIPTION = """\
 Print the LPIPS distance (AlexNet backbone, v0.1 linear layers; Zhang et al. 2018) of two
 images: 0 for identical images, larger for more different ones (typically 0 to ~1).
@@ -32,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="resize B to A's size (area averaging when shrinking, bilinear when enlarging) "
         "instead of refusing images of different sizes",
     )
-    parser.add_argument("--device", default="cpu", help="torch device to run on (default: cpu)")
+    parser.add_argument("--device", type=device, default="cpu", help="torch device to run on (default: cpu)")
     parser.set_defaults(run=run)
 
 

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from matview.commands.arguments import MAX_COORDINATE, MAX_IMAGE_SIZE, device, integer, number, output_file, positive_distance
+
 DESCRIPTION = """\
 Render a material (a MatFusion-layout folder, a metal-rough set, or an INRIA/strip image) with
 matview's GGX point-light renderer, the MatFusion reference formulation: the material is the
@@ -41,27 +43,14 @@ def parse_light(text: str) -> str | tuple[float, float, float]:
         values = tuple(float(part) for part in parts)
     except ValueError:
         values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+    if len(values) != 3 or not all(math.isfinite(v) and abs(v) <= MAX_COORDINATE for v in values):
         raise argparse.ArgumentTypeError(
-            f"expected 'colocated', 'dome' or a position X,Y,Z such as 0.5,-0.2,2 (negative numbers: "
-            f"--light=-1,0.5,2), got {text!r}"
+            f"expected 'colocated', 'dome' or a position X,Y,Z such as 0.5,-0.2,2 with coordinates within "
+            f"±{MAX_COORDINATE:g} (negative numbers: --light=-1,0.5,2), got {text!r}"
         )
     if values[2] <= 0:
         raise argparse.ArgumentTypeError(f"the light must be above the material (Z > 0), got {text!r}")
     return values
-
-
-def _positive(kind: type):
-    def parse(text: str):
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-        if not value > 0 or (isinstance(value, float) and not math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-        return value
-
-    return parse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -83,22 +72,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     camera = parser.add_mutually_exclusive_group()
     camera.add_argument(
         "--camera-distance",
-        type=_positive(float),
+        type=positive_distance,
         metavar="D",
         help="camera height above the material, in half-widths of the material (default 2.414, a 45° "
         "field of view; 2.41 for --light dome)",
     )
     camera.add_argument(
-        "--fov", type=_positive(float), metavar="DEG", help="full field of view in degrees instead of a distance: D = 1/tan(fov/2)"
+        "--fov", type=number(0.01, 179), metavar="DEG", help="full field of view in degrees instead of a distance: D = 1/tan(fov/2)"
     )
-    parser.add_argument("--size", type=_positive(int), metavar="N", help="resample the (square) material to N x N first")
-    parser.add_argument("--exposure", type=_positive(float), default=1.0, metavar="E", help="multiply radiance by E before clipping (default 1)")
-    parser.add_argument("--gamma", type=_positive(float), default=2.2, metavar="G", help="display gamma for PNG/JPEG/TIFF output (default 2.2)")
+    parser.add_argument("--size", type=integer(1, MAX_IMAGE_SIZE), metavar="N", help="resample the (square) material to N x N first")
+    parser.add_argument("--exposure", type=number(high=1e6, above=0), default=1.0, metavar="E", help="multiply radiance by E before clipping (default 1)")
+    parser.add_argument("--gamma", type=number(0.1, 10), default=2.2, metavar="G", help="display gamma for PNG/JPEG/TIFF output (default 2.2)")
     parser.add_argument(
         "--backend", choices=("torch", "gl"), default="torch", help="torch (default) or gl (moderngl on EGL; same formulas)"
     )
-    parser.add_argument("--device", default="cpu", help="torch device for --backend torch (default: cpu)")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUT", help="output image: .exr, .png, .jpg or .tif")
+    parser.add_argument("--device", type=device, default="cpu", help="torch device for --backend torch (default: cpu)")
+    parser.add_argument("-o", "--output", type=output_file, required=True, metavar="OUT", help="output image: .exr, .png, .jpg or .tif")
     parser.set_defaults(run=run)
 
 
@@ -165,6 +154,8 @@ def run(args: argparse.Namespace) -> int:
     distance = camera_distance(args)
     images = render_images(svbrdf, light_positions(args.light, distance), distance, args.exposure, args.backend, args.device)
     image = contact_sheet(images) if args.light == "dome" else images[0]
+    if not np.isfinite(image).all():
+        raise ValueError(f"the render holds NaN/Inf values (light {args.light}, camera distance {distance:g}); nothing was written")
     depth = OUTPUT_DEPTHS[extension]
     if depth != "float":
         image = np.clip(image, 0.0, 1.0) ** (1.0 / args.gamma)
