@@ -647,3 +647,19 @@ def test_capture_checks_its_output_before_sampling(tmp_path):
     with pytest.raises(MaterialError, match="exists and is not a folder"):
         capture(torch.rand(3, 32, 32), seeds=[0], steps=1, out=a_file, callback=steps.append, progress=False, device="cpu")
     assert steps == [] and a_file.read_text() == "mine"
+
+
+@pytest.mark.parametrize("format", ["png", "png16", "tiff", "exr"])
+def test_a_capture_on_a_full_disk_keeps_the_earlier_one(small_disk, format):
+    from matview.capture import write_capture
+
+    out = small_disk / "out"
+    write_capture(fake_capture([0, 1], 0.25), out, format=format)
+    before = snapshot(out)
+    fill(small_disk)
+    noisy = fake_capture([0, 1, 2], 0.75)
+    noisy.replicates = noisy.replicates.new_tensor(np.random.default_rng(0).random((3, 10, 64, 64), dtype=np.float32))
+    with pytest.raises(MaterialError, match="writing failed"):
+        write_capture(noisy, out, format=format)
+    assert snapshot(out) == before
+    assert hidden(small_disk) == [] and hidden(out) == []
