@@ -398,7 +398,7 @@ def capture(
     if not 0 < camera_distance < math.inf:
         raise ValueError(f"camera distance must be a positive finite number, got {camera_distance}")
     if not 0 <= photo_guidance < math.inf:
-        raise ValueError(f"photo guidance must be a finite number >= 0 (0: off), got {photo_guidance}")
+        raise ValueError(f"photo guidance must be >= 0 and finite (0: off), got {photo_guidance}")
     if not math.isfinite(guidance_scale):
         raise ValueError(f"guidance scale must be a finite number (1: off), got {guidance_scale}")
     guidance_iterations = DEFAULT_ITERATIONS if photo_guidance_iterations is None else check_iterations(photo_guidance_iterations)

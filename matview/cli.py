@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.run(args) or 0)
-    except (MaterialError, FileNotFoundError, ValueError) as error:
+    except (MaterialError, OSError, ValueError) as error:
         print(f"matview {args.command}: error: {error}", file=sys.stderr)
         return 1
 
