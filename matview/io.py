@@ -194,8 +194,6 @@ def write_image(path: str | os.PathLike, hwc: np.ndarray | torch.Tensor, bits: D
     elif extension in (".tif", ".tiff"):
         spec.attribute("compression", "zip")
         spec.attribute("tiff:write_exif", 0)
-    elif extension in (".jpg", ".jpeg"):
-        spec.attribute("Compression", "jpeg:95")
     try:
         with atomic_path(path) as temp_name:
             if extension in (".jpg", ".jpeg"):
@@ -236,7 +234,7 @@ def _write_jpeg(temp_name: Path, pixels: np.ndarray) -> None:
     from PIL import Image
 
     channels = pixels.shape[2]
-    image = Image.fromarray(pixels[:, :, 0] if channels <= 2 else pixels[:, :, :3], mode="L" if channels <= 2 else "RGB")
+    image = Image.fromarray(np.ascontiguousarray(pixels[:, :, 0] if channels <= 2 else pixels[:, :, :3]))
     buffer = io.BytesIO()
     image.save(buffer, format="JPEG", quality=95)
     Path(temp_name).write_bytes(buffer.getbuffer())

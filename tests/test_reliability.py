@@ -237,6 +237,12 @@ def test_kill_9_during_a_capture_over_an_earlier_one_leaves_it_wholly_old_or_who
     for name, result in captures.items():
         write_capture(result, tmp_path / f"reference-{name}")
         expected[name] = snapshot(tmp_path / f"reference-{name}")
+    import time
+
+    start = time.perf_counter()
+    write_capture(captures["B"], tmp_path / "reference-A")
+    write_capture(captures["A"], tmp_path / "reference-A")
+    cycle = time.perf_counter() - start  # one B-then-A round on this machine
     out = tmp_path / "out"
     write_capture(captures["A"], out)
     (out / "notes.txt").write_text("mine")
@@ -252,9 +258,7 @@ def test_kill_9_during_a_capture_over_an_earlier_one_leaves_it_wholly_old_or_who
                         write_capture(captures[name], out)
             finally:
                 os._exit(1)
-        import time
-
-        time.sleep(random.uniform(0.02, 0.4))
+        time.sleep(random.uniform(0.005, 0.005 + cycle))
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
         state = snapshot(out)
