@@ -226,7 +226,8 @@ def snapshot(folder: Path) -> dict[str, bytes]:
 
 def test_kill_9_during_a_capture_over_an_earlier_one_leaves_it_wholly_old_or_wholly_new(tmp_path):
     """A child process writes capture B over A, A over B, … until it is killed at a random
-    moment; every kill must leave one whole capture (and the user's own file) in place."""
+    moment (within two rounds); every kill must leave one whole capture, A or B, and the
+    user's own file in place."""
     import random
     import signal
 
@@ -258,7 +259,7 @@ def test_kill_9_during_a_capture_over_an_earlier_one_leaves_it_wholly_old_or_who
                         write_capture(captures[name], out)
             finally:
                 os._exit(1)
-        time.sleep(random.uniform(0.005, 0.005 + cycle))
+        time.sleep(random.uniform(0.005, 0.005 + 2 * cycle))
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
         state = snapshot(out)
@@ -267,7 +268,8 @@ def test_kill_9_during_a_capture_over_an_earlier_one_leaves_it_wholly_old_or_who
         assert matches, f"a mixed capture: {sorted(state)}"
         outcomes[matches[0]] += 1
         interrupted += bool(hidden(tmp_path))
-    assert min(outcomes.values()) > 0 and interrupted > 0, (outcomes, interrupted)
+    # most kills land mid-write (temporaries left): each of those left the capture being replaced
+    assert interrupted >= 12 and outcomes["B"] > 0, (outcomes, interrupted)
     write_capture(captures["B"], out)  # the next run clears what the killed ones left
     assert hidden(tmp_path) == [] and hidden(out) == []
     print(f"kill -9 outcomes: {outcomes}, temporaries left by {interrupted} of 24 kills")
