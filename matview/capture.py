@@ -23,8 +23,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from matview.models import MAX_RESOLUTION, MIN_RESOLUTION
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, PHOTO_ROLES, build_condition, check_photo_count, check_variant
+from matview.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_resolution
 from matview.photo_guidance import DEFAULT_ITERATIONS, check_iterations
 
 DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
@@ -165,8 +165,6 @@ def default_resolution(model: Any) -> int:
     """The replicate size captures with `model` default to: the resolution its provenance
     records (`models.recorded_resolution`: set at export, else the training resolution),
     else DEFAULT_RESOLUTION."""
-    from matview.models import recorded_resolution
-
     return recorded_resolution(getattr(model, "provenance", {}) or {}) or DEFAULT_RESOLUTION
 
 

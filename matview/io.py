@@ -1,6 +1,7 @@
 """Image files through OpenImageIO: reading with clear errors, atomic writes, photo loading.
 
-No material logic lives here (see `matview.materials`). Depth names, shared by reading and
+No material logic lives here (see `matview.materials`). Guarantees and limits (atomic
+writes, the decoding limit `MATVIEW_MAX_IMAGE_PIXELS`): docs/reliability.md. Depth names, shared by reading and
 writing: 8 and 16 (unsigned integer, values mapped to [0, 1]), "half" and "float" (raw
 values). Formats follow the file extension: .png (8/16), .jpg/.jpeg (8), .tif/.tiff
 (8/16/half/float; OpenImageIO stores TIFF "half" as 32-bit float), .exr (half/float).
@@ -168,7 +169,9 @@ def _encode(hwc: np.ndarray, depth: Depth) -> np.ndarray:
 
 
 def write_image(path: str | os.PathLike, hwc: np.ndarray | torch.Tensor, bits: Depth | None = None) -> None:
-    """Write (H, W, C) (or (H, W)) values to `path` atomically (temp file + os.replace).
+    """Write (H, W, C) (or (H, W)) values to `path` atomically (`atomic_path`): the file is
+    read back before it replaces `path`, and a failed write (a full or read-only disk) is a
+    MaterialError naming `path`, which keeps its earlier content.
 
     `bits`: 8 or 16 (values clipped to [0, 1] and rounded), "half" or "float" (as is);
     None picks 8, or "float" for .exr. The format follows the extension. No colour

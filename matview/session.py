@@ -10,6 +10,8 @@ Input photos are stored inside the database, deduplicated by sha256 (table `inpu
 file alone reproduces a session and a pick is written in the same transaction as its photo.
 Every write is one transaction (`BEGIN IMMEDIATE`): nothing half-written survives a crash, and
 two connections (processes or threads) may write at once; the loser waits for the lock.
+Reading needs no write access (`readonly=True`); files that are not matview's are never
+modified (docs/reliability.md).
 The schema version is SQLite's `user_version`; opening a file migrates it forward.
 """
 
@@ -84,8 +86,8 @@ CREATE INDEX captures_by_session ON captures(session_id);
 SCHEMA_V2 = """
 ALTER TABLE captures ADD COLUMN photo_guidance REAL NOT NULL DEFAULT 0 CHECK (photo_guidance >= 0);
 """
-MIGRATIONS = (SCHEMA_V1, SCHEMA_V2)
-MATVIEW_TABLES = {"inputs", "sessions", "captures", "capture_inputs", "replicates", "picks"}  # MIGRATIONS[v] takes a database from version v to v + 1
+MIGRATIONS = (SCHEMA_V1, SCHEMA_V2)  # MIGRATIONS[v] takes a database from version v to v + 1
+MATVIEW_TABLES = {"inputs", "sessions", "captures", "capture_inputs", "replicates", "picks"}
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
