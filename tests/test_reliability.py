@@ -224,7 +224,7 @@ def snapshot(folder: Path) -> dict[str, bytes]:
             if p.is_file() and not any(part.startswith(".") for part in p.relative_to(folder).parts)}
 
 
-def test_kill_9_during_a_capture_over_an_earlier_one_leaves_it_wholly_old_or_wholly_new(tmp_path):
+def test_kill_9_during_a_capture_over_an_earlier_one_leaves_it_wholly_old_or_wholly_new(tmp_path, one_torch_thread):
     """A child process writes capture B over A, A over B, … until it is killed at a random
     moment (within two rounds); every kill must leave one whole capture, A or B, and the
     user's own file in place."""
