@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -41,7 +39,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from matview.io import MaterialError, image_size, is_float_depth, read_image_and_depth, write_image
+from matview.io import MaterialError, atomic_path, image_size, is_float_depth, read_image_and_depth, write_image
 from matview.maps import (
     SVBRDF,
     flip_normal_convention,
@@ -312,12 +310,27 @@ def load_material(
 # --- saving --------------------------------------------------------------------------
 
 
-def _is_replaceable(folder: Path) -> bool:
-    """Only a folder holding nothing but MatFusion map files may be replaced."""
-    return all(
-        entry.is_file() and entry.stem.lower() in MATFUSION_PARTS and entry.suffix.lower() in MATFUSION_EXTENSIONS
-        for entry in folder.iterdir()
+def foreign_files(folder: str | os.PathLike) -> list[str]:
+    """Names in `folder` that are not MatFusion map files (sorted); only a folder without
+    any may be replaced by `save_material`."""
+    return sorted(
+        entry.name for entry in Path(folder).iterdir()
+        if not (entry.is_file() and entry.stem.lower() in MATFUSION_PARTS and entry.suffix.lower() in MATFUSION_EXTENSIONS)
     )
+
+
+def check_replaceable(folder: str | os.PathLike) -> None:
+    """MaterialError unless `folder` is absent or a folder of MatFusion map files only."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise MaterialError(f"{folder}: exists and is not a folder")
+    foreign = foreign_files(folder) if folder.is_dir() else []
+    if foreign:
+        listed = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise MaterialError(
+            f"{folder}: exists and holds files other than MatFusion maps ({listed}); refusing to replace it "
+            "(choose a new folder or empty this one)"
+        )
 
 
 def _encoded_maps(svbrdf: SVBRDF, depth) -> dict[str, np.ndarray]:
@@ -351,43 +364,11 @@ def save_material(
     if svbrdf.tensor.dim() != 3:
         raise ValueError(f"save_material: expected one SVBRDF (10, H, W), got shape {tuple(svbrdf.tensor.shape)}")
     folder = Path(folder)
-    if folder.exists() and not folder.is_dir():
-        raise MaterialError(f"{folder}: exists and is not a folder")
-    if folder.is_dir() and not _is_replaceable(folder):
-        raise MaterialError(
-            f"{folder}: exists and holds files other than MatFusion maps; refusing to replace it "
-            "(choose a new folder or empty this one)"
-        )
+    check_replaceable(folder)
     extension, depth = SAVE_FORMATS[format]
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.tmp-"))
-    try:
+    with atomic_path(folder, folder=True) as staging:
         for name, values in _encoded_maps(svbrdf, depth).items():
             write_image(staging / f"{name}{extension}", values, bits=depth)
-        os.chmod(staging, 0o777 & ~_umask())
-        _swap_into_place(staging, folder)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return folder
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _swap_into_place(staging: Path, folder: Path) -> None:
-    if not folder.exists():
-        os.rename(staging, folder)
-        return
-    retired = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.old-"))
-    os.rmdir(retired)
-    os.rename(folder, retired)
-    try:
-        os.rename(staging, folder)
-    except BaseException:
-        os.rename(retired, folder)
-        raise
-    shutil.rmtree(retired, ignore_errors=True)
