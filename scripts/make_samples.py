@@ -1,12 +1,17 @@
 """Make the bundled demo material and its synthetic flash photo (matview/samples/).
 
     .venv/bin/python scripts/make_samples.py                 # writes matview/samples/{material/,flash.png}
+    .venv/bin/python scripts/make_samples.py --environment-photos   # natural.png, pair-flash.png, pair-no-flash.png
     .venv/bin/python scripts/make_samples.py --contact-sheet /tmp/sheet.png [--seed 0 --count 24]
 
 The material is procedural (`training.procedural`, seed/index below), 256², saved in the
 MatFusion layout. flash.png is its colocated flash render (DESIGN §3, camera and flash at
 d = 2.414) with a touch of sensor noise (the training pipeline's Poisson + Gaussian model),
 gamma 2.2, 8-bit: the stand-in "phone photo" the README's capture demo starts from.
+--environment-photos renders the same material under the CC0 "courtyard" environment map of
+../shared/data/envmaps/blender-studiolights with the training pipeline's condition renderer
+(`training.conditions.ConditionRenderer`: shadows, ambient occlusion, white point, sensor noise):
+natural.png (natural variant) and pair-flash.png + pair-no-flash.png (flash/no-flash variant).
 --contact-sheet instead writes a grid of procedural samples (each: a side-lit render, the
 flash render, and diffuse / specular / roughness / normals) to look at.
 """
@@ -51,6 +56,31 @@ def make_demo(out: Path) -> None:
     print(f"wrote {out / 'material'} and {out / 'flash.png'}")
 
 
+ENVIRONMENT = REPO.parent / "shared" / "data" / "envmaps" / "blender-studiolights" / "courtyard.exr"
+ENVIRONMENT_SEED = 11
+
+
+def make_environment_photos(out: Path) -> None:
+    import tempfile
+
+    from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE
+    from matview.materials import load_material
+    from training.conditions import ConditionRenderer, ConditionSettings
+
+    material = load_material(out / "material").tensor[None]
+    with tempfile.TemporaryDirectory() as folder:
+        (Path(folder) / ENVIRONMENT.name).symlink_to(ENVIRONMENT)
+        settings = ConditionSettings(envmap_dir=folder, env_samples=256, occlusion_range=(0.7, 0.7),
+                                     natural_distance_range=(DEFAULT_CAMERA_DISTANCE, DEFAULT_CAMERA_DISTANCE),
+                                     flash_ratio_range=(0.5, 0.5))
+        natural = ConditionRenderer("natural", settings)(material, torch.Generator().manual_seed(ENVIRONMENT_SEED))
+        pair = ConditionRenderer("flash-no-flash", settings)(material, torch.Generator().manual_seed(ENVIRONMENT_SEED))
+    write_rgb(out / "natural.png", display(natural.photos[0, 0]))
+    write_rgb(out / "pair-flash.png", display(pair.photos[0, 0]))
+    write_rgb(out / "pair-no-flash.png", display(pair.photos[0, 1]))
+    print(f"wrote {out / 'natural.png'}, {out / 'pair-flash.png'} and {out / 'pair-no-flash.png'}")
+
+
 def tile(material: torch.Tensor) -> torch.Tensor:
     """(3, S, 2S + S/2·2...) one contact-sheet cell: side-lit render | flash render | the four maps."""
     camera = torch.tensor([0.0, 0.0, CAMERA_DISTANCE])
@@ -80,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=SAMPLES, help="output folder (default matview/samples)")
     parser.add_argument("--contact-sheet", type=Path, default=None, metavar="PNG",
                         help="write a grid of procedural samples to PNG instead of the demo files")
+    parser.add_argument("--environment-photos", action="store_true",
+                        help="write natural.png, pair-flash.png and pair-no-flash.png (needs ../shared/data/envmaps)")
     parser.add_argument("--seed", type=int, default=0, help="contact sheet: generator seed")
     parser.add_argument("--count", type=int, default=24, help="contact sheet: number of samples")
     parser.add_argument("--size", type=int, default=192, help="contact sheet: sample resolution")
@@ -87,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     if args.contact_sheet is not None:
         contact_sheet(args.contact_sheet, args.seed, args.count, args.size)
+    elif args.environment_photos:
+        make_environment_photos(args.out)
     else:
         make_demo(args.out)
     return 0

@@ -1,0 +1,28 @@
+"""matview.demo: the bundled photos per variant exist, match what `capture` takes, and the
+one-material dataset is what `matview.evaluate` reads."""
+
+from __future__ import annotations
+
+import pytest
+
+from matview import demo
+from matview.diffusion.conditions import PHOTO_ROLES
+from matview.evaluate import INPUT_PHOTO, find_materials
+
+
+def test_every_conditional_variant_has_bundled_photos():
+    for variant, roles in PHOTO_ROLES.items():
+        if not roles:
+            continue
+        paths = demo.photos(variant)
+        assert len(paths) == len(roles) and all(path.is_file() for path in paths)
+    with pytest.raises(ValueError, match="no bundled photos"):
+        demo.photos("unconditional")
+
+
+def test_material_and_dataset(tmp_path):
+    assert tuple(demo.material(64).shape) == (10, 64, 64)
+    folder = demo.dataset(tmp_path / "set")
+    (material,) = find_materials(folder)
+    assert (material / INPUT_PHOTO).read_bytes() == demo.photos()[0].read_bytes()
+    assert demo.dataset(tmp_path / "set") == folder                      # rewriting is fine
