@@ -93,17 +93,16 @@ def bar_chart(report: dict[str, Any], path: str | os.PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        import matplotlib
+        from matplotlib.figure import Figure  # no pyplot: the caller's backend (e.g. a notebook's) stays as it is
     except ImportError:
         return _numpy_bar_chart(report, path)
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
 
     from matview.evaluate import METHOD_NAMES
 
     materials, methods = _materials_and_methods(report)
     width = 0.8 / max(len(methods), 1)
-    figure, axes = plt.subplots(len(BAR_METRICS), 1, figsize=(max(8.0, 0.6 * len(materials) * max(len(methods), 1) / 4 + 4), 4.2 * len(BAR_METRICS)), squeeze=False)
+    figure = Figure(figsize=(max(8.0, 0.6 * len(materials) * max(len(methods), 1) / 4 + 4), 4.2 * len(BAR_METRICS)))
+    axes = figure.subplots(len(BAR_METRICS), 1, squeeze=False)
     positions = np.arange(len(materials))
     for axis, (metric, title) in zip(axes[:, 0], BAR_METRICS):
         for index, method in enumerate(methods):
@@ -125,8 +124,6 @@ def bar_chart(report: dict[str, Any], path: str | os.PathLike) -> Path:
     except BaseException:
         Path(temp).unlink(missing_ok=True)
         raise
-    finally:
-        plt.close(figure)
     return path
 
 

@@ -94,3 +94,18 @@ def test_pick_gallery_and_card_show_the_stored_photo(session):
     assert card.axes[0].get_images()[0].get_array()[0, 0, 0] == 200
     with pytest.raises(KeyError):
         plots.pick_card(session, 99)
+
+
+def test_the_eval_bar_chart_keeps_the_callers_matplotlib_backend(tmp_path):
+    import matplotlib
+
+    from matview.figures import bar_chart
+
+    report = {"model": "m", "aggregate": {"flat": {}}, "materials": [{"name": "a", "methods": {"flat": {"lpips_dome": 0.3, "lpips_input": 0.2}}}]}
+    previous = matplotlib.get_backend()
+    matplotlib.use("svg")                      # a notebook's inline backend stands in here
+    try:
+        assert bar_chart(report, tmp_path / "bars.png").read_bytes().startswith(b"\x89PNG")
+        assert matplotlib.get_backend() == "svg"
+    finally:
+        matplotlib.use(previous)
