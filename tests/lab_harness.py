@@ -1,7 +1,7 @@
 """Helpers for driving the explorer in a real browser: JupyterLab started through
-`matview explore` on 127.0.0.1 with hermetic Jupyter folders, and Debian's chromium through
-Playwright (never a Playwright browser download). Used by test_browser.py and
-benchmarks/app_bench.py."""
+`matview explore` (or Voilà through `matview explore --app`) on 127.0.0.1 with hermetic Jupyter
+folders, and Debian's chromium through Playwright (never a Playwright browser download). Used by
+test_browser.py and benchmarks/app_bench.py."""
 
 from __future__ import annotations
 
@@ -103,6 +103,41 @@ def jupyterlab(workdir: Path, jupyter_root: Path, *, photo: Path | None = None, 
                 raise RuntimeError(f"JupyterLab did not answer within {timeout} s:\n{server_log(jupyter_root)}")
             time.sleep(0.25)
         yield Lab(url, token, workdir, process)
+    finally:
+        stop(process)
+        log.close()
+
+
+@dataclass
+class App:
+    url: str
+    workdir: Path
+    process: subprocess.Popen
+
+
+@contextlib.contextmanager
+def voila_app(workdir: Path, jupyter_root: Path, *, photo: Path | None = None, env: dict[str, str] | None = None,
+              timeout: float = 90.0):
+    """`matview explore --app [photo] --no-browser` on a free port of 127.0.0.1 in `workdir`;
+    yields an `App` once the port accepts connections (asking for the page would start a
+    kernel), and stops the server (its whole process group) on exit."""
+    port = free_port()
+    command = [sys.executable, "-m", "matview.cli", "explore", "--app", *([str(photo)] if photo else []),
+               "--dir", str(workdir), "--port", str(port), "--no-browser", "--jupyter-arg=--Voila.port_retries=0"]
+    log = open(jupyter_root / "server.log", "wb")
+    process = subprocess.Popen(command, cwd=workdir, env=hermetic_env(jupyter_root, env), stdout=log,
+                               stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            if process.poll() is not None:
+                raise RuntimeError(f"Voilà exited with {process.returncode}:\n{server_log(jupyter_root)}")
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"Voilà did not listen within {timeout} s:\n{server_log(jupyter_root)}")
+            time.sleep(0.25)
+        yield App(f"http://127.0.0.1:{port}/", workdir, process)
     finally:
         stop(process)
         log.close()

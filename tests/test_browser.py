@@ -1,7 +1,8 @@
 """End to end in a real browser: `matview explore` serves JupyterLab on 127.0.0.1, Debian's
 chromium (through Playwright) opens the notebook, runs all cells, samples 2 seeds with a tiny
 model, drags the light on a card (its pixels must change), picks one and finds the pick in the
-session database."""
+session database. `matview explore --app` serves the explorer alone with Voilà: the page shows the
+app without code or notebook chrome, and sampling and picking work the same."""
 
 from __future__ import annotations
 
@@ -90,4 +91,41 @@ def test_open_run_sample_drag_pick(tmp_path, tiny_model):
     assert dict(replicates)[seed] == 1
     assert Path(path) == PHOTO and sha == hashlib.sha256(PHOTO.read_bytes()).hexdigest()
     assert (model_id, steps, variant) == (str(tiny_model), 4, "colocated")
+    assert len(list((workdir / "matview-exports").iterdir())) == 1
+
+
+def test_the_app_serves_the_explorer_alone_and_records_a_pick(tmp_path, tiny_model):
+    pytest.importorskip("playwright")
+    if not Path(lab_tools.CHROMIUM).exists():
+        pytest.fail(f"{lab_tools.CHROMIUM} is missing: run scripts/setup.sh --dev (installs Debian's chromium)")
+    workdir, jupyter_root = tmp_path / "work", tmp_path / "jupyter"
+    workdir.mkdir()
+    jupyter_root.mkdir()
+    env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "2", "MATVIEW_STEPS": "3", "MATVIEW_RESOLUTION": "32"}
+    with lab_tools.voila_app(workdir, jupyter_root, photo=PHOTO, env=env) as app, lab_tools.chromium_page() as page:
+        try:
+            page.goto(app.url, timeout=120_000)
+            page.wait_for_selector(".matview-sample", timeout=120_000)
+            html = page.content()
+            assert "matview explorer" in page.locator("h1").first.inner_text()
+            assert "from matview.app import" not in html and "env_settings(" not in html       # no code
+            assert page.locator(".jp-InputArea-editor, .cm-editor, .CodeMirror, .jp-InputPrompt").count() == 0
+            assert page.locator(".lm-MenuBar, #jp-menu-panel, .jp-Toolbar, #jp-top-panel").count() == 0  # no chrome
+            assert page.locator(".matview-photo input").input_value() == str(PHOTO)         # PHOTO preset
+            page.click(".matview-sample")
+            wait_until(lambda: "done" in lab_tools.status_text(page) or "error" in lab_tools.status_text(page),
+                       180, "sampling to finish")
+            assert "done" in lab_tools.status_text(page), lab_tools.log_text(page)
+            lab_tools.wait_for_cards(page, 2)
+            card = page.locator(".matview-card").first
+            seed = int(next(c for c in card.get_attribute("class").split() if c.startswith("matview-seed-"))[13:])
+            card.locator(".matview-pick").click()
+            picks = wait_until(lambda: lab_tools.picks_in(workdir / "matview-session.sqlite"), 20, "the pick in the database")
+        except Exception:
+            page.screenshot(path=str(tmp_path / "failure.png"))
+            print(f"screenshot: {tmp_path / 'failure.png'}")
+            print(lab_tools.server_log(jupyter_root))
+            raise
+    assert [pick[1] for pick in picks] == [seed]
+    assert (workdir / "explorer-app.ipynb").is_file() and not (workdir / "explorer.ipynb").exists()
     assert len(list((workdir / "matview-exports").iterdir())) == 1

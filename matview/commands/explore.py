@@ -14,22 +14,27 @@ DESCRIPTION = """\
 Start JupyterLab on the explorer notebook: sample replicates from a photo, relight them under
 a moving light, see them ranked by render error and pick the best one. The notebook is copied
 into the working folder (kept if it is already there) with PHOTO preset; picks go to
-matview-session.sqlite and exports to matview-exports/ in that folder. Stop with Ctrl-C."""
+matview-session.sqlite and exports to matview-exports/ in that folder. Stop with Ctrl-C.
+
+With --app the explorer is served alone as a web page by Voilà (no notebook, no code cells)
+from explorer-app.ipynb, which is regenerated in the working folder on every start."""
 
 
 def register(subparsers) -> None:
-    parser = subparsers.add_parser("explore", help="open the explorer notebook in JupyterLab",
+    parser = subparsers.add_parser("explore", help="open the explorer notebook in JupyterLab (--app: alone, as a web page)",
                                    description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("photo", nargs="?", type=Path, help="photo to start with (default: the demo photo)")
     parser.add_argument("--dir", type=Path, default=Path("."), help="working folder (default: the current one)")
     parser.add_argument("--port", type=int, default=8888, help="JupyterLab port (default 8888; the next free one if busy)")
     parser.add_argument("--ip", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--model", help="model name or checkpoint folder (default: the default model)")
+    parser.add_argument("--app", action="store_true",
+                        help="serve the explorer alone as a web page with Voilà instead of JupyterLab")
     parser.add_argument("--no-browser", action="store_true", help="do not open a web browser")
     parser.add_argument("--print-command", action="store_true",
                         help="write the notebook, print the JupyterLab command line and exit")
     parser.add_argument("--jupyter-arg", dest="jupyter_args", action="append", default=[], metavar="ARG",
-                        help="pass ARG to JupyterLab (repeatable), e.g. --jupyter-arg=--ServerApp.token=secret")
+                        help="pass ARG to JupyterLab, or to Voilà with --app (repeatable), e.g. --jupyter-arg=--ServerApp.token=secret")
     parser.set_defaults(run=run)
 
 
@@ -64,6 +69,10 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
 
 
 def run(args) -> int:
+    if args.app:
+        from matview.commands import explore_app
+
+        return explore_app.run(args)
     command, env, notebook = prepare(args)
     if args.print_command:
         print(" ".join(command))

@@ -1,0 +1,98 @@
+"""`matview explore --app [PHOTO]`: the explorer alone as a web page, served by Voilà.
+
+Voilà runs a notebook and shows only its outputs (no code cells, no notebook chrome). The
+notebook it serves, `explorer-app.ipynb` in the working folder, is regenerated on every start:
+a title and the explorer's app cell with PHOTO preset. Its kernel runs in the working folder, so
+picks go to matview-session.sqlite and exports to matview-exports/ there, as with JupyterLab.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from matview.app.notebook import build_notebook
+
+APP_NOTEBOOK_NAME = "explorer-app.ipynb"
+APP_TITLE = """\
+# matview explorer
+
+**Sample** replicates from the photo, drag on a card to move the light, **Pick** the one that matches
+(recorded in `matview-session.sqlite`, exported to `matview-exports/` in the working folder)."""
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def app_notebook(photo: str | os.PathLike | None) -> dict:
+    """The notebook Voilà serves: the title and the explorer notebook's app cell (PHOTO preset)."""
+    notebook = build_notebook(photo)
+    title = {"cell_type": "markdown", "id": "matview-app-title", "metadata": {}, "source": APP_TITLE.splitlines(keepends=True)}
+    app_cell = next(cell for cell in notebook["cells"] if cell["cell_type"] == "code")
+    return {**notebook, "cells": [title, app_cell]}
+
+
+def write_app_notebook(path: Path, photo: str | os.PathLike | None) -> Path:
+    import json
+
+    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    temporary.write_text(json.dumps(app_notebook(photo), indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
+    os.replace(temporary, path)
+    return path
+
+
+def prepare(args) -> tuple[list[str], dict[str, str], Path]:
+    """Write the app notebook; return the Voilà command line, its environment and the notebook."""
+    if importlib.util.find_spec("voila") is None:
+        raise RuntimeError("matview explore --app needs Voilà: pip install voila")
+    workdir = args.dir.resolve()
+    if not workdir.is_dir():
+        raise FileNotFoundError(f"working folder not found: {workdir}")
+    photo = None
+    if args.photo is not None:
+        photo = args.photo.resolve()
+        if not photo.is_file():
+            raise FileNotFoundError(f"photo not found: {photo}")
+    if not 0 < args.port < 65536:
+        raise ValueError(f"--port must be in 1..65535, got {args.port}")
+    notebook = write_app_notebook(workdir / APP_NOTEBOOK_NAME, photo)
+    env = dict(os.environ)
+    if photo is not None:
+        env["MATVIEW_PHOTO"] = str(photo)
+    if args.model:
+        env["MATVIEW_MODEL"] = args.model
+    command = [sys.executable, "-m", "voila", str(notebook), f"--Voila.ip={args.ip}", f"--port={args.port}",
+               "--theme=light", "--VoilaConfiguration.show_tracebacks=True"]
+    if args.ip not in LOOPBACK:
+        command.append("--token")  # reachable from other machines: require the token Voilà prints
+    if args.no_browser:
+        command.append("--no-browser")
+    command += args.jupyter_args
+    return command, env, notebook
+
+
+def run(args) -> int:
+    command, env, notebook = prepare(args)
+    if args.print_command:
+        print(" ".join(command))
+        return 0
+    print(f"matview explore --app: serving {notebook} with Voilà (Ctrl-C stops it)", file=sys.stderr)
+    process = subprocess.Popen(command, env=env, cwd=notebook.parent)
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # a terminated matview stops Voilà too
+    try:
+        return process.wait()
+    except KeyboardInterrupt:
+        process.terminate()
+        try:
+            return process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            return process.wait()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
