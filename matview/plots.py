@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import ipywidgets as widgets
 import numpy as np
 import torch
 from torch import Tensor
@@ -87,39 +88,27 @@ def png_bytes(image: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-def _relight_view_class():
-    import ipywidgets as widgets
+class RelightView(widgets.VBox):
+    """Sliders for a point light (azimuth, elevation, distance, exposure) over one (10, H, W)
+    material; `.image` (an `ipywidgets.Image`, PNG) shows it relit, redrawn when a slider moves."""
 
-    class RelightView(widgets.VBox):
-        """Sliders for a point light (azimuth, elevation, distance, exposure) over one material;
-        `.image` (an `ipywidgets.Image`, PNG) shows it relit, redrawn when a slider moves."""
+    def __init__(self, svbrdf: Tensor, *, display_size: int = 320, camera_distance: float = DEFAULT_CAMERA_DISTANCE):
+        self.svbrdf, self.camera_distance = svbrdf.detach().float().cpu(), float(camera_distance)
+        slider = dict(continuous_update=True, layout=widgets.Layout(width="380px"))
+        self.azimuth = widgets.FloatSlider(135.0, min=0.0, max=360.0, step=5.0, description="azimuth °", **slider)
+        self.elevation = widgets.FloatSlider(45.0, min=5.0, max=90.0, step=5.0, description="elevation °", **slider)
+        self.distance = widgets.FloatSlider(2.414, min=0.8, max=6.0, step=0.1, description="distance", **slider)
+        self.exposure = widgets.FloatLogSlider(1.0, base=2, min=-3, max=3, step=0.25, description="exposure", **slider)
+        self.image = widgets.Image(format="png", width=display_size, height=display_size)
+        for control in (self.azimuth, self.elevation, self.distance, self.exposure):
+            control.observe(self.redraw, names="value")
+        self.redraw()
+        super().__init__([self.image, self.azimuth, self.elevation, self.distance, self.exposure])
 
-        def __init__(self, svbrdf: Tensor, *, display_size: int = 320, camera_distance: float = DEFAULT_CAMERA_DISTANCE):
-            self.svbrdf, self.camera_distance = svbrdf.detach().float().cpu(), float(camera_distance)
-            slider = dict(continuous_update=True, layout=widgets.Layout(width="380px"))
-            self.azimuth = widgets.FloatSlider(135.0, min=0.0, max=360.0, step=5.0, description="azimuth °", **slider)
-            self.elevation = widgets.FloatSlider(45.0, min=5.0, max=90.0, step=5.0, description="elevation °", **slider)
-            self.distance = widgets.FloatSlider(2.414, min=0.8, max=6.0, step=0.1, description="distance", **slider)
-            self.exposure = widgets.FloatLogSlider(1.0, base=2, min=-3, max=3, step=0.25, description="exposure", **slider)
-            self.image = widgets.Image(format="png", width=display_size, height=display_size)
-            for control in (self.azimuth, self.elevation, self.distance, self.exposure):
-                control.observe(self.redraw, names="value")
-            self.redraw()
-            super().__init__([self.image, self.azimuth, self.elevation, self.distance, self.exposure])
-
-        def redraw(self, change: Any = None) -> None:
-            self.image.value = png_bytes(relight(
-                self.svbrdf, azimuth=self.azimuth.value, elevation=self.elevation.value, distance=self.distance.value,
-                camera_distance=self.camera_distance, exposure=self.exposure.value))
-
-    return RelightView
-
-
-def __getattr__(name: str):
-    if name == "RelightView":  # built on first use: ipywidgets is imported only by the widget
-        globals()[name] = _relight_view_class()
-        return globals()[name]
-    raise AttributeError(f"module 'matview.plots' has no attribute {name!r}")
+    def redraw(self, change: Any = None) -> None:
+        self.image.value = png_bytes(relight(
+            self.svbrdf, azimuth=self.azimuth.value, elevation=self.elevation.value, distance=self.distance.value,
+            camera_distance=self.camera_distance, exposure=self.exposure.value))
 
 
 def replicate_grid(replicates: Tensor, *, ranks: Tensor | None = None, render_errors: Tensor | None = None,
