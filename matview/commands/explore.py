@@ -25,14 +25,14 @@ def register(subparsers) -> None:
                                    description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("photo", nargs="?", type=Path, help="photo to start with (default: the demo photo)")
     parser.add_argument("--dir", type=Path, default=Path("."), help="working folder (default: the current one)")
-    parser.add_argument("--port", type=int, default=8888, help="JupyterLab port (default 8888; the next free one if busy)")
+    parser.add_argument("--port", type=int, default=8888, help="JupyterLab (or Voilà) port (default 8888; the next free one if busy)")
     parser.add_argument("--ip", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--model", help="model name or checkpoint folder (default: the default model)")
     parser.add_argument("--app", action="store_true",
                         help="serve the explorer alone as a web page with Voilà instead of JupyterLab")
     parser.add_argument("--no-browser", action="store_true", help="do not open a web browser")
     parser.add_argument("--print-command", action="store_true",
-                        help="write the notebook, print the JupyterLab command line and exit")
+                        help="write the notebook, print the JupyterLab (or Voilà) command line and exit")
     parser.add_argument("--jupyter-arg", dest="jupyter_args", action="append", default=[], metavar="ARG",
                         help="pass ARG to JupyterLab, or to Voilà with --app (repeatable), e.g. --jupyter-arg=--ServerApp.token=secret")
     parser.set_defaults(run=run)
