@@ -27,6 +27,9 @@ from torch import Tensor
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE
 
 MAP_NAMES = ("diffuse", "specular", "roughness", "normals")
+#: what `matview.ranking.capture_lighting_renders` compares with the photo, per variant
+CAPTURE_RENDER_TITLES = {"colocated": "re-render (flash)", "natural": "albedo, exposed",
+                         "flash-no-flash": "no-flash photo\n+ re-rendered flash"}
 #: the raking light of the grids' last column (material spans [-1, 1]²)
 RAKING_LIGHT = (-1.6, 1.6, 1.6)
 DISPLAY_GAMMA = 2.2
@@ -114,10 +117,10 @@ class RelightView(widgets.VBox):
 def replicate_grid(replicates: Tensor, *, ranks: Tensor | None = None, render_errors: Tensor | None = None,
                    renders: Tensor | None = None, photo: Tensor | None = None,
                    camera_distance: float = DEFAULT_CAMERA_DISTANCE, labels: Sequence[str] | None = None,
-                   title: str | None = None):
-    """A Figure with one row per replicate (rank order when `ranks` (N,) is given): the
-    re-render under the capture lighting (`renders` (N, 3, H, W) linear; default: the colocated
-    flash), the four maps, and the material under a raking light. `photo` (3, H, W) linear adds a
+                   render_title: str = "re-render (flash)", title: str | None = None):
+    """A Figure with one row per replicate (rank order when `ranks` (N,) is given): a render
+    (`renders` (N, 3, H, W) linear, titled `render_title`; default: under the colocated flash),
+    the four maps, and the material under a raking light. `photo` (3, H, W) linear adds a
     first column with the photo (first row). Rows are labelled `labels` (default "#0", "#1", …)
     plus rank and render error when given."""
     from matview.render import render, render_colocated
@@ -132,7 +135,7 @@ def replicate_grid(replicates: Tensor, *, ranks: Tensor | None = None, render_er
             renders = render_colocated(replicates, float(camera_distance))
         raking = render(replicates, torch.tensor(RAKING_LIGHT), torch.tensor([0.0, 0.0, float(camera_distance)]))
     lead = photo is not None
-    columns = ["photo"] * lead + ["re-render", *MAP_NAMES, "raking light"]
+    columns = ["photo"] * lead + [render_title, *MAP_NAMES, "raking light"]
     figure, axes = _figure(len(order), len(columns))
     for row, index in enumerate(order):
         tiles = [display_image(renders[index]), *map_images(replicates[index]).values(), display_image(raking[index])]
@@ -158,8 +161,8 @@ def replicate_grid(replicates: Tensor, *, ranks: Tensor | None = None, render_er
 
 
 def capture_grid(result: Any, *, title: str | None = None):
-    """`replicate_grid` of a `CaptureResult`: its photo, its replicates best first with their
-    re-renders under the capture lighting, ranks and render errors."""
+    """`replicate_grid` of a `CaptureResult`: its photo, its replicates best first with what the
+    ranking compared with the photo (CAPTURE_RENDER_TITLES), ranks and render errors."""
     from matview.ranking import capture_lighting_renders
 
     camera_distance = float(result.settings.get("camera_distance", DEFAULT_CAMERA_DISTANCE))
@@ -168,6 +171,7 @@ def capture_grid(result: Any, *, title: str | None = None):
                                                   camera_distance=camera_distance)
     return replicate_grid(result.replicates, ranks=result.ranks, render_errors=result.render_errors, renders=renders,
                           photo=photo, camera_distance=camera_distance, labels=[f"seed {s}" for s in result.seeds],
+                          render_title=CAPTURE_RENDER_TITLES[result.variant],
                           title=title or f"{result.variant}: {len(result.seeds)} replicates, best first")
 
 

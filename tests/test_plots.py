@@ -53,6 +53,7 @@ def test_replicate_grid_has_a_row_per_replicate_in_rank_order():
     shown = axes[0, 2].get_images()[0].get_array()             # the diffuse map of rank 1 ("b", 0.5)
     assert np.allclose(shown, 0.5 ** (1 / 2.2), atol=1e-6)
     assert not axes[1, 0].axison                                 # the photo only in the first row
+    assert [axis.get_title() for axis in axes[0]] == ["photo", "re-render (flash)", *plots.MAP_NAMES, "raking light"]
     with pytest.raises(ValueError, match="labels"):
         plots.replicate_grid(replicates, labels=["a"])
 
