@@ -264,7 +264,7 @@ def pick_card(db: Any, pick_id: int):
     axes = figure.subplots(1, len(capture.inputs) + 1, width_ratios=[1] * len(capture.inputs) + [1.6])
     for axis, record in zip(axes, capture.inputs):
         axis.imshow(np.asarray(Image.open(io.BytesIO(db.input_bytes(record.sha256))).convert("RGB")))
-        axis.set_title(Path(record.path).name, fontsize=8)
+        axis.set_title("/".join(Path(record.path).parts[-3:]), fontsize=7)
         axis.set_xticks([])
         axis.set_yticks([])
     chart = axes[-1]
