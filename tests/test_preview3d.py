@@ -49,12 +49,37 @@ def test_mesh_vertices_sit_on_the_pixel_grid_at_the_integrated_height():
     assert uv[0, 0, 1] > 0.9 and uv[-1, 0, 1] < 0.1            # image row 0 is the top (v = 1)
 
 
-def test_white_lambertian_under_an_overhead_light_matches_the_reference_shading():
-    image = render_preview(flat(diffuse=1.0, specular=0.0, roughness=1.0), camera="top", light=(0, 0, 50),
-                           size=(64, 64), normal_map=False)
+def test_lambertian_under_an_overhead_light_matches_the_reference_shading():
+    image = render_preview(flat(diffuse=0.5, specular=0.0, roughness=1.0), camera="top", light=(0, 0, 50),
+                           size=(64, 64))
     assert image.shape == (64, 64, 3) and image.dtype == np.uint8
-    # base colour = diffuse + specular - 0.04 = 0.96, n·l = 1, gamma 2.2 on display
-    assert image[32, 32].astype(float) == pytest.approx([255 * 0.96 ** (1 / 2.2)] * 3, abs=6)
+    # DESIGN §3: radiance = diffuse · n·l (no 1/π) with n·l ≈ 1, gamma 2.2 on display, as the cards
+    assert image[32, 32].astype(float) == pytest.approx([255 * 0.5 ** (1 / 2.2)] * 3, abs=3)
+
+
+def test_the_card_renderer_still_works_after_a_preview():
+    """Defect 1 of issue 15: after a 3D preview the card renderer could no longer create
+    textures ("cannot create texture"), so every card broke after the first pick."""
+    from matview.gl import GLRenderer
+
+    maps = flat(diffuse=0.5, specular=0.0, roughness=1.0)[None]
+    with GLRenderer(SIZE) as cards:
+        cards.upload(maps)
+        before = cards.render_uploaded((0.0, 0.0, 3.0))
+        render_preview(maps[0], size=(48, 48))
+        cards.upload(maps)                                     # creates textures again
+        np.testing.assert_array_equal(cards.render_uploaded((0.0, 0.0, 3.0)), before)
+        render_preview(maps[0], size=(48, 48), tiles=3)        # and the other way round
+        np.testing.assert_array_equal(cards.render_uploaded((0.0, 0.0, 3.0)), before)
+
+
+def test_tiling_repeats_the_material_three_times_a_side():
+    maps = flat()
+    maps[0:3, :, : SIZE // 2] = np.array([0.8, 0.05, 0.05])[:, None, None]   # left half red
+    image = render_preview(maps, camera="top", light=(0, 0, 3), size=(96, 96), tiles=3).astype(float)
+    row = image[48, :, 0] - image[48, :, 1]
+    red = row > 40
+    assert 5 <= np.count_nonzero(np.diff(red.astype(int)) != 0) <= 6     # three red bands, not one
 
 
 def test_texture_orientation_and_light_direction():
