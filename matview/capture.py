@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, PHOTO_ROLES, build_condition, check_photo_count, check_variant
-from matview.photo_guidance import DEFAULT_ITERATIONS, check_iterations
+from matview.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, check_iterations
 
 DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
 DEFAULT_RESOLUTION = 256
@@ -81,6 +81,15 @@ def _as_photo_list(photos: PhotoInput | Sequence[PhotoInput] | None) -> list[Pho
     if isinstance(photos, Tensor) and photos.ndim == 4:
         return list(photos)
     return list(photos)
+
+
+def check_photos(photos: PhotoInput | Sequence[PhotoInput], variant: str = "colocated") -> None:
+    """Refuse what `capture` would refuse about its photos, without a model: the count for
+    `variant` and each file (found, an image of at least 16x16 px). The same MaterialError /
+    ValueError as `capture`, so `matview explore` and the explorer say what `matview capture` says."""
+    photo_list = _as_photo_list(photos)
+    check_photo_count(variant, len(photo_list))
+    _load_photos(photo_list, variant, 16)
 
 
 def _load_photos(photos: list[PhotoInput], variant: str, resolution: int) -> list[Tensor]:
@@ -296,7 +305,7 @@ def capture(
     null_model: Any = None,
     on_warning: Callable[[str], None] | None = None,
     precision: str = "auto",
-    photo_guidance: float = 0.0,
+    photo_guidance: float = DEFAULT_PHOTO_GUIDANCE,
     photo_guidance_iterations: int | None = None,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.

@@ -79,7 +79,15 @@ CREATE INDEX captures_by_session ON captures(session_id);
 SCHEMA_V2 = """
 ALTER TABLE captures ADD COLUMN photo_guidance REAL NOT NULL DEFAULT 0 CHECK (photo_guidance >= 0);
 """
-MIGRATIONS = (SCHEMA_V1, SCHEMA_V2)  # MIGRATIONS[v] takes a database from version v to v + 1
+# Version 3 records withdrawn picks (un-pick, or a re-pick of another replicate): the pick stays,
+# a row here says when it was withdrawn, and the agreement statistics leave it out.
+SCHEMA_V3 = """
+CREATE TABLE unpicks (
+    pick_id INTEGER PRIMARY KEY REFERENCES picks(id),
+    unpicked_at TEXT NOT NULL
+);
+"""
+MIGRATIONS = (SCHEMA_V1, SCHEMA_V2, SCHEMA_V3)  # MIGRATIONS[v] takes a database from version v to v + 1
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -120,6 +128,7 @@ class PickRecord:
     rank: int
     render_error: float
     picked_at: str
+    withdrawn_at: str | None = None  # un-picked, or replaced by a later pick
 
 
 @dataclass(frozen=True)
@@ -275,6 +284,15 @@ class SessionDB:
                 "INSERT INTO picks (capture_id, seed, picked_at) VALUES (?, ?, ?)", (capture_id, int(seed), now_utc())
             ).lastrowid
 
+    def record_unpick(self, pick_id: int) -> None:
+        """Record that pick `pick_id` was withdrawn (the pick itself stays in the database)."""
+        with self._write():
+            if self._db.execute("SELECT 1 FROM picks WHERE id = ?", (int(pick_id),)).fetchone() is None:
+                raise ValueError(f"{self.path}: no pick with id {pick_id}")
+            if self._db.execute("SELECT 1 FROM unpicks WHERE pick_id = ?", (int(pick_id),)).fetchone() is not None:
+                raise ValueError(f"{self.path}: pick {pick_id} is already withdrawn")
+            self._db.execute("INSERT INTO unpicks (pick_id, unpicked_at) VALUES (?, ?)", (int(pick_id), now_utc()))
+
     # --- reading -----------------------------------------------------------------------------
 
     def _read(self, sql: str, parameters: Sequence = ()) -> list[tuple]:
@@ -306,8 +324,9 @@ class SessionDB:
     def picks(self, capture_id: int | None = None) -> list[PickRecord]:
         where, parameters = ("WHERE p.capture_id = ?", (capture_id,)) if capture_id is not None else ("", ())
         rows = self._read(
-            "SELECT p.id, p.capture_id, p.seed, r.rank, r.render_error, p.picked_at FROM picks p "
-            f"JOIN replicates r ON r.capture_id = p.capture_id AND r.seed = p.seed {where} ORDER BY p.id",
+            "SELECT p.id, p.capture_id, p.seed, r.rank, r.render_error, p.picked_at, u.unpicked_at FROM picks p "
+            "JOIN replicates r ON r.capture_id = p.capture_id AND r.seed = p.seed "
+            f"LEFT JOIN unpicks u ON u.pick_id = p.id {where} ORDER BY p.id",
             parameters,
         )
         return [PickRecord(*row) for row in rows]
@@ -320,11 +339,11 @@ class SessionDB:
         return bytes(rows[0][0])
 
     def stats(self) -> SessionStats:
-        """Agreement of the picks with the render-error ranking, overall and per variant."""
+        """Agreement of the picks (not the withdrawn ones) with the render-error ranking, overall and per variant."""
         rows = self._read(
             "SELECT c.variant, r.rank, (SELECT COUNT(*) FROM replicates a WHERE a.capture_id = p.capture_id) "
             "FROM picks p JOIN replicates r ON r.capture_id = p.capture_id AND r.seed = p.seed "
-            "JOIN captures c ON c.id = p.capture_id ORDER BY p.id"
+            "JOIN captures c ON c.id = p.capture_id WHERE p.id NOT IN (SELECT pick_id FROM unpicks) ORDER BY p.id"
         )
         known_first = {variant: i for i, variant in enumerate(VARIANTS)}
         variants = sorted({variant for variant, _, _ in rows}, key=lambda v: (known_first.get(v, len(VARIANTS)), v))

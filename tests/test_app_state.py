@@ -44,12 +44,12 @@ class FakeSampler:
 
     def __call__(self, photos, *, variant, seeds=None, num_seeds=None, steps=20, sampler=None, model=None,
                  camera_distance=2.414, batch_size=None, device=None, resolution=None, callback=None,
-                 progress=True, out=None, on_warning=None, photo_guidance=0.0):
+                 progress=True, out=None, on_warning=None, photo_guidance=0.0, photo_guidance_iterations=None):
         if self.warning is not None:
             on_warning(self.warning)
         self.calls.append(dict(photos=photos, variant=variant, seeds=list(seeds), steps=steps, model=model,
                                camera_distance=camera_distance, batch_size=batch_size, progress=progress,
-                               photo_guidance=photo_guidance))
+                               photo_guidance=photo_guidance, photo_guidance_iterations=photo_guidance_iterations))
         if self.gate is not None:
             self.gate.wait(10)
         if self.fail is not None:
@@ -253,7 +253,7 @@ def test_capture_warnings_reach_the_log(tmp_path, photo):
 def read_rows(path: Path) -> dict[str, list[tuple]]:
     with sqlite3.connect(path) as db:
         return {table: db.execute(f"SELECT * FROM {table}").fetchall()
-                for table in ("sessions", "captures", "capture_inputs", "inputs", "replicates", "picks")}
+                for table in ("sessions", "captures", "capture_inputs", "inputs", "replicates", "picks", "unpicks")}
 
 
 def test_pick_records_the_capture_and_exports_the_maps(tmp_path, photo):
@@ -288,11 +288,12 @@ def test_pick_records_the_capture_and_exports_the_maps(tmp_path, photo):
     np.testing.assert_allclose(exported[0].numpy(), state.card(other.seed).maps[0], atol=1 / 255)
     assert Path(record["export"]).is_file() and Path(record["export"]).suffix == ".gltf"
 
-    state.pick(best.seed)                                       # same capture, second pick
+    second = state.pick(best.seed)                              # same capture: a re-pick replaces the first
     rows = read_rows(tmp_path / "matview-session.sqlite")
     assert len(rows["captures"]) == 1 and [p[2] for p in rows["picks"]] == [other.seed, best.seed]
+    assert [u[0] for u in rows["unpicks"]] == [record["pick_id"]] and second["replaced_pick_id"] == record["pick_id"]
     stats = state.stats()
-    assert stats["overall"]["count"] == 2 and stats["overall"]["rank1_rate"] == pytest.approx(0.5)
+    assert stats["overall"]["count"] == 1 and stats["overall"]["rank1_rate"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="not among"):
         state.pick(99)
 
@@ -324,3 +325,184 @@ def test_the_default_sampler_is_matview_capture(tmp_path, photo):
     import sys
 
     assert "matview.capture" in sys.modules and "matview.ranking" in sys.modules
+
+
+# ---- issue 15: defects found in real use ------------------------------------------------------
+
+
+def write_png(path: Path, seed: int) -> Path:
+    from PIL import Image
+
+    Image.fromarray(np.random.default_rng(seed).integers(0, 255, (20, 20, 3), dtype=np.uint8)).save(path)
+    return path
+
+
+def test_uploads_with_the_same_name_keep_both_captures_true(tmp_path, photo):
+    """Defect 2: a second `00.png` replaced the first, so the first capture's path in the session
+    database pointed at another image. Uploads are stored by content hash; a real SQLite file."""
+    state = make_state(tmp_path, photo, FakeSampler(), num_seeds=2, steps=2)
+    first_bytes = write_png(tmp_path / "a.png", 1).read_bytes()
+    second_bytes = write_png(tmp_path / "b.png", 2).read_bytes()
+    records = []
+    for content in (first_bytes, second_bytes):
+        (path,) = state.use_uploads([("00.png", content)])
+        assert path.name.endswith("00.png") and state.photos == [str(path)]
+        run(state)
+        records.append(state.pick(state.cards[0].seed))
+    assert state.use_uploads([("00.png", first_bytes)])[0] == Path(records[0]["inputs"][0])   # stored once
+    rows = read_rows(tmp_path / "matview-session.sqlite")
+    paths = {capture: (path, digest) for capture, _, path, digest in rows["capture_inputs"]}
+    assert len(paths) == 2 and len({p for p, _ in paths.values()}) == 2
+    for (path, digest), content in zip(paths.values(), (first_bytes, second_bytes)):
+        assert hashlib.sha256(Path(path).read_bytes()).hexdigest() == digest == hashlib.sha256(content).hexdigest()
+    assert records[0]["folder"] != records[1]["folder"]
+    assert all(Path(r["archive"]).is_file() for r in records)
+
+
+def test_a_bad_photo_is_an_error_on_screen_and_clears_the_old_cards(tmp_path, photo):
+    """Defect 3: a missing or non-image photo left "done", the old cards and the old photo."""
+    state = make_state(tmp_path, photo, FakeSampler())
+    run(state)
+    assert state.cards and state.status == "done" and not state.error
+    state.photos = [str(tmp_path / "missing.png")]
+    assert state.status == "error" and "missing.png: no such file" in state.error
+    assert state.cards == [] and state.result is None
+    text = tmp_path / "notes.txt"
+    text.write_text("not an image")
+    state.photos = [str(text)]
+    assert state.status == "error" and "cannot read as an image" in state.error
+    with pytest.raises(ValueError):
+        state.start_sampling()
+    state.photos = [str(photo)]
+    assert state.status == "ready" and state.error == ""
+    state.variant = "flash-no-flash"                           # the GUI says what to set, not a CLI flag
+    assert "--variant" not in state.error and "variant colocated" in state.error
+
+
+def test_the_same_validation_as_matview_capture(tmp_path):
+    """Defect 3: `matview explore README.md` was accepted and failed only at Sample."""
+    import argparse
+
+    from matview.capture import check_photos
+    from matview.commands.explore import prepare
+    from matview.io import MaterialError
+
+    text = tmp_path / "README.md"
+    text.write_text("# not a photo")
+    with pytest.raises(MaterialError) as from_capture:
+        check_photos([text], "colocated")
+    args = argparse.Namespace(photo=text, dir=tmp_path, port=8888, ip="127.0.0.1", model=None, no_browser=True,
+                              print_command=True, jupyter_args=[])
+    with pytest.raises(MaterialError) as from_explore:
+        prepare(args)
+    assert str(from_explore.value) == str(from_capture.value).replace(str(text), str(text.resolve()))
+    assert "cannot read as an image" in str(from_explore.value)
+
+
+def test_one_record_of_the_photo_across_restarts_and_explore(tmp_path, photo):
+    """Defect 4: a typed or uploaded photo was gone after a kernel restart, and `matview explore
+    OTHER.jpg` kept a notebook that said `PHOTO = None`."""
+    import argparse
+
+    from matview.app.notebook import NOTEBOOK_NAME
+    from matview.commands.explore import prepare
+
+    other = write_png(tmp_path / "other.png", 3)
+    state = ExplorerState(sampler=FakeSampler(), workdir=tmp_path)
+    state.photos, state.num_seeds = [str(other)], 7
+    restarted = ExplorerState(sampler=FakeSampler(), workdir=tmp_path)      # a kernel restart
+    assert restarted.photos == [str(other)] and restarted.num_seeds == 7
+    args = argparse.Namespace(photo=photo, dir=tmp_path, port=8888, ip="127.0.0.1", model=None, no_browser=True,
+                              print_command=True, jupyter_args=[])
+    _, env, notebook = prepare(args)
+    assert notebook.name == NOTEBOOK_NAME and "MATVIEW_PHOTO" not in env
+    assert "PHOTO =" not in notebook.read_text()
+    assert ExplorerState(sampler=FakeSampler(), workdir=tmp_path).photos == [str(photo.resolve())]
+
+
+def test_a_new_sample_or_photo_clears_the_pick(tmp_path, photo):
+    """Defect 4: the previous capture's pick stayed on screen after a new Sample or photo."""
+    state = make_state(tmp_path, photo, FakeSampler())
+    run(state)
+    state.pick(state.cards[0].seed)
+    state.start_sampling()
+    assert state.selection is None and not state.last_pick
+    assert state.wait(20)
+    state.pick(state.cards[1].seed)
+    state.photos = [str(write_png(tmp_path / "next.png", 4))]
+    assert state.selection is None and not state.last_pick and state.cards == []
+
+
+def test_render_errors_show_the_digits_that_tell_replicates_apart(tmp_path, photo):
+    """Defect 6: ranks 1-3 all read "error 0.029"."""
+    from matview.app.state import error_labels
+
+    assert error_labels([0.02913, 0.02947, 0.02981]) == ["0.0291", "0.0295", "0.0298"]
+    assert error_labels([0.1, 0.25, None]) == ["0.100", "0.250", ""]
+    assert error_labels([0.0290001, 0.0290002]) == ["0.029000", "0.029000"]      # at most 6 decimals
+    state = make_state(tmp_path, photo, FakeSampler())
+    run(state)
+    labels = state.card_labels()
+    assert all(label.startswith("LPIPS ") for label in labels.values()) and len(set(labels.values())) == 3
+
+
+def test_unpick_and_repick_are_recorded_and_nothing_is_deleted(tmp_path, photo):
+    """Defect 7: a pick could not be undone."""
+    state = make_state(tmp_path, photo, FakeSampler())
+    run(state)
+    first = state.pick(state.cards[0].seed)
+    assert state.unpick() == first["pick_id"]
+    assert state.selection is None and not any(card.picked for card in state.cards)
+    with pytest.raises(ValueError, match="nothing is picked"):
+        state.unpick()
+    state.pick(state.cards[2].seed)
+    rows = read_rows(tmp_path / "matview-session.sqlite")
+    assert len(rows["picks"]) == 2 and [u[0] for u in rows["unpicks"]] == [first["pick_id"]]
+    assert Path(first["folder"]).is_dir()                                      # the export stays
+    assert state.stats()["overall"]["count"] == 1
+    from matview.session import SessionDB
+
+    with SessionDB(state.session_path, create=False) as db:
+        assert [p.withdrawn_at is not None for p in db.picks()] == [True, False]
+
+
+def test_a_cancelled_runs_estimates_can_be_picked(tmp_path, photo):
+    """Defect 7: cancelled runs could not be picked although their estimates are complete maps."""
+    ranked = []
+
+    def ranker(maps, photos, variant, camera_distance):
+        ranked.append(maps.shape)
+        return np.abs(maps[:, 0, 0, 0] - 0.5)
+
+    state = make_state(tmp_path, photo, FakeSampler(step_delay=0.02), steps=200, ranker=ranker)
+    state.start_sampling()
+    while not all(card.maps is not None for card in state.cards):
+        time.sleep(0.01)
+    state.cancel()
+    assert state.wait(5)
+    deadline = time.monotonic() + 10
+    while state.result is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    assert state.status == "cancelled" and ranked == [(3, 10, SIZE, SIZE)]
+    assert all(card.pickable and not card.done and card.rank for card in state.cards)
+    record = state.pick(min(state.cards, key=lambda c: c.rank).seed)
+    assert record["cancelled_run"] and read_rows(tmp_path / "matview-session.sqlite")["picks"]
+
+
+def test_defaults_come_from_the_one_photo_guidance_constant(tmp_path, photo):
+    """Defect 8: the explorer and capture must not disagree on the default photo guidance."""
+    import inspect
+
+    from matview import photo_guidance
+    from matview.capture import capture
+
+    state = make_state(tmp_path, photo, FakeSampler())
+    signature = inspect.signature(capture).parameters
+    assert state.photo_guidance == signature["photo_guidance"].default == photo_guidance.DEFAULT_PHOTO_GUIDANCE
+    assert state.photo_guidance_iterations == photo_guidance.DEFAULT_ITERATIONS
+    assert "plain sampling" in state.photo_guidance_cost
+    state.photo_guidance = 1.0
+    assert "3.0×" in state.photo_guidance_cost                  # 32 iterations: measured ~3x
+    state.photo_guidance_iterations = 8
+    assert "1.7×" in state.photo_guidance_cost

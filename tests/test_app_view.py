@@ -251,8 +251,9 @@ def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
     data = (tmp_path / "flash.png").read_bytes()
     app.upload.value = ({"name": "phone shot.png", "type": "image/png", "size": len(data), "content": memoryview(data),
                          "last_modified": datetime.datetime.now(datetime.timezone.utc)},)
-    uploaded = tmp_path / "matview-uploads" / "phone shot.png"
-    assert state.photos == [str(uploaded)] and uploaded.read_bytes() == data
+    (uploaded,) = (tmp_path / "matview-uploads").iterdir()
+    assert uploaded.name.endswith("-phone_shot.png") and uploaded.read_bytes() == data
+    assert state.photos == [str(uploaded)]
     assert app.photo_path.value == str(uploaded)
     app.show_input.value = True
     assert state.show_input and app.input_box.layout.display == ""
@@ -270,3 +271,35 @@ def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
     preview = np.asarray(Image.open(io.BytesIO(bytes(app.preview_image.value))).convert("RGB"))
     assert preview.shape == (240, 320, 3) and app.preview_image.layout.display == ""
     assert "under the current light" in app.preview_status.value
+
+
+def test_pick_is_unmistakable_and_can_be_undone(app):
+    """Issue 15 defect 7: a green frame on the tile, a badge, where the export went, Un-pick."""
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    wait_for(app.images_ready)
+    seed = state.ordered_cards()[0].seed
+    view = app._card_views[seed]
+    view.pick_button.click()
+    assert state.selection == seed and view.pick_button.description == "Un-pick" and "✓ picked" in view.label.value
+    assert state.last_pick["folder"] in app.pick_info.value and "download" in app.pick_info.value
+    wait_for(lambda: (app.shown_tile(seed)[0, 0] == [26, 143, 79]).all())   # framed in green
+    view.pick_button.click()                                               # un-pick
+    assert state.selection is None and view.pick_button.description == "Pick" and app.pick_info.value == ""
+    wait_for(lambda: not (app.shown_tile(seed)[0, 0] == [26, 143, 79]).all())
+
+
+def test_errors_show_by_the_controls_and_stale_things_go(app, tmp_path):
+    """Issue 15 defects 3-5: the error by the controls and in the status; no stale preview; fov rounded."""
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    app._card_views[state.cards[0].seed].pick_button.click()
+    wait_for(lambda: bool(app.preview_image.value), timeout=60)
+    app.photo_path.value = str(tmp_path / "nothing-here.png")
+    assert "nothing-here.png: no such file" in app.message.value and "error:" in app.status.value
+    assert app.preview_image.value == b"" and app.preview_image.layout.display == "none" and not app._rows
+    state.camera_distance = 2.414
+    assert app.fov.value == 45.0
+    assert "plain sampling" in app.photo_guidance_cost.value

@@ -45,10 +45,24 @@ def tiny_model(tmp_path_factory) -> Path:
 
 
 def test_the_shipped_notebook_is_the_builders_output():
-    assert (REPO / "notebooks" / "explorer.ipynb").read_text(encoding="utf-8") == notebook_text(None)
-    notebook = build_notebook("/some/photo.png")
-    source = "".join(notebook["cells"][1]["source"])
-    assert "PHOTO = '/some/photo.png'" in source and "Explorer(**env_settings(photo=PHOTO, model=MODEL))" in source
+    assert (REPO / "notebooks" / "explorer.ipynb").read_text(encoding="utf-8") == notebook_text()
+    source = "".join(build_notebook()["cells"][1]["source"])
+    assert "PHOTO =" not in source and "matview-explorer.json" in source and "Explorer(**env_settings())" in source
+
+
+def test_an_unchanged_legacy_copy_is_replaced_and_an_edited_one_kept(tmp_path):
+    from matview.app.notebook import LEGACY_APP_CELL, is_legacy_copy
+
+    legacy = build_notebook()
+    legacy["cells"][1]["source"] = LEGACY_APP_CELL.format(photo="'/old/photo.jpg'").splitlines(keepends=True)
+    path = tmp_path / "explorer.ipynb"
+    path.write_text(json.dumps(legacy))
+    assert is_legacy_copy(path)
+    legacy["cells"][1]["source"].append("\nprint('my edit')")
+    path.write_text(json.dumps(legacy))
+    assert not is_legacy_copy(path)
+    write_notebook(path)
+    assert not is_legacy_copy(path) and path.read_text() == notebook_text()
 
 
 def test_the_notebook_runs_headless_and_records_a_pick(tmp_path, tiny_model, monkeypatch):
@@ -63,7 +77,7 @@ def test_the_notebook_runs_headless_and_records_a_pick(tmp_path, tiny_model, mon
     monkeypatch.setenv("MATVIEW_RESOLUTION", "32")
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("IPYTHONDIR", str(tmp_path / "ipython"))
-    path = write_notebook(tmp_path / "explorer.ipynb")          # photo preset None: the demo photo
+    path = write_notebook(tmp_path / "explorer.ipynb")          # no saved settings: the demo photo
     notebook = nbformat.read(path, as_version=4)
     notebook.cells.append(nbformat.v4.new_code_cell(DRIVE_CELL))
     client = NotebookClient(notebook, timeout=180, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})

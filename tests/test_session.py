@@ -266,7 +266,7 @@ def test_a_version_1_database_migrates_and_keeps_its_captures(tmp_path, photo):
     """)
     raw.close()
     with SessionDB(path) as db:
-        assert db.schema_version == SCHEMA_VERSION == 2
+        assert db.schema_version == SCHEMA_VERSION == 3
         (old,) = db.captures()
         assert (old.variant, old.steps, old.camera_distance, old.photo_guidance) == ("natural", 12, 3.0, 0.0)
         assert db.input_bytes(digest) == b"old photo"

@@ -25,13 +25,20 @@ CARD_PIXELS = 192
 POINTER_THROTTLE_MS = 50
 CSS = f"""
 <style>
-.matview-card-row {{ gap: 0; margin: 0; }}
-.matview-card {{ width: {CARD_PIXELS}px; box-sizing: border-box; margin: 0; padding: 4px;
-  border: 1px solid #ccc; border-top: none; }}
-.matview-card.matview-picked {{ border: 2px solid #2a7; border-top: none; }}
+.matview-explorer {{ max-width: 100%; box-sizing: border-box; }}
+.matview-row {{ max-width: 100%; box-sizing: border-box; }}
+.matview-card-row {{ gap: 0; margin: 0; width: 100%; }}
+.matview-card {{ flex: 1 1 0; min-width: 0; max-width: {CARD_PIXELS}px; box-sizing: border-box; margin: 0;
+  padding: 4px; border: 1px solid #ccc; border-top: none; overflow: hidden; }}
+.matview-card > * {{ max-width: 100%; box-sizing: border-box; }}
+.matview-card .widget-button {{ width: 100%; }}
+.matview-card.matview-picked {{ border: 3px solid #1a8f4f; border-top: none; background: #e6f6ec; }}
+.matview-picked-badge {{ color: #fff; background: #1a8f4f; border-radius: 3px; padding: 0 4px; font-weight: bold; }}
 img.matview-card-image {{ image-rendering: pixelated; cursor: crosshair; user-select: none;
-  -webkit-user-drag: none; margin: 0; display: block; }}
+  -webkit-user-drag: none; margin: 0; display: block; max-width: 100%; height: auto !important; }}
+.matview-error-bar {{ height: 4px; background: #c77; }}
 .matview-rows {{ gap: 8px; }}
+.matview-message {{ color: #b00; font-weight: bold; }}
 .matview-log textarea {{ font-family: monospace; font-size: 11px; }}
 </style>
 """
@@ -46,34 +53,44 @@ def styled(widget: widgets.Widget, *classes: str) -> widgets.Widget:
 class CardView:
     """Progress, label and Pick button of one replicate, kept in step with its `ReplicateCard`."""
 
-    WATCHED = ["step", "progress", "render_error", "rank", "done", "picked"]
+    WATCHED = ["step", "progress", "render_error", "rank", "done", "pickable", "picked"]
 
-    def __init__(self, card: ReplicateCard, on_pick: Callable[[int], None]):
+    def __init__(self, card: ReplicateCard, on_pick: Callable[[int], None],
+                 error_label: Callable[[ReplicateCard], tuple[str, float | None]] | None = None):
         self.card = card
-        self.progress = styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width=f"{CARD_PIXELS - 12}px")),
+        self._error_label = error_label or (lambda c: ("" if c.render_error is None else f"LPIPS {c.render_error:.4f}", None))
+        self.progress = styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width="100%")),
                                "matview-card-progress")
         self.label = styled(widgets.HTML(), "matview-card-label")
-        self.pick_button = styled(widgets.Button(description="Pick", button_style="success",
-                                                 tooltip="record this replicate as the best match and export it"),
-                                  "matview-pick")
+        self.pick_button = styled(widgets.Button(description="Pick", button_style="success"), "matview-pick")
         self.pick_button.on_click(lambda _: on_pick(card.seed))
-        self.box = styled(widgets.VBox([self.progress, self.label, self.pick_button],
-                                       layout=widgets.Layout(width=f"{CARD_PIXELS}px", margin="0")),
+        self.box = styled(widgets.VBox([self.progress, self.label, self.pick_button], layout=widgets.Layout(margin="0")),
                           "matview-card", f"matview-seed-{card.seed}")
         card.observe(self._update, names=self.WATCHED)
         self._update()
 
     def _update(self, change=None) -> None:
         card = self.card
-        title = f"<b>seed {card.seed}</b>" + (f" · rank {card.rank}" if card.rank is not None else "")
-        detail = f"error {card.render_error:.3f}" if card.render_error is not None else ""
+        badge = " <span class='matview-picked-badge'>✓ picked</span>" if card.picked else ""
+        title = f"<b>seed {card.seed}</b>" + (f" · rank {card.rank}" if card.rank is not None else "") + badge
+        text, relative = self._error_label(card)
+        detail = f"<span title='render error: LPIPS between the photo and this replicate re-rendered under the capture light (lower is closer)'>{text}</span>"
+        if relative is not None:
+            detail += f"<div class='matview-error-bar' style='width:{max(4.0, 100.0 * relative):.0f}%'></div>"
         if not card.done:
-            detail = f"step {card.step}/{card.steps}"
+            detail = f"step {card.step}/{card.steps}" + (f" (cancelled) · {detail}" if card.pickable else "")
         with self.progress.hold_sync():
             self.progress.value = card.progress
             self.progress.bar_style = "success" if card.done else ""
         self.label.value = f"{title}<br>{detail}"
-        self.pick_button.disabled = not card.done
+        with self.pick_button.hold_sync():
+            self.pick_button.disabled = not card.pickable
+            self.pick_button.description = "Un-pick" if card.picked else "Pick"
+            self.pick_button.button_style = "warning" if card.picked else "success"
+            self.pick_button.tooltip = (
+                "withdraw this pick (it stays recorded as withdrawn)" if card.picked else
+                "record this replicate as the best match and export it" if card.pickable else
+                "picking opens when sampling finishes (or after Cancel, once every card has an estimate)")
         if card.picked:
             self.box.add_class("matview-picked")
         else:
@@ -97,7 +114,7 @@ class CardRow:
                                           layout=widgets.Layout(width=f"{width}px", height=f"{CARD_PIXELS}px", margin="0")),
                             "matview-card-image")
         self.controls = styled(widgets.HBox([c.box for c in cards], layout=widgets.Layout(margin="0")), "matview-card-row")
-        self.box = styled(widgets.VBox([self.image, self.controls], layout=widgets.Layout(margin="0", width=f"{width + 2}px")),
+        self.box = styled(widgets.VBox([self.image, self.controls], layout=widgets.Layout(margin="0", width=f"{width}px")),
                           "matview-row")
         self.drag = Event(source=self.image, watched_events=["mousemove", "wheel"], prevent_default_action=True,
                           throttle_or_debounce="throttle", wait=POINTER_THROTTLE_MS)

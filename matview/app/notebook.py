@@ -28,7 +28,16 @@ Settings may also come from the environment: `MATVIEW_PHOTO`, `MATVIEW_MODEL`, `
 APP_CELL = """\
 from matview.app import Explorer, env_settings
 
-PHOTO = {photo!r}  # a photo path; None: the demo photo matview/samples/flash.png
+# The photo and settings are those saved in matview-explorer.json in this folder: `matview explore PHOTO`
+# sets the photo there and the app saves what you change, so a restarted kernel comes back as you left it.
+# MATVIEW_* environment variables override them; so do arguments, e.g. Explorer(photo="other.jpg").
+app = Explorer(**env_settings())
+app"""
+# The app cell of notebooks written before the settings file: one of these, unchanged, may be replaced.
+LEGACY_APP_CELL = """\
+from matview.app import Explorer, env_settings
+
+PHOTO = {photo}  # a photo path; None: the demo photo matview/samples/flash.png
 MODEL = None  # a model name or checkpoint folder; None: the default model
 
 app = Explorer(**env_settings(photo=PHOTO, model=MODEL))
@@ -51,10 +60,9 @@ def _cell(kind: str, source: str, index: int) -> dict:
     return cell
 
 
-def build_notebook(photo: str | os.PathLike | None = None) -> dict:
-    """The explorer notebook as nbformat-4 JSON data, with `photo` preset (None: the demo photo)."""
-    photo = None if photo is None else str(Path(photo).resolve())
-    cells = [("markdown", INTRO), ("code", APP_CELL.format(photo=photo)), ("markdown", SCRIPTING)]
+def build_notebook() -> dict:
+    """The explorer notebook as nbformat-4 JSON data (the photo comes from the settings file)."""
+    cells = [("markdown", INTRO), ("code", APP_CELL), ("markdown", SCRIPTING)]
     return {
         "cells": [_cell(kind, source, i) for i, (kind, source) in enumerate(cells)],
         "metadata": {
@@ -67,15 +75,30 @@ def build_notebook(photo: str | os.PathLike | None = None) -> dict:
     }
 
 
-def notebook_text(photo: str | os.PathLike | None = None) -> str:
-    return json.dumps(build_notebook(photo), indent=1, ensure_ascii=False) + "\n"
+def notebook_text() -> str:
+    return json.dumps(build_notebook(), indent=1, ensure_ascii=False) + "\n"
 
 
-def write_notebook(path: str | os.PathLike, photo: str | os.PathLike | None = None) -> Path:
-    """Write the notebook to `path` atomically (temporary file in the same folder, then rename)."""
+def write_notebook(path: str | os.PathLike) -> Path:
+    """Write the notebook to `path` atomically (`matview.io.write_text_atomic`)."""
+    from matview.io import write_text_atomic
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    temporary.write_text(notebook_text(photo), encoding="utf-8")
-    os.replace(temporary, path)
+    write_text_atomic(path, notebook_text())
     return path
+
+
+def is_legacy_copy(path: str | os.PathLike) -> bool:
+    """True if `path` is a notebook matview wrote with the photo in its app cell (LEGACY_APP_CELL)
+    and nobody has changed it since: safe to replace with the current notebook."""
+    import re
+
+    try:
+        notebook = json.loads(Path(path).read_text(encoding="utf-8"))
+        sources = ["".join(cell.get("source", [])) for cell in notebook["cells"]]
+        generated = notebook.get("metadata", {}).get("matview", {}).get("generated_by") == "matview.app.notebook"
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    pattern = re.escape(LEGACY_APP_CELL).replace(re.escape("{photo}"), r"(None|'[^'\n]*')")
+    return generated and len(sources) == 3 and sources[0] == INTRO and sources[2] == SCRIPTING and \
+        re.fullmatch(pattern, sources[1]) is not None

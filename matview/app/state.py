@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import hashlib
+import json
 import math
+import re
 import os
 import threading
 import time
@@ -23,6 +26,8 @@ import traitlets
 from traitlets import Any as AnyTrait
 from traitlets import Bool, Dict, Enum, Float, HasTraits, Instance, Int, List, Unicode
 
+from matview.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, time_factor
+
 VARIANTS = ("colocated", "natural", "flash-no-flash")
 DISPLAY_MODES = ("relit", "diffuse", "specular", "roughness", "normals", "capture")
 DEFAULT_CAMERA_DISTANCE = 2.414
@@ -30,6 +35,54 @@ DEFAULT_SESSION_FILE = "matview-session.sqlite"
 DEFAULT_EXPORT_FOLDER = "matview-exports"
 EXPORT_FORMATS = ("gltf", "materialx")
 MAX_LOG_LINES = 200
+SETTINGS_FILE = "matview-explorer.json"
+UPLOAD_FOLDER = "matview-uploads"
+# What the working folder's SETTINGS_FILE keeps across kernel restarts: the one record of the
+# current photo and settings (`matview explore PHOTO` writes the photo there too).
+SAVED_SETTINGS = ("photos", "variant", "camera_distance", "num_seeds", "first_seed", "steps", "resolution",
+                  "photo_guidance", "photo_guidance_iterations", "export_format", "model")
+
+
+def explorer_wording(message: str) -> str:
+    """A capture error worded for the explorer's controls instead of the CLI's flags."""
+    message = re.sub(r"--variant ([\w-]+)", r"variant \1", message)
+    return message.replace("(--model)", "(the model field)").replace("--model", "the model field")
+
+
+def error_labels(errors: list[float | None], digits: int = 3, max_digits: int = 6) -> list[str]:
+    """Render errors formatted with the fewest decimals (at least `digits`) that tell the
+    different values apart; None stays ''."""
+    known = [e for e in errors if e is not None]
+    for places in range(digits, max_digits + 1):
+        shown = {format(e, f".{places}f") for e in known}
+        if len(shown) == len(set(known)):
+            break
+    return ["" if e is None else format(e, f".{places}f") for e in errors]
+
+
+def read_saved_settings(workdir: str | os.PathLike) -> dict:
+    """The settings saved in `workdir`/SETTINGS_FILE ({} when there is none); a broken file is
+    an error that names it, not a silent reset."""
+    path = Path(workdir) / SETTINGS_FILE
+    if not path.is_file():
+        return {}
+    try:
+        saved = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{path}: not a readable explorer settings file ({error}); fix or delete it") from None
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: expected a JSON object of settings")
+    return {key: value for key, value in saved.items() if key in SAVED_SETTINGS}
+
+
+def save_settings(workdir: str | os.PathLike, settings: dict) -> Path:
+    """Merge `settings` into `workdir`/SETTINGS_FILE (atomically)."""
+    from matview.io import write_text_atomic
+
+    path = Path(workdir) / SETTINGS_FILE
+    merged = {**read_saved_settings(workdir), **{k: v for k, v in settings.items() if k in SAVED_SETTINGS}}
+    write_text_atomic(path, json.dumps(merged, indent=1, sort_keys=True) + "\n")
+    return path
 
 
 class SamplingCancelled(Exception):
@@ -113,11 +166,32 @@ class ReplicateCard(HasTraits):
     render_error = Float(None, allow_none=True)
     rank = Int(None, allow_none=True, help="1 = lowest render error")
     done = Bool(False)
+    pickable = Bool(False, help="ranked maps that may be picked: a finished run, or a cancelled run's last estimates")
     picked = Bool(False)
 
     def set_maps(self, maps: np.ndarray) -> None:
         self.maps = maps
         self.version += 1
+
+
+class PartialResult:
+    """A cancelled run's last estimates, ranked by render error: what `pick` needs of a CaptureResult."""
+
+    def __init__(self, *, replicates: np.ndarray, seeds: list[int], render_errors: np.ndarray, ranks: np.ndarray):
+        self.replicates, self.seeds, self.render_errors, self.ranks = replicates, seeds, render_errors, ranks
+        self.settings = {"cancelled": True}
+
+
+def _rank_estimates(maps: np.ndarray, photos: list[Path], variant: str, camera_distance: float) -> np.ndarray:
+    """Render errors (N,) of (N, 10, H, W) maps against the photos, as capture ranks replicates."""
+    import torch
+
+    from matview.io import load_photo
+    from matview.ranking import render_errors
+
+    stack = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))
+    loaded = [load_photo(path, stack.shape[-1]) for path in photos]
+    return render_errors(stack, loaded, variant, camera_distance=camera_distance).numpy()
 
 
 def _capture(*args, **kwargs):
@@ -150,7 +224,9 @@ class ExplorerState(HasTraits):
     resolution = Int(None, allow_none=True, help="replicate size; None: the model's own")
     batch_size = Int(None, allow_none=True)
     device = Unicode(None, allow_none=True)
-    photo_guidance = Float(0.0, help="strength of capture's photo-consistency step (0: off; see matview.photo_guidance)")
+    photo_guidance = Float(DEFAULT_PHOTO_GUIDANCE,
+                           help="strength of capture's photo-consistency step (0: off; see matview.photo_guidance)")
+    photo_guidance_iterations = Int(DEFAULT_ITERATIONS, help="its Adam iterations per sampler step")
 
     light_azimuth = Float(45.0)
     light_elevation = Float(60.0)
@@ -166,7 +242,10 @@ class ExplorerState(HasTraits):
 
     running = Bool(False)
     status = Unicode("idle")
+    error = Unicode("", help="what went wrong with the current input or run ('' when nothing did)")
     first_preview_seconds = Float(None, allow_none=True, help="time from start_sampling to the first x0 estimate")
+    overall_progress = Float(0.0, help="fraction of the run's sampler steps done over all cards, 0..1")
+    seconds_left = Float(None, allow_none=True, help="estimated time to the end of the sampling (None: unknown)")
     result = AnyTrait(None, allow_none=True, help="the last finished CaptureResult")
     log = List(Unicode())
 
@@ -176,12 +255,16 @@ class ExplorerState(HasTraits):
     last_pick = Dict()
 
     def __init__(self, *, photo: str | os.PathLike | None = None, sampler: Callable | None = None,
-                 workdir: str | os.PathLike | None = None, **settings):
+                 workdir: str | os.PathLike | None = None, ranker: Callable | None = None,
+                 save_settings: bool = True, **settings):
         workdir = Path(workdir) if workdir is not None else Path.cwd()
-        settings.setdefault("session_path", str(workdir / DEFAULT_SESSION_FILE))
-        settings.setdefault("export_dir", str(workdir / DEFAULT_EXPORT_FOLDER))
+        self.workdir = workdir
         if photo is not None:
             settings.setdefault("photos", [str(photo)])
+        for key, value in read_saved_settings(workdir).items():
+            settings.setdefault(key, value)
+        settings.setdefault("session_path", str(workdir / DEFAULT_SESSION_FILE))
+        settings.setdefault("export_dir", str(workdir / DEFAULT_EXPORT_FOLDER))
         settings.setdefault("photos", [str(default_photo())])
         for key in ("session_path", "export_dir"):
             settings[key] = str(settings[key])
@@ -199,6 +282,7 @@ class ExplorerState(HasTraits):
         else:
             self.fov = fov_from_distance(self.camera_distance)
         self.sampler = sampler or _capture
+        self.ranker = ranker or _rank_estimates
         self._lock = threading.RLock()
         self._run_id = 0
         self._cancel = threading.Event()
@@ -208,9 +292,95 @@ class ExplorerState(HasTraits):
         self._db_path: str | None = None
         self._session_id: int | None = None
         self._recorded: tuple[Any, int] | None = None  # (CaptureResult, its capture id in the DB)
-        if sampler is None:
+        self._active_pick: int | None = None  # the pick id `unpick` or a re-pick withdraws
+        self._check_input()
+        self._save_settings = save_settings
+        self.observe(self._settings_changed, names=list(SAVED_SETTINGS))
+        self.observe(self._input_changed, names=["photos", "variant"])
+        if sampler is None and not self.error:
             self.status = "loading the capture pipeline"
             threading.Thread(target=self._warm_up, name="matview-warm-up", daemon=True).start()
+
+    # ---- the current input ----------------------------------------------------------------
+
+    def _settings_changed(self, change) -> None:
+        if not self._save_settings:
+            return
+        value = change.new
+        if change.name == "model" and value is not None and not isinstance(value, (str, os.PathLike)):
+            return  # a loaded model object has no file form
+        with self.logged("saving the explorer settings"):
+            save_settings(self.workdir, {change.name: str(value) if isinstance(value, os.PathLike) else value})
+
+    def _input_changed(self, change) -> None:
+        """A new photo or variant: what was sampled from the old one no longer belongs on screen."""
+        self.cancel()
+        with self._lock:
+            self._run_id += 1
+            self.running = False
+            self.result = None
+            self.selection = None
+            self.last_pick = {}
+            self.cards = []
+        self._check_input()
+
+    def _check_input(self) -> bool:
+        """Check the photos as `matview capture` would; on failure `error` and `status` say why."""
+        try:
+            if not self.photos:
+                raise ValueError("no input photo: type a photo path or upload one")
+            from matview.capture import check_photos
+
+            check_photos(list(self.photos), self.variant)
+        except Exception as error:
+            self._show_error(f"{explorer_wording(str(error))}")
+            return False
+        if self.error:
+            self.error = ""
+            self.status = "ready"
+        return True
+
+    def _show_error(self, message: str) -> None:
+        self.error = message
+        self.status = "error"
+        self.log_message(message)
+
+    def save_upload(self, name: str, content: bytes) -> Path:
+        """Keep an uploaded photo in `UPLOAD_FOLDER` beside the session database under a name
+        made from its sha256, so uploads of the same file name never replace each other (nor a
+        photo a recorded capture points at); the same content is stored once."""
+        from matview.io import atomic_path
+
+        content = bytes(content)
+        digest = hashlib.sha256(content).hexdigest()
+        safe = re.sub(r"[^\w.-]", "_", Path(name).name) or "photo"
+        target = Path(self.session_path).parent / UPLOAD_FOLDER / f"{digest[:16]}-{safe}"
+        if target.is_file():
+            if hashlib.sha256(target.read_bytes()).hexdigest() == digest:
+                return target
+            raise FileExistsError(f"{target}: exists with other content; not replacing it")
+        with atomic_path(target) as temporary:
+            temporary.write_bytes(content)
+        return target
+
+    def use_uploads(self, files: list[tuple[str, bytes]]) -> list[Path]:
+        """Save uploaded (name, content) photos (`save_upload`) and make them the input."""
+        with self.logged("upload"):
+            if not files:
+                raise ValueError("nothing was uploaded")
+            paths = [self.save_upload(name, content) for name, content in files[:2]]
+        self.photos = [str(p) for p in paths]
+        self.log_message(f"uploaded {', '.join(str(p) for p in paths)}")
+        return paths
+
+    @property
+    def photo_guidance_cost(self) -> str:
+        """What the photo-guidance setting costs, for the UI."""
+        if not self.photo_guidance:
+            return "photo fit off: plain sampling (the paper's)"
+        factor = time_factor(self.photo_guidance, self.photo_guidance_iterations)
+        return (f"photo fit {self.photo_guidance:g} with {self.photo_guidance_iterations} iterations a step: "
+                f"about {factor:.1f}× the time of plain sampling")
 
     # ---- settings -------------------------------------------------------------------------
 
@@ -342,13 +512,18 @@ class ExplorerState(HasTraits):
         """Start a capture in a worker thread and return the thread. Cards for every seed
         appear at once; each sampler step replaces their maps with the current x0 estimate.
         A run still going is cancelled first (the new one waits for it to stop)."""
-        with self.logged("sampling"):
-            photos = [Path(p) for p in self.photos]
+        photos = [Path(p) for p in self.photos]
+        try:
             if not photos:
-                raise ValueError("no input photo: set a photo path or upload one")
+                raise ValueError("no input photo: type a photo path or upload one")
             missing = [str(p) for p in photos if not p.is_file()]
             if missing:
                 raise FileNotFoundError(f"input photo not found: {', '.join(missing)}")
+        except Exception as error:
+            self._show_error(f"sampling failed: {type(error).__name__}: {error}")
+            raise
+        if not self._check_input():
+            raise ValueError(self.error)
         with self._lock:
             previous = self._thread
             self._cancel.set()
@@ -359,17 +534,21 @@ class ExplorerState(HasTraits):
             seeds, steps = self.seeds, self.steps
             self.result = None
             self.selection = None
+            self.last_pick = {}
             self.first_preview_seconds = None
+            self.overall_progress, self.seconds_left = 0.0, None
             self.cards = [ReplicateCard(seed=seed, steps=steps) for seed in seeds]
             self._run_settings = dict(inputs=[str(p.resolve()) for p in photos], variant=self.variant,
                                       model_id=self.model_id, steps=steps, camera_distance=float(self.camera_distance),
                                       photo_guidance=float(self.photo_guidance))
             self.running = True
+            self.error = ""
             self.status = f"sampling {len(seeds)} seed(s), {steps} steps"
             settings = dict(variant=self.variant, seeds=seeds, steps=steps, model=self.model,
                             camera_distance=self.camera_distance, resolution=self.resolution,
                             batch_size=self.batch_size, device=self.device,
-                            photo_guidance=self.photo_guidance or None)
+                            photo_guidance=self.photo_guidance,
+                            photo_guidance_iterations=self.photo_guidance_iterations if self.photo_guidance else None)
             cards = {card.seed: card for card in self.cards}
             thread = threading.Thread(target=self._run, name=f"matview-capture-{run_id}", daemon=True,
                                       args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter()))
@@ -410,6 +589,11 @@ class ExplorerState(HasTraits):
                         card.step = step
                         card.progress = min(1.0, step / max(card.steps, 1))
                         card.set_maps(replicate)
+            elapsed = time.perf_counter() - started
+            done = sum(card.progress for card in cards.values()) / max(len(cards), 1)
+            with self.hold_trait_notifications():
+                self.overall_progress = done
+                self.seconds_left = elapsed * (1.0 - done) / done if done > 0 else None
             if self.first_preview_seconds is None:
                 self.first_preview_seconds = time.perf_counter() - started
                 self.log_message(f"first live estimate after {self.first_preview_seconds:.2f} s")
@@ -422,9 +606,11 @@ class ExplorerState(HasTraits):
             result = self.sampler(photo_arg, callback=on_step, progress=False, on_warning=self.log_message, **kwargs)
         except SamplingCancelled:
             self._finish(run_id, "cancelled", "sampling cancelled")
+            if run_id == self._run_id:
+                self._rank_cancelled(run_id, cards, photos)
             return
         except Exception as error:
-            detail = traceback.format_exception_only(type(error), error)[-1].strip()
+            detail = explorer_wording(traceback.format_exception_only(type(error), error)[-1].strip())
             self._finish(run_id, "error", f"sampling failed: {detail}")
             return
         if run_id != self._run_id:
@@ -435,6 +621,32 @@ class ExplorerState(HasTraits):
         self._apply_result(result, cards)
         seconds = time.perf_counter() - started
         self._finish(run_id, "done", f"sampling done in {seconds:.1f} s", result=result)
+
+    def _rank_cancelled(self, run_id: int, cards: dict[int, ReplicateCard], photos: list[Path]) -> None:
+        """Rank a cancelled run's last estimates (complete maps for every seed) by render error,
+        so they can be picked like a finished run's replicates."""
+        if not cards or any(card.maps is None for card in cards.values()):
+            return
+        seeds = sorted(cards)
+        stack = np.stack([cards[seed].maps for seed in seeds])
+        try:
+            errors = np.asarray(self.ranker(stack, photos, self.variant, float(self.camera_distance)), dtype=np.float64)
+        except Exception as error:
+            self.log_message(f"ranking the cancelled run's estimates failed: {type(error).__name__}: {error}")
+            return
+        order = np.argsort(errors, kind="stable")
+        ranks = np.empty(len(seeds), dtype=np.int64)
+        ranks[order] = np.arange(1, len(seeds) + 1)
+        result = PartialResult(replicates=stack, seeds=seeds, render_errors=errors.astype(np.float32), ranks=ranks)
+        with self._lock:
+            if run_id != self._run_id:
+                return
+            for seed, error, rank in zip(seeds, errors, ranks):
+                with cards[seed].hold_trait_notifications():
+                    cards[seed].render_error, cards[seed].rank, cards[seed].pickable = float(error), int(rank), True
+            self.result = result
+            self.status = "cancelled"
+        self.log_message("the cancelled run's estimates are ranked and may be picked")
 
     def _apply_result(self, result: Any, cards: dict[int, ReplicateCard]) -> None:
         replicates = clean_svbrdf(_to_numpy(result.replicates))
@@ -451,6 +663,7 @@ class ExplorerState(HasTraits):
                 card.step = card.steps
                 card.progress = 1.0
                 card.done = True
+                card.pickable = True
 
     def _finish(self, run_id: int, status: str, message: str, result: Any = None) -> None:
         with self._lock:
@@ -460,6 +673,11 @@ class ExplorerState(HasTraits):
                 self.result = result
             self.running = False
             self.status = status
+            self.seconds_left = None
+            if status == "done":
+                self.overall_progress = 1.0
+            if status == "error":
+                self.error = message
         self.log_message(message)
 
     # ---- picks ----------------------------------------------------------------------------
@@ -484,19 +702,42 @@ class ExplorerState(HasTraits):
                         self._session_id = db.start_session()
                     capture_id = db.add_capture(self._session_id, replicates=replicates, **self._run_settings)
                     self._recorded = (result, capture_id)
+                    self._active_pick = None
                 capture_id = self._recorded[1]
+                replaced = self._active_pick
+                if replaced is not None:
+                    db.record_unpick(replaced)
                 pick_id = db.record_pick(capture_id, seed)
+                self._active_pick = pick_id
             record = dict(self._run_settings, replicates=replicates, chosen_seed=seed,
                           session_path=str(self.session_path), session_id=self._session_id,
-                          capture_id=capture_id, pick_id=pick_id,
+                          capture_id=capture_id, pick_id=pick_id, replaced_pick_id=replaced,
+                          cancelled_run=isinstance(result, PartialResult),
                           timestamp=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
             record.update(self._export(self.card(seed).maps, record))
             for other in self.cards:
                 other.picked = other.seed == seed
             self.selection = seed
             self.last_pick = record
-        self.log_message(f"picked seed {seed}: recorded in {self.session_path}, exported to {record['folder']}")
+        self.log_message(f"picked seed {seed}: recorded in {self.session_path}, exported to {record['folder']}"
+                         + (f" (replaces pick {replaced})" if replaced is not None else ""))
         return record
+
+    def unpick(self) -> int:
+        """Withdraw the current pick: recorded as withdrawn in the session database (nothing is
+        deleted; the export stays). Returns the withdrawn pick's id."""
+        with self.logged("un-pick"), self._lock:
+            if self._active_pick is None:
+                raise ValueError("nothing is picked")
+            withdrawn = self._active_pick
+            self._session_db().record_unpick(withdrawn)
+            self._active_pick = None
+            for card in self.cards:
+                card.picked = False
+            self.selection = None
+            self.last_pick = {}
+        self.log_message(f"pick {withdrawn} withdrawn")
+        return withdrawn
 
     @staticmethod
     def _replicates(result: Any) -> list[dict]:
@@ -531,17 +772,42 @@ class ExplorerState(HasTraits):
 
         stem = Path(record["inputs"][0]).stem
         stamp = record["timestamp"].replace(":", "").replace("-", "").replace("+0000", "Z")
-        folder = Path(self.export_dir) / f"{stem}-seed{record['chosen_seed']:04d}-{stamp}-pick{record['pick_id']}"
+        name = f"{stem}-seed{record['chosen_seed']:04d}-{stamp}-pick{record['pick_id']}"
+        folder = Path(self.export_dir) / name
+        for number in range(2, 1000):  # another session database may have used the same pick id
+            if not folder.exists():
+                break
+            folder = Path(self.export_dir) / f"{name}-{number}"
         svbrdf = torch.from_numpy(np.ascontiguousarray(maps))
         save_material(svbrdf, folder)
         if self.export_format == "gltf":
             target = export.export_gltf(svbrdf, folder / "material.gltf")
         else:
             target = export.export_materialx(svbrdf, folder / "material.mtlx")
-        return {"folder": str(folder), "export": str(target or "")}
+        return {"folder": str(folder), "export": str(target or ""), "archive": str(_zip_folder(folder))}
+
+    def card_labels(self) -> dict[int, str]:
+        """Each card's render error ("LPIPS 0.0291"), with the digits that tell the cards apart."""
+        cards = list(self.cards)
+        labels = error_labels([card.render_error for card in cards])
+        return {card.seed: (f"LPIPS {label}" if label else "") for card, label in zip(cards, labels)}
 
     def stats(self) -> dict:
         """Agreement of all picks in the session database with the render-error ranking
         (`SessionDB.stats().to_dict()`: overall and per variant)."""
         with self.logged("reading session statistics"), self._lock:
             return self._session_db().stats().to_dict()
+
+
+def _zip_folder(folder: Path) -> Path:
+    """`folder`.zip beside it (written atomically), for a download from the browser."""
+    import zipfile
+
+    from matview.io import atomic_path
+
+    archive = folder.with_name(folder.name + ".zip")
+    with atomic_path(archive) as temporary, zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as handle:
+        for path in sorted(folder.rglob("*")):
+            if path.is_file():
+                handle.write(path, f"{folder.name}/{path.relative_to(folder)}")
+    return archive

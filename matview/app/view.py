@@ -9,6 +9,7 @@ class (matview-sample, matview-cancel, matview-card, matview-card-image, matview
 
 from __future__ import annotations
 
+import html
 import threading
 import time
 from pathlib import Path
@@ -27,7 +28,8 @@ FRAMES_IN_FLIGHT = 2 * ACK_EVERY  # the browser is never more than ~0.5 s of fra
 ACK_TIMEOUT_S = 0.5
 SLIDER_SYNC_S = 0.2
 DEFAULT_COLUMNS = 5
-UPLOAD_FOLDER = "matview-uploads"
+CLOSE_DELAY_S = 5.0  # replaced widgets close later: the browser may still send them events
+PICKED_FRAME = np.array([26, 143, 79], dtype=np.uint8)
 
 
 class Explorer(widgets.VBox):
@@ -66,7 +68,8 @@ class Explorer(widgets.VBox):
         self._frame_in.observe(self._frame_acked, names="value")
         self._build()
         super().__init__([widgets.HTML(CSS), self.controls, self.light_box, self.display_box, self.input_box,
-                          self.grid, self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in])
+                          self.pick_info, self.grid, self.preview_box, self.stats_box, self.log_box,
+                          self._frame_out, self._frame_in])
         self.add_class("matview-explorer")
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
         self._bind()
@@ -78,48 +81,64 @@ class Explorer(widgets.VBox):
     def _build(self) -> None:
         s = self.state
         narrow = widgets.Layout(width="190px")
+        wide = widgets.Layout(width="auto", flex="1 1 auto", min_width="200px", max_width="720px")
         self.photo_path = styled(widgets.Text(value=s.photos[0] if s.photos else "", description="photo",
-                                               placeholder="path to a photo", layout=widgets.Layout(width="420px")),
+                                               placeholder="path to a photo", layout=wide,
+                                               tooltip=s.photos[0] if s.photos else "path to a photo"),
                                   "matview-photo")
         self.photo_path2 = styled(widgets.Text(value=s.photos[1] if len(s.photos) > 1 else "", description="no-flash",
-                                                placeholder="second photo (flash/no-flash)",
-                                                layout=widgets.Layout(width="420px")), "matview-photo2")
-        self.upload = styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo"),
-                              "matview-upload")
-        self.variant = styled(widgets.Dropdown(options=list(VARIANTS), description="variant", layout=narrow),
-                               "matview-variant")
+                                                placeholder="second photo (flash/no-flash)", layout=wide,
+                                                tooltip="the no-flash photo of a flash/no-flash pair"), "matview-photo2")
+        self.upload = styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo",
+                                                tooltip="upload one photo (two for flash/no-flash)"), "matview-upload")
+        self.variant = styled(widgets.Dropdown(options=list(VARIANTS), description="variant", layout=narrow,
+                                               tooltip="how the photo was lit"), "matview-variant")
         self.camera_distance = styled(widgets.BoundedFloatText(min=1.01, max=100.0, step=0.1, description="camera d",
-                                                                layout=narrow), "matview-camera-distance")
-        self.fov = styled(widgets.BoundedFloatText(min=1.0, max=89.9, step=1.0, description="fov °", layout=narrow),
-                           "matview-fov")
-        self.num_seeds = styled(widgets.BoundedIntText(min=1, max=64, description="seeds", layout=narrow),
-                                 "matview-num-seeds")
-        self.first_seed = styled(widgets.IntText(description="first seed", layout=narrow), "matview-first-seed")
-        self.steps = styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow), "matview-steps")
+                                                                layout=narrow, tooltip="camera distance (the material spans [-1, 1])"),
+                                      "matview-camera-distance")
+        self.fov = styled(widgets.BoundedFloatText(min=1.0, max=89.9, step=1.0, description="fov °", layout=narrow,
+                                                   tooltip="the camera's field of view"), "matview-fov")
+        self.num_seeds = styled(widgets.BoundedIntText(min=1, max=64, description="seeds", layout=narrow,
+                                                       tooltip="replicates to sample, one per seed"), "matview-num-seeds")
+        self.first_seed = styled(widgets.IntText(description="first seed", layout=narrow, tooltip="seed of the first replicate"),
+                                 "matview-first-seed")
+        self.steps = styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow,
+                                                   tooltip="sampler steps"), "matview-steps")
         self.photo_guidance = styled(widgets.BoundedFloatText(
             min=0.0, max=100.0, step=0.5, description="photo fit", layout=narrow,
             tooltip="photo-consistency guidance: 0 samples as the paper does; 1 pulls every step's "
                     "estimate towards re-rendering the photo (sharper, truer colours, ~3x the time)"),
             "matview-photo-guidance")
-        self.model = styled(widgets.Text(description="model", placeholder="default", layout=widgets.Layout(width="420px")),
-                             "matview-model")
+        self.photo_guidance_cost = styled(widgets.HTML(), "matview-photo-guidance-cost")
+        self.model = styled(widgets.Text(description="model", placeholder="default", layout=wide,
+                                         tooltip="a model name or checkpoint folder; empty: the default model"),
+                            "matview-model")
         self.resolution = styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
                                                          tooltip="replicate size; 0: the model's own", layout=narrow),
                                   "matview-resolution")
         self.export_format = styled(widgets.Dropdown(options=[("glTF 2.0", "gltf"), ("MaterialX", "materialx")],
-                                                      description="export", layout=narrow), "matview-export-format")
+                                                      description="export", layout=narrow,
+                                                      tooltip="what a pick exports besides the map images"),
+                                    "matview-export-format")
         self.sample_button = styled(widgets.Button(description="Sample", button_style="primary", icon="play",
                                                     tooltip="sample the replicates (one per seed)"), "matview-sample")
         self.cancel_button = styled(widgets.Button(description="Cancel", button_style="warning", icon="stop",
-                                                    disabled=True), "matview-cancel")
+                                                    disabled=True, tooltip="stop after the current step (Esc)"),
+                                    "matview-cancel")
         self.status = styled(widgets.HTML(), "matview-status")
+        self.message = styled(widgets.HTML(), "matview-message")
+        self.overall = styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width="240px")),
+                              "matview-overall-progress")
+        self.time_left = styled(widgets.HTML(), "matview-time-left")
         self.controls = styled(widgets.VBox([
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
-            widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance]),
+            widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
             widgets.HBox([self.model, self.resolution, self.export_format]),
-            widgets.HBox([self.sample_button, self.cancel_button, self.status]),
+            widgets.HBox([self.sample_button, self.cancel_button, self.overall, self.time_left, self.status]),
+            self.message,
         ]), "matview-controls")
+        self.pick_info = styled(widgets.HTML(), "matview-pick-info")
 
         slider = dict(continuous_update=True, readout_format=".1f", layout=widgets.Layout(width="320px"))
         self.azimuth = styled(widgets.FloatSlider(min=0.0, max=360.0, step=1.0, description="azimuth °", **slider),
@@ -130,14 +149,21 @@ class Explorer(widgets.VBox):
                                                           **slider), "matview-light-distance")
         self.orbit = styled(widgets.ToggleButton(description="Orbit", icon="refresh",
                                                   tooltip="animate the light around the material"), "matview-orbit")
+        for slider_widget, tip in ((self.azimuth, "light direction around the material (or drag on a card)"),
+                                   (self.elevation, "light height above the material plane"),
+                                   (self.light_distance, "light distance (or the wheel on a card)")):
+            slider_widget.tooltip = tip
         self.light_box = styled(widgets.HBox([self.azimuth, self.elevation, self.light_distance, self.orbit]),
                                  "matview-light")
 
         self.display = styled(widgets.ToggleButtons(options=[(_DISPLAY_LABELS[m], m) for m in DISPLAY_MODES],
-                                                     description="show"), "matview-display")
-        self.show_input = styled(widgets.Checkbox(description="input photo"), "matview-show-input")
-        self.sort = styled(widgets.ToggleButtons(options=[("by rank", "rank"), ("by seed", "seed")],
-                                                  description="sort"), "matview-sort")
+                                                     description="show", tooltips=[_DISPLAY_TIPS[m] for m in DISPLAY_MODES]),
+                              "matview-display")
+        self.show_input = styled(widgets.Checkbox(description="input photo", tooltip="show the input photo"),
+                                 "matview-show-input")
+        self.sort = styled(widgets.ToggleButtons(options=[("by rank", "rank"), ("by seed", "seed")], description="sort",
+                                                  tooltips=["lowest render error first", "in seed order"]),
+                           "matview-sort")
         self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input])])
         self.input_image = styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
                                    "matview-input")
@@ -153,7 +179,8 @@ class Explorer(widgets.VBox):
                                       "matview-preview3d-button")
         self.preview_box = widgets.VBox([widgets.HBox([self.preview_button, self.preview_status]), self.preview_image])
         self.stats = styled(widgets.HTML(), "matview-stats")
-        self.stats_refresh = styled(widgets.Button(description="Refresh", icon="refresh"), "matview-stats-refresh")
+        self.stats_refresh = styled(widgets.Button(description="Refresh", icon="refresh",
+                                                   tooltip="read the session database again"), "matview-stats-refresh")
         self.stats_box = widgets.VBox([widgets.HBox([widgets.HTML("<b>agreement with the ranking</b>"),
                                                      self.stats_refresh]), self.stats])
         self.log_area = styled(widgets.Textarea(disabled=True, layout=widgets.Layout(width="100%", height="90px")),
@@ -162,7 +189,8 @@ class Explorer(widgets.VBox):
 
     def _bind(self) -> None:
         s = self.state
-        for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance), ("fov", self.fov),
+        self._links.append(widgets.link((s, "fov"), (self.fov, "value"), transform=(lambda v: round(v, 2), lambda v: v)))
+        for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance),
                               ("num_seeds", self.num_seeds), ("first_seed", self.first_seed), ("steps", self.steps),
                               ("photo_guidance", self.photo_guidance),
                               ("orbit", self.orbit), ("display", self.display), ("show_input", self.show_input),
@@ -188,7 +216,10 @@ class Explorer(widgets.VBox):
         self.preview_button.on_click(lambda _: self._start_preview3d())
         s.observe(self._rebuild_cards, names="cards")
         s.observe(self._layout_rows, names="sort_order")
-        s.observe(self._running_changed, names=["running", "status"])
+        s.observe(self._running_changed, names=["running", "status", "error"])
+        s.observe(self._cost_changed, names=["photo_guidance", "photo_guidance_iterations"])
+        s.observe(self._pick_changed, names="last_pick")
+        s.observe(self._progress_changed, names=["overall_progress", "seconds_left", "running"])
         s.observe(self._log_changed, names="log")
         s.observe(self._selection_changed, names="selection")
         s.observe(self._redraw, names=["light_azimuth", "light_elevation", "light_distance", "orbit", "display",
@@ -197,21 +228,23 @@ class Explorer(widgets.VBox):
         self._running_changed()
         self._log_changed()
         self._input_toggled()
+        self._cost_changed()
+        self._pick_changed()
 
     # ---- state -> widgets ----------------------------------------------------------------
 
     def _rebuild_cards(self, change=None) -> None:
         with self._views_lock:
             old = self._card_views
-            self._card_views = {card.seed: CardView(card, self._pick) for card in self.state.cards}
+            self._card_views = {card.seed: CardView(card, self._pick, self._error_label) for card in self.state.cards}
             for card in self.state.cards:
                 card.observe(self._card_changed, names=["version", "rank"])
             for view in old.values():
                 view.card.unobserve(self._card_changed, names=["version", "rank"])
             self._frame_state["uploaded"] = None
             self._layout_rows(force=True)
-            for view in old.values():
-                view.close()
+            self._close_later(old.values())
+        self._clear_preview()
         self._redraw()
 
     def _layout_rows(self, change=None, force: bool = False) -> None:
@@ -225,13 +258,34 @@ class Explorer(widgets.VBox):
             self._rows = [CardRow(ordered[i:i + self.columns], self._pointer)
                           for i in range(0, len(ordered), self.columns)]
             self.grid.children = [row.box for row in self._rows]
-            for row in old:
-                row.close()
+            self._close_later(old)
         self._redraw()
+
+    def _close_later(self, items) -> None:
+        """Close replaced rows or card views after CLOSE_DELAY_S: closing at once made JupyterLab
+        log "No such comm" for the events and updates still on their way."""
+        items = list(items)
+        if items:
+            timer = threading.Timer(CLOSE_DELAY_S, lambda: [item.close() for item in items])
+            timer.daemon = True
+            timer.start()
+
+    def _error_label(self, card: ReplicateCard) -> tuple[str, float | None]:
+        """A card's render-error text (digits that tell the cards apart) and its place between
+        the lowest (0) and highest (1) error of the cards."""
+        labels = self.state.card_labels()
+        errors = [c.render_error for c in self.state.cards if c.render_error is not None]
+        if card.render_error is None or len(errors) < 2 or max(errors) == min(errors):
+            return labels.get(card.seed, ""), None
+        return labels.get(card.seed, ""), (card.render_error - min(errors)) / (max(errors) - min(errors))
 
     def _card_changed(self, change) -> None:
         if change.name == "rank":
             self._layout_rows()
+            with self._views_lock:
+                views = list(self._card_views.values())
+            for view in views:  # the digits and bars depend on every card's error
+                view._update()
         self._redraw()
 
     def _running_changed(self, change=None) -> None:
@@ -239,18 +293,66 @@ class Explorer(widgets.VBox):
         self.sample_button.disabled = False
         self.cancel_button.disabled = not s.running
         self.sample_button.description = "Restart" if s.running else "Sample"
-        self.status.value = f"<span class='matview-status-{s.status.split()[0]}'>{s.status}</span>"
+        text = html.escape(f"error: {s.error}" if s.status == "error" and s.error else s.status)
+        self.status.value = f"<span class='matview-status-{s.status.split()[0]}'>{text}</span>"
+        self.message.value = f"⚠ {html.escape(s.error)}" if s.error else ""
+        self.photo_path.tooltip = s.photos[0] if s.photos else "path to a photo"
+        if s.error and not s.cards:
+            self.input_image.value = b""
         if not s.running and s.status == "done":
             self._redraw()
+
+    def _cost_changed(self, change=None) -> None:
+        self.photo_guidance_cost.value = f"<i>{html.escape(self.state.photo_guidance_cost)}</i>"
+
+    def _progress_changed(self, change=None) -> None:
+        s = self.state
+        self.overall.value = s.overall_progress
+        if s.running and s.seconds_left is not None:
+            self.time_left.value = f"{s.overall_progress:.0%} · about {s.seconds_left:.0f} s left"
+        elif s.running:
+            self.time_left.value = f"{s.overall_progress:.0%}"
+        else:
+            self.time_left.value = ""
+
+    def _pick_changed(self, change=None) -> None:
+        pick = self.state.last_pick
+        if not pick:
+            self.pick_info.value = ""
+            self._redraw()
+            return
+        folder = Path(pick["folder"])
+        link = ""
+        archive = Path(pick.get("archive", ""))
+        try:
+            relative = archive.resolve().relative_to(Path(self.state.workdir).resolve())
+            link = (f" · <a class='matview-download' href='../../files/{html.escape(relative.as_posix())}' "
+                    f"download='{html.escape(archive.name)}' target='_blank'>download {html.escape(archive.name)}</a>")
+        except (ValueError, OSError):
+            pass  # outside the folder JupyterLab serves: the path is all we can show
+        replaced = f" (replaces pick {pick['replaced_pick_id']})" if pick.get("replaced_pick_id") else ""
+        self.pick_info.value = (f"<div class='matview-picked-summary'><span class='matview-picked-badge'>✓ picked</span> "
+                                f"seed {pick['chosen_seed']}{replaced}: exported to <code>{html.escape(str(folder))}</code>"
+                                f"{link}</div>")
+        self._redraw()
 
     def _log_changed(self, change=None) -> None:
         self.log_area.value = "\n".join(reversed(self.state.log))
 
     def _selection_changed(self, change=None) -> None:
         self.preview_button.disabled = self.state.selection is None
+        self._refresh_stats()
         if self.state.selection is not None:
-            self._refresh_stats()
             self._start_preview3d()
+        else:
+            self._clear_preview()
+
+    def _clear_preview(self) -> None:
+        """Hide the 3D preview of a capture that is no longer on screen."""
+        self._preview_generation = getattr(self, "_preview_generation", 0) + 1
+        self.preview_image.layout.display = "none"
+        self.preview_image.value = b""
+        self.preview_status.value = ""
 
     def _input_toggled(self, change=None) -> None:
         self.input_box.layout.display = "" if self.state.show_input else "none"
@@ -302,20 +404,14 @@ class Explorer(widgets.VBox):
         files = list(change.new or ())
         if not files:
             return
-        folder = Path(self.state.session_path).parent / UPLOAD_FOLDER
-        folder.mkdir(parents=True, exist_ok=True)
-        paths = []
-        for item in files[:2]:
-            target = folder / Path(item["name"]).name
-            temporary = target.with_name(f".{target.name}.tmp")
-            temporary.write_bytes(bytes(item["content"]))
-            temporary.replace(target)
-            paths.append(str(target))
-        self.state.photos = paths
-        self.state.log_message(f"uploaded {', '.join(paths)}")
+        self._guarded("upload", self.state.use_uploads, [(item["name"], bytes(item["content"])) for item in files])
+        self.upload.value = ()  # the same file may be uploaded again
 
     def _pick(self, seed: int) -> None:
-        self._guarded(f"pick of seed {seed}", self.state.pick, seed)
+        if self.state.selection == seed:
+            self._guarded("un-pick", self.state.unpick)
+        else:
+            self._guarded(f"pick of seed {seed}", self.state.pick, seed)
 
     def _pointer(self, event: dict, index: int, u: float, v: float) -> None:
         """ipyevents handler of the card strips: a drag (or click) on card `index` of a row at
@@ -349,8 +445,8 @@ class Explorer(widgets.VBox):
             light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
         else:  # the maps ignore the light; the capture render depends on the photos and the camera
             light_key = (mode, tuple(self.state.photos), self.state.variant, self.state.camera_distance)
-        keys = {view.card.seed: (light_key, view.card.version) if view.card.maps is not None else "placeholder"
-                for view in views}
+        keys = {view.card.seed: (light_key, view.card.version, view.card.picked) if view.card.maps is not None
+                else "placeholder" for view in views}
         stale = [row for row in rows if tuple(keys.get(seed) for seed in row.seeds) != row.shown_key]
         sliders_behind = self._sync_light_sliders(now)
         if not stale:
@@ -364,6 +460,9 @@ class Explorer(widgets.VBox):
         elif ready:
             images = {card.seed: imaging.map_image(card.maps, mode) for card in ready}
         size = next(iter(images.values())).shape[0] if images else 32
+        picked = self.state.selection
+        if picked in images:
+            images[picked] = _framed(images[picked])
         for row in stale:
             tiles = [images[seed] if seed in images else imaging.placeholder(size) for seed in row.seeds]
             row.show(tiles, tuple(keys.get(seed) for seed in row.seeds))
@@ -489,6 +588,7 @@ class Explorer(widgets.VBox):
         if seed is None:
             return
         maps, light = self.state.card(seed).maps, self.state.light
+        generation = getattr(self, "_preview_generation", 0)
         self.preview_button.disabled = True
         self.preview_status.value = f"rendering seed {seed} in 3D…"
 
@@ -497,6 +597,8 @@ class Explorer(widgets.VBox):
                 from matview.app.preview3d import render_preview
 
                 image = render_preview(maps, light=light, size=(320, 240))
+                if generation != getattr(self, "_preview_generation", 0) or self.state.selection != seed:
+                    return  # a new Sample or photo came meanwhile
                 with self.preview_image.hold_sync():
                     self.preview_image.value, self.preview_image.format = imaging.encode(image, "png")
                 self.preview_image.layout.display = ""
@@ -531,6 +633,19 @@ class Explorer(widgets.VBox):
                 view.close()
             self._card_views, self._rows = {}, []
         super().close()
+
+
+_DISPLAY_TIPS = {"relit": "the replicates under the shared point light", "diffuse": "diffuse albedo maps",
+                 "specular": "specular albedo maps", "roughness": "roughness maps", "normals": "normal maps",
+                 "capture": "re-rendered under the capture lighting, as the ranking compares them with the photo"}
+
+
+def _framed(tile: np.ndarray, width: int | None = None) -> np.ndarray:
+    """The picked card's tile with a green frame, so the pick shows on the image itself."""
+    width = width or max(1, tile.shape[0] // 32)
+    framed = np.array(tile, copy=True)
+    framed[:width], framed[-width:], framed[:, :width], framed[:, -width:] = (PICKED_FRAME,) * 4
+    return framed
 
 
 _DISPLAY_LABELS = {"relit": "relit", "diffuse": "diffuse", "specular": "specular", "roughness": "roughness",

@@ -8,12 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-from matview.app.notebook import NOTEBOOK_NAME, write_notebook
+from matview.app.notebook import NOTEBOOK_NAME, is_legacy_copy, write_notebook
 
 DESCRIPTION = """\
 Start JupyterLab on the explorer notebook: sample replicates from a photo, relight them under
 a moving light, see them ranked by render error and pick the best one. The notebook is copied
-into the working folder (kept if it is already there) with PHOTO preset; picks go to
+into the working folder (kept if it is already there); PHOTO is saved as the current photo in
+matview-explorer.json there, which the explorer reads and updates. Picks go to
 matview-session.sqlite and exports to matview-exports/ in that folder. Stop with Ctrl-C."""
 
 
@@ -40,17 +41,20 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
         raise FileNotFoundError(f"working folder not found: {workdir}")
     photo = None
     if args.photo is not None:
+        from matview.capture import check_photos
+
         photo = args.photo.resolve()
-        if not photo.is_file():
-            raise FileNotFoundError(f"photo not found: {photo}")
+        check_photos([photo])  # the error `matview capture` gives
     if not 0 < args.port < 65536:
         raise ValueError(f"--port must be in 1..65535, got {args.port}")
     notebook = workdir / NOTEBOOK_NAME
-    if not notebook.exists():
-        write_notebook(notebook, photo)
-    env = dict(os.environ)
+    if not notebook.exists() or is_legacy_copy(notebook):
+        write_notebook(notebook)
     if photo is not None:
-        env["MATVIEW_PHOTO"] = str(photo)
+        from matview.app.state import save_settings
+
+        save_settings(workdir, {"photos": [str(photo)]})
+    env = dict(os.environ)
     if args.model:
         env["MATVIEW_MODEL"] = args.model
     command = [sys.executable, "-m", "jupyterlab", f"--ServerApp.root_dir={workdir}", f"--ServerApp.ip={args.ip}",
