@@ -165,7 +165,7 @@ def status_text(page) -> str:
 
 
 def log_text(page) -> str:
-    return page.locator(".matview-log textarea").input_value()
+    return page.locator(".matview-log textarea").input_value(timeout=5000)
 
 
 def drag(page, locator, points: list[tuple[float, float]], steps: int = 5) -> None:

@@ -90,4 +90,111 @@ def test_open_run_sample_drag_pick(tmp_path, tiny_model):
     assert dict(replicates)[seed] == 1
     assert Path(path) == PHOTO and sha == hashlib.sha256(PHOTO.read_bytes()).hexdigest()
     assert (model_id, steps, variant) == (str(tiny_model), 4, "colocated")
-    assert len(list((workdir / "matview-exports").iterdir())) == 1
+    assert len([p for p in (workdir / "matview-exports").iterdir() if p.is_dir()]) == 1
+
+
+def sample_and_wait(page, count: int) -> None:
+    """Click Sample and wait for this run's "sampling done" line in the log (the status may
+    still read "done" from the run before when the click has not reached the kernel yet)."""
+    runs = lab_tools.log_text(page).count("sampling done in")
+    page.click(".matview-sample")
+    wait_until(lambda: lab_tools.log_text(page).count("sampling done in") > runs
+               or "error" in lab_tools.status_text(page), 180, "sampling to finish")
+    assert "done" in lab_tools.status_text(page), lab_tools.log_text(page)
+    lab_tools.wait_for_cards(page, count)
+
+
+def drag_changes_the_cards(page) -> None:
+    image = page.locator(".matview-card-image").first
+    image.scroll_into_view_if_needed()
+    time.sleep(0.3)
+    before = lab_tools.card_pixels(page)
+    lab_tools.drag(page, image, [(0.5, 0.5), (0.1, 0.9), (0.05, 0.95)])
+    wait_until(lambda: lab_tools.card_pixels(page) != before, 20, "the card image to change")
+
+
+def upload(page, name: str, content: bytes) -> None:
+    with page.expect_file_chooser() as chooser:
+        page.locator(".matview-upload").click()
+    chooser.value.set_files(files=[{"name": name, "mimeType": "image/png", "buffer": content}])
+
+
+def photo_bytes(seed: int) -> bytes:
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    buffer = io.BytesIO()
+    Image.fromarray(rng.integers(0, 255, (48, 48, 3), dtype=np.uint8)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def test_an_hour_of_work(tmp_path, tiny_model):
+    """Issue 15's path: sample, pick, sample again (cards still render and drag), sort, upload two
+    photos with the same name (both captures keep their own photo), a bad photo's error in the
+    status; no "No such comm", no title="null", no horizontal overflow."""
+    pytest.importorskip("playwright")
+    workdir, jupyter_root = tmp_path / "work", tmp_path / "jupyter"
+    workdir.mkdir()
+    jupyter_root.mkdir()
+    env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "3", "MATVIEW_STEPS": "3",
+           "MATVIEW_RESOLUTION": "32"}
+    database = workdir / "matview-session.sqlite"
+    with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
+        try:
+            lab_tools.open_and_run_all(page, lab)
+            sample_and_wait(page, 3)
+            page.locator(".matview-pick").first.click()
+            wait_until(lambda: len(lab_tools.picks_in(database)) == 1, 20, "the first pick")
+            wait_until(lambda: page.locator(".matview-preview3d").is_visible(), 60, "the 3D preview")
+            assert "✓ picked" in page.locator(".matview-pick-info").inner_text()
+            assert page.locator(".matview-pick-info a.matview-download").count() == 1
+
+            sample_and_wait(page, 3)                                   # defect 1: after a pick, sample again
+            assert not page.locator(".matview-preview3d").is_visible()  # the old capture's preview is gone
+            drag_changes_the_cards(page)
+            assert "drawing the cards failed" not in lab_tools.log_text(page)
+            page.locator(".matview-sort button", has_text="by seed").click()
+            page.locator(".matview-sort button", has_text="by rank").click()
+
+            layout = page.evaluate("""() => ({
+              nulls: document.querySelectorAll('.matview-explorer [title="null"]').length,
+              overflowing: Array.from(document.querySelectorAll('.matview-card, .matview-explorer, .matview-row'))
+                .filter(e => e.scrollWidth > e.clientWidth).length,
+              fov: document.querySelector('.matview-fov input').value })""")
+            assert layout == {"nulls": 0, "overflowing": 0, "fov": "45"}, layout
+
+            contents = [photo_bytes(1), photo_bytes(2)]                 # defect 2: two uploads named 00.png
+            for content in contents:
+                upload(page, "00.png", content)
+                wait_until(lambda: "00.png" in page.locator(".matview-photo input").input_value(), 20, "the upload")
+                sample_and_wait(page, 3)
+                before = len(lab_tools.picks_in(database))
+                page.locator(".matview-pick").first.click()
+                wait_until(lambda: len(lab_tools.picks_in(database)) == before + 1, 20, "the pick")
+
+            photo_field = page.locator(".matview-photo input")          # defect 3: a bad photo
+            photo_field.fill(str(REPO / "README.md"))
+            photo_field.press("Enter")
+            wait_until(lambda: "error" in lab_tools.status_text(page), 20, "the error in the status")
+            assert "cannot read as an image" in lab_tools.status_text(page)
+            assert "cannot read as an image" in page.locator(".matview-message").inner_text()
+            assert page.locator(".matview-card").count() == 0
+            time.sleep(6)                                               # replaced widgets close after 5 s
+        except Exception:
+            page.screenshot(path=str(tmp_path / "failure.png"))
+            print(f"screenshot: {tmp_path / 'failure.png'}\nexplorer log:\n{lab_tools.log_text(page)}")
+            print(lab_tools.server_log(jupyter_root))
+            raise
+        server_log = lab_tools.server_log(jupyter_root, tail=1_000_000)
+    assert "No such comm" not in server_log
+    with sqlite3.connect(database) as db:
+        inputs = db.execute("SELECT c.id, i.path, i.sha256 FROM captures c JOIN capture_inputs i ON i.capture_id = c.id "
+                            "ORDER BY c.id").fetchall()
+    assert len(inputs) == 3
+    uploaded = inputs[1:]
+    assert uploaded[0][1] != uploaded[1][1] and all(Path(path).name.endswith("00.png") for _, path, _ in uploaded)
+    for (_, path, digest), content in zip(uploaded, contents):
+        assert digest == hashlib.sha256(content).hexdigest() == hashlib.sha256(Path(path).read_bytes()).hexdigest()

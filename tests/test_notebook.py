@@ -96,11 +96,12 @@ def test_the_notebook_runs_headless_and_records_a_pick(tmp_path, tiny_model, mon
 
     demo = REPO / "matview" / "samples" / "flash.png"
     assert sha == hashlib.sha256(demo.read_bytes()).hexdigest()
-    exported = list((tmp_path / "matview-exports").iterdir())
+    exported = [path for path in (tmp_path / "matview-exports").iterdir() if path.is_dir()]
     assert len(exported) == 1 and (exported[0] / "diffuse.png").is_file()
+    assert exported[0].with_name(exported[0].name + ".zip").is_file()      # for the download link
 
 
-def test_explore_writes_the_notebook_copy_with_the_photo_preset(tmp_path, capsys):
+def test_explore_writes_the_notebook_copy_and_saves_the_photo(tmp_path, capsys):
     from matview.cli import main
 
     assert main(["explore", str(PHOTO), "--dir", str(tmp_path), "--port", "8899", "--no-browser", "--print-command",
@@ -110,9 +111,12 @@ def test_explore_writes_the_notebook_copy_with_the_photo_preset(tmp_path, capsys
     assert "--ServerApp.port=8899" in command and "--no-browser" in command
     assert "--LabApp.expose_app_in_browser=True" in command and command[-1] == str(tmp_path / "explorer.ipynb")
     copy = json.loads((tmp_path / "explorer.ipynb").read_text())
-    assert f"PHOTO = {str(PHOTO.resolve())!r}" in "".join(copy["cells"][1]["source"])
+    assert "Explorer(**env_settings())" in "".join(copy["cells"][1]["source"])
+    saved = json.loads((tmp_path / "matview-explorer.json").read_text())
+    assert saved["photos"] == [str(PHOTO.resolve())]
     (tmp_path / "explorer.ipynb").write_text(json.dumps({**copy, "metadata": {**copy["metadata"], "mine": 1}}))
     assert main(["explore", "--dir", str(tmp_path), "--print-command"]) == 0      # an existing copy is kept
     assert json.loads((tmp_path / "explorer.ipynb").read_text())["metadata"]["mine"] == 1
     assert main(["explore", str(tmp_path / "nope.png"), "--dir", str(tmp_path), "--print-command"]) == 1
-    assert "photo not found" in capsys.readouterr().err
+    assert "nope.png: no such file" in capsys.readouterr().err
+    assert json.loads((tmp_path / "matview-explorer.json").read_text())["photos"] == [str(PHOTO.resolve())]

@@ -14,6 +14,7 @@ from typing import Any, Callable
 import ipywidgets as widgets
 import numpy as np
 from ipyevents import Event
+from ipywidgets.widgets.widget_description import DescriptionWidget
 
 from matview.app import imaging
 from matview.app.state import ReplicateCard
@@ -31,7 +32,8 @@ CSS = f"""
 .matview-card {{ flex: 1 1 0; min-width: 0; max-width: {CARD_PIXELS}px; box-sizing: border-box; margin: 0;
   padding: 4px; border: 1px solid #ccc; border-top: none; overflow: hidden; }}
 .matview-card > * {{ max-width: 100%; box-sizing: border-box; }}
-.matview-card .widget-button {{ width: 100%; }}
+.matview-card .widget-button, .matview-card .widget-hprogress, .matview-card .widget-html {{ width: 100%;
+  margin-left: 0; margin-right: 0; }}
 .matview-card.matview-picked {{ border: 3px solid #1a8f4f; border-top: none; background: #e6f6ec; }}
 .matview-picked-badge {{ color: #fff; background: #1a8f4f; border-radius: 3px; padding: 0 4px; font-weight: bold; }}
 img.matview-card-image {{ image-rendering: pixelated; cursor: crosshair; user-select: none;
@@ -47,7 +49,17 @@ img.matview-card-image {{ image-rendering: pixelated; cursor: crosshair; user-se
 def styled(widget: widgets.Widget, *classes: str) -> widgets.Widget:
     for name in classes:
         widget.add_class(name)
+    without_tooltips(widget)
     return widget
+
+
+def without_tooltips(widget: widgets.Widget) -> None:
+    """Give `widget` and its children an empty tooltip where they have none: ipywidgets shows
+    a tooltip of None as a literal title="null"."""
+    if isinstance(widget, DescriptionWidget) and widget.tooltip is None:
+        widget.tooltip = ""
+    for child in getattr(widget, "children", ()):
+        without_tooltips(child)
 
 
 class CardView:

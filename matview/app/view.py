@@ -19,7 +19,7 @@ import ipywidgets as widgets
 import numpy as np
 
 from matview.app import imaging
-from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled
+from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled, without_tooltips
 from matview.app.frames import FrameLoop
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
 
@@ -71,6 +71,7 @@ class Explorer(widgets.VBox):
                           self.pick_info, self.grid, self.preview_box, self.stats_box, self.log_box,
                           self._frame_out, self._frame_in])
         self.add_class("matview-explorer")
+        without_tooltips(self)
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
         self._bind()
         self._rebuild_cards()
@@ -83,11 +84,12 @@ class Explorer(widgets.VBox):
         narrow = widgets.Layout(width="190px")
         wide = widgets.Layout(width="auto", flex="1 1 auto", min_width="200px", max_width="720px")
         self.photo_path = styled(widgets.Text(value=s.photos[0] if s.photos else "", description="photo",
-                                               placeholder="path to a photo", layout=wide,
+                                               placeholder="path to a photo", layout=wide, continuous_update=False,
                                                tooltip=s.photos[0] if s.photos else "path to a photo"),
                                   "matview-photo")
         self.photo_path2 = styled(widgets.Text(value=s.photos[1] if len(s.photos) > 1 else "", description="no-flash",
                                                 placeholder="second photo (flash/no-flash)", layout=wide,
+                                                continuous_update=False,
                                                 tooltip="the no-flash photo of a flash/no-flash pair"), "matview-photo2")
         self.upload = styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo",
                                                 tooltip="upload one photo (two for flash/no-flash)"), "matview-upload")
