@@ -117,6 +117,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "8 takes about 1.7x the plain sampling time and fits the photo less closely)")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
+    parser.add_argument("--uncertainty", action="store_true",
+                        help="also write OUT/uncertainty/{diffuse,specular,roughness,normals}.png|exr: the per-pixel "
+                        "spread across the replicates (std; normals: mean angle in degrees), see matview.uncertainty")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
     parser.set_defaults(run=run)
 
@@ -135,6 +138,10 @@ def run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         result = _capture(capture, args, distance)
+    if args.uncertainty:
+        from matview.uncertainty import replicate_spread, write_uncertainty
+
+        write_uncertainty(replicate_spread(result.replicates), Path(args.out) / "uncertainty")
     if not args.quiet:
         print(f"{len(result.seeds)} replicates ({result.settings['model']}, {args.steps} {args.sampler} steps, "
               f"{result.settings['resolution']}²) in {args.out}")
