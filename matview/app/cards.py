@@ -35,6 +35,9 @@ CSS = f"""
 .matview-card .widget-button, .matview-card .widget-hprogress, .matview-card .widget-html {{ width: 100%;
   margin-left: 0; margin-right: 0; }}
 .matview-card.matview-picked {{ border: 3px solid #1a8f4f; border-top: none; background: #e6f6ec; }}
+.matview-card.matview-focused {{ outline: 3px solid #2a6fdb; outline-offset: -3px; }}
+.matview-compare, .matview-uncertainty {{ border: 1px solid #bbb; padding: 6px; margin: 4px 0; }}
+.matview-compare img, .matview-uncertainty img {{ image-rendering: pixelated; }}
 .matview-picked-badge {{ color: #fff; background: #1a8f4f; border-radius: 3px; padding: 0 4px; font-weight: bold; }}
 img.matview-card-image {{ image-rendering: pixelated; cursor: crosshair; user-select: none;
   -webkit-user-drag: none; margin: 0; display: block; max-width: 100%; height: auto !important; }}
@@ -65,10 +68,11 @@ def without_tooltips(widget: widgets.Widget) -> None:
 class CardView:
     """Progress, label and Pick button of one replicate, kept in step with its `ReplicateCard`."""
 
-    WATCHED = ["step", "progress", "render_error", "rank", "done", "pickable", "picked"]
+    WATCHED = ["step", "progress", "render_error", "rank", "done", "pickable", "picked", "version"]
 
     def __init__(self, card: ReplicateCard, on_pick: Callable[[int], None],
-                 error_label: Callable[[ReplicateCard], tuple[str, float | None]] | None = None):
+                 error_label: Callable[[ReplicateCard], tuple[str, float | None]] | None = None,
+                 on_open: Callable[[int], None] | None = None):
         self.card = card
         self._error_label = error_label or (lambda c: ("" if c.render_error is None else f"LPIPS {c.render_error:.4f}", None))
         self.progress = styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width="100%")),
@@ -76,7 +80,12 @@ class CardView:
         self.label = styled(widgets.HTML(), "matview-card-label")
         self.pick_button = styled(widgets.Button(description="Pick", button_style="success"), "matview-pick")
         self.pick_button.on_click(lambda _: on_pick(card.seed))
-        self.box = styled(widgets.VBox([self.progress, self.label, self.pick_button], layout=widgets.Layout(margin="0")),
+        self.open_button = styled(widgets.Button(description="Compare", icon="search-plus",
+                                                 tooltip="open large beside the photo: wipe, difference, pixel values (Enter)"),
+                                  "matview-open")
+        self.open_button.on_click(lambda _: on_open(card.seed) if on_open else None)
+        self.box = styled(widgets.VBox([self.progress, self.label, self.pick_button, self.open_button],
+                                       layout=widgets.Layout(margin="0")),
                           "matview-card", f"matview-seed-{card.seed}")
         card.observe(self._update, names=self.WATCHED)
         self._update()
@@ -103,10 +112,17 @@ class CardView:
                 "withdraw this pick (it stays recorded as withdrawn)" if card.picked else
                 "record this replicate as the best match and export it" if card.pickable else
                 "picking opens when sampling finishes (or after Cancel, once every card has an estimate)")
+        self.open_button.disabled = card.maps is None
         if card.picked:
             self.box.add_class("matview-picked")
         else:
             self.box.remove_class("matview-picked")
+
+    def set_focused(self, focused: bool) -> None:
+        if focused:
+            self.box.add_class("matview-focused")
+        else:
+            self.box.remove_class("matview-focused")
 
     def close(self) -> None:
         self.card.unobserve(self._update, names=self.WATCHED)

@@ -239,6 +239,11 @@ class ExplorerState(HasTraits):
     display = Enum(DISPLAY_MODES, default_value="relit")
     show_input = Bool(False)
     selection = Int(None, allow_none=True, help="the picked seed")
+    compare_seed = Int(None, allow_none=True, help="the card open in the large compare view")
+    compare_mode = Enum(("side by side", "wipe", "difference"), default_value="side by side")
+    wipe = Float(0.5, help="photo | re-render boundary of the wipe, 0..1 of the width")
+    focus = Int(None, allow_none=True, help="the card the keyboard acts on (arrow keys move it)")
+    show_uncertainty = Bool(False, help="show the spread across the replicates")
 
     running = Bool(False)
     status = Unicode("idle")
@@ -322,6 +327,7 @@ class ExplorerState(HasTraits):
             self.selection = None
             self.last_pick = {}
             self.cards = []
+            self.compare_seed = self.focus = None
         self._check_input()
 
     def _check_input(self) -> bool:
@@ -538,6 +544,8 @@ class ExplorerState(HasTraits):
             self.first_preview_seconds = None
             self.overall_progress, self.seconds_left = 0.0, None
             self.cards = [ReplicateCard(seed=seed, steps=steps) for seed in seeds]
+            if self.compare_seed not in seeds:
+                self.compare_seed = None
             self._run_settings = dict(inputs=[str(p.resolve()) for p in photos], variant=self.variant,
                                       model_id=self.model_id, steps=steps, camera_distance=float(self.camera_distance),
                                       photo_guidance=float(self.photo_guidance))
@@ -791,6 +799,27 @@ class ExplorerState(HasTraits):
         cards = list(self.cards)
         labels = error_labels([card.render_error for card in cards])
         return {card.seed: (f"LPIPS {label}" if label else "") for card, label in zip(cards, labels)}
+
+    def move_focus(self, step: int) -> int | None:
+        """Move the keyboard focus `step` cards along the display order (wrapping); the focused seed."""
+        order = [card.seed for card in self.ordered_cards()]
+        if not order:
+            self.focus = None
+            return None
+        index = order.index(self.focus) + step if self.focus in order else (0 if step > 0 else len(order) - 1)
+        self.focus = order[index % len(order)]
+        if self.compare_seed is not None:
+            self.compare_seed = self.focus
+        return self.focus
+
+    def uncertainty(self) -> dict[str, np.ndarray]:
+        """`matview.uncertainty.replicate_spread` of the cards' current maps (at least 2 with maps)."""
+        from matview.uncertainty import replicate_spread
+
+        maps = [card.maps for card in self.cards if card.maps is not None]
+        if len(maps) < 2:
+            raise ValueError(f"the spread needs at least 2 replicates with maps; {len(maps)} have maps yet")
+        return replicate_spread(np.stack(maps))
 
     def stats(self) -> dict:
         """Agreement of all picks in the session database with the render-error ranking

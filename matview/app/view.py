@@ -17,9 +17,11 @@ from typing import Any, Callable
 
 import ipywidgets as widgets
 import numpy as np
+from ipyevents import Event
 
 from matview.app import imaging
 from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled, without_tooltips
+from matview.app.compare import CompareView
 from matview.app.frames import FrameLoop
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
 
@@ -67,9 +69,12 @@ class Explorer(widgets.VBox):
         self._frame_link = widgets.jsdlink((self._frame_out, "value"), (self._frame_in, "value"))
         self._frame_in.observe(self._frame_acked, names="value")
         self._build()
-        super().__init__([widgets.HTML(CSS), self.controls, self.light_box, self.display_box, self.input_box,
-                          self.pick_info, self.grid, self.preview_box, self.stats_box, self.log_box,
-                          self._frame_out, self._frame_in])
+        self.compare = CompareView(self.state)
+        super().__init__([widgets.HTML(CSS), self.help_box, self.controls, self.light_box, self.display_box,
+                          self.input_box, self.pick_info, self.compare.box, self.uncertainty_box, self.grid,
+                          self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in])
+        self.key_events = Event(source=self, watched_events=["keydown"], prevent_default_action=False)
+        self.key_events.on_dom_event(self._key)
         self.add_class("matview-explorer")
         without_tooltips(self)
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
@@ -172,6 +177,25 @@ class Explorer(widgets.VBox):
         self.input_box = widgets.VBox([widgets.HTML("<b>input photo</b>"), self.input_image],
                                       layout=widgets.Layout(display="none"))
         self.grid = styled(widgets.VBox(), "matview-grid", "matview-rows")
+        self.uncertainty_toggle = styled(widgets.ToggleButton(description="Uncertainty", icon="bullseye",
+                                                              tooltip="where the replicates disagree (U)"),
+                                         "matview-uncertainty-toggle")
+        self.uncertainty_images = {name: styled(widgets.Image(format="png", layout=widgets.Layout(width="192px")),
+                                                f"matview-uncertainty-{name}") for name in ("diffuse", "specular",
+                                                                                            "roughness", "normals")}
+        self.uncertainty_legends = {name: widgets.HTML() for name in self.uncertainty_images}
+        self.uncertainty_box = styled(widgets.VBox([
+            widgets.HTML("<b>uncertainty</b>: per-pixel spread across the replicates (black: they agree; "
+                         "pale yellow: the largest spread, value below each map)"),
+            widgets.HBox([widgets.VBox([self.uncertainty_images[n], self.uncertainty_legends[n]])
+                          for n in self.uncertainty_images])], layout=widgets.Layout(display="none")),
+            "matview-uncertainty")
+        self.display_box.children = (*self.display_box.children, self.uncertainty_toggle)
+        self.help_button = styled(widgets.ToggleButton(description="Help", icon="question",
+                                                       tooltip="what the explorer does and its keyboard shortcuts (?)"),
+                                  "matview-help-toggle")
+        self.help_panel = styled(widgets.HTML(HELP, layout=widgets.Layout(display="none")), "matview-help")
+        self.help_box = widgets.VBox([self.help_button, self.help_panel])
 
         self.preview_image = styled(widgets.Image(format="png", layout=widgets.Layout(width="320px", display="none")),
                                      "matview-preview3d")
@@ -198,6 +222,11 @@ class Explorer(widgets.VBox):
                               ("orbit", self.orbit), ("display", self.display), ("show_input", self.show_input),
                               ("sort_order", self.sort), ("export_format", self.export_format)]:
             self._links.append(widgets.link((s, trait), (widget, "value")))
+        self._links.append(widgets.link((s, "show_uncertainty"), (self.uncertainty_toggle, "value")))
+        self.help_button.observe(lambda change: setattr(self.help_panel.layout, "display", "" if change.new else "none"),
+                                 names="value")
+        s.observe(self._uncertainty_changed, names=["show_uncertainty", "status"])
+        s.observe(self._focus_changed, names="focus")
         self._links.append(widgets.link((s, "resolution"), (self.resolution, "value"),
                                         transform=(lambda size: size or 0, lambda size: size or None)))
         # The light sliders follow the state once per frame (`_sync_light_sliders`), not once per
@@ -238,7 +267,8 @@ class Explorer(widgets.VBox):
     def _rebuild_cards(self, change=None) -> None:
         with self._views_lock:
             old = self._card_views
-            self._card_views = {card.seed: CardView(card, self._pick, self._error_label) for card in self.state.cards}
+            self._card_views = {card.seed: CardView(card, self._pick, self._error_label, self._open_compare)
+                                for card in self.state.cards}
             for card in self.state.cards:
                 card.observe(self._card_changed, names=["version", "rank"])
             for view in old.values():
@@ -262,6 +292,59 @@ class Explorer(widgets.VBox):
             self.grid.children = [row.box for row in self._rows]
             self._close_later(old)
         self._redraw()
+
+    def _open_compare(self, seed: int) -> None:
+        self.state.focus = seed
+        self.state.compare_seed = seed
+
+    def _focus_changed(self, change=None) -> None:
+        with self._views_lock:
+            for seed, view in self._card_views.items():
+                view.set_focused(seed == self.state.focus)
+
+    def _uncertainty_changed(self, change=None) -> None:
+        s = self.state
+        if not s.show_uncertainty:
+            self.uncertainty_box.layout.display = "none"
+            return
+        if change is not None and change.name == "status" and s.running:
+            return
+        try:
+            spread = s.uncertainty()
+        except ValueError as error:
+            self.uncertainty_box.layout.display = "none"
+            s.log_message(f"uncertainty: {error}")
+            return
+        from matview.uncertainty import UNITS, heat_map
+
+        for name, values in spread.items():
+            image, vmax = heat_map(values)
+            self.uncertainty_images[name].value = imaging.encode(image, "png")[0]
+            unit = "°" if UNITS[name] == "degrees" else " (std)"
+            self.uncertainty_legends[name].value = f"<small>{name}: 0 … {vmax:.3g}{unit}</small>"
+        self.uncertainty_box.layout.display = ""
+
+    def _key(self, event: dict) -> None:
+        """Keyboard shortcuts (HELP): arrows step through the cards, P picks, Enter compares,
+        U shows the uncertainty, Esc closes the large view or cancels, ? the help."""
+        s, key = self.state, event.get("key", "")
+        if key in ("ArrowRight", "ArrowDown"):
+            s.move_focus(1)
+        elif key in ("ArrowLeft", "ArrowUp"):
+            s.move_focus(-1)
+        elif key in ("p", "P") and s.focus is not None:
+            self._pick(s.focus)
+        elif key in ("Enter", "o", "O") and s.focus is not None:
+            s.compare_seed = s.focus
+        elif key in ("u", "U"):
+            s.show_uncertainty = not s.show_uncertainty
+        elif key == "Escape":
+            if s.compare_seed is not None:
+                s.compare_seed = None
+            else:
+                s.cancel()
+        elif key in ("?", "h", "H"):
+            self.help_button.value = not self.help_button.value
 
     def _close_later(self, items) -> None:
         """Close replaced rows or card views after CLOSE_DELAY_S: closing at once made JupyterLab
@@ -624,6 +707,8 @@ class Explorer(widgets.VBox):
             self._closing = True
             self._acks.notify_all()
         self._frames.close()
+        self.compare.close()
+        self.key_events.close()
         for widget in (self._frame_link, self._frame_out, self._frame_in):
             widget.close()
         for link in self._links:
@@ -636,6 +721,24 @@ class Explorer(widgets.VBox):
             self._card_views, self._rows = {}, []
         super().close()
 
+
+HELP = """
+<div class='matview-help-text'>
+<b>Sample</b> draws one replicate per seed; each card shows its live estimate, then its render error
+(LPIPS between the photo and the replicate re-rendered under the capture light; lower is closer) and rank.
+Drag on a card to move the light, the wheel sets its distance. <b>Compare</b> opens a card large beside the
+photo (wipe, difference, the values under the pointer). <b>Uncertainty</b> shows where the replicates disagree.
+<b>Pick</b> records your choice in the session database and exports the maps; <b>Un-pick</b> withdraws it.
+<table>
+<tr><td><kbd>←</kbd> <kbd>→</kbd></td><td>previous / next card</td></tr>
+<tr><td><kbd>P</kbd></td><td>pick (or un-pick) the card with the blue outline</td></tr>
+<tr><td><kbd>Enter</kbd></td><td>open it in the compare view</td></tr>
+<tr><td><kbd>U</kbd></td><td>show / hide the uncertainty</td></tr>
+<tr><td><kbd>Esc</kbd></td><td>close the compare view; otherwise cancel sampling</td></tr>
+<tr><td><kbd>?</kbd></td><td>this help</td></tr>
+</table>
+Keys reach the explorer while the pointer is over it.
+</div>"""
 
 _DISPLAY_TIPS = {"relit": "the replicates under the shared point light", "diffuse": "diffuse albedo maps",
                  "specular": "specular albedo maps", "roughness": "roughness maps", "normals": "normal maps",

@@ -1,0 +1,97 @@
+"""The compare view's images (wipe, difference, readout) and its binding; uncertainty and keys in the view."""
+
+from __future__ import annotations
+
+import io
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from matview.app.compare import compare_images, difference, pixel_readout, wipe
+from matview.app.state import ExplorerState
+
+from test_app_state import FakeSampler, photo  # noqa: F401  (photo is a fixture)
+
+ipywidgets = pytest.importorskip("ipywidgets")
+
+
+def png(value: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(bytes(value))).convert("RGB"))
+
+
+def test_wipe_difference_and_readout():
+    a, b = np.zeros((4, 10, 3), np.uint8), np.full((4, 10, 3), 100, np.uint8)
+    image = wipe(a, b, 0.3)
+    assert (image[:, :3] == 0).all() and (image[:, 3] == 255).all() and (image[:, 4:] == 100).all()
+    assert (wipe(a, b, 0.0)[:, 1:] == 100).all() and (wipe(a, b, 1.0)[:, :9] == 0).all()
+    heat = difference(a, b, scale=100 / 255)                          # |a - b| = the scale: brightest
+    assert (heat == [252, 255, 164]).all() and (difference(a, a) == [0, 0, 4]).all()
+    assert compare_images(a, b, "side by side") is b
+    with pytest.raises(ValueError, match="compare mode"):
+        compare_images(a, b, "overlay")
+    maps = np.zeros((10, 4, 10), np.float32)
+    maps[6, 2, 7], maps[0, 2, 7] = 0.75, 0.5
+    readout = pixel_readout(maps, a, b, u=0.75, v=0.6)
+    assert (readout["row"], readout["column"], readout["roughness"]) == (2, 7, 0.75)
+    assert readout["diffuse"][0] == 0.5 and readout["render"] == [100, 100, 100]
+
+
+def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa: F811
+    from matview.app import Explorer
+
+    state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=3, steps=2)
+    app = Explorer(state)
+    try:
+        state.start_sampling()
+        assert state.wait(10)
+        assert app.compare.box.layout.display == "none"
+        seed = state.ordered_cards()[1].seed
+        app._card_views[seed].open_button.click()
+        assert state.compare_seed == seed and app.compare.box.layout.display == ""
+        assert f"seed {seed}" in app.compare.title.value
+        photo_shown, render_shown = png(app.compare.photo_image.value), png(app.compare.main_image.value)
+        assert photo_shown.shape == render_shown.shape == (8, 8, 3)
+        state.compare_mode = "wipe"
+        state.wipe = 0.5
+        wiped = png(app.compare.main_image.value)
+        np.testing.assert_array_equal(wiped[:, :4], photo_shown[:, :4])
+        np.testing.assert_array_equal(wiped[:, 5:], render_shown[:, 5:])
+        app.compare._pointer({"type": "mousedown", "buttons": 1, "relativeX": 20, "relativeY": 10,
+                              "boundingRectWidth": 80, "boundingRectHeight": 80})
+        assert state.wipe == pytest.approx(0.25) and "roughness" in app.compare.readout.value
+        state.compare_mode = "difference"
+        assert png(app.compare.main_image.value).shape == (8, 8, 3)
+        app._key({"type": "keydown", "key": "ArrowRight"})            # the large view follows the focus
+        assert state.compare_seed == state.focus and state.focus != seed
+        app._key({"type": "keydown", "key": "Escape"})
+        assert state.compare_seed is None and app.compare.box.layout.display == "none"
+        app._key({"type": "keydown", "key": "p"})
+        assert state.selection == state.focus
+        assert "matview-focused" in app._card_views[state.focus].box._dom_classes
+        app._key({"type": "keydown", "key": "u"})
+        assert state.show_uncertainty and app.uncertainty_box.layout.display == ""
+        assert all(png(image.value).shape == (8, 8, 3) for image in app.uncertainty_images.values())
+        assert "normals: 0 …" in app.uncertainty_legends["normals"].value
+        app._key({"type": "keydown", "key": "?"})
+        assert app.help_panel.layout.display == "" and "Esc" in app.help_panel.value
+    finally:
+        app.close()
+
+
+def test_the_overall_progress_shows_the_time_left(tmp_path, photo):  # noqa: F811
+    from matview.app import Explorer
+
+    state = ExplorerState(photo=photo, sampler=FakeSampler(step_delay=0.05), workdir=tmp_path, num_seeds=2, steps=20)
+    app = Explorer(state)
+    try:
+        state.start_sampling()
+        deadline = time.monotonic() + 10
+        while "s left" not in app.time_left.value:
+            assert time.monotonic() < deadline, app.time_left.value
+            time.sleep(0.02)
+        assert 0 < app.overall.value < 1
+        assert state.wait(10) and app.overall.value == 1.0 and app.time_left.value == ""
+    finally:
+        app.close()
