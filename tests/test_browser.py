@@ -132,9 +132,10 @@ def photo_bytes(seed: int) -> bytes:
 
 
 def test_an_hour_of_work(tmp_path, tiny_model):
-    """Issue 15's path: sample, pick, sample again (cards still render and drag), sort, upload two
-    photos with the same name (both captures keep their own photo), a bad photo's error in the
-    status; no "No such comm", no title="null", no horizontal overflow."""
+    """Issue 15's path: sample, pick, sample again (cards still render and drag), the compare
+    view (wipe, readout) and the uncertainty view, sort, upload two photos with the same name
+    (both captures keep their own photo), a bad photo's error in the status; no "No such comm",
+    no title="null", no horizontal overflow."""
     pytest.importorskip("playwright")
     workdir, jupyter_root = tmp_path / "work", tmp_path / "jupyter"
     workdir.mkdir()
@@ -156,6 +157,24 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             assert not page.locator(".matview-preview3d").is_visible()  # the old capture's preview is gone
             drag_changes_the_cards(page)
             assert "drawing the cards failed" not in lab_tools.log_text(page)
+            page.locator(".matview-card .matview-open").first.click()    # the compare view
+            page.wait_for_selector(".matview-compare img.matview-compare-image", state="visible", timeout=30_000)
+            page.wait_for_function("""() => { const i = document.querySelector('.matview-compare-image');
+                                              return i.complete && i.naturalWidth === 32; }""", timeout=30_000)
+            page.locator(".matview-compare-mode button", has_text="wipe").click()
+            compared = page.locator("img.matview-compare-image")
+            wait_until(lambda: page.locator(".matview-compare-wipe").is_visible(), 20, "the wipe slider")
+            before = compared.evaluate(lab_tools.JS_PIXELS)
+            lab_tools.drag(page, compared, [(0.9, 0.5), (0.2, 0.5), (0.1, 0.5)])
+            wait_until(lambda: compared.evaluate(lab_tools.JS_PIXELS) != before, 20, "the wipe to move")
+            assert "roughness" in page.locator(".matview-compare-readout").inner_text()
+            page.screenshot(path=str(tmp_path / "compare.png"))
+            page.locator(".matview-uncertainty-toggle").click()             # the uncertainty view
+            page.wait_for_function("""() => Array.from(document.querySelectorAll('.matview-uncertainty img'))
+                                      .filter(i => i.complete && i.naturalWidth === 32).length === 4""", timeout=30_000)
+            assert "normals: 0 …" in page.locator(".matview-uncertainty").inner_text()
+            page.screenshot(path=str(tmp_path / "uncertainty.png"), full_page=True)
+            page.locator(".matview-compare-close").click()
             page.locator(".matview-sort button", has_text="by seed").click()
             page.locator(".matview-sort button", has_text="by rank").click()
 

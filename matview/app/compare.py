@@ -144,10 +144,12 @@ class CompareView:
         key = (card.seed, card.version, tuple(state.photos), state.variant, state.camera_distance)
         if self._cache.get("key") != key:
             maps = np.asarray(card.maps, dtype=np.float32)
+            if self._cache.get("size") != maps.shape[-1]:  # a new size: about 512 px on screen to start with
+                self.zoom.value = int(np.clip(round(512 / maps.shape[-1]), 1, self.zoom.max))
             photos = [load_photo(path, maps.shape[-1]) for path in state.photos]
             renders, photo = capture_lighting_renders(torch.from_numpy(maps[None]), photos, state.variant,
                                                       camera_distance=state.camera_distance)
-            self._cache = {"key": key, "maps": maps,
+            self._cache = {"key": key, "maps": maps, "size": maps.shape[-1],
                            "photo": imaging.to_display(photo.permute(1, 2, 0).numpy()),
                            "render": imaging.to_display(renders[0].permute(1, 2, 0).numpy())}
             for name, image in self.map_images.items():

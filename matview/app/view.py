@@ -73,8 +73,12 @@ class Explorer(widgets.VBox):
         super().__init__([widgets.HTML(CSS), self.help_box, self.controls, self.light_box, self.display_box,
                           self.input_box, self.pick_info, self.compare.box, self.uncertainty_box, self.grid,
                           self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in])
-        self.key_events = Event(source=self, watched_events=["keydown"], prevent_default_action=False)
-        self.key_events.on_dom_event(self._key)
+        # Keys only over the cards and the large views: ipyevents takes the focus and every key while
+        # the pointer is over its source, which over the whole explorer swallowed typing in its fields.
+        self.key_events = [Event(source=source, watched_events=["keydown"])
+                           for source in (self.grid, self.compare.box, self.uncertainty_box)]
+        for events in self.key_events:
+            events.on_dom_event(self._key)
         self.add_class("matview-explorer")
         without_tooltips(self)
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
@@ -708,7 +712,8 @@ class Explorer(widgets.VBox):
             self._acks.notify_all()
         self._frames.close()
         self.compare.close()
-        self.key_events.close()
+        for events in self.key_events:
+            events.close()
         for widget in (self._frame_link, self._frame_out, self._frame_in):
             widget.close()
         for link in self._links:
@@ -737,7 +742,7 @@ photo (wipe, difference, the values under the pointer). <b>Uncertainty</b> shows
 <tr><td><kbd>Esc</kbd></td><td>close the compare view; otherwise cancel sampling</td></tr>
 <tr><td><kbd>?</kbd></td><td>this help</td></tr>
 </table>
-Keys reach the explorer while the pointer is over it.
+Keys reach the explorer while the pointer is over the cards, the compare view or the uncertainty maps.
 </div>"""
 
 _DISPLAY_TIPS = {"relit": "the replicates under the shared point light", "diffuse": "diffuse albedo maps",
