@@ -303,3 +303,33 @@ def test_errors_show_by_the_controls_and_stale_things_go(app, tmp_path):
     state.camera_distance = 2.414
     assert app.fov.value == 45.0
     assert "plain sampling" in app.photo_guidance_cost.value
+
+
+def test_the_3d_view_is_live_for_any_card(app):
+    """Issue 15: a live 3D view of any card that follows the shared light and turns with a drag."""
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    seed = state.ordered_cards()[2].seed
+    state.focus = seed
+    app.preview_button.click()                                       # no pick needed
+    wait_for(lambda: bool(app.preview_image.value), timeout=30)
+    assert f"seed {seed}" in app.preview_status.value and app.preview_image.layout.display == ""
+
+    def frame():
+        return np.asarray(Image.open(io.BytesIO(bytes(app.preview_image.value))).convert("RGB"))
+
+    first, count = frame(), app.preview_frames
+    assert first.shape == (240, 320, 3)
+    state.light_azimuth, state.light_elevation = (state.light_azimuth + 120) % 360, 15.0   # follows the light
+    wait_for(lambda: app.preview_frames > count)
+    lit = frame()
+    assert not np.array_equal(lit, first)
+    count = app.preview_frames
+    app._preview_pointer({"type": "mousedown", "relativeX": 100, "relativeY": 100})
+    app._preview_pointer({"type": "mousemove", "buttons": 1, "relativeX": 160, "relativeY": 120})
+    wait_for(lambda: app.preview_frames > count)
+    assert app._preview["camera"][0] == pytest.approx(-90.0 - 30.0 + 360.0) and not np.array_equal(frame(), lit)
+    count = app.preview_frames
+    app.preview_tiles.value = True
+    wait_for(lambda: app.preview_frames > count)

@@ -30,6 +30,8 @@ FRAMES_IN_FLIGHT = 2 * ACK_EVERY  # the browser is never more than ~0.5 s of fra
 ACK_TIMEOUT_S = 0.5
 SLIDER_SYNC_S = 0.2
 DEFAULT_COLUMNS = 5
+PREVIEW_SIZE = (320, 240)
+PREVIEW_CAMERA = (-90.0, 40.0, 3.4)  # azimuth, elevation (degrees), distance: oblique from -y
 CLOSE_DELAY_S = 5.0  # replaced widgets close later: the browser may still send them events
 PICKED_FRAME = np.array([26, 143, 79], dtype=np.uint8)
 
@@ -82,6 +84,10 @@ class Explorer(widgets.VBox):
         self.add_class("matview-explorer")
         without_tooltips(self)
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
+        self._preview = {"seed": None, "renderer": None, "material": None, "camera": list(PREVIEW_CAMERA), "last": None}
+        self.preview_frames = 0
+        self._frames3d = FrameLoop(self._draw3d, fps=fps, on_error=self._frame_error, cleanup=self._release_preview,
+                                   name="matview-frames-3d")
         self._bind()
         self._rebuild_cards()
         self._refresh_stats()
@@ -204,10 +210,14 @@ class Explorer(widgets.VBox):
         self.preview_image = styled(widgets.Image(format="png", layout=widgets.Layout(width="320px", display="none")),
                                      "matview-preview3d")
         self.preview_status = styled(widgets.HTML(), "matview-preview3d-status")
-        self.preview_button = styled(widgets.Button(description="3D preview", icon="cube", disabled=True,
-                                                     tooltip="render the picked material as a displaced 3D surface under the current light"),
+        self.preview_button = styled(widgets.Button(description="3D view", icon="cube", disabled=True,
+                                                     tooltip="the card with the blue outline (or the picked one) as a "
+                                                             "displaced 3D surface under the shared light"),
                                       "matview-preview3d-button")
-        self.preview_box = widgets.VBox([widgets.HBox([self.preview_button, self.preview_status]), self.preview_image])
+        self.preview_tiles = styled(widgets.Checkbox(description="tile 3×3", tooltip="repeat the material 3×3"),
+                                    "matview-preview3d-tiles")
+        self.preview_box = widgets.VBox([widgets.HBox([self.preview_button, self.preview_tiles, self.preview_status]),
+                                         self.preview_image])
         self.stats = styled(widgets.HTML(), "matview-stats")
         self.stats_refresh = styled(widgets.Button(description="Refresh", icon="refresh",
                                                    tooltip="read the session database again"), "matview-stats-refresh")
@@ -248,7 +258,11 @@ class Explorer(widgets.VBox):
         self.sample_button.on_click(lambda _: self._guarded("sampling", s.start_sampling))
         self.cancel_button.on_click(lambda _: s.cancel())
         self.stats_refresh.on_click(lambda _: self._refresh_stats())
-        self.preview_button.on_click(lambda _: self._start_preview3d())
+        self.preview_button.on_click(lambda _: self._start_preview3d(self.state.focus))
+        self.preview_tiles.observe(lambda change: self._frames3d.request(), names="value")
+        self._preview_events = Event(source=self.preview_image, watched_events=["mousemove", "mousedown", "wheel"],
+                                     prevent_default_action=True, throttle_or_debounce="throttle", wait=30)
+        self._preview_events.on_dom_event(self._preview_pointer)
         s.observe(self._rebuild_cards, names="cards")
         s.observe(self._layout_rows, names="sort_order")
         s.observe(self._running_changed, names=["running", "status", "error"])
@@ -432,13 +446,14 @@ class Explorer(widgets.VBox):
         self.preview_button.disabled = self.state.selection is None
         self._refresh_stats()
         if self.state.selection is not None:
-            self._start_preview3d()
-        else:
+            self._start_preview3d(self.state.selection)
+        elif self._preview["seed"] not in [c.seed for c in self.state.cards]:
             self._clear_preview()
 
     def _clear_preview(self) -> None:
         """Hide the 3D preview of a capture that is no longer on screen."""
-        self._preview_generation = getattr(self, "_preview_generation", 0) + 1
+        self._preview["seed"] = None
+        self.preview_button.disabled = not self.state.cards
         self.preview_image.layout.display = "none"
         self.preview_image.value = b""
         self.preview_status.value = ""
@@ -518,6 +533,8 @@ class Explorer(widgets.VBox):
 
     def _redraw(self, change=None) -> None:
         self._frames.request()
+        if self._preview["seed"] is not None:
+            self._frames3d.request()
 
     def _draw(self) -> bool:
         """One frame on the frame thread: wait until the browser has caught up, then upload
@@ -672,33 +689,76 @@ class Explorer(widgets.VBox):
 
     # ---- 3D preview -----------------------------------------------------------------------
 
-    def _start_preview3d(self) -> None:
-        seed = self.state.selection
+    def _start_preview3d(self, seed: int | None = None) -> None:
+        """Show card `seed` (default: the picked or first card) live in 3D: it follows the shared
+        light; dragging on it turns the camera, the wheel moves it nearer or further."""
+        cards = {card.seed: card for card in self.state.cards if card.maps is not None}
+        seed = seed if seed in cards else self.state.selection if self.state.selection in cards else next(iter(cards), None)
         if seed is None:
             return
-        maps, light = self.state.card(seed).maps, self.state.light
-        generation = getattr(self, "_preview_generation", 0)
-        self.preview_button.disabled = True
-        self.preview_status.value = f"rendering seed {seed} in 3D…"
+        self._preview["seed"] = seed
+        self.preview_status.value = (f"seed {seed}, displaced by its integrated normals, under the current light · "
+                                     "drag to turn, wheel to zoom")
+        self._frames3d.request()
 
-        def work():
-            try:
-                from matview.app.preview3d import render_preview
+    def _draw3d(self) -> bool:
+        """One frame of the 3D view on its own thread (its own GL context)."""
+        preview = self._preview
+        seed = preview["seed"]
+        if seed is None:
+            return False
+        try:
+            card = self.state.card(seed)
+        except ValueError:
+            return False
+        if card.maps is None:
+            return False
+        from matview.app.preview3d import surface_heights
+        from matview.gl.surface import SurfaceRenderer, orbit_camera
 
-                image = render_preview(maps, light=light, size=(320, 240))
-                if generation != getattr(self, "_preview_generation", 0) or self.state.selection != seed:
-                    return  # a new Sample or photo came meanwhile
-                with self.preview_image.hold_sync():
-                    self.preview_image.value, self.preview_image.format = imaging.encode(image, "png")
-                self.preview_image.layout.display = ""
-                self.preview_status.value = f"seed {seed}, displaced by its integrated normals, under the current light"
-            except Exception as error:
-                self.preview_status.value = "3D preview failed (see the log)"
-                self.state.log_message(f"3D preview failed: {type(error).__name__}: {error}")
-            finally:
-                self.preview_button.disabled = self.state.selection is None
+        if preview["renderer"] is None:
+            preview["renderer"] = SurfaceRenderer(PREVIEW_SIZE)
+        if preview["material"] != (seed, card.version):
+            preview["renderer"].set_material(card.maps, surface_heights(card.maps))
+            preview["material"] = (seed, card.version)
+        tiles = 3 if self.preview_tiles.value else 1
+        eye = orbit_camera(*preview["camera"])
+        key = (preview["material"], tuple(np.round(self.state.light, 5)), tuple(preview["camera"]), tiles)
+        if key == preview["last"]:
+            return False
+        image = preview["renderer"].render(self.state.light, eye, tiles=tiles)
+        if self._preview["seed"] != seed:
+            return False  # cleared meanwhile
+        with self.preview_image.hold_sync():
+            self.preview_image.value = imaging.encode(image, "png")[0]
+        self.preview_image.layout.display = ""
+        self.preview_button.disabled = False
+        preview["last"] = key
+        self.preview_frames += 1
+        return False
 
-        threading.Thread(target=work, name="matview-preview3d", daemon=True).start()
+    def _preview_pointer(self, event: dict) -> None:
+        camera = self._preview["camera"]
+        if event.get("type") == "wheel":
+            camera[2] = float(np.clip(camera[2] * (1.1 if event.get("deltaY", 0) > 0 else 1 / 1.1), 1.5, 12.0))
+        elif event.get("type") == "mousedown":
+            self._preview["drag"] = (event.get("relativeX", 0), event.get("relativeY", 0))
+            return
+        elif event.get("buttons", 0) & 1 and self._preview.get("drag") is not None:
+            x0, y0 = self._preview["drag"]
+            x, y = event.get("relativeX", 0), event.get("relativeY", 0)
+            self._preview["drag"] = (x, y)
+            camera[0] = (camera[0] - 0.5 * (x - x0)) % 360.0
+            camera[1] = float(np.clip(camera[1] + 0.5 * (y - y0), 5.0, 89.0))
+        else:
+            return
+        self._frames3d.request()
+
+    def _release_preview(self) -> None:
+        renderer = self._preview.get("renderer")
+        self._preview.update(renderer=None, material=None, last=None)
+        if renderer is not None:
+            renderer.close()
 
     # ---- lifetime -------------------------------------------------------------------------
 
@@ -711,6 +771,8 @@ class Explorer(widgets.VBox):
             self._closing = True
             self._acks.notify_all()
         self._frames.close()
+        self._frames3d.close()
+        self._preview_events.close()
         self.compare.close()
         for events in self.key_events:
             events.close()
