@@ -333,3 +333,40 @@ def test_the_3d_view_is_live_for_any_card(app):
     count = app.preview_frames
     app.preview_tiles.value = True
     wait_for(lambda: app.preview_frames > count)
+
+
+def test_environment_lighting_turns_with_the_light(app, tmp_path):
+    """Issue 15: cards under an HDR map, turned by the light's azimuth (drag / Orbit)."""
+    from matview.io import write_image
+
+    sky = np.full((16, 32, 3), 0.05, np.float32)
+    sky[3:6, 0:4] = 40.0                                              # a bright patch at one azimuth
+    path = tmp_path / "patch.exr"
+    write_image(path, sky)
+    state = app.state
+    state.envmap = str(path)
+    state.start_sampling()
+    assert state.wait(10)
+    wait_for(app.images_ready)
+    state.display = "environment"
+    wait_for(lambda: all(row.shown_key[0][0][0] == "environment" for row in app._rows))
+    seed = state.cards[0].seed
+    lit = decode(app, seed).astype(int)
+    state.light_azimuth = (state.light_azimuth + 180.0) % 360.0     # turns the map
+    wait_for(lambda: app._rows[0].shown_key[0][0][2] == round(state.light_azimuth, 3))
+    assert np.abs(decode(app, seed).astype(int) - lit).max() > 3
+
+
+def test_a_uniform_environment_lights_white_lambertian_to_its_radiance(tmp_path):
+    from matview.app.environment import environment_lights
+    from matview.gl import GLRenderer
+    from matview.io import write_image
+
+    path = tmp_path / "grey.exr"
+    write_image(path, np.full((16, 32, 3), 0.25, np.float32))
+    maps = np.zeros((1, 10, 8, 8), np.float32)
+    maps[:, 0:3], maps[:, 6], maps[:, 9] = 1.0, 1.0, 1.0                # white Lambertian, no specular
+    with GLRenderer(8) as renderer:
+        renderer.upload(maps)
+        image = renderer.render_uploaded((0, 0, 3), environment=environment_lights(path, 0.0, count=32), gamma=None)
+    assert image.mean() / 255 == pytest.approx(0.25, rel=0.2)          # 32 importance samples of a uniform sky

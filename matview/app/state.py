@@ -29,7 +29,7 @@ from traitlets import Bool, Dict, Enum, Float, HasTraits, Instance, Int, List, U
 from matview.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, time_factor
 
 VARIANTS = ("colocated", "natural", "flash-no-flash")
-DISPLAY_MODES = ("relit", "diffuse", "specular", "roughness", "normals", "capture")
+DISPLAY_MODES = ("relit", "environment", "diffuse", "specular", "roughness", "normals", "capture")
 DEFAULT_CAMERA_DISTANCE = 2.414
 DEFAULT_SESSION_FILE = "matview-session.sqlite"
 DEFAULT_EXPORT_FOLDER = "matview-exports"
@@ -40,7 +40,7 @@ UPLOAD_FOLDER = "matview-uploads"
 # What the working folder's SETTINGS_FILE keeps across kernel restarts: the one record of the
 # current photo and settings (`matview explore PHOTO` writes the photo there too).
 SAVED_SETTINGS = ("photos", "variant", "camera_distance", "num_seeds", "first_seed", "steps", "resolution",
-                  "photo_guidance", "photo_guidance_iterations", "export_format", "model")
+                  "photo_guidance", "photo_guidance_iterations", "export_format", "model", "envmap")
 
 
 def explorer_wording(message: str) -> str:
@@ -238,6 +238,7 @@ class ExplorerState(HasTraits):
     sort_order = Enum(("rank", "seed"), default_value="rank")
     display = Enum(DISPLAY_MODES, default_value="relit")
     show_input = Bool(False)
+    envmap = Unicode("", help="HDR map of the 'environment' display (turned by light_azimuth); '': the first found")
     selection = Int(None, allow_none=True, help="the picked seed")
     compare_seed = Int(None, allow_none=True, help="the card open in the large compare view")
     compare_mode = Enum(("side by side", "wipe", "difference"), default_value="side by side")

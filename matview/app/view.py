@@ -181,7 +181,18 @@ class Explorer(widgets.VBox):
         self.sort = styled(widgets.ToggleButtons(options=[("by rank", "rank"), ("by seed", "seed")], description="sort",
                                                   tooltips=["lowest render error first", "in seed order"]),
                            "matview-sort")
-        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input])])
+        from matview.app.environment import available_envmaps
+
+        self.envmaps = available_envmaps()
+        if self.envmaps and s.envmap not in self.envmaps.values():
+            s.envmap = next(iter(self.envmaps.values()))
+        self.envmap = styled(widgets.Dropdown(options=[(label, path) for label, path in self.envmaps.items()] or [("none found", "")],
+                                              value=s.envmap if s.envmap in self.envmaps.values() else (
+                                                  next(iter(self.envmaps.values()), "")),
+                                              description="HDR map", layout=widgets.Layout(width="320px"),
+                                              tooltip="the environment of 'environment' (drag or Orbit turns it; "
+                                                      "$MATVIEW_ENVMAPS adds folders)"), "matview-envmap")
+        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input, self.envmap])])
         self.input_image = styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
                                    "matview-input")
         self.input_box = widgets.VBox([widgets.HTML("<b>input photo</b>"), self.input_image],
@@ -237,6 +248,8 @@ class Explorer(widgets.VBox):
                               ("sort_order", self.sort), ("export_format", self.export_format)]:
             self._links.append(widgets.link((s, trait), (widget, "value")))
         self._links.append(widgets.link((s, "show_uncertainty"), (self.uncertainty_toggle, "value")))
+        s.observe(self._envmap_changed, names="envmap")
+        self.envmap.observe(lambda change: setattr(self.state, "envmap", change.new or self.state.envmap), names="value")
         self.help_button.observe(lambda change: setattr(self.help_panel.layout, "display", "" if change.new else "none"),
                                  names="value")
         s.observe(self._uncertainty_changed, names=["show_uncertainty", "status"])
@@ -272,7 +285,7 @@ class Explorer(widgets.VBox):
         s.observe(self._log_changed, names="log")
         s.observe(self._selection_changed, names="selection")
         s.observe(self._redraw, names=["light_azimuth", "light_elevation", "light_distance", "orbit", "display",
-                                       "camera_distance"])
+                                       "camera_distance", "envmap"])
         s.observe(self._input_toggled, names=["show_input", "photos"])
         self._running_changed()
         self._log_changed()
@@ -310,6 +323,15 @@ class Explorer(widgets.VBox):
             self.grid.children = [row.box for row in self._rows]
             self._close_later(old)
         self._redraw()
+
+    def _envmap_changed(self, change=None) -> None:
+        """Show the state's HDR map in the dropdown, adding a map from elsewhere to its choices."""
+        path = self.state.envmap
+        if path and path not in [value for _, value in self.envmap.options]:
+            known = [(label, value) for label, value in self.envmap.options if value]
+            self.envmap.options = [*known, (Path(path).stem, path)]
+        if path:
+            self.envmap.value = path
 
     def _open_compare(self, seed: int) -> None:
         self.state.focus = seed
@@ -549,6 +571,8 @@ class Explorer(widgets.VBox):
         mode = self.state.display
         if mode == "relit":
             light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
+        elif mode == "environment":
+            light_key = (mode, self.state.envmap, round(self.state.light_azimuth, 3), self.state.camera_distance)
         else:  # the maps ignore the light; the capture render depends on the photos and the camera
             light_key = (mode, tuple(self.state.photos), self.state.variant, self.state.camera_distance)
         keys = {view.card.seed: (light_key, view.card.version, view.card.picked) if view.card.maps is not None
@@ -559,8 +583,8 @@ class Explorer(widgets.VBox):
             return self.state.orbit or sliders_behind
         ready = [view.card for view in views if view.card.maps is not None]
         images: dict[int, np.ndarray] = {}
-        if ready and mode == "relit":
-            images = dict(zip([card.seed for card in ready], self._relight(ready)))
+        if ready and mode in ("relit", "environment"):
+            images = dict(zip([card.seed for card in ready], self._relight(ready, environment=mode == "environment")))
         elif ready and mode == "capture":
             images = dict(zip([card.seed for card in ready], self._capture_renders(ready)))
         elif ready:
@@ -649,8 +673,9 @@ class Explorer(widgets.VBox):
             self._frame_state["photo"] = (key, [load_photo(path, size) for path in self.state.photos])
         return self._frame_state["photo"][1]
 
-    def _relight(self, cards: list[ReplicateCard]) -> np.ndarray:
-        """(N, H, W, 3) uint8 renders of the cards' maps under the shared point light (GL)."""
+    def _relight(self, cards: list[ReplicateCard], environment: bool = False) -> np.ndarray:
+        """(N, H, W, 3) uint8 renders of the cards' maps under the shared point light (GL), or
+        under the HDR map `state.envmap` turned by the light's azimuth."""
         stack = np.stack([card.maps for card in cards]).astype(np.float32)
         size = stack.shape[-1]
         frame = self._frame_state
@@ -662,7 +687,14 @@ class Explorer(widgets.VBox):
         if frame["uploaded"] != versions:
             frame["renderer"].upload(stack)
             frame["uploaded"] = versions
-        return np.asarray(frame["renderer"].render_uploaded(self.state.light, camera_distance=distance))
+        lights = None
+        if environment:
+            from matview.app.environment import environment_lights
+
+            if not self.state.envmap:
+                raise ValueError("no HDR map found for the environment display: set $MATVIEW_ENVMAPS to a folder of .exr/.hdr maps")
+            lights = environment_lights(self.state.envmap, self.state.light_azimuth)
+        return np.asarray(frame["renderer"].render_uploaded(self.state.light, camera_distance=distance, environment=lights))
 
     def _release_renderer(self) -> None:
         renderer = self._frame_state.get("renderer")
@@ -807,7 +839,8 @@ photo (wipe, difference, the values under the pointer). <b>Uncertainty</b> shows
 Keys reach the explorer while the pointer is over the cards, the compare view or the uncertainty maps.
 </div>"""
 
-_DISPLAY_TIPS = {"relit": "the replicates under the shared point light", "diffuse": "diffuse albedo maps",
+_DISPLAY_TIPS = {"relit": "the replicates under the shared point light",
+                 "environment": "under the HDR map (drag or Orbit turns it)", "diffuse": "diffuse albedo maps",
                  "specular": "specular albedo maps", "roughness": "roughness maps", "normals": "normal maps",
                  "capture": "re-rendered under the capture lighting, as the ranking compares them with the photo"}
 
@@ -820,7 +853,7 @@ def _framed(tile: np.ndarray, width: int | None = None) -> np.ndarray:
     return framed
 
 
-_DISPLAY_LABELS = {"relit": "relit", "diffuse": "diffuse", "specular": "specular", "roughness": "roughness",
+_DISPLAY_LABELS = {"relit": "relit", "environment": "environment", "diffuse": "diffuse", "specular": "specular", "roughness": "roughness",
                    "normals": "normals", "capture": "as captured"}
 
 

@@ -10,6 +10,12 @@ uniform vec3 light_pos;
 uniform vec3 camera_pos;
 uniform float exposure;
 uniform float inv_gamma;   // 1/gamma, or 0 to keep the output linear
+// Environment lighting: env_count > 0 sums distant lights (unit directions, RGB weights)
+// instead of the point light at light_pos.
+const int MAX_ENV_LIGHTS = 32;
+uniform int env_count;
+uniform vec3 env_directions[MAX_ENV_LIGHTS];
+uniform vec3 env_weights[MAX_ENV_LIGHTS];
 
 out vec4 color;
 
@@ -29,9 +35,16 @@ void main() {
 
     vec3 position = vec3(2.0 * (float(texel.x) + 0.5) / float(size) - 1.0,
                          1.0 - 2.0 * (float(texel.y) + 0.5) / float(size), 0.0);
-    vec3 wi = safe_normalize(light_pos - position);
     vec3 wo = safe_normalize(camera_pos - position);
-    vec3 radiance = clamp(shade_ggx(diffuse, specular, roughness, normal, wi, wo) * exposure, 0.0, 1.0);
+    vec3 shaded = vec3(0.0);
+    if (env_count > 0) {
+        for (int k = 0; k < env_count; ++k) {
+            shaded += shade_ggx(diffuse, specular, roughness, normal, env_directions[k], wo) * env_weights[k];
+        }
+    } else {
+        shaded = shade_ggx(diffuse, specular, roughness, normal, safe_normalize(light_pos - position), wo);
+    }
+    vec3 radiance = clamp(shaded * exposure, 0.0, 1.0);
     if (inv_gamma > 0.0) {
         radiance = pow(radiance, vec3(inv_gamma));
     }

@@ -25,6 +25,7 @@ EGL_HINT = (
 )
 # Largest framebuffer `render` allocates at once, in pixels (64 MiB as RGBA float32).
 MAX_FRAMEBUFFER_PIXELS = 1 << 22
+MAX_ENV_LIGHTS = 32  # as in live.frag.glsl
 
 
 def _shader(name: str) -> str:
@@ -295,10 +296,14 @@ class GLRenderer:
         exposure: float = 1.0,
         gamma: float | None = 2.2,
         as_bytes: bool = False,
+        environment=None,
     ):
         """One frame of the uploaded replicates under `light` (3,): (N, S, S, 3) uint8, top row
         first, gamma-encoded for display by default; with as_bytes, a list of N packed RGB
-        byte strings (S·S·3 each, same row order)."""
+        byte strings (S·S·3 each, same row order). `environment` = (directions (K, 3) unit,
+        weights (K, 3)), K <= MAX_ENV_LIGHTS, lights with the sum of K distant lights instead
+        (`light` is then ignored): Σ_k weight_k · shading(direction_k)."""
+        env = self._environment_uniforms(environment)
         with self._lock:
             self._check_open()
             if self._live is None:
@@ -307,12 +312,31 @@ class GLRenderer:
             with self._ctx:
                 texture.use(location=0)
                 fbo.use()
+                program = self._programs["live"][0]
+                program["env_count"].value = env[0]
+                if env[0]:
+                    program["env_directions"].write(env[1])
+                    program["env_weights"].write(env[2])
                 self._draw("live", light, camera_distance, exposure, gamma, (0, 0, self.size, count * self.size))
                 raw = fbo.read(components=3, dtype="f1")
         if as_bytes:
             stride = self.size * self.size * 3
             return [raw[k * stride : (k + 1) * stride] for k in range(count)]
         return np.frombuffer(raw, dtype=np.uint8).reshape(count, self.size, self.size, 3)
+
+    @staticmethod
+    def _environment_uniforms(environment) -> tuple[int, bytes, bytes]:
+        if environment is None:
+            return 0, b"", b""
+        directions, weights = (np.asarray(a, dtype=np.float32) for a in environment)
+        if directions.ndim != 2 or directions.shape[1] != 3 or weights.shape != directions.shape:
+            raise ValueError(f"environment lights need directions and weights of shape (K, 3), got "
+                             f"{directions.shape} and {weights.shape}")
+        if not 1 <= len(directions) <= MAX_ENV_LIGHTS:
+            raise ValueError(f"1 to {MAX_ENV_LIGHTS} environment lights, got {len(directions)}")
+        directions = directions / np.maximum(np.linalg.norm(directions, axis=1, keepdims=True), 1e-12)
+        pad = np.zeros((MAX_ENV_LIGHTS - len(directions), 3), np.float32)
+        return len(directions), np.concatenate([directions, pad]).tobytes(), np.concatenate([weights, pad]).tobytes()
 
     def _release_live(self) -> None:
         if self._live is not None:
