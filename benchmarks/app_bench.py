@@ -76,6 +76,27 @@ JS_DRAG = """async ({seconds, rate}) => {
   return [m.loads, elapsed, n];
 }"""
 
+JS_DRAG_ON = """async ({selector, seconds, rate}) => {
+  const img = document.querySelector(selector);
+  let loads = 0;
+  const count = (e) => { if (e.target === img) loads += 1; };
+  document.addEventListener('load', count, true);
+  const at = (u, v) => { const r = img.getBoundingClientRect();
+    return {bubbles: true, cancelable: true, buttons: 1, clientX: r.left + u * r.width, clientY: r.top + v * r.height}; };
+  img.dispatchEvent(new MouseEvent('mousedown', at(0.5, 0.5)));
+  const t0 = performance.now(); let n = 0;
+  while (performance.now() - t0 < seconds * 1000) {
+    const phase = (n % 60) / 60;
+    img.dispatchEvent(new MouseEvent('mousemove', at(0.05 + 0.9 * Math.abs(1 - 2 * phase), 0.3 + 0.4 * phase)));
+    n += 1;
+    await new Promise((resolve) => setTimeout(resolve, 1000 / rate));
+  }
+  const elapsed = performance.now() - t0;
+  img.dispatchEvent(new MouseEvent('mouseup', at(0.5, 0.5)));
+  document.removeEventListener('load', count, true);
+  return [loads, elapsed];
+}"""
+
 JS_KERNEL_EXEC = """(code) => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel
   .requestExecute({code, silent: true}).done.then(() => null)"""
 
@@ -110,9 +131,13 @@ def descendants_cpu_seconds() -> float:
     return sum(descendants_cpu_by_process().values())
 
 
-def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, steps: int = 8,
-            drag_seconds: float = 3.0, pointer_rate: float = 60.0, photo: Path | None = None) -> dict:
-    """Run the explorer in chromium and return the measured figures (see the module docstring)."""
+def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 64, steps: int = 8,
+            drag_seconds: float = 3.0, pointer_rate: float = 60.0, photo: Path | None = None,
+            model: str | None = None, views: bool = False) -> dict:
+    """Run the explorer in chromium and return the measured figures (see the module docstring).
+    `model`: a model name or path instead of a fresh `preset` network ("default": capture's
+    default, the embedded model); `views`: also the compare view's wipe and the live 3D view's
+    frame rates while dragging on them."""
     import torch
 
     if str(REPO / "tests") not in sys.path:
@@ -124,12 +149,16 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
         torch.manual_seed(0)
-        model = models.save(models.build(preset, "colocated"), root / f"{preset}-colocated")
+        if model is None:
+            model = models.save(models.build(preset, "colocated"), root / f"{preset}-colocated")
         workdir, jupyter_root = root / "work", root / "jupyter"
         workdir.mkdir()
         jupyter_root.mkdir()
-        env = {"MATVIEW_MODEL": str(model), "MATVIEW_NUM_SEEDS": str(seeds), "MATVIEW_STEPS": str(steps),
-               "MATVIEW_RESOLUTION": str(resolution)}
+        env = {"MATVIEW_NUM_SEEDS": str(seeds), "MATVIEW_STEPS": str(steps)}
+        if str(model) != "default":
+            env["MATVIEW_MODEL"] = str(model)
+        if resolution:
+            env["MATVIEW_RESOLUTION"] = str(resolution)
         with lab_tools.jupyterlab(workdir, jupyter_root, photo=photo, env=env) as lab, \
                 lab_tools.chromium_page(viewport=(1600, 1400)) as page:
             lab_tools.open_and_run_all(page, lab)
@@ -167,7 +196,8 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
                     print(round(by_after[key] - by_before.get(key, 0.0), 2), key, file=sys.stderr)
             pushed, _, waited, drawn = (after - before for after, before in zip(pushed_after, pushed_before))
             figures = {
-                "preset": preset, "seeds": seeds, "resolution": resolution, "steps": steps,
+                "preset": preset if str(model).startswith(folder) else str(model), "seeds": seeds,
+                "resolution": resolution, "steps": steps,
                 "first_preview_s": round(first / 1000.0, 3),
                 "kernel_first_preview_s": kernel_first,
                 "drag_fps": round(loads / strips / (elapsed_ms / 1000.0), 1),
@@ -192,6 +222,26 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int = 64, step
             page.click(".matview-orbit")
             figures["orbit_fps"] = round(loads / strips / (elapsed_ms / 1000.0), 1)
             figures["orbit_cpu_ms_per_frame"] = round(1000 * cpu / max(loads / strips, 1), 1)
+            if views:
+                figures.update(measure_views(page, drag_seconds, pointer_rate))
+    return figures
+
+
+def measure_views(page, seconds: float, rate: float) -> dict:
+    """Frames per second of the compare view (wipe dragged across the large image) and of the
+    live 3D view (camera turned by a drag), as image loads in the browser."""
+    page.locator(".matview-card .matview-open").first.click()
+    page.wait_for_selector(".matview-compare img.matview-compare-image", state="visible", timeout=60_000)
+    page.locator(".matview-compare-mode button", has_text="wipe").click()
+    time.sleep(0.5)
+    loads, elapsed_ms = page.evaluate(JS_DRAG_ON, {"selector": ".matview-compare-image", "seconds": seconds, "rate": rate})
+    figures = {"compare_wipe_fps": round(loads / (elapsed_ms / 1000.0), 1)}
+    page.locator(".matview-compare-close").click()
+    page.locator(".matview-preview3d-button").click()
+    page.wait_for_selector(".matview-preview3d", state="visible", timeout=60_000)
+    time.sleep(0.5)
+    loads, elapsed_ms = page.evaluate(JS_DRAG_ON, {"selector": ".matview-preview3d", "seconds": seconds, "rate": rate})
+    figures["live3d_fps"] = round(loads / (elapsed_ms / 1000.0), 1)
     return figures
 
 
@@ -199,14 +249,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="tiny", help="network preset of the stand-in model (tiny, small)")
     parser.add_argument("--seeds", type=int, default=10, help="replicates, i.e. cards in the grid (default 10)")
-    parser.add_argument("--resolution", type=int, default=64, help="replicate size in pixels (default 64)")
+    parser.add_argument("--resolution", type=int, default=64, help="replicate size in pixels (default 64; 0: the model's own)")
+    parser.add_argument("--model", help="a model name or path instead of a fresh --preset network; 'default': the embedded one")
+    parser.add_argument("--views", action="store_true", help="also the compare view's and the live 3D view's fps")
     parser.add_argument("--steps", type=int, default=8, help="sampler steps (default 8)")
     parser.add_argument("--drag-seconds", type=float, default=3.0, help="how long to drag the light (default 3)")
     parser.add_argument("--pointer-rate", type=float, default=60.0, help="mousemove events per second (default 60)")
     parser.add_argument("--photo", type=Path, help="input photo (default: a shared test photo)")
     args = parser.parse_args(argv)
     print(json.dumps(measure(preset=args.preset, seeds=args.seeds, resolution=args.resolution, steps=args.steps,
-                             drag_seconds=args.drag_seconds, pointer_rate=args.pointer_rate, photo=args.photo), indent=2))
+                             drag_seconds=args.drag_seconds, pointer_rate=args.pointer_rate, photo=args.photo,
+                             model=args.model, views=args.views), indent=2))
     return 0
 
 

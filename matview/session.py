@@ -4,7 +4,9 @@ Layout: a *session* (one sitting of a user) holds *captures*; a capture is one r
 model on one or two input photos (variant, model id, sampler steps, camera distance, photo-guidance
 strength: 0 for the paper's plain sampling) with its
 replicates (seed, render error, rank; rank 1 = lowest render error); a *pick* is the user's
-choice of one replicate of a capture, with a timestamp. A capture may be picked several times.
+choice of one replicate of a capture, with a timestamp. A capture may be picked several times;
+a pick may be withdrawn (un-pick, or replaced by a re-pick): table `unpicks` records when, the
+pick itself stays, and the agreement statistics leave withdrawn picks out.
 
 Input photos are stored inside the database, deduplicated by sha256 (table `inputs`), so the
 file alone reproduces a session and a pick is written in the same transaction as its photo.

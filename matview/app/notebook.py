@@ -19,11 +19,14 @@ compare them relit under a moving point light, and pick the one that matches bes
   estimate at every step, then its render error and rank (1 = closest re-render of the photo).
 * Drag on any card to move the light (the wheel changes its distance), or use the sliders and **Orbit**.
 * **show** switches between the relit replicates, their maps and the re-render under the capture light.
+* **Compare** opens a card large beside the photo (wipe, difference heat map, the values under the pointer);
+  **Uncertainty** shows where the replicates disagree; **3D view** shows any card as a surface you can turn.
 * **Pick** records your choice (with the ranking) in `matview-session.sqlite` in this folder and
-  exports the maps (MatFusion layout + glTF or MaterialX) into `matview-exports/`.
+  exports the maps (MatFusion layout + glTF or MaterialX) into `matview-exports/`, with a download link;
+  **Un-pick** withdraws it (recorded, nothing deleted). **Help** lists the keyboard shortcuts.
 
 Settings may also come from the environment: `MATVIEW_PHOTO`, `MATVIEW_MODEL`, `MATVIEW_NUM_SEEDS`,
-`MATVIEW_STEPS`, `MATVIEW_RESOLUTION`, `MATVIEW_SESSION`, ... (they win over the values below)."""
+`MATVIEW_STEPS`, `MATVIEW_RESOLUTION`, `MATVIEW_SESSION`, ... (they win over the saved ones)."""
 
 APP_CELL = """\
 from matview.app import Explorer, env_settings
