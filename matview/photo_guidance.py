@@ -33,31 +33,14 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
+from matview.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor  # noqa: F401
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_count
 
 Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
 
 SIGMA_DATA = 0.5  # typical spread of model-space maps: where the proximity weight turns over
-DEFAULT_ITERATIONS = 32
-# The strength `matview.capture.capture`, `matview capture` and the explorer use unless told
-# otherwise (0: the paper's plain sampling). One constant, so they cannot disagree.
-DEFAULT_PHOTO_GUIDANCE = 0.0
-# Sampling time with photo guidance relative to plain sampling, by Adam iterations per sampler
-# step (small models on this project's 2-core CPU; module doc, benchmarks/README.md).
-MEASURED_TIME_FACTORS = {0: 1.0, 8: 1.7, 32: 3.0}
-
-
-def time_factor(strength: float, iterations: int = DEFAULT_ITERATIONS) -> float:
-    """About how many times plain sampling's time a capture with photo guidance `strength` and
-    `iterations` takes (1 when the strength is 0): MEASURED_TIME_FACTORS, linear between and
-    beyond its points."""
-    if not strength:
-        return 1.0
-    points = sorted(MEASURED_TIME_FACTORS.items())
-    for (x0, y0), (x1, y1) in zip(points, points[1:]):
-        if iterations <= x1 or (x1, y1) == points[-1]:
-            return y0 + (y1 - y0) * (iterations - x0) / (x1 - x0)
-    raise AssertionError("unreachable")
+# One home for the defaults, shared with the CLI and the explorer (importable without torch).
+DEFAULT_ITERATIONS = DEFAULT_PHOTO_GUIDANCE_ITERATIONS
 
 
 def check_iterations(iterations: int) -> int:

@@ -26,7 +26,7 @@ import traitlets
 from traitlets import Any as AnyTrait
 from traitlets import Bool, Dict, Enum, Float, HasTraits, Instance, Int, List, Unicode
 
-from matview.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, time_factor
+from matview.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor
 
 VARIANTS = ("colocated", "natural", "flash-no-flash")
 DISPLAY_MODES = ("relit", "environment", "diffuse", "specular", "roughness", "normals", "capture")
@@ -226,7 +226,7 @@ class ExplorerState(HasTraits):
     device = Unicode(None, allow_none=True)
     photo_guidance = Float(DEFAULT_PHOTO_GUIDANCE,
                            help="strength of capture's photo-consistency step (0: off; see matview.photo_guidance)")
-    photo_guidance_iterations = Int(DEFAULT_ITERATIONS, help="its Adam iterations per sampler step")
+    photo_guidance_iterations = Int(DEFAULT_PHOTO_GUIDANCE_ITERATIONS, help="its Adam iterations per sampler step")
 
     light_azimuth = Float(45.0)
     light_elevation = Float(60.0)
@@ -299,11 +299,12 @@ class ExplorerState(HasTraits):
         self._session_id: int | None = None
         self._recorded: tuple[Any, int] | None = None  # (CaptureResult, its capture id in the DB)
         self._active_pick: int | None = None  # the pick id `unpick` or a re-pick withdraws
-        self._check_input()
+        if sampler is not None:
+            self._check_input()  # real use checks in the warm-up thread, once matview.capture is imported
         self._save_settings = save_settings
         self.observe(self._settings_changed, names=list(SAVED_SETTINGS))
         self.observe(self._input_changed, names=["photos", "variant"])
-        if sampler is None and not self.error:
+        if sampler is None:
             self.status = "loading the capture pipeline"
             threading.Thread(target=self._warm_up, name="matview-warm-up", daemon=True).start()
 
@@ -463,6 +464,7 @@ class ExplorerState(HasTraits):
             _import_capture()
         except Exception as error:  # sampling will report it again, with its context
             self.log_message(f"loading the capture pipeline failed: {type(error).__name__}: {error}")
+        self._check_input()
         with self._lock:
             if self.status == "loading the capture pipeline":
                 self.status = "ready"

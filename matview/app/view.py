@@ -152,7 +152,8 @@ class Explorer(widgets.VBox):
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
             widgets.HBox([self.model, self.resolution, self.export_format]),
-            widgets.HBox([self.sample_button, self.cancel_button, self.overall, self.time_left, self.status]),
+            styled(widgets.HBox([self.sample_button, self.cancel_button, self.overall, self.time_left, self.status]),
+                   "matview-runbar"),
             self.message,
         ]), "matview-controls")
         self.pick_info = styled(widgets.HTML(), "matview-pick-info")

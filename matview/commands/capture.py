@@ -7,6 +7,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from matview.defaults import DEFAULT_PHOTO_GUIDANCE
+
 DESCRIPTION = """\
 Estimate SVBRDFs (diffuse, specular, roughness, normal maps) of a flat material from a photo
 with a MatFusion-style diffusion model. One replicate is sampled per seed; each is re-rendered
@@ -107,10 +109,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "the paper's setting)")
     parser.add_argument("--null-model", default=None, metavar="NAME|PATH",
                         help="unconditional backbone for --guidance-scale (default: the embedded one)")
-    parser.add_argument("--photo-guidance", type=float, default=None, metavar="S",
+    parser.add_argument("--photo-guidance", type=float, default=DEFAULT_PHOTO_GUIDANCE, metavar="S",
                         help="pull every x0 estimate towards maps that re-render to the photo (strength S, "
-                        "1 recommended; default: matview.photo_guidance.DEFAULT_PHOTO_GUIDANCE, now 0, the "
-                        "model sampled as the paper does, shared with the explorer). Better fits, "
+                        "1 recommended; default %(default)s, matview.defaults.DEFAULT_PHOTO_GUIDANCE, shared with "
+                        "the explorer; 0: the model sampled as the paper does). Better fits, "
                         "about 3x the sampling time on a CPU; see matview.photo_guidance")
     parser.add_argument("--photo-guidance-iterations", type=int, default=None, metavar="N",
                         help="Adam steps of the photo-consistency step per sampler step (default 32; "
@@ -175,6 +177,6 @@ def _capture(capture, args: argparse.Namespace, distance: float):
         guidance_scale=args.guidance_scale,
         null_model=args.null_model,
         precision=args.precision,
-        **({} if args.photo_guidance is None else {"photo_guidance": args.photo_guidance}),
+        photo_guidance=args.photo_guidance,
         photo_guidance_iterations=args.photo_guidance_iterations,
     )
