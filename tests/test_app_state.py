@@ -427,6 +427,8 @@ def test_a_new_sample_or_photo_clears_the_pick(tmp_path, photo):
     state.pick(state.cards[0].seed)
     state.start_sampling()
     assert state.selection is None and not state.last_pick
+    with pytest.raises(ValueError, match="nothing is picked"):        # the old capture's pick stands
+        state.unpick()
     assert state.wait(20)
     state.pick(state.cards[1].seed)
     state.photos = [str(write_png(tmp_path / "next.png", 4))]

@@ -330,6 +330,7 @@ class ExplorerState(HasTraits):
             self.last_pick = {}
             self.cards = []
             self.compare_seed = self.focus = None
+            self._active_pick = None  # the pick of the old input stands; the next one is for the new input
         self._check_input()
 
     def _check_input(self) -> bool:
@@ -544,6 +545,7 @@ class ExplorerState(HasTraits):
             self.result = None
             self.selection = None
             self.last_pick = {}
+            self._active_pick = None
             self.first_preview_seconds = None
             self.overall_progress, self.seconds_left = 0.0, None
             self.cards = [ReplicateCard(seed=seed, steps=steps) for seed in seeds]
