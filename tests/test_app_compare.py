@@ -67,6 +67,11 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         assert state.compare_seed == state.focus and state.focus != seed
         app._key({"type": "keydown", "key": "Escape"})
         assert state.compare_seed is None and app.compare.box.layout.display == "none"
+        row = app._rows[0]                                              # a double click on a tile opens it too
+        row._pointer({"type": "dblclick", "relativeX": 8 * 2 + 1, "relativeY": 3, "boundingRectWidth": 8 * 3,
+                      "boundingRectHeight": 8}, app._pointer)
+        assert state.compare_seed == row.seeds[2]
+        app._key({"type": "keydown", "key": "Escape"})
         app._key({"type": "keydown", "key": "p"})
         assert state.selection == state.focus
         assert "matview-focused" in app._card_views[state.focus].box._dom_classes

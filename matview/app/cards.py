@@ -134,10 +134,12 @@ class CardView:
 class CardRow:
     """A row of cards: one strip image (tile k shows card k) above the cards' controls. Drags
     and wheel turns on the strip call `on_pointer(event, card_index, u, v)` with (u, v) in
-    [0, 1]² of that card's tile (top-left origin)."""
+    [0, 1]² of that card's tile (top-left origin); a double click calls `on_open(seed)`."""
 
-    def __init__(self, cards: list[CardView], on_pointer: Callable[[dict, int, float, float], None]):
+    def __init__(self, cards: list[CardView], on_pointer: Callable[[dict, int, float, float], None],
+                 on_open: Callable[[int], None] | None = None):
         self.cards = cards
+        self._on_open = on_open
         width = CARD_PIXELS * len(cards)
         self.image = styled(widgets.Image(format="url", value=b"",
                                           layout=widgets.Layout(width=f"{width}px", height=f"{CARD_PIXELS}px", margin="0")),
@@ -147,7 +149,7 @@ class CardRow:
                           "matview-row")
         self.drag = Event(source=self.image, watched_events=["mousemove", "wheel"], prevent_default_action=True,
                           throttle_or_debounce="throttle", wait=POINTER_THROTTLE_MS)
-        self.press = Event(source=self.image, watched_events=["mousedown"], prevent_default_action=True)
+        self.press = Event(source=self.image, watched_events=["mousedown", "dblclick"], prevent_default_action=True)
         self.drag.on_dom_event(lambda event: self._pointer(event, on_pointer))
         self.press.on_dom_event(lambda event: self._pointer(event, on_pointer))
         self.shown_key: Any = None
@@ -162,6 +164,10 @@ class CardRow:
         x = float(np.clip(event.get("relativeX", 0) / width, 0.0, 1.0 - 1e-9)) * len(self.cards)
         index = int(x)
         v = float(np.clip(event.get("relativeY", 0) / height, 0.0, 1.0))
+        if event.get("type") == "dblclick":
+            if self._on_open is not None:
+                self._on_open(self.seeds[index])
+            return
         on_pointer(event, index, x - index, v)
 
     def show(self, tiles: list[np.ndarray], key: Any) -> None:

@@ -319,7 +319,7 @@ class Explorer(widgets.VBox):
             if not force and [row.seeds for row in self._rows] == layout:
                 return
             old = self._rows
-            self._rows = [CardRow(ordered[i:i + self.columns], self._pointer)
+            self._rows = [CardRow(ordered[i:i + self.columns], self._pointer, self._open_compare)
                           for i in range(0, len(ordered), self.columns)]
             self.grid.children = [row.box for row in self._rows]
             self._close_later(old)
