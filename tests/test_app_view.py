@@ -370,3 +370,8 @@ def test_a_uniform_environment_lights_white_lambertian_to_its_radiance(tmp_path)
         renderer.upload(maps)
         image = renderer.render_uploaded((0, 0, 3), environment=environment_lights(path, 0.0, count=32), gamma=None)
     assert image.mean() / 255 == pytest.approx(0.25, rel=0.2)          # 32 importance samples of a uniform sky
+    with GLRenderer(8) as renderer:                                    # the auto exposure: white at white_level
+        renderer.upload(maps)
+        image = renderer.render_uploaded((0, 0, 3), environment=environment_lights(path, 0.0, 32, white_level=0.6),
+                                         gamma=None)
+    assert image.mean() / 255 == pytest.approx(0.6, abs=0.01)

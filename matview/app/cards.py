@@ -43,7 +43,6 @@ img.matview-card-image {{ image-rendering: pixelated; cursor: crosshair; user-se
   -webkit-user-drag: none; margin: 0; display: block; max-width: 100%; height: auto !important; }}
 .matview-error-bar {{ height: 4px; background: #c77; }}
 .matview-rows {{ gap: 8px; }}
-.matview-runbar {{ position: sticky; top: 0; z-index: 5; background: var(--jp-layout-color0, #fff); }}
 .matview-message {{ color: #b00; font-weight: bold; }}
 .matview-log textarea {{ font-family: monospace; font-size: 11px; }}
 </style>

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+WHITE_LEVEL = 0.6  # linear luminance of a white Lambertian card under the explorer's environment
 ENV_LIGHTS = 16  # 10 cards of 192² turn at ~6 fps on the 2-core test machine (a point light: ~30)
 
 
@@ -50,11 +51,18 @@ def _samples(path: str, count: int, seed: int = 0):
     return directions.double().numpy(), weights.double().numpy()
 
 
-def environment_lights(path: str | os.PathLike, rotation_degrees: float = 0.0, count: int = ENV_LIGHTS):
+def environment_lights(path: str | os.PathLike, rotation_degrees: float = 0.0, count: int = ENV_LIGHTS, *,
+                       white_level: float | None = None):
     """(directions (K, 3), weights (K, 3)): distant lights standing for the map at `path` turned
     by `rotation_degrees` about the normal (counter-clockwise seen from above), for
-    `GLRenderer.render_uploaded(..., environment=...)`."""
+    `GLRenderer.render_uploaded(..., environment=...)`. `white_level`: scale the map so that a
+    white Lambertian plane renders to this luminance (an auto exposure; HDR maps differ by
+    orders of magnitude); None keeps the map's radiance."""
     directions, weights = _samples(str(path), int(count))
+    if white_level is not None:
+        luminance = weights @ np.array([0.2126, 0.7152, 0.0722])
+        white = float((luminance * np.clip(directions[:, 2], 0.0, None)).sum())
+        weights = weights * (white_level / white if white > 0 else 1.0)
     angle = math.radians(rotation_degrees)
     c, s = math.cos(angle), math.sin(angle)
     turned = directions @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])

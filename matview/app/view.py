@@ -73,7 +73,7 @@ class Explorer(widgets.VBox):
         self._build()
         self.compare = CompareView(self.state)
         super().__init__([widgets.HTML(CSS), self.help_box, self.controls, self.light_box, self.display_box,
-                          self.input_box, self.pick_info, self.compare.box, self.uncertainty_box, self.grid,
+                          self.input_box, self.pick_info, self.compare.box, self.uncertainty_box, self.runbar, self.grid,
                           self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in])
         # Keys only over the cards and the large views: ipyevents takes the focus and every key while
         # the pointer is over its source, which over the whole explorer swallowed typing in its fields.
@@ -152,11 +152,12 @@ class Explorer(widgets.VBox):
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
             widgets.HBox([self.model, self.resolution, self.export_format]),
-            styled(widgets.HBox([self.sample_button, self.cancel_button, self.overall, self.time_left, self.status]),
-                   "matview-runbar"),
             self.message,
         ]), "matview-controls")
         self.pick_info = styled(widgets.HTML(), "matview-pick-info")
+        # Right above the cards, where one watches the run: Sample, Cancel, overall progress, status.
+        self.runbar = styled(widgets.HBox([self.sample_button, self.cancel_button, self.overall, self.time_left,
+                                           self.status]), "matview-runbar")
 
         slider = dict(continuous_update=True, readout_format=".1f", layout=widgets.Layout(width="320px"))
         self.azimuth = styled(widgets.FloatSlider(min=0.0, max=360.0, step=1.0, description="azimuth °", **slider),
@@ -690,11 +691,11 @@ class Explorer(widgets.VBox):
             frame["uploaded"] = versions
         lights = None
         if environment:
-            from matview.app.environment import environment_lights
+            from matview.app.environment import WHITE_LEVEL, environment_lights
 
             if not self.state.envmap:
                 raise ValueError("no HDR map found for the environment display: set $MATVIEW_ENVMAPS to a folder of .exr/.hdr maps")
-            lights = environment_lights(self.state.envmap, self.state.light_azimuth)
+            lights = environment_lights(self.state.envmap, self.state.light_azimuth, white_level=WHITE_LEVEL)
         return np.asarray(frame["renderer"].render_uploaded(self.state.light, camera_distance=distance, environment=lights))
 
     def _release_renderer(self) -> None:
