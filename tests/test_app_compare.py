@@ -51,6 +51,9 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         app._card_views[seed].open_button.click()
         assert state.compare_seed == seed and app.compare.box.layout.display == ""
         assert f"seed {seed}" in app.compare.title.value
+        before = bytes(app.compare.main_image.value)
+        state.card(seed).set_maps(state.card(seed).maps * 0.5)            # a new estimate: the large view follows
+        assert bytes(app.compare.main_image.value) != before
         photo_shown, render_shown = png(app.compare.photo_image.value), png(app.compare.main_image.value)
         assert photo_shown.shape == render_shown.shape == (8, 8, 3)
         state.compare_mode = "wipe"

@@ -407,6 +407,8 @@ class Explorer(widgets.VBox):
         return labels.get(card.seed, ""), (card.render_error - min(errors)) / (max(errors) - min(errors))
 
     def _card_changed(self, change) -> None:
+        if change.owner.seed == self.state.compare_seed:
+            self.compare.update()  # the large view follows the live estimate too
         if change.name == "rank":
             self._layout_rows()
             with self._views_lock:
