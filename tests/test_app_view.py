@@ -251,8 +251,9 @@ def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
     data = (tmp_path / "flash.png").read_bytes()
     app.upload.value = ({"name": "phone shot.png", "type": "image/png", "size": len(data), "content": memoryview(data),
                          "last_modified": datetime.datetime.now(datetime.timezone.utc)},)
-    uploaded = tmp_path / "matview-uploads" / "phone shot.png"
-    assert state.photos == [str(uploaded)] and uploaded.read_bytes() == data
+    (uploaded,) = (tmp_path / "matview-uploads").iterdir()
+    assert uploaded.name.endswith("-phone_shot.png") and uploaded.read_bytes() == data
+    assert state.photos == [str(uploaded)]
     assert app.photo_path.value == str(uploaded)
     app.show_input.value = True
     assert state.show_input and app.input_box.layout.display == ""
@@ -270,3 +271,107 @@ def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
     preview = np.asarray(Image.open(io.BytesIO(bytes(app.preview_image.value))).convert("RGB"))
     assert preview.shape == (240, 320, 3) and app.preview_image.layout.display == ""
     assert "under the current light" in app.preview_status.value
+
+
+def test_pick_is_unmistakable_and_can_be_undone(app):
+    """Issue 15 defect 7: a green frame on the tile, a badge, where the export went, Un-pick."""
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    wait_for(app.images_ready)
+    seed = state.ordered_cards()[0].seed
+    view = app._card_views[seed]
+    view.pick_button.click()
+    assert state.selection == seed and view.pick_button.description == "Un-pick" and "✓ picked" in view.label.value
+    assert state.last_pick["folder"] in app.pick_info.value and "download" in app.pick_info.value
+    wait_for(lambda: (app.shown_tile(seed)[0, 0] == [26, 143, 79]).all())   # framed in green
+    view.pick_button.click()                                               # un-pick
+    assert state.selection is None and view.pick_button.description == "Pick" and app.pick_info.value == ""
+    wait_for(lambda: not (app.shown_tile(seed)[0, 0] == [26, 143, 79]).all())
+
+
+def test_errors_show_by_the_controls_and_stale_things_go(app, tmp_path):
+    """Issue 15 defects 3-5: the error by the controls and in the status; no stale preview; fov rounded."""
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    app._card_views[state.cards[0].seed].pick_button.click()
+    wait_for(lambda: bool(app.preview_image.value), timeout=60)
+    app.photo_path.value = str(tmp_path / "nothing-here.png")
+    assert "nothing-here.png: no such file" in app.message.value and "error:" in app.status.value
+    assert app.preview_image.value == b"" and app.preview_image.layout.display == "none" and not app._rows
+    state.camera_distance = 2.414
+    assert app.fov.value == 45.0
+    assert "plain sampling" in app.photo_guidance_cost.value
+
+
+def test_the_3d_view_is_live_for_any_card(app):
+    """Issue 15: a live 3D view of any card that follows the shared light and turns with a drag."""
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    seed = state.ordered_cards()[2].seed
+    state.focus = seed
+    app.preview_button.click()                                       # no pick needed
+    wait_for(lambda: bool(app.preview_image.value), timeout=30)
+    assert f"seed {seed}" in app.preview_status.value and app.preview_image.layout.display == ""
+
+    def frame():
+        return np.asarray(Image.open(io.BytesIO(bytes(app.preview_image.value))).convert("RGB"))
+
+    first, count = frame(), app.preview_frames
+    assert first.shape == (240, 320, 3)
+    state.light_azimuth, state.light_elevation = (state.light_azimuth + 120) % 360, 15.0   # follows the light
+    wait_for(lambda: app.preview_frames > count)
+    lit = frame()
+    assert not np.array_equal(lit, first)
+    count = app.preview_frames
+    app._preview_pointer({"type": "mousedown", "relativeX": 100, "relativeY": 100})
+    app._preview_pointer({"type": "mousemove", "buttons": 1, "relativeX": 160, "relativeY": 120})
+    wait_for(lambda: app.preview_frames > count)
+    assert app._preview["camera"][0] == pytest.approx(-90.0 - 30.0 + 360.0) and not np.array_equal(frame(), lit)
+    count = app.preview_frames
+    app.preview_tiles.value = True
+    wait_for(lambda: app.preview_frames > count)
+
+
+def test_environment_lighting_turns_with_the_light(app, tmp_path):
+    """Issue 15: cards under an HDR map, turned by the light's azimuth (drag / Orbit)."""
+    from matview.io import write_image
+
+    sky = np.full((16, 32, 3), 0.05, np.float32)
+    sky[3:6, 0:4] = 40.0                                              # a bright patch at one azimuth
+    path = tmp_path / "patch.exr"
+    write_image(path, sky)
+    state = app.state
+    state.envmap = str(path)
+    state.start_sampling()
+    assert state.wait(10)
+    wait_for(app.images_ready)
+    state.display = "environment"
+    wait_for(lambda: all(row.shown_key[0][0][0] == "environment" for row in app._rows))
+    seed = state.cards[0].seed
+    lit = decode(app, seed).astype(int)
+    state.light_azimuth = (state.light_azimuth + 180.0) % 360.0     # turns the map
+    wait_for(lambda: app._rows[0].shown_key[0][0][2] == round(state.light_azimuth, 3))
+    assert np.abs(decode(app, seed).astype(int) - lit).max() > 3
+
+
+def test_a_uniform_environment_lights_white_lambertian_to_its_radiance(tmp_path):
+    from matview.app.environment import environment_lights
+    from matview.gl import GLRenderer
+    from matview.io import write_image
+
+    path = tmp_path / "grey.exr"
+    write_image(path, np.full((16, 32, 3), 0.25, np.float32))
+    maps = np.zeros((1, 10, 8, 8), np.float32)
+    maps[:, 0:3], maps[:, 6], maps[:, 9] = 1.0, 1.0, 1.0                # white Lambertian, no specular
+    with GLRenderer(8) as renderer:
+        renderer.upload(maps)
+        image = renderer.render_uploaded((0, 0, 3), environment=environment_lights(path, 0.0, count=32), gamma=None)
+    assert image.mean() / 255 == pytest.approx(0.25, rel=0.2)          # 32 importance samples of a uniform sky
+    with GLRenderer(8) as renderer:                                    # the auto exposure: white at white_level
+        renderer.upload(maps)
+        image = renderer.render_uploaded((0, 0, 3), environment=environment_lights(path, 0.0, 32, white_level=0.6),
+                                         gamma=None)
+    assert image.mean() / 255 == pytest.approx(0.6, abs=0.01)

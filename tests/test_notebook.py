@@ -45,10 +45,24 @@ def tiny_model(tmp_path_factory) -> Path:
 
 
 def test_the_shipped_notebook_is_the_builders_output():
-    assert (REPO / "notebooks" / "explorer.ipynb").read_text(encoding="utf-8") == notebook_text(None)
-    notebook = build_notebook("/some/photo.png")
-    source = "".join(notebook["cells"][1]["source"])
-    assert "PHOTO = '/some/photo.png'" in source and "Explorer(**env_settings(photo=PHOTO, model=MODEL))" in source
+    assert (REPO / "notebooks" / "explorer.ipynb").read_text(encoding="utf-8") == notebook_text()
+    source = "".join(build_notebook()["cells"][1]["source"])
+    assert "PHOTO =" not in source and "matview-explorer.json" in source and "Explorer(**env_settings())" in source
+
+
+def test_an_unchanged_legacy_copy_is_replaced_and_an_edited_one_kept(tmp_path):
+    from matview.app.notebook import LEGACY_APP_CELL, is_legacy_copy
+
+    legacy = build_notebook()
+    legacy["cells"][1]["source"] = LEGACY_APP_CELL.format(photo="'/old/photo.jpg'").splitlines(keepends=True)
+    path = tmp_path / "explorer.ipynb"
+    path.write_text(json.dumps(legacy))
+    assert is_legacy_copy(path)
+    legacy["cells"][1]["source"].append("\nprint('my edit')")
+    path.write_text(json.dumps(legacy))
+    assert not is_legacy_copy(path)
+    write_notebook(path)
+    assert not is_legacy_copy(path) and path.read_text() == notebook_text()
 
 
 def test_the_notebook_runs_headless_and_records_a_pick(tmp_path, tiny_model, monkeypatch):
@@ -63,7 +77,7 @@ def test_the_notebook_runs_headless_and_records_a_pick(tmp_path, tiny_model, mon
     monkeypatch.setenv("MATVIEW_RESOLUTION", "32")
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("IPYTHONDIR", str(tmp_path / "ipython"))
-    path = write_notebook(tmp_path / "explorer.ipynb")          # photo preset None: the demo photo
+    path = write_notebook(tmp_path / "explorer.ipynb")          # no saved settings: the demo photo
     notebook = nbformat.read(path, as_version=4)
     notebook.cells.append(nbformat.v4.new_code_cell(DRIVE_CELL))
     client = NotebookClient(notebook, timeout=180, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
@@ -82,11 +96,12 @@ def test_the_notebook_runs_headless_and_records_a_pick(tmp_path, tiny_model, mon
 
     demo = REPO / "matview" / "samples" / "flash.png"
     assert sha == hashlib.sha256(demo.read_bytes()).hexdigest()
-    exported = list((tmp_path / "matview-exports").iterdir())
+    exported = [path for path in (tmp_path / "matview-exports").iterdir() if path.is_dir()]
     assert len(exported) == 1 and (exported[0] / "diffuse.png").is_file()
+    assert exported[0].with_name(exported[0].name + ".zip").is_file()      # for the download link
 
 
-def test_explore_writes_the_notebook_copy_with_the_photo_preset(tmp_path, capsys):
+def test_explore_writes_the_notebook_copy_and_saves_the_photo(tmp_path, capsys):
     from matview.cli import main
 
     assert main(["explore", str(PHOTO), "--dir", str(tmp_path), "--port", "8899", "--no-browser", "--print-command",
@@ -96,9 +111,12 @@ def test_explore_writes_the_notebook_copy_with_the_photo_preset(tmp_path, capsys
     assert "--ServerApp.port=8899" in command and "--no-browser" in command
     assert "--LabApp.expose_app_in_browser=True" in command and command[-1] == str(tmp_path / "explorer.ipynb")
     copy = json.loads((tmp_path / "explorer.ipynb").read_text())
-    assert f"PHOTO = {str(PHOTO.resolve())!r}" in "".join(copy["cells"][1]["source"])
+    assert "Explorer(**env_settings())" in "".join(copy["cells"][1]["source"])
+    saved = json.loads((tmp_path / "matview-explorer.json").read_text())
+    assert saved["photos"] == [str(PHOTO.resolve())]
     (tmp_path / "explorer.ipynb").write_text(json.dumps({**copy, "metadata": {**copy["metadata"], "mine": 1}}))
     assert main(["explore", "--dir", str(tmp_path), "--print-command"]) == 0      # an existing copy is kept
     assert json.loads((tmp_path / "explorer.ipynb").read_text())["metadata"]["mine"] == 1
     assert main(["explore", str(tmp_path / "nope.png"), "--dir", str(tmp_path), "--print-command"]) == 1
-    assert "photo not found" in capsys.readouterr().err
+    assert "nope.png: no such file" in capsys.readouterr().err
+    assert json.loads((tmp_path / "matview-explorer.json").read_text())["photos"] == [str(PHOTO.resolve())]

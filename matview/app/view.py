@@ -9,6 +9,7 @@ class (matview-sample, matview-cancel, matview-card, matview-card-image, matview
 
 from __future__ import annotations
 
+import html
 import threading
 import time
 from pathlib import Path
@@ -16,9 +17,11 @@ from typing import Any, Callable
 
 import ipywidgets as widgets
 import numpy as np
+from ipyevents import Event
 
 from matview.app import imaging
-from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled
+from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled, without_tooltips
+from matview.app.compare import CompareView
 from matview.app.frames import FrameLoop
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
 
@@ -27,7 +30,10 @@ FRAMES_IN_FLIGHT = 2 * ACK_EVERY  # the browser is never more than ~0.5 s of fra
 ACK_TIMEOUT_S = 0.5
 SLIDER_SYNC_S = 0.2
 DEFAULT_COLUMNS = 5
-UPLOAD_FOLDER = "matview-uploads"
+PREVIEW_SIZE = (320, 240)
+PREVIEW_CAMERA = (-90.0, 40.0, 3.4)  # azimuth, elevation (degrees), distance: oblique from -y
+CLOSE_DELAY_S = 5.0  # replaced widgets close later: the browser may still send them events
+PICKED_FRAME = np.array([26, 143, 79], dtype=np.uint8)
 
 
 class Explorer(widgets.VBox):
@@ -65,10 +71,23 @@ class Explorer(widgets.VBox):
         self._frame_link = widgets.jsdlink((self._frame_out, "value"), (self._frame_in, "value"))
         self._frame_in.observe(self._frame_acked, names="value")
         self._build()
-        super().__init__([widgets.HTML(CSS), self.controls, self.light_box, self.display_box, self.input_box,
-                          self.grid, self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in])
+        self.compare = CompareView(self.state)
+        super().__init__([widgets.HTML(CSS), self.help_box, self.controls, self.light_box, self.display_box,
+                          self.input_box, self.pick_info, self.compare.box, self.uncertainty_box, self.runbar, self.grid,
+                          self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in])
+        # Keys only over the cards and the large views: ipyevents takes the focus and every key while
+        # the pointer is over its source, which over the whole explorer swallowed typing in its fields.
+        self.key_events = [Event(source=source, watched_events=["keydown"])
+                           for source in (self.grid, self.compare.box, self.uncertainty_box)]
+        for events in self.key_events:
+            events.on_dom_event(self._key)
         self.add_class("matview-explorer")
+        without_tooltips(self)
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
+        self._preview = {"seed": None, "renderer": None, "material": None, "camera": list(PREVIEW_CAMERA), "last": None}
+        self.preview_frames = 0
+        self._frames3d = FrameLoop(self._draw3d, fps=fps, on_error=self._frame_error, cleanup=self._release_preview,
+                                   name="matview-frames-3d")
         self._bind()
         self._rebuild_cards()
         self._refresh_stats()
@@ -78,48 +97,67 @@ class Explorer(widgets.VBox):
     def _build(self) -> None:
         s = self.state
         narrow = widgets.Layout(width="190px")
+        wide = widgets.Layout(width="auto", flex="1 1 auto", min_width="200px", max_width="720px")
         self.photo_path = styled(widgets.Text(value=s.photos[0] if s.photos else "", description="photo",
-                                               placeholder="path to a photo", layout=widgets.Layout(width="420px")),
+                                               placeholder="path to a photo", layout=wide, continuous_update=False,
+                                               tooltip=s.photos[0] if s.photos else "path to a photo"),
                                   "matview-photo")
         self.photo_path2 = styled(widgets.Text(value=s.photos[1] if len(s.photos) > 1 else "", description="no-flash",
-                                                placeholder="second photo (flash/no-flash)",
-                                                layout=widgets.Layout(width="420px")), "matview-photo2")
-        self.upload = styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo"),
-                              "matview-upload")
-        self.variant = styled(widgets.Dropdown(options=list(VARIANTS), description="variant", layout=narrow),
-                               "matview-variant")
+                                                placeholder="second photo (flash/no-flash)", layout=wide,
+                                                continuous_update=False,
+                                                tooltip="the no-flash photo of a flash/no-flash pair"), "matview-photo2")
+        self.upload = styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo",
+                                                tooltip="upload one photo (two for flash/no-flash)"), "matview-upload")
+        self.variant = styled(widgets.Dropdown(options=list(VARIANTS), description="variant", layout=narrow,
+                                               tooltip="how the photo was lit"), "matview-variant")
         self.camera_distance = styled(widgets.BoundedFloatText(min=1.01, max=100.0, step=0.1, description="camera d",
-                                                                layout=narrow), "matview-camera-distance")
-        self.fov = styled(widgets.BoundedFloatText(min=1.0, max=89.9, step=1.0, description="fov °", layout=narrow),
-                           "matview-fov")
-        self.num_seeds = styled(widgets.BoundedIntText(min=1, max=64, description="seeds", layout=narrow),
-                                 "matview-num-seeds")
-        self.first_seed = styled(widgets.IntText(description="first seed", layout=narrow), "matview-first-seed")
-        self.steps = styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow), "matview-steps")
+                                                                layout=narrow, tooltip="camera distance (the material spans [-1, 1])"),
+                                      "matview-camera-distance")
+        self.fov = styled(widgets.BoundedFloatText(min=1.0, max=89.9, step=1.0, description="fov °", layout=narrow,
+                                                   tooltip="the camera's field of view"), "matview-fov")
+        self.num_seeds = styled(widgets.BoundedIntText(min=1, max=64, description="seeds", layout=narrow,
+                                                       tooltip="replicates to sample, one per seed"), "matview-num-seeds")
+        self.first_seed = styled(widgets.IntText(description="first seed", layout=narrow, tooltip="seed of the first replicate"),
+                                 "matview-first-seed")
+        self.steps = styled(widgets.BoundedIntText(min=1, max=1000, description="steps", layout=narrow,
+                                                   tooltip="sampler steps"), "matview-steps")
         self.photo_guidance = styled(widgets.BoundedFloatText(
             min=0.0, max=100.0, step=0.5, description="photo fit", layout=narrow,
             tooltip="photo-consistency guidance: 0 samples as the paper does; 1 pulls every step's "
                     "estimate towards re-rendering the photo (sharper, truer colours, ~3x the time)"),
             "matview-photo-guidance")
-        self.model = styled(widgets.Text(description="model", placeholder="default", layout=widgets.Layout(width="420px")),
-                             "matview-model")
+        self.photo_guidance_cost = styled(widgets.HTML(), "matview-photo-guidance-cost")
+        self.model = styled(widgets.Text(description="model", placeholder="default", layout=wide,
+                                         tooltip="a model name or checkpoint folder; empty: the default model"),
+                            "matview-model")
         self.resolution = styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
                                                          tooltip="replicate size; 0: the model's own", layout=narrow),
                                   "matview-resolution")
         self.export_format = styled(widgets.Dropdown(options=[("glTF 2.0", "gltf"), ("MaterialX", "materialx")],
-                                                      description="export", layout=narrow), "matview-export-format")
+                                                      description="export", layout=narrow,
+                                                      tooltip="what a pick exports besides the map images"),
+                                    "matview-export-format")
         self.sample_button = styled(widgets.Button(description="Sample", button_style="primary", icon="play",
                                                     tooltip="sample the replicates (one per seed)"), "matview-sample")
         self.cancel_button = styled(widgets.Button(description="Cancel", button_style="warning", icon="stop",
-                                                    disabled=True), "matview-cancel")
+                                                    disabled=True, tooltip="stop after the current step (Esc)"),
+                                    "matview-cancel")
         self.status = styled(widgets.HTML(), "matview-status")
+        self.message = styled(widgets.HTML(), "matview-message")
+        self.overall = styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width="240px")),
+                              "matview-overall-progress")
+        self.time_left = styled(widgets.HTML(), "matview-time-left")
         self.controls = styled(widgets.VBox([
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
-            widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance]),
+            widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
             widgets.HBox([self.model, self.resolution, self.export_format]),
-            widgets.HBox([self.sample_button, self.cancel_button, self.status]),
+            self.message,
         ]), "matview-controls")
+        self.pick_info = styled(widgets.HTML(), "matview-pick-info")
+        # Right above the cards, where one watches the run: Sample, Cancel, overall progress, status.
+        self.runbar = styled(widgets.HBox([self.sample_button, self.cancel_button, self.overall, self.time_left,
+                                           self.status]), "matview-runbar")
 
         slider = dict(continuous_update=True, readout_format=".1f", layout=widgets.Layout(width="320px"))
         self.azimuth = styled(widgets.FloatSlider(min=0.0, max=360.0, step=1.0, description="azimuth °", **slider),
@@ -130,30 +168,72 @@ class Explorer(widgets.VBox):
                                                           **slider), "matview-light-distance")
         self.orbit = styled(widgets.ToggleButton(description="Orbit", icon="refresh",
                                                   tooltip="animate the light around the material"), "matview-orbit")
+        for slider_widget, tip in ((self.azimuth, "light direction around the material (or drag on a card)"),
+                                   (self.elevation, "light height above the material plane"),
+                                   (self.light_distance, "light distance (or the wheel on a card)")):
+            slider_widget.tooltip = tip
         self.light_box = styled(widgets.HBox([self.azimuth, self.elevation, self.light_distance, self.orbit]),
                                  "matview-light")
 
         self.display = styled(widgets.ToggleButtons(options=[(_DISPLAY_LABELS[m], m) for m in DISPLAY_MODES],
-                                                     description="show"), "matview-display")
-        self.show_input = styled(widgets.Checkbox(description="input photo"), "matview-show-input")
-        self.sort = styled(widgets.ToggleButtons(options=[("by rank", "rank"), ("by seed", "seed")],
-                                                  description="sort"), "matview-sort")
-        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input])])
+                                                     description="show", tooltips=[_DISPLAY_TIPS[m] for m in DISPLAY_MODES]),
+                              "matview-display")
+        self.show_input = styled(widgets.Checkbox(description="input photo", tooltip="show the input photo"),
+                                 "matview-show-input")
+        self.sort = styled(widgets.ToggleButtons(options=[("by rank", "rank"), ("by seed", "seed")], description="sort",
+                                                  tooltips=["lowest render error first", "in seed order"]),
+                           "matview-sort")
+        from matview.app.environment import available_envmaps
+
+        self.envmaps = available_envmaps()
+        if self.envmaps and s.envmap not in self.envmaps.values():
+            s.envmap = next(iter(self.envmaps.values()))
+        self.envmap = styled(widgets.Dropdown(options=[(label, path) for label, path in self.envmaps.items()] or [("none found", "")],
+                                              value=s.envmap if s.envmap in self.envmaps.values() else (
+                                                  next(iter(self.envmaps.values()), "")),
+                                              description="HDR map", layout=widgets.Layout(width="320px"),
+                                              tooltip="the environment of 'environment' (drag or Orbit turns it; "
+                                                      "$MATVIEW_ENVMAPS adds folders)"), "matview-envmap")
+        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input, self.envmap])])
         self.input_image = styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
                                    "matview-input")
         self.input_box = widgets.VBox([widgets.HTML("<b>input photo</b>"), self.input_image],
                                       layout=widgets.Layout(display="none"))
         self.grid = styled(widgets.VBox(), "matview-grid", "matview-rows")
+        self.uncertainty_toggle = styled(widgets.ToggleButton(description="Uncertainty", icon="bullseye",
+                                                              tooltip="where the replicates disagree (U)"),
+                                         "matview-uncertainty-toggle")
+        self.uncertainty_images = {name: styled(widgets.Image(format="png", layout=widgets.Layout(width="192px")),
+                                                f"matview-uncertainty-{name}") for name in ("diffuse", "specular",
+                                                                                            "roughness", "normals")}
+        self.uncertainty_legends = {name: widgets.HTML() for name in self.uncertainty_images}
+        self.uncertainty_box = styled(widgets.VBox([
+            widgets.HTML("<b>uncertainty</b>: per-pixel spread across the replicates (black: they agree; "
+                         "pale yellow: the largest spread, value below each map)"),
+            widgets.HBox([widgets.VBox([self.uncertainty_images[n], self.uncertainty_legends[n]])
+                          for n in self.uncertainty_images])], layout=widgets.Layout(display="none")),
+            "matview-uncertainty")
+        self.display_box.children = (*self.display_box.children, self.uncertainty_toggle)
+        self.help_button = styled(widgets.ToggleButton(description="Help", icon="question",
+                                                       tooltip="what the explorer does and its keyboard shortcuts (?)"),
+                                  "matview-help-toggle")
+        self.help_panel = styled(widgets.HTML(HELP, layout=widgets.Layout(display="none")), "matview-help")
+        self.help_box = widgets.VBox([self.help_button, self.help_panel])
 
         self.preview_image = styled(widgets.Image(format="png", layout=widgets.Layout(width="320px", display="none")),
                                      "matview-preview3d")
         self.preview_status = styled(widgets.HTML(), "matview-preview3d-status")
-        self.preview_button = styled(widgets.Button(description="3D preview", icon="cube", disabled=True,
-                                                     tooltip="render the picked material as a displaced 3D surface under the current light"),
+        self.preview_button = styled(widgets.Button(description="3D view", icon="cube", disabled=True,
+                                                     tooltip="the card with the blue outline (or the picked one) as a "
+                                                             "displaced 3D surface under the shared light"),
                                       "matview-preview3d-button")
-        self.preview_box = widgets.VBox([widgets.HBox([self.preview_button, self.preview_status]), self.preview_image])
+        self.preview_tiles = styled(widgets.Checkbox(description="tile 3×3", tooltip="repeat the material 3×3"),
+                                    "matview-preview3d-tiles")
+        self.preview_box = widgets.VBox([widgets.HBox([self.preview_button, self.preview_tiles, self.preview_status]),
+                                         self.preview_image])
         self.stats = styled(widgets.HTML(), "matview-stats")
-        self.stats_refresh = styled(widgets.Button(description="Refresh", icon="refresh"), "matview-stats-refresh")
+        self.stats_refresh = styled(widgets.Button(description="Refresh", icon="refresh",
+                                                   tooltip="read the session database again"), "matview-stats-refresh")
         self.stats_box = widgets.VBox([widgets.HBox([widgets.HTML("<b>agreement with the ranking</b>"),
                                                      self.stats_refresh]), self.stats])
         self.log_area = styled(widgets.Textarea(disabled=True, layout=widgets.Layout(width="100%", height="90px")),
@@ -162,12 +242,20 @@ class Explorer(widgets.VBox):
 
     def _bind(self) -> None:
         s = self.state
-        for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance), ("fov", self.fov),
+        self._links.append(widgets.link((s, "fov"), (self.fov, "value"), transform=(lambda v: round(v, 2), lambda v: v)))
+        for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance),
                               ("num_seeds", self.num_seeds), ("first_seed", self.first_seed), ("steps", self.steps),
                               ("photo_guidance", self.photo_guidance),
                               ("orbit", self.orbit), ("display", self.display), ("show_input", self.show_input),
                               ("sort_order", self.sort), ("export_format", self.export_format)]:
             self._links.append(widgets.link((s, trait), (widget, "value")))
+        self._links.append(widgets.link((s, "show_uncertainty"), (self.uncertainty_toggle, "value")))
+        s.observe(self._envmap_changed, names="envmap")
+        self.envmap.observe(lambda change: setattr(self.state, "envmap", change.new or self.state.envmap), names="value")
+        self.help_button.observe(lambda change: setattr(self.help_panel.layout, "display", "" if change.new else "none"),
+                                 names="value")
+        s.observe(self._uncertainty_changed, names=["show_uncertainty", "status"])
+        s.observe(self._focus_changed, names="focus")
         self._links.append(widgets.link((s, "resolution"), (self.resolution, "value"),
                                         transform=(lambda size: size or 0, lambda size: size or None)))
         # The light sliders follow the state once per frame (`_sync_light_sliders`), not once per
@@ -185,33 +273,43 @@ class Explorer(widgets.VBox):
         self.sample_button.on_click(lambda _: self._guarded("sampling", s.start_sampling))
         self.cancel_button.on_click(lambda _: s.cancel())
         self.stats_refresh.on_click(lambda _: self._refresh_stats())
-        self.preview_button.on_click(lambda _: self._start_preview3d())
+        self.preview_button.on_click(lambda _: self._start_preview3d(self.state.focus))
+        self.preview_tiles.observe(lambda change: self._frames3d.request(), names="value")
+        self._preview_events = Event(source=self.preview_image, watched_events=["mousemove", "mousedown", "wheel"],
+                                     prevent_default_action=True, throttle_or_debounce="throttle", wait=30)
+        self._preview_events.on_dom_event(self._preview_pointer)
         s.observe(self._rebuild_cards, names="cards")
         s.observe(self._layout_rows, names="sort_order")
-        s.observe(self._running_changed, names=["running", "status"])
+        s.observe(self._running_changed, names=["running", "status", "error"])
+        s.observe(self._cost_changed, names=["photo_guidance", "photo_guidance_iterations"])
+        s.observe(self._pick_changed, names="last_pick")
+        s.observe(self._progress_changed, names=["overall_progress", "seconds_left", "running"])
         s.observe(self._log_changed, names="log")
         s.observe(self._selection_changed, names="selection")
         s.observe(self._redraw, names=["light_azimuth", "light_elevation", "light_distance", "orbit", "display",
-                                       "camera_distance"])
+                                       "camera_distance", "envmap"])
         s.observe(self._input_toggled, names=["show_input", "photos"])
         self._running_changed()
         self._log_changed()
         self._input_toggled()
+        self._cost_changed()
+        self._pick_changed()
 
     # ---- state -> widgets ----------------------------------------------------------------
 
     def _rebuild_cards(self, change=None) -> None:
         with self._views_lock:
             old = self._card_views
-            self._card_views = {card.seed: CardView(card, self._pick) for card in self.state.cards}
+            self._card_views = {card.seed: CardView(card, self._pick, self._error_label, self._open_compare)
+                                for card in self.state.cards}
             for card in self.state.cards:
                 card.observe(self._card_changed, names=["version", "rank"])
             for view in old.values():
                 view.card.unobserve(self._card_changed, names=["version", "rank"])
             self._frame_state["uploaded"] = None
             self._layout_rows(force=True)
-            for view in old.values():
-                view.close()
+            self._close_later(old.values())
+        self._clear_preview()
         self._redraw()
 
     def _layout_rows(self, change=None, force: bool = False) -> None:
@@ -222,16 +320,101 @@ class Explorer(widgets.VBox):
             if not force and [row.seeds for row in self._rows] == layout:
                 return
             old = self._rows
-            self._rows = [CardRow(ordered[i:i + self.columns], self._pointer)
+            self._rows = [CardRow(ordered[i:i + self.columns], self._pointer, self._open_compare)
                           for i in range(0, len(ordered), self.columns)]
             self.grid.children = [row.box for row in self._rows]
-            for row in old:
-                row.close()
+            self._close_later(old)
         self._redraw()
 
+    def _envmap_changed(self, change=None) -> None:
+        """Show the state's HDR map in the dropdown, adding a map from elsewhere to its choices."""
+        path = self.state.envmap
+        if path and path not in [value for _, value in self.envmap.options]:
+            known = [(label, value) for label, value in self.envmap.options if value]
+            self.envmap.options = [*known, (Path(path).stem, path)]
+        if path:
+            self.envmap.value = path
+
+    def _open_compare(self, seed: int) -> None:
+        self.state.focus = seed
+        self.state.compare_seed = seed
+
+    def _focus_changed(self, change=None) -> None:
+        with self._views_lock:
+            for seed, view in self._card_views.items():
+                view.set_focused(seed == self.state.focus)
+
+    def _uncertainty_changed(self, change=None) -> None:
+        s = self.state
+        if not s.show_uncertainty:
+            self.uncertainty_box.layout.display = "none"
+            return
+        if change is not None and change.name == "status" and s.running:
+            return
+        try:
+            spread = s.uncertainty()
+        except ValueError as error:
+            self.uncertainty_box.layout.display = "none"
+            s.log_message(f"uncertainty: {error}")
+            return
+        from matview.uncertainty import UNITS, heat_map
+
+        for name, values in spread.items():
+            image, vmax = heat_map(values)
+            self.uncertainty_images[name].value = imaging.encode(image, "png")[0]
+            unit = "°" if UNITS[name] == "degrees" else " (std)"
+            self.uncertainty_legends[name].value = f"<small>{name}: 0 … {vmax:.3g}{unit}</small>"
+        self.uncertainty_box.layout.display = ""
+
+    def _key(self, event: dict) -> None:
+        """Keyboard shortcuts (HELP): arrows step through the cards, P picks, Enter compares,
+        U shows the uncertainty, Esc closes the large view or cancels, ? the help."""
+        s, key = self.state, event.get("key", "")
+        if key in ("ArrowRight", "ArrowDown"):
+            s.move_focus(1)
+        elif key in ("ArrowLeft", "ArrowUp"):
+            s.move_focus(-1)
+        elif key in ("p", "P") and s.focus is not None:
+            self._pick(s.focus)
+        elif key in ("Enter", "o", "O") and s.focus is not None:
+            s.compare_seed = s.focus
+        elif key in ("u", "U"):
+            s.show_uncertainty = not s.show_uncertainty
+        elif key == "Escape":
+            if s.compare_seed is not None:
+                s.compare_seed = None
+            else:
+                s.cancel()
+        elif key in ("?", "h", "H"):
+            self.help_button.value = not self.help_button.value
+
+    def _close_later(self, items) -> None:
+        """Close replaced rows or card views after CLOSE_DELAY_S: closing at once made JupyterLab
+        log "No such comm" for the events and updates still on their way."""
+        items = list(items)
+        if items:
+            timer = threading.Timer(CLOSE_DELAY_S, lambda: [item.close() for item in items])
+            timer.daemon = True
+            timer.start()
+
+    def _error_label(self, card: ReplicateCard) -> tuple[str, float | None]:
+        """A card's render-error text (digits that tell the cards apart) and its place between
+        the lowest (0) and highest (1) error of the cards."""
+        labels = self.state.card_labels()
+        errors = [c.render_error for c in self.state.cards if c.render_error is not None]
+        if card.render_error is None or len(errors) < 2 or max(errors) == min(errors):
+            return labels.get(card.seed, ""), None
+        return labels.get(card.seed, ""), (card.render_error - min(errors)) / (max(errors) - min(errors))
+
     def _card_changed(self, change) -> None:
+        if change.owner.seed == self.state.compare_seed:
+            self.compare.update()  # the large view follows the live estimate too
         if change.name == "rank":
             self._layout_rows()
+            with self._views_lock:
+                views = list(self._card_views.values())
+            for view in views:  # the digits and bars depend on every card's error
+                view._update()
         self._redraw()
 
     def _running_changed(self, change=None) -> None:
@@ -239,18 +422,67 @@ class Explorer(widgets.VBox):
         self.sample_button.disabled = False
         self.cancel_button.disabled = not s.running
         self.sample_button.description = "Restart" if s.running else "Sample"
-        self.status.value = f"<span class='matview-status-{s.status.split()[0]}'>{s.status}</span>"
+        text = html.escape(f"error: {s.error}" if s.status == "error" and s.error else s.status)
+        self.status.value = f"<span class='matview-status-{s.status.split()[0]}'>{text}</span>"
+        self.message.value = f"⚠ {html.escape(s.error)}" if s.error else ""
+        self.photo_path.tooltip = s.photos[0] if s.photos else "path to a photo"
+        if s.error and not s.cards:
+            self.input_image.value = b""
         if not s.running and s.status == "done":
             self._redraw()
+
+    def _cost_changed(self, change=None) -> None:
+        self.photo_guidance_cost.value = f"<i>{html.escape(self.state.photo_guidance_cost)}</i>"
+
+    def _progress_changed(self, change=None) -> None:
+        s = self.state
+        self.overall.value = s.overall_progress
+        if s.running and s.seconds_left is not None:
+            self.time_left.value = f"{s.overall_progress:.0%} · about {s.seconds_left:.0f} s left"
+        elif s.running:
+            self.time_left.value = f"{s.overall_progress:.0%}"
+        else:
+            self.time_left.value = ""
+
+    def _pick_changed(self, change=None) -> None:
+        pick = self.state.last_pick
+        if not pick:
+            self.pick_info.value = ""
+            self._redraw()
+            return
+        folder = Path(pick["folder"])
+        link = ""
+        archive = Path(pick.get("archive", ""))
+        try:
+            relative = archive.resolve().relative_to(Path(self.state.workdir).resolve())
+            link = (f" · <a class='matview-download' href='../../files/{html.escape(relative.as_posix())}' "
+                    f"download='{html.escape(archive.name)}' target='_blank'>download {html.escape(archive.name)}</a>")
+        except (ValueError, OSError):
+            pass  # outside the folder JupyterLab serves: the path is all we can show
+        replaced = f" (replaces pick {pick['replaced_pick_id']})" if pick.get("replaced_pick_id") else ""
+        self.pick_info.value = (f"<div class='matview-picked-summary'><span class='matview-picked-badge'>✓ picked</span> "
+                                f"seed {pick['chosen_seed']}{replaced}: exported to <code>{html.escape(str(folder))}</code>"
+                                f"{link}</div>")
+        self._redraw()
 
     def _log_changed(self, change=None) -> None:
         self.log_area.value = "\n".join(reversed(self.state.log))
 
     def _selection_changed(self, change=None) -> None:
         self.preview_button.disabled = self.state.selection is None
+        self._refresh_stats()
         if self.state.selection is not None:
-            self._refresh_stats()
-            self._start_preview3d()
+            self._start_preview3d(self.state.selection)
+        elif self._preview["seed"] not in [c.seed for c in self.state.cards]:
+            self._clear_preview()
+
+    def _clear_preview(self) -> None:
+        """Hide the 3D preview of a capture that is no longer on screen."""
+        self._preview["seed"] = None
+        self.preview_button.disabled = not self.state.cards
+        self.preview_image.layout.display = "none"
+        self.preview_image.value = b""
+        self.preview_status.value = ""
 
     def _input_toggled(self, change=None) -> None:
         self.input_box.layout.display = "" if self.state.show_input else "none"
@@ -302,20 +534,14 @@ class Explorer(widgets.VBox):
         files = list(change.new or ())
         if not files:
             return
-        folder = Path(self.state.session_path).parent / UPLOAD_FOLDER
-        folder.mkdir(parents=True, exist_ok=True)
-        paths = []
-        for item in files[:2]:
-            target = folder / Path(item["name"]).name
-            temporary = target.with_name(f".{target.name}.tmp")
-            temporary.write_bytes(bytes(item["content"]))
-            temporary.replace(target)
-            paths.append(str(target))
-        self.state.photos = paths
-        self.state.log_message(f"uploaded {', '.join(paths)}")
+        self._guarded("upload", self.state.use_uploads, [(item["name"], bytes(item["content"])) for item in files])
+        self.upload.value = ()  # the same file may be uploaded again
 
     def _pick(self, seed: int) -> None:
-        self._guarded(f"pick of seed {seed}", self.state.pick, seed)
+        if self.state.selection == seed:
+            self._guarded("un-pick", self.state.unpick)
+        else:
+            self._guarded(f"pick of seed {seed}", self.state.pick, seed)
 
     def _pointer(self, event: dict, index: int, u: float, v: float) -> None:
         """ipyevents handler of the card strips: a drag (or click) on card `index` of a row at
@@ -333,6 +559,8 @@ class Explorer(widgets.VBox):
 
     def _redraw(self, change=None) -> None:
         self._frames.request()
+        if self._preview["seed"] is not None:
+            self._frames3d.request()
 
     def _draw(self) -> bool:
         """One frame on the frame thread: wait until the browser has caught up, then upload
@@ -347,23 +575,28 @@ class Explorer(widgets.VBox):
         mode = self.state.display
         if mode == "relit":
             light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
+        elif mode == "environment":
+            light_key = (mode, self.state.envmap, round(self.state.light_azimuth, 3), self.state.camera_distance)
         else:  # the maps ignore the light; the capture render depends on the photos and the camera
             light_key = (mode, tuple(self.state.photos), self.state.variant, self.state.camera_distance)
-        keys = {view.card.seed: (light_key, view.card.version) if view.card.maps is not None else "placeholder"
-                for view in views}
+        keys = {view.card.seed: (light_key, view.card.version, view.card.picked) if view.card.maps is not None
+                else "placeholder" for view in views}
         stale = [row for row in rows if tuple(keys.get(seed) for seed in row.seeds) != row.shown_key]
         sliders_behind = self._sync_light_sliders(now)
         if not stale:
             return self.state.orbit or sliders_behind
         ready = [view.card for view in views if view.card.maps is not None]
         images: dict[int, np.ndarray] = {}
-        if ready and mode == "relit":
-            images = dict(zip([card.seed for card in ready], self._relight(ready)))
+        if ready and mode in ("relit", "environment"):
+            images = dict(zip([card.seed for card in ready], self._relight(ready, environment=mode == "environment")))
         elif ready and mode == "capture":
             images = dict(zip([card.seed for card in ready], self._capture_renders(ready)))
         elif ready:
             images = {card.seed: imaging.map_image(card.maps, mode) for card in ready}
         size = next(iter(images.values())).shape[0] if images else 32
+        picked = self.state.selection
+        if picked in images:
+            images[picked] = _framed(images[picked])
         for row in stale:
             tiles = [images[seed] if seed in images else imaging.placeholder(size) for seed in row.seeds]
             row.show(tiles, tuple(keys.get(seed) for seed in row.seeds))
@@ -444,8 +677,9 @@ class Explorer(widgets.VBox):
             self._frame_state["photo"] = (key, [load_photo(path, size) for path in self.state.photos])
         return self._frame_state["photo"][1]
 
-    def _relight(self, cards: list[ReplicateCard]) -> np.ndarray:
-        """(N, H, W, 3) uint8 renders of the cards' maps under the shared point light (GL)."""
+    def _relight(self, cards: list[ReplicateCard], environment: bool = False) -> np.ndarray:
+        """(N, H, W, 3) uint8 renders of the cards' maps under the shared point light (GL), or
+        under the HDR map `state.envmap` turned by the light's azimuth."""
         stack = np.stack([card.maps for card in cards]).astype(np.float32)
         size = stack.shape[-1]
         frame = self._frame_state
@@ -457,7 +691,14 @@ class Explorer(widgets.VBox):
         if frame["uploaded"] != versions:
             frame["renderer"].upload(stack)
             frame["uploaded"] = versions
-        return np.asarray(frame["renderer"].render_uploaded(self.state.light, camera_distance=distance))
+        lights = None
+        if environment:
+            from matview.app.environment import WHITE_LEVEL, environment_lights
+
+            if not self.state.envmap:
+                raise ValueError("no HDR map found for the environment display: set $MATVIEW_ENVMAPS to a folder of .exr/.hdr maps")
+            lights = environment_lights(self.state.envmap, self.state.light_azimuth, white_level=WHITE_LEVEL)
+        return np.asarray(frame["renderer"].render_uploaded(self.state.light, camera_distance=distance, environment=lights))
 
     def _release_renderer(self) -> None:
         renderer = self._frame_state.get("renderer")
@@ -484,30 +725,76 @@ class Explorer(widgets.VBox):
 
     # ---- 3D preview -----------------------------------------------------------------------
 
-    def _start_preview3d(self) -> None:
-        seed = self.state.selection
+    def _start_preview3d(self, seed: int | None = None) -> None:
+        """Show card `seed` (default: the picked or first card) live in 3D: it follows the shared
+        light; dragging on it turns the camera, the wheel moves it nearer or further."""
+        cards = {card.seed: card for card in self.state.cards if card.maps is not None}
+        seed = seed if seed in cards else self.state.selection if self.state.selection in cards else next(iter(cards), None)
         if seed is None:
             return
-        maps, light = self.state.card(seed).maps, self.state.light
-        self.preview_button.disabled = True
-        self.preview_status.value = f"rendering seed {seed} in 3D…"
+        self._preview["seed"] = seed
+        self.preview_status.value = (f"seed {seed}, displaced by its integrated normals, under the current light · "
+                                     "drag to turn, wheel to zoom")
+        self._frames3d.request()
 
-        def work():
-            try:
-                from matview.app.preview3d import render_preview
+    def _draw3d(self) -> bool:
+        """One frame of the 3D view on its own thread (its own GL context)."""
+        preview = self._preview
+        seed = preview["seed"]
+        if seed is None:
+            return False
+        try:
+            card = self.state.card(seed)
+        except ValueError:
+            return False
+        if card.maps is None:
+            return False
+        from matview.app.preview3d import surface_heights
+        from matview.gl.surface import SurfaceRenderer, orbit_camera
 
-                image = render_preview(maps, light=light, size=(320, 240))
-                with self.preview_image.hold_sync():
-                    self.preview_image.value, self.preview_image.format = imaging.encode(image, "png")
-                self.preview_image.layout.display = ""
-                self.preview_status.value = f"seed {seed}, displaced by its integrated normals, under the current light"
-            except Exception as error:
-                self.preview_status.value = "3D preview failed (see the log)"
-                self.state.log_message(f"3D preview failed: {type(error).__name__}: {error}")
-            finally:
-                self.preview_button.disabled = self.state.selection is None
+        if preview["renderer"] is None:
+            preview["renderer"] = SurfaceRenderer(PREVIEW_SIZE)
+        if preview["material"] != (seed, card.version):
+            preview["renderer"].set_material(card.maps, surface_heights(card.maps))
+            preview["material"] = (seed, card.version)
+        tiles = 3 if self.preview_tiles.value else 1
+        eye = orbit_camera(*preview["camera"])
+        key = (preview["material"], tuple(np.round(self.state.light, 5)), tuple(preview["camera"]), tiles)
+        if key == preview["last"]:
+            return False
+        image = preview["renderer"].render(self.state.light, eye, tiles=tiles)
+        if self._preview["seed"] != seed:
+            return False  # cleared meanwhile
+        with self.preview_image.hold_sync():
+            self.preview_image.value = imaging.encode(image, "png")[0]
+        self.preview_image.layout.display = ""
+        self.preview_button.disabled = False
+        preview["last"] = key
+        self.preview_frames += 1
+        return False
 
-        threading.Thread(target=work, name="matview-preview3d", daemon=True).start()
+    def _preview_pointer(self, event: dict) -> None:
+        camera = self._preview["camera"]
+        if event.get("type") == "wheel":
+            camera[2] = float(np.clip(camera[2] * (1.1 if event.get("deltaY", 0) > 0 else 1 / 1.1), 1.5, 12.0))
+        elif event.get("type") == "mousedown":
+            self._preview["drag"] = (event.get("relativeX", 0), event.get("relativeY", 0))
+            return
+        elif event.get("buttons", 0) & 1 and self._preview.get("drag") is not None:
+            x0, y0 = self._preview["drag"]
+            x, y = event.get("relativeX", 0), event.get("relativeY", 0)
+            self._preview["drag"] = (x, y)
+            camera[0] = (camera[0] - 0.5 * (x - x0)) % 360.0
+            camera[1] = float(np.clip(camera[1] + 0.5 * (y - y0), 5.0, 89.0))
+        else:
+            return
+        self._frames3d.request()
+
+    def _release_preview(self) -> None:
+        renderer = self._preview.get("renderer")
+        self._preview.update(renderer=None, material=None, last=None)
+        if renderer is not None:
+            renderer.close()
 
     # ---- lifetime -------------------------------------------------------------------------
 
@@ -520,6 +807,11 @@ class Explorer(widgets.VBox):
             self._closing = True
             self._acks.notify_all()
         self._frames.close()
+        self._frames3d.close()
+        self._preview_events.close()
+        self.compare.close()
+        for events in self.key_events:
+            events.close()
         for widget in (self._frame_link, self._frame_out, self._frame_in):
             widget.close()
         for link in self._links:
@@ -533,7 +825,39 @@ class Explorer(widgets.VBox):
         super().close()
 
 
-_DISPLAY_LABELS = {"relit": "relit", "diffuse": "diffuse", "specular": "specular", "roughness": "roughness",
+HELP = """
+<div class='matview-help-text'>
+<b>Sample</b> draws one replicate per seed; each card shows its live estimate, then its render error
+(LPIPS between the photo and the replicate re-rendered under the capture light; lower is closer) and rank.
+Drag on a card to move the light, the wheel sets its distance. <b>Compare</b> opens a card large beside the
+photo (wipe, difference, the values under the pointer). <b>Uncertainty</b> shows where the replicates disagree.
+<b>Pick</b> records your choice in the session database and exports the maps; <b>Un-pick</b> withdraws it.
+<table>
+<tr><td><kbd>←</kbd> <kbd>→</kbd></td><td>previous / next card</td></tr>
+<tr><td><kbd>P</kbd></td><td>pick (or un-pick) the card with the blue outline</td></tr>
+<tr><td><kbd>Enter</kbd></td><td>open it in the compare view</td></tr>
+<tr><td><kbd>U</kbd></td><td>show / hide the uncertainty</td></tr>
+<tr><td><kbd>Esc</kbd></td><td>close the compare view; otherwise cancel sampling</td></tr>
+<tr><td><kbd>?</kbd></td><td>this help</td></tr>
+</table>
+Keys reach the explorer while the pointer is over the cards, the compare view or the uncertainty maps.
+</div>"""
+
+_DISPLAY_TIPS = {"relit": "the replicates under the shared point light",
+                 "environment": "under the HDR map (drag or Orbit turns it)", "diffuse": "diffuse albedo maps",
+                 "specular": "specular albedo maps", "roughness": "roughness maps", "normals": "normal maps",
+                 "capture": "re-rendered under the capture lighting, as the ranking compares them with the photo"}
+
+
+def _framed(tile: np.ndarray, width: int | None = None) -> np.ndarray:
+    """The picked card's tile with a green frame, so the pick shows on the image itself."""
+    width = width or max(1, tile.shape[0] // 32)
+    framed = np.array(tile, copy=True)
+    framed[:width], framed[-width:], framed[:, :width], framed[:, -width:] = (PICKED_FRAME,) * 4
+    return framed
+
+
+_DISPLAY_LABELS = {"relit": "relit", "environment": "environment", "diffuse": "diffuse", "specular": "specular", "roughness": "roughness",
                    "normals": "normals", "capture": "as captured"}
 
 

@@ -16,6 +16,7 @@ from matview.commands.arguments import (
     output_folder,
     positive_distance,
 )
+from matview.defaults import DEFAULT_PHOTO_GUIDANCE
 
 DESCRIPTION = """\
 Estimate SVBRDFs (diffuse, specular, roughness, normal maps) of a flat material from a photo
@@ -102,15 +103,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "the paper's setting)")
     parser.add_argument("--null-model", default=None, metavar="NAME|PATH",
                         help="unconditional backbone for --guidance-scale (default: the embedded one)")
-    parser.add_argument("--photo-guidance", type=number(0, 100), default=0.0, metavar="S",
+    parser.add_argument("--photo-guidance", type=number(0, 100), default=DEFAULT_PHOTO_GUIDANCE, metavar="S",
                         help="pull every x0 estimate towards maps that re-render to the photo (strength S, "
-                        "1 recommended; default 0: the model sampled as the paper does). Better fits, "
+                        "1 recommended; default %(default)s, matview.defaults.DEFAULT_PHOTO_GUIDANCE, shared with "
+                        "the explorer; 0: the model sampled as the paper does). Better fits, "
                         "about 3x the sampling time on a CPU; see matview.photo_guidance")
     parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
                         help="Adam steps of the photo-consistency step per sampler step (default 32; "
                         "8 takes about 1.7x the plain sampling time and fits the photo less closely)")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
+    parser.add_argument("--uncertainty", action="store_true",
+                        help="also write OUT/uncertainty/{diffuse,specular,roughness,normals}.png|exr: the per-pixel "
+                        "spread across the replicates (std; normals: mean angle in degrees), see matview.uncertainty")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
     parser.set_defaults(run=run)
 
@@ -127,6 +132,10 @@ def run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         result = _capture(capture, args, distance)
+    if args.uncertainty:
+        from matview.uncertainty import replicate_spread, write_uncertainty
+
+        write_uncertainty(replicate_spread(result.replicates), Path(args.out) / "uncertainty")
     if not args.quiet:
         print(f"{len(result.seeds)} replicates ({result.settings['model']}, {args.steps} {args.sampler} steps, "
               f"{result.settings['resolution']}²) in {args.out}")
