@@ -39,8 +39,9 @@ def register(subparsers) -> None:
     parser.set_defaults(run=run)
 
 
-def prepare(args) -> tuple[list[str], dict[str, str], Path]:
-    """Write the notebook copy; return the JupyterLab command line, its environment and the notebook."""
+def prepare_workdir(args) -> Path:
+    """The checks and the photo record both front ends share: the working folder, PHOTO (the
+    error `matview capture` gives), the port; PHOTO is saved as the explorer's current photo."""
     workdir = args.dir.resolve()
     if not workdir.is_dir():
         raise FileNotFoundError(f"working folder not found: {workdir}")
@@ -49,16 +50,22 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
         from matview.capture import check_photos
 
         photo = args.photo.resolve()
-        check_photos([photo])  # the error `matview capture` gives
+        check_photos([photo])
     if not 0 < args.port < 65536:
         raise ValueError(f"--port must be in 1..65535, got {args.port}")
-    notebook = workdir / NOTEBOOK_NAME
-    if not notebook.exists() or is_legacy_copy(notebook):
-        write_notebook(notebook)
     if photo is not None:
         from matview.app.state import save_settings
 
         save_settings(workdir, {"photos": [str(photo)]})
+    return workdir
+
+
+def prepare(args) -> tuple[list[str], dict[str, str], Path]:
+    """Write the notebook copy; return the JupyterLab command line, its environment and the notebook."""
+    workdir = prepare_workdir(args)
+    notebook = workdir / NOTEBOOK_NAME
+    if not notebook.exists() or is_legacy_copy(notebook):
+        write_notebook(notebook)
     env = dict(os.environ)
     if args.model:
         env["MATVIEW_MODEL"] = args.model

@@ -2,13 +2,15 @@
 
 Voilà runs a notebook and shows only its outputs (no code cells, no notebook chrome). The
 notebook it serves, `explorer-app.ipynb` in the working folder, is regenerated on every start:
-a title and the explorer's app cell with PHOTO preset. Its kernel runs in the working folder, so
+a title and the explorer's app cell; PHOTO is saved as the current photo in the working
+folder's matview-explorer.json, which the explorer reads. Its kernel runs in the working folder, so
 picks go to matview-session.sqlite and exports to matview-exports/ there, as with JupyterLab.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import signal
 import subprocess
@@ -16,6 +18,8 @@ import sys
 from pathlib import Path
 
 from matview.app.notebook import build_notebook
+from matview.commands.explore import prepare_workdir
+from matview.io import write_text_atomic
 
 APP_NOTEBOOK_NAME = "explorer-app.ipynb"
 APP_TITLE = """\
@@ -26,20 +30,17 @@ APP_TITLE = """\
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
-def app_notebook(photo: str | os.PathLike | None) -> dict:
-    """The notebook Voilà serves: the title and the explorer notebook's app cell (PHOTO preset)."""
-    notebook = build_notebook(photo)
+def app_notebook() -> dict:
+    """The notebook Voilà serves: the title and the explorer notebook's app cell (the photo comes
+    from the working folder's matview-explorer.json, as in JupyterLab)."""
+    notebook = build_notebook()
     title = {"cell_type": "markdown", "id": "matview-app-title", "metadata": {}, "source": APP_TITLE.splitlines(keepends=True)}
     app_cell = next(cell for cell in notebook["cells"] if cell["cell_type"] == "code")
     return {**notebook, "cells": [title, app_cell]}
 
 
-def write_app_notebook(path: Path, photo: str | os.PathLike | None) -> Path:
-    import json
-
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    temporary.write_text(json.dumps(app_notebook(photo), indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
-    os.replace(temporary, path)
+def write_app_notebook(path: Path) -> Path:
+    write_text_atomic(path, json.dumps(app_notebook(), indent=1, ensure_ascii=False) + "\n")
     return path
 
 
@@ -47,20 +48,9 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
     """Write the app notebook; return the Voilà command line, its environment and the notebook."""
     if importlib.util.find_spec("voila") is None:
         raise RuntimeError("matview explore --app needs Voilà: pip install voila")
-    workdir = args.dir.resolve()
-    if not workdir.is_dir():
-        raise FileNotFoundError(f"working folder not found: {workdir}")
-    photo = None
-    if args.photo is not None:
-        photo = args.photo.resolve()
-        if not photo.is_file():
-            raise FileNotFoundError(f"photo not found: {photo}")
-    if not 0 < args.port < 65536:
-        raise ValueError(f"--port must be in 1..65535, got {args.port}")
-    notebook = write_app_notebook(workdir / APP_NOTEBOOK_NAME, photo)
+    workdir = prepare_workdir(args)
+    notebook = write_app_notebook(workdir / APP_NOTEBOOK_NAME)
     env = dict(os.environ)
-    if photo is not None:
-        env["MATVIEW_PHOTO"] = str(photo)
     if args.model:
         env["MATVIEW_MODEL"] = args.model
     command = [sys.executable, "-m", "voila", str(notebook), f"--Voila.ip={args.ip}", f"--port={args.port}",
