@@ -233,6 +233,7 @@ def test_an_hour_of_work(tmp_path, tiny_model):
                 wait_until(lambda: len(lab_tools.picks_in(database)) == before + 1, 20, "the pick")
 
             photo_field = page.locator(".matview-photo input")          # defect 3: a bad photo
+            photo_field.click()                                         # a user points at the field to type
             photo_field.fill(str(REPO / "README.md"))
             photo_field.press("Enter")
             wait_until(lambda: "error" in lab_tools.status_text(page), 20, "the error in the status")
