@@ -4,7 +4,7 @@
     python benchmarks/network_bench.py forward [--presets small-colocated,small,tiny] [--size 256] [--batch 10]
     python benchmarks/network_bench.py train [--presets small,tiny] [--size 128] [--batch 8]
     python benchmarks/network_bench.py flops
-    python benchmarks/network_bench.py candidates [--presets v1,p2-32,p4-64-128,p4-64-96-m2,p4-48-96-m2]
+    python benchmarks/network_bench.py candidates [--presets v1,p2-32,p4-64-128,p4-64-96-m2,p4-48-96-m2,p2-48-64-m2]
 
 Each prints a JSON dict. The paper forward is timed with the fp32 matmul rate measured right
 before and after every forward, so the achieved fraction of the machine's matmul rate stays
@@ -149,7 +149,8 @@ CANDIDATES = {
     "p2-32": _COLOCATED_SMALL.replace(patch_size=2),
     "p4-64-128": _COLOCATED_SMALL.replace(patch_size=4, widths=(64, 128, 192, 256)),
     "p4-64-96-m2": _COLOCATED_SMALL.replace(patch_size=4, widths=(64, 96, 128, 192), convnext_mult=2),
-    "p4-48-96-m2": _COLOCATED_SMALL.replace(patch_size=4, widths=(48, 96, 128, 192), convnext_mult=2),  # chosen
+    "p4-48-96-m2": _COLOCATED_SMALL.replace(patch_size=4, widths=(48, 96, 128, 192), convnext_mult=2),  # session 5's run
+    "p2-48-64-m2": _COLOCATED_SMALL.replace(patch_size=2, widths=(48, 64, 96, 128), convnext_mult=2),  # V2_UNET now
 }
 
 

@@ -54,7 +54,7 @@ def test_patch_size_round_trips_and_old_configs_read_as_one():
         UNetConfig(patch_size=3)
 
 
-def test_v2_config_is_a_cpu_sized_network():
+def test_v2_config_is_cheaper_and_its_stem_keeps_every_patch_value():
     config = CONFIGS["colocated-v2"]
     assert config.unet_overrides == V2_UNET and config.init_from is None
     assert config.data["resolution"] == 128
@@ -63,8 +63,12 @@ def test_v2_config_is_a_cpu_sized_network():
                                                                     for k, v in config.unet_overrides.items()})
         with torch.no_grad(), FlopCounterMode(display=False) as flops:
             model(torch.empty(1, 10, 256, 256), torch.tensor([500.0]), torch.empty(1, 6, 256, 256))
-    assert model.unet.config.patch_size == 4
-    assert 4e9 < flops.get_total_flops() <= 5e9  # issue 14's budget per replicate-forward at 256²
+    unet = model.unet.config
+    assert unet.patch_size == 2
+    assert flops.get_total_flops() < 10e9  # v1: 37 GFLOP per replicate-forward at 256²
+    # at low noise the network must reproduce every pixel of a patch: a level 0 narrower than the
+    # patch's SVBRDF values (session 5's 4×4 stem into 48 channels) cannot, and samples noise
+    assert unet.widths[0] >= unet.patch_size**2 * 10
 
 
 def test_v2_network_trains_exports_and_captures(tmp_path):
@@ -75,12 +79,14 @@ def test_v2_network_trains_exports_and_captures(tmp_path):
                        checkpoint_every=1, log_every=1, device="cpu", num_threads=1)
     exported = loop.export_ema(run, tmp_path / "model")
     model = models.load(exported)
-    assert model.unet.config.patch_size == 4
+    assert model.unet.config.patch_size == V2_UNET["patch_size"]
     photo = torch.rand(3, 32, 32) * 0.5
     result = capture([photo], variant="colocated", model=model, num_seeds=2, steps=2, resolution=32, progress=False)
     assert result.replicates.shape == (2, 10, 32, 32)
-    with pytest.raises(ValueError, match="multiple of 8"):
-        capture([photo], variant="colocated", model=model, num_seeds=1, steps=1, resolution=36, progress=False)
+    multiple = model.unet.config.size_multiple
+    with pytest.raises(ValueError, match=f"multiple of {multiple}"):
+        capture([photo], variant="colocated", model=model, num_seeds=1, steps=1, resolution=32 + multiple // 2,
+                progress=False)
 
 
 # --- CC0 sets ---------------------------------------------------------------------------------

@@ -133,10 +133,13 @@ def _paper_data(variant: str) -> dict:
 # One thread per process: they run as `torchrun --nproc-per-node 2` on a 2-core machine.
 _SMALL = dict(model_preset="small", unet_overrides={"widths": [32, 64, 96, 128], "attention_levels": []}, batch_size=16, lr=3e-4, warmup_steps=100, num_threads=1, device="cpu",
               ema_half_life_samples=10_000, checkpoint_every=50, log_every=5)
-# Model v2 for CPUs (benchmarks/README.md "Model v2 architecture"): a 4×4 space-to-depth stem,
-# so level 0 runs at a quarter of the resolution, widths 48-96-128-192, ConvNeXt expansion 2,
-# attention only in the middle; 4.7 GFLOP per forward at 256². Trained from scratch at 128².
-V2_UNET = {"widths": [48, 96, 128, 192], "attention_levels": [], "patch_size": 4, "convnext_mult": 2}
+# Model v2 for CPUs (benchmarks/README.md "Model v2 architecture"): a 2×2 space-to-depth stem,
+# so level 0 runs at half the resolution, widths 48-64-96-128, ConvNeXt expansion 2, attention
+# only in the middle; 9.5 GFLOP per forward at 256² (v1: 37). Level 0 keeps at least one channel
+# per SVBRDF value of a patch (2·2·10 = 40 ≤ 48): session 5's 4×4 stem into 48 channels (160
+# values per patch) could not carry the per-pixel noise, so its low-noise loss stayed at 0.81
+# (v1: 0.065) and its samples were noise. Trained from scratch at 128².
+V2_UNET = {"widths": [48, 64, 96, 128], "attention_levels": [], "patch_size": 2, "convnext_mult": 2}
 _V2 = dict(_SMALL, unet_overrides=V2_UNET, warmup_steps=200)
 # DESIGN §6: AdamW lr 2e-5 with linear warm-up, batch 32, EMA; backbone 50 epochs, finetunes 19,
 # over the INRIA set (199,068) + 16 crops of 1,877 CC0 maps (30,032): 229,100 samples per epoch.
