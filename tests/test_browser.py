@@ -42,13 +42,19 @@ def wait_until(condition, timeout: float, what: str, poll: float = 0.1):
         time.sleep(poll)
 
 
-def test_open_run_sample_drag_pick(tmp_path, tiny_model):
+def browser_folders(tmp_path: Path) -> tuple[Path, Path]:
+    """(working folder, Jupyter root) for a browser test; Debian's chromium must be there."""
     pytest.importorskip("playwright")
     if not Path(lab_tools.CHROMIUM).exists():
         pytest.fail(f"{lab_tools.CHROMIUM} is missing: run scripts/setup.sh --dev (installs Debian's chromium)")
     workdir, jupyter_root = tmp_path / "work", tmp_path / "jupyter"
     workdir.mkdir()
     jupyter_root.mkdir()
+    return workdir, jupyter_root
+
+
+def test_open_run_sample_drag_pick(tmp_path, tiny_model):
+    workdir, jupyter_root = browser_folders(tmp_path)
     env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "2", "MATVIEW_STEPS": "4",
            "MATVIEW_RESOLUTION": "32"}
     with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
@@ -95,12 +101,7 @@ def test_open_run_sample_drag_pick(tmp_path, tiny_model):
 
 
 def test_the_app_serves_the_explorer_alone_and_records_a_pick(tmp_path, tiny_model):
-    pytest.importorskip("playwright")
-    if not Path(lab_tools.CHROMIUM).exists():
-        pytest.fail(f"{lab_tools.CHROMIUM} is missing: run scripts/setup.sh --dev (installs Debian's chromium)")
-    workdir, jupyter_root = tmp_path / "work", tmp_path / "jupyter"
-    workdir.mkdir()
-    jupyter_root.mkdir()
+    workdir, jupyter_root = browser_folders(tmp_path)
     env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "2", "MATVIEW_STEPS": "3", "MATVIEW_RESOLUTION": "32"}
     with lab_tools.voila_app(workdir, jupyter_root, photo=PHOTO, env=env) as app, lab_tools.chromium_page() as page:
         try:

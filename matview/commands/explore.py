@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -89,7 +90,14 @@ def run(args) -> int:
         print(" ".join(command))
         return 0
     print(f"matview explore: opening {notebook}", file=sys.stderr)
-    process = subprocess.Popen(command, env=env, cwd=notebook.parent)
+    return serve(command, env, notebook.parent)
+
+
+def serve(command: list[str], env: dict[str, str], cwd: Path) -> int:
+    """Run the server `command` until it exits; Ctrl-C or a SIGTERM to matview stops it (after
+    10 s of grace, killed). Returns its exit status."""
+    process = subprocess.Popen(command, env=env, cwd=cwd)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return process.wait()
     except KeyboardInterrupt:
@@ -99,3 +107,9 @@ def run(args) -> int:
         except subprocess.TimeoutExpired:
             process.kill()
             return process.wait()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt

@@ -12,13 +12,11 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
 from matview.app.notebook import build_notebook
-from matview.commands.explore import prepare_workdir
+from matview.commands.explore import prepare_workdir, serve
 from matview.io import write_text_atomic
 
 APP_NOTEBOOK_NAME = "explorer-app.ipynb"
@@ -69,20 +67,4 @@ def run(args) -> int:
         print(" ".join(command))
         return 0
     print(f"matview explore --app: serving {notebook} with Voilà (Ctrl-C stops it)", file=sys.stderr)
-    process = subprocess.Popen(command, env=env, cwd=notebook.parent)
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # a terminated matview stops Voilà too
-    try:
-        return process.wait()
-    except KeyboardInterrupt:
-        process.terminate()
-        try:
-            return process.wait(10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            return process.wait()
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
+    return serve(command, env, notebook.parent)
