@@ -19,8 +19,14 @@ if ! ls "$run"/checkpoint-*.safetensors >/dev/null 2>&1 && [ -d "matview/models/
   echo "train-v2: $run has no checkpoint; starting from the embedded v2-$variant weights"
 fi
 export OMP_NUM_THREADS=1
+status=0
 nice -n 19 timeout --foreground -s TERM "$box" \
-  .venv/bin/torchrun --nproc-per-node 2 -m training.train "$config" --run-dir "$run" --no-progress "${init[@]}" || true
+  .venv/bin/torchrun --nproc-per-node 2 -m training.train "$config" --run-dir "$run" --no-progress "${init[@]}" || status=$?
+# 124: the time box ended the run (it checkpointed its last step); anything else is a failure
+if [ "$status" -ne 0 ] && [ "$status" -ne 124 ]; then
+  echo "train-v2: training failed (exit $status); nothing exported" >&2
+  exit "$status"
+fi
 .venv/bin/python -m training.train "$config" --run-dir "$run" --export "out/v2-$variant" \
   --export-dtype float16 --export-resolution 128
 echo "train-v2: exported $run to out/v2-$variant"

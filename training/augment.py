@@ -55,7 +55,7 @@ def unit_normals(normals: torch.Tensor, min_z: float = 1e-4) -> torch.Tensor:
     return vector * torch.rsqrt(vector.square().sum(dim=-3, keepdim=True))
 
 
-def _uniform(generator: torch.Generator, low: float = 0.0, high: float = 1.0) -> float:
+def uniform(generator: torch.Generator, low: float = 0.0, high: float = 1.0) -> float:
     return low + (high - low) * torch.rand((), generator=generator).item()
 
 
@@ -163,15 +163,15 @@ def random_crop(
 ) -> torch.Tensor:
     """`crop` with a random angle (uniform, if `rotate`), side fraction in `scale` and
     position; without wrap the rotated square is kept inside the source."""
-    angle = _uniform(generator, 0, 2 * math.pi) if rotate else 0.0
-    side = _uniform(generator, *scale)
+    angle = uniform(generator, 0, 2 * math.pi) if rotate else 0.0
+    side = uniform(generator, *scale)
     if wrap:
-        center = (_uniform(generator, -1, 1), _uniform(generator, -1, 1))
+        center = (uniform(generator, -1, 1), uniform(generator, -1, 1))
     else:
         reach = abs(math.cos(angle)) + abs(math.sin(angle))  # half-extent of the turned square / side
         side = min(side, 1.0 / reach)
         room = max(0.0, 1.0 - side * reach)
-        center = (_uniform(generator, -room, room), _uniform(generator, -room, room))
+        center = (uniform(generator, -room, room), uniform(generator, -room, room))
     return crop(svbrdf, size, center=center, scale=side, angle=angle, wrap=wrap)
 
 
@@ -216,10 +216,10 @@ def diversify_roughness(
         height = height_from_normals(svbrdf[7:10])
     features = torch.cat([svbrdf[0:6], height.to(svbrdf.dtype)])
     z = random_mlp(features, 1, generator)[0]
-    low = _uniform(generator, 0.02, 0.6)
-    high = _uniform(generator, low + 0.1, 1.0)
-    procedural = low + (high - low) * torch.sigmoid(z * _uniform(generator, 0.5, 3.0))
-    weight = _uniform(generator, *blend)
+    low = uniform(generator, 0.02, 0.6)
+    high = uniform(generator, low + 0.1, 1.0)
+    procedural = low + (high - low) * torch.sigmoid(z * uniform(generator, 0.5, 3.0))
+    weight = uniform(generator, *blend)
     out = svbrdf.clone()
     out[6] = ((1 - weight) * svbrdf[6] + weight * procedural).clamp(0, 1)
     return out
@@ -227,7 +227,7 @@ def diversify_roughness(
 
 def mixture_count(generator: torch.Generator) -> int:
     """2 materials with probability 66 %, else 3 (the paper's mixture recipe)."""
-    return 2 if _uniform(generator) < 0.66 else 3
+    return 2 if uniform(generator) < 0.66 else 3
 
 
 def mix_materials(
@@ -287,6 +287,6 @@ class Augmentations:
 
     def finish(self, svbrdf: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """Roughness diversification with probability roughness_p."""
-        if _uniform(generator) < self.roughness_p:
+        if uniform(generator) < self.roughness_p:
             return diversify_roughness(svbrdf, generator)
         return svbrdf

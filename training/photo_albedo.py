@@ -27,6 +27,7 @@ from torch.nn import functional as F
 
 from matview.io import load_photo
 from matview.maps import normals_from_height
+from training.augment import uniform
 from training.procedural import material_seed
 
 __all__ = ["PhotoAlbedoMaterials", "albedo_from_flash_photo", "find_images"]
@@ -137,19 +138,15 @@ class PhotoAlbedoMaterials:
         return f"PhotoAlbedoMaterials({len(self.names)} albedos, size={self.size})"
 
 
-def _uniform(generator: torch.Generator, low: float, high: float) -> float:
-    return low + (high - low) * float(torch.rand((), generator=generator))
-
-
 def _loguniform(generator: torch.Generator, low: float, high: float) -> float:
-    return math.exp(_uniform(generator, math.log(low), math.log(high)))
+    return math.exp(uniform(generator, math.log(low), math.log(high)))
 
 
 def _recolour(albedo: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """Hue rotation about the grey axis, saturation and brightness changes; (3, H, W) in [0, 1]."""
     grey = _luminance(albedo)
     chroma = albedo - grey
-    angle = _uniform(generator, -math.pi, math.pi) if torch.rand((), generator=generator) < 0.5 else 0.0
+    angle = uniform(generator, -math.pi, math.pi) if torch.rand((), generator=generator) < 0.5 else 0.0
     axis = torch.ones(3) / math.sqrt(3.0)
     cross = torch.tensor([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
     rotation = torch.eye(3) * math.cos(angle) + math.sin(angle) * cross + (1 - math.cos(angle)) * torch.outer(axis, axis)
@@ -171,15 +168,15 @@ def _svbrdf_on(albedo: torch.Tensor, generator: torch.Generator, metal_chance: f
     size = albedo.shape[-1]
     detail = _detail(albedo, generator)
     sign = lambda: 1.0 if torch.rand((), generator=generator) < 0.5 else -1.0  # noqa: E731
-    roughness = _uniform(generator, 0.12, 0.9) + sign() * _uniform(generator, 0.0, 0.12) * detail
+    roughness = uniform(generator, 0.12, 0.9) + sign() * uniform(generator, 0.0, 0.12) * detail
     if torch.rand((), generator=generator) < metal_chance:
-        specular = albedo * _uniform(generator, 0.6, 1.0)
-        diffuse = albedo * _uniform(generator, 0.0, 0.08)
+        specular = albedo * uniform(generator, 0.6, 1.0)
+        diffuse = albedo * uniform(generator, 0.0, 0.08)
     else:
         level = _loguniform(generator, 0.02, 0.3)
-        specular = (level * torch.exp(sign() * _uniform(generator, 0.0, 0.3) * detail)).expand(3, -1, -1)
+        specular = (level * torch.exp(sign() * uniform(generator, 0.0, 0.3) * detail)).expand(3, -1, -1)
         diffuse = albedo
-    height = sign() * _loguniform(generator, 0.002, 0.03) * _blur(detail, _uniform(generator, 0.5, 2.0))
+    height = sign() * _loguniform(generator, 0.002, 0.03) * _blur(detail, uniform(generator, 0.5, 2.0))
     normals = normals_from_height(height)
     return torch.cat([diffuse, specular.clamp(0.0, 1.0), roughness.clamp(0.05, 1.0), normals]).float()
 
