@@ -375,3 +375,37 @@ def test_a_uniform_environment_lights_white_lambertian_to_its_radiance(tmp_path)
         image = renderer.render_uploaded((0, 0, 3), environment=environment_lights(path, 0.0, 32, white_level=0.6),
                                          gamma=None)
     assert image.mean() / 255 == pytest.approx(0.6, abs=0.01)
+
+
+def test_a_step_landing_during_a_frame_is_uploaded_by_the_next(app):
+    """The frame thread reads a card's maps while the sampler thread may replace them: the
+    upload must not record the new version for the old maps (the card then stayed stale)."""
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    wait_for(app.images_ready)
+    card = state.cards[0]
+    old, new = card.maps, np.clip(card.maps + 0.3, 0.0, 1.0).astype(np.float32)
+
+    class SteppedWhileRead:
+        """`card`, whose maps are replaced (as by a sampler step) right after they are read."""
+        seed = card.seed
+
+        @property
+        def version(self):
+            return card.version
+
+        @property
+        def maps(self):
+            card.set_maps(new)
+            return old
+
+    app._relight([SteppedWhileRead(), *state.cards[1:]])
+    latest = app._relight(state.cards)
+    fresh = app._renderer_factory(old.shape[-1])
+    try:
+        fresh.upload(np.stack([c.maps for c in state.cards]))
+        expected = fresh.render_uploaded(state.light, camera_distance=state.camera_distance)
+    finally:
+        fresh.close()
+    np.testing.assert_array_equal(latest, expected)

@@ -680,13 +680,15 @@ class Explorer(widgets.VBox):
     def _relight(self, cards: list[ReplicateCard], environment: bool = False) -> np.ndarray:
         """(N, H, W, 3) uint8 renders of the cards' maps under the shared point light (GL), or
         under the HDR map `state.envmap` turned by the light's azimuth."""
+        # versions before maps: a step landing in between then uploads again next frame,
+        # instead of recording the new version for the old maps (a stale card until the next step)
+        versions = tuple((card.seed, card.version) for card in cards)
         stack = np.stack([card.maps for card in cards]).astype(np.float32)
         size = stack.shape[-1]
         frame = self._frame_state
         if frame["renderer"] is None or frame["size"] != size:
             self._release_renderer()
             frame["renderer"], frame["size"] = self._renderer_factory(size), size
-        versions = tuple((card.seed, card.version) for card in cards)
         distance = self.state.camera_distance
         if frame["uploaded"] != versions:
             frame["renderer"].upload(stack)
@@ -754,9 +756,11 @@ class Explorer(widgets.VBox):
 
         if preview["renderer"] is None:
             preview["renderer"] = SurfaceRenderer(PREVIEW_SIZE)
-        if preview["material"] != (seed, card.version):
-            preview["renderer"].set_material(card.maps, surface_heights(card.maps))
-            preview["material"] = (seed, card.version)
+        material = (seed, card.version)  # read before the maps (see `_relight`)
+        if preview["material"] != material:
+            maps = card.maps
+            preview["renderer"].set_material(maps, surface_heights(maps))
+            preview["material"] = material
         tiles = 3 if self.preview_tiles.value else 1
         eye = orbit_camera(*preview["camera"])
         key = (preview["material"], tuple(np.round(self.state.light, 5)), tuple(preview["camera"]), tiles)
