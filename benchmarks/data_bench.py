@@ -1,7 +1,7 @@
 """Training-data throughput (samples/s) of `training.pipeline.TrainingBatches` on this machine.
 
     .venv/bin/python benchmarks/data_bench.py [--size 128] [--batch-size 8] [--batches 6]
-        [--workers 0,2] [--variants unconditional,colocated,natural,flash-no-flash]
+        [--workers 0,2] [--variants NAME,...] (default: every variant)
         [--materials DIR] [--envmaps DIR] [--threads 1]
 
 For each variant and worker count it times `--batches` batches after one warm-up batch and
@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 
 import torch
+
+from matview.core import variants
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
@@ -50,7 +52,7 @@ def pipeline_rate(*, variant: str, size: int, batch_size: int, batches: int, wor
 
     sources = ["procedural"] + ([materials] if materials else [])
     pipeline = TrainingBatches(sources, size=size, batch_size=batch_size, variant=variant, num_workers=workers,
-                               envmap_dir=envmaps if variant in ("natural", "flash-no-flash") else None)
+                               envmap_dir=envmaps if variants.get(variant).needs_envmap else None)
     try:
         next(pipeline)
         start = time.perf_counter()
@@ -64,13 +66,13 @@ def pipeline_rate(*, variant: str, size: int, batch_size: int, batches: int, wor
 
 
 def measure(size: int = 128, batch_size: int = 8, batches: int = 6, workers=(0, 2),
-            variants=("unconditional", "colocated", "natural", "flash-no-flash"),
+            variant_names=variants.NAMES,
             materials: str | None = None, envmaps: str | None = None) -> dict:
     """All the figures as one JSON-safe dict."""
     results = [
         pipeline_rate(variant=variant, size=size, batch_size=batch_size, batches=batches, workers=n,
                       materials=materials, envmaps=envmaps)
-        for variant in variants for n in workers
+        for variant in variant_names for n in workers
     ]
     return {"size": size, "batch_size": batch_size, "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(),
             "load_average": os.getloadavg()[0],
@@ -83,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--batches", type=int, default=6, help="timed batches per case (after one warm-up)")
     parser.add_argument("--workers", default="0,2", help="comma-separated DataLoader worker counts")
-    parser.add_argument("--variants", default="unconditional,colocated,natural,flash-no-flash")
+    parser.add_argument("--variants", default=",".join(variants.NAMES))
     parser.add_argument("--materials", default=None, help="material folder to add as a source "
                         f"(e.g. {SHARED / 'materials'})")
     parser.add_argument("--envmaps", default=None, help=f"environment map folder (e.g. {SHARED / 'envmaps'})")

@@ -24,13 +24,16 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_count, normalize_photo
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+from matview.core.variants import Variant
+from matview.diffusion.conditions import normalize_photo
 from matview.maps import SVBRDF, total_variation
 from matview.ranking import capture_lighting_renders, display_mse
+from matview.render import render_colocated
 
 BASELINE_SPECULAR = 0.04
 BASELINE_ROUGHNESS = 0.5
-FLASH_VARIANTS = ("colocated", "flash-no-flash")
 
 
 def _check_photo(photo: Tensor) -> Tensor:
@@ -52,7 +55,7 @@ def constant_material(diffuse: Tensor, height: int, width: int) -> Tensor:
 
 
 def flat_material(
-    photo: Tensor, *, variant: str = "colocated", camera_distance: float = DEFAULT_CAMERA_DISTANCE, iterations: int = 50
+    photo: Tensor, *, variant: Variant | str = variants.COLOCATED, camera_distance: float = DEFAULT_CAMERA_DISTANCE, iterations: int = 50
 ) -> Tensor:
     """The flat baseline (module docstring): (3, H, W) linear photo → (10, H, W).
 
@@ -60,12 +63,10 @@ def flat_material(
     clip(s + a·c, 0, 1) (s the specular term, c = n·wi) has the photo's mean, by bisection;
     a target outside the reachable range gives a = 0 or 1.
     """
-    from matview.render import render_colocated
-
     photo = _check_photo(photo)
     _, height, width = photo.shape
     target = photo.mean(dim=(1, 2))
-    if variant not in FLASH_VARIANTS:
+    if not variants.get(variant).has_flash:
         return constant_material(target.clamp(0.0, 1.0), height, width)
     black = render_colocated(constant_material(torch.zeros(3), height, width), camera_distance, clip=False)
     white = render_colocated(constant_material(torch.ones(3), height, width), camera_distance, clip=False)
@@ -116,7 +117,7 @@ def render_loss(renders: Tensor, photo: Tensor) -> Tensor:
 def optimise(
     photos: Tensor | Sequence[Tensor],
     *,
-    variant: str = "colocated",
+    variant: Variant | str = variants.COLOCATED,
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
     steps: int = 300,
     lr: float = 0.05,
@@ -131,17 +132,16 @@ def optimise(
     init: starting SVBRDF (10, H, W); default the photo-as-diffuse material with the diffuse
         divided by the flash's cosine falloff (flash variants).
     """
-    from matview.render import render_colocated
-
+    variant = variants.get(variant)
     photo_list = [photos] if isinstance(photos, Tensor) and photos.ndim == 3 else list(photos)
-    check_photo_count(variant, len(photo_list))
+    variant.check_photo_count(len(photo_list))
     photo_list = [_check_photo(p) for p in photo_list]
     if not isinstance(steps, int) or steps < 0:
         raise ValueError(f"optimisation steps must be a non-negative integer, got {steps!r}")
     photo = photo_list[0]
     if init is None:
         init = photo_as_diffuse(photo)
-        if variant in FLASH_VARIANTS:
+        if variant.has_flash:
             flat_white = constant_material(torch.ones(3), *photo.shape[1:])
             flat_white[3:6] = 0.0
             cosine = render_colocated(flat_white, camera_distance, clip=False).clamp_min(1e-3)

@@ -94,7 +94,7 @@ def _data(module: ModuleType, quick: bool) -> Any:
     if hasattr(module, "run_all"):
         return _run_all(module, quick)
     if quick:
-        return [module.measure(size=32, batch_size=2, batches=1, workers=(0,), variants=("colocated",))]
+        return [module.measure(size=32, batch_size=2, batches=1, workers=(0,), variant_names=("colocated",))]
     return [module.measure()]
 
 

@@ -23,15 +23,16 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, PHOTO_ROLES, build_condition, check_photo_count, check_variant
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+from matview.core.variants import Variant
+from matview.diffusion.conditions import build_condition
 from matview.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_resolution
 from matview.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, check_iterations
 
-DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
+DEFAULT_MODELS = {name: f"small-{name}" for name in variants.NAMES}
 DEFAULT_RESOLUTION = 256
 RANKING_FILE = "ranking.json"
-# Variants whose models train on white-point-normalised photos (see matview.diffusion.conditions).
-EXPOSURE_NORMALIZED_VARIANTS = ("natural", "flash-no-flash")
 
 PhotoInput = str | os.PathLike | Tensor
 
@@ -52,7 +53,7 @@ class CaptureResult:
     render_errors: Tensor
     ranks: Tensor
     inputs: list[Tensor]
-    variant: str
+    variant: Variant
     condition: Tensor | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     out: Path | None = None
@@ -84,21 +85,22 @@ def _as_photo_list(photos: PhotoInput | Sequence[PhotoInput] | None) -> list[Pho
     return list(photos)
 
 
-def check_photos(photos: PhotoInput | Sequence[PhotoInput], variant: str = "colocated") -> None:
+def check_photos(photos: PhotoInput | Sequence[PhotoInput], variant: Variant | str = variants.COLOCATED) -> None:
     """Refuse what `capture` would refuse about its photos, without a model: the count for
     `variant` and each file (found, an image of at least 16x16 px). The same MaterialError /
     ValueError as `capture`, so `matview explore` and the explorer say what `matview capture` says."""
+    variant = variants.get(variant)
     photo_list = _as_photo_list(photos)
-    check_photo_count(variant, len(photo_list))
+    variant.check_photo_count(len(photo_list))
     _load_photos(photo_list, variant, 16)
 
 
-def _load_photos(photos: list[PhotoInput], variant: str, resolution: int) -> list[Tensor]:
+def _load_photos(photos: list[PhotoInput], variant: Variant, resolution: int) -> list[Tensor]:
     """Linear (3, S, S) photos at `resolution`; MaterialError / ValueError naming the photo."""
     from matview.io import MaterialError, load_photo
     from matview.maps import center_crop_square, resize
 
-    roles = PHOTO_ROLES[variant]
+    roles = variant.photo_roles
     loaded = []
     for index, photo in enumerate(photos):
         role = roles[index] if index < len(roles) else f"photo {index + 1}"
@@ -120,7 +122,7 @@ def _load_photos(photos: list[PhotoInput], variant: str, resolution: int) -> lis
     return loaded
 
 
-def _resolve_model(model: Any, variant: str, warn: Callable[[str], None] | None = None) -> tuple[Any, str]:
+def _resolve_model(model: Any, variant: Variant, warn: Callable[[str], None] | None = None) -> tuple[Any, str]:
     """(MatviewModel for `variant`, a label for it): the given one, one loaded by name/path,
     the embedded default, or (no embedded default yet) an untrained small preset with a warning
     (to `warn`, else `warnings.warn`)."""
@@ -128,8 +130,8 @@ def _resolve_model(model: Any, variant: str, warn: Callable[[str], None] | None 
 
     label = str(model) if isinstance(model, (str, os.PathLike)) else "given model"
     if model is None:
-        label = DEFAULT_MODELS[variant]
-        name = DEFAULT_MODELS[variant]
+        label = DEFAULT_MODELS[variant.name]
+        name = DEFAULT_MODELS[variant.name]
         if name in models.available():
             model = models.load(name)
         else:
@@ -147,8 +149,9 @@ def _resolve_model(model: Any, variant: str, warn: Callable[[str], None] | None 
         model = models.load(model)
     model_variant = getattr(model, "variant", None)
     if model_variant != variant:
+        model_variant = getattr(model_variant, "name", model_variant)
         raise ValueError(
-            f"the model is a {model_variant!r} model but the capture asks for variant {variant!r}; "
+            f"the model is a {model_variant!r} model but the capture asks for variant {variant.name!r}; "
             f"pass --variant {model_variant} or a {variant} model"
         )
     return model.eval(), label
@@ -159,14 +162,15 @@ def _resolve_null_model(model: Any):
     from matview import models
 
     if model is None:
-        name = DEFAULT_MODELS["unconditional"]
+        name = DEFAULT_MODELS[variants.UNCONDITIONAL.name]
         if name not in models.available():
             raise ValueError(f"guidance needs an unconditional backbone: no embedded {name!r}; pass null_model=NAME|PATH (--null-model)")
         model = name
     if isinstance(model, (str, os.PathLike)):
         model = models.load(model)
-    if getattr(model, "variant", None) != "unconditional":
-        raise ValueError(f"the guidance null model must be unconditional, got a {getattr(model, 'variant', None)!r} model")
+    if getattr(model, "variant", None) != variants.UNCONDITIONAL:
+        found = getattr(model, "variant", None)
+        raise ValueError(f"the guidance null model must be unconditional, got a {getattr(found, 'name', found)!r} model")
     return model.eval()
 
 
@@ -336,7 +340,7 @@ def _link_or_copy(source: str | os.PathLike, target: str | os.PathLike) -> None:
 def capture(
     photos: PhotoInput | Sequence[PhotoInput] | None,
     *,
-    variant: str = "colocated",
+    variant: Variant | str = variants.COLOCATED,
     seeds: Sequence[int] | None = None,
     num_seeds: int = 10,
     steps: int = 20,
@@ -361,7 +365,7 @@ def capture(
 
     photos: a path or a linear (3, H, W) tensor, or a list of them (flash-no-flash: flash
         first, then no-flash); none for the unconditional variant.
-    variant: "colocated" (flash photo), "natural", "flash-no-flash" or "unconditional".
+    variant: a `matview.core.variants.Variant` or its name.
     seeds: explicit replicate seeds (distinct, ≥ 0); default range(num_seeds).
     steps, sampler: sampler steps and name (`matview.diffusion.samplers.SAMPLERS`).
     model: a MatviewModel, a checkpoint name/path, or None for the embedded default of the
@@ -396,9 +400,9 @@ def capture(
     from matview.ranking import ranks as rank_errors
     from matview.ranking import render_errors
 
-    check_variant(variant)
+    variant = variants.get(variant)
     photo_list = _as_photo_list(photos)
-    check_photo_count(variant, len(photo_list))
+    variant.check_photo_count(len(photo_list))
     sample = get_sampler(sampler)
     seed_list = _check_seeds(seeds, num_seeds)
     if out is not None:
@@ -410,7 +414,7 @@ def capture(
     if not math.isfinite(guidance_scale):
         raise ValueError(f"guidance scale must be a finite number (1: off), got {guidance_scale}")
     guidance_iterations = DEFAULT_ITERATIONS if photo_guidance_iterations is None else check_iterations(photo_guidance_iterations)
-    if photo_guidance and variant == "unconditional":
+    if photo_guidance and not variant.conditional:
         raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
     network_dtype = autocast_dtype(precision, device)
@@ -423,7 +427,7 @@ def capture(
     sigmas = sampler_sigmas(network, steps)
     inputs = _load_photos(photo_list, variant, resolution)
     condition = build_condition(variant, inputs, camera_distance=camera_distance,
-                                normalize_exposure=variant in EXPOSURE_NORMALIZED_VARIANTS)
+                                normalize_exposure=variant.normalizes_exposure)
     cond = None if condition is None else condition[None].to(device)
     if batch_size is None:
         batch_size = auto_batch_size(network, resolution, len(seed_list), device)
@@ -460,7 +464,7 @@ def capture(
     finally:
         bar.close()
     replicates = from_model_space(torch.cat(samples))
-    if variant == "unconditional":
+    if not variant.conditional:
         errors = torch.full((len(seed_list),), float("nan"))
     else:
         errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance)
@@ -473,7 +477,7 @@ def capture(
         variant=variant,
         condition=condition,
         settings={
-            "variant": variant, "steps": steps, "sampler": sampler, "camera_distance": float(camera_distance),
+            "variant": variant.name, "steps": steps, "sampler": sampler, "camera_distance": float(camera_distance),
             "resolution": resolution, "batch_size": batch_size, "device": str(device),
             "precision": "fp32" if network_dtype is None else "bf16",
             "model": model_label,

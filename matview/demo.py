@@ -14,22 +14,26 @@ from pathlib import Path
 
 from torch import Tensor
 
+from matview.core import variants
+from matview.core.variants import Variant
+
 SAMPLES = Path(__file__).resolve().parent / "samples"
 MATERIAL_FOLDER = SAMPLES / "material"
 #: the bundled photos of MATERIAL_FOLDER per variant, in the order `capture` takes them
 PHOTOS = {
-    "colocated": ("flash.png",),
-    "natural": ("natural.png",),
-    "flash-no-flash": ("pair-flash.png", "pair-no-flash.png"),
+    variants.COLOCATED.name: ("flash.png",),
+    variants.NATURAL.name: ("natural.png",),
+    variants.FLASH_NO_FLASH.name: ("pair-flash.png", "pair-no-flash.png"),
 }
 DATASET_MATERIAL = "demo-brick"
 
 
-def photos(variant: str = "colocated") -> list[Path]:
-    """The bundled photo paths for `variant` (colocated, natural or flash-no-flash)."""
-    if variant not in PHOTOS:
-        raise ValueError(f"no bundled photos for variant {variant!r}: expected one of {', '.join(PHOTOS)}")
-    return [SAMPLES / name for name in PHOTOS[variant]]
+def photos(variant: Variant | str = variants.COLOCATED) -> list[Path]:
+    """The bundled photo paths for a conditional `variant` (a Variant or its name)."""
+    name = variant.name if isinstance(variant, Variant) else variant
+    if name not in PHOTOS:
+        raise ValueError(f"no bundled photos for variant {name!r}: expected one of {', '.join(PHOTOS)}")
+    return [SAMPLES / file for file in PHOTOS[name]]
 
 
 def material(size: int | None = None) -> Tensor:

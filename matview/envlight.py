@@ -25,7 +25,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from matview.maps import height_from_normals
-from matview.render import DEFAULT_CAMERA_DISTANCE, _check_svbrdf, pixel_positions, shade
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+from matview.render import _check_svbrdf, pixel_positions, shade
 
 LUMINANCE = (0.2126, 0.7152, 0.0722)
 # Elements per (..., K, 3, H, W) intermediate before samples are processed in smaller groups.

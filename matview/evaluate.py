@@ -40,7 +40,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_variant
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, auto_exposure
+from matview.core.variants import Variant
 from matview.io import write_text_atomic
 
 METRICS = ("lpips_dome", "lpips_input", "rmse_diffuse", "rmse_specular", "rmse_roughness", "rmse_normals", "normal_angle_deg")
@@ -171,7 +173,7 @@ def open_dome_renderer(choice: str, size: int) -> tuple[Any, str]:
 
 
 @torch.no_grad()
-def input_lpips(estimates: Tensor, photos: Sequence[Tensor], variant: str, *, camera_distance: float, gamma: float = 1.0) -> Tensor:
+def input_lpips(estimates: Tensor, photos: Sequence[Tensor], variant: Variant | str, *, camera_distance: float, gamma: float = 1.0) -> Tensor:
     """LPIPS between the input photo and each estimate (N, 10, H, W) re-rendered under the
     capture lighting (`matview.ranking.capture_lighting_renders`), both clipped and raised to
     1/gamma: (N,)."""
@@ -183,7 +185,7 @@ def input_lpips(estimates: Tensor, photos: Sequence[Tensor], variant: str, *, ca
 
 
 def score(
-    reference: Tensor, estimates: Tensor, photos: Sequence[Tensor], variant: str, *,
+    reference: Tensor, estimates: Tensor, photos: Sequence[Tensor], variant: Variant | str, *,
     camera_distance: float, dome: DomeScorer,
 ) -> list[dict[str, float]]:
     """Every metric of METRICS for each estimate (N, 10, H, W): a list of N dicts."""
@@ -228,18 +230,18 @@ def find_materials(dataset: str | os.PathLike) -> list[Path]:
     return found
 
 
-def render_inputs(reference: Tensor, variant: str, *, camera_distance: float, envmap: Any = None) -> list[Tensor]:
+def render_inputs(reference: Tensor, variant: Variant | str, *, camera_distance: float, envmap: Any = None) -> list[Tensor]:
     """The input photo(s) rendered from a reference (10, H, W) under the variant's lighting,
     linear (3, H, W) each: colocated — the flash at the camera, clipped; natural — direct
     light of `envmap` (an `EnvironmentMap`) with self-shadowing, exposed to the reference's
     95th-percentile white point; flash-no-flash — [the flash render, the natural render]."""
-    from matview.render import auto_exposure, render_colocated
+    from matview.render import render_colocated
 
-    check_variant(variant)
-    if variant == "unconditional":
+    variant = variants.get(variant)
+    if not variant.conditional:
         raise ValueError("the unconditional variant takes no input photo; evaluate a conditional variant")
     flash = render_colocated(reference, float(camera_distance)).clamp(0.0, 1.0)
-    if variant == "colocated":
+    if not variant.needs_envmap:
         return [flash]
     if envmap is None:
         raise ValueError(f"rendering the {variant} variant's input needs an environment map (--envmap FILE.exr)")
@@ -248,18 +250,18 @@ def render_inputs(reference: Tensor, variant: str, *, camera_distance: float, en
     generator = torch.Generator().manual_seed(0)
     natural = render_environment(reference, envmap, num_samples=ENV_SAMPLES, camera_distance=camera_distance, generator=generator)
     natural = (natural * auto_exposure(natural)[..., None, None, None]).clamp(0.0, 1.0)
-    return [natural] if variant == "natural" else [flash, natural]
+    return [flash, natural] if variant.has_flash else [natural]
 
 
 def material_inputs(
-    folder: Path, reference: Tensor, variant: str, *, size: int, camera_distance: float, envmap: Any = None
+    folder: Path, reference: Tensor, variant: Variant | str, *, size: int, camera_distance: float, envmap: Any = None
 ) -> tuple[list[Tensor], str]:
     """(linear input photos at size², "photo" or "rendered"): the real `photos/00.png` for
     the colocated variant when the folder has one, else `render_inputs`."""
     from matview.io import load_photo
 
     photo_path = folder / INPUT_PHOTO
-    if variant == "colocated" and photo_path.is_file():
+    if variants.get(variant) == variants.COLOCATED and photo_path.is_file():
         return [load_photo(photo_path, size)], "photo"
     return render_inputs(reference, variant, camera_distance=camera_distance, envmap=envmap), "rendered"
 
@@ -271,7 +273,7 @@ def material_inputs(
 class EvalSettings:
     """What `evaluate` does; see `matview eval --help` for each field."""
 
-    variant: str = "colocated"
+    variant: Variant = variants.COLOCATED  # a name is parsed in __post_init__
     num_seeds: int = 10
     steps: int = 20
     sampler: str = "euler_a"
@@ -291,9 +293,7 @@ class EvalSettings:
     device: str | None = None
 
     def __post_init__(self):
-        check_variant(self.variant)
-        if self.variant == "unconditional":
-            raise ValueError("eval needs a conditional variant (colocated, natural or flash-no-flash)")
+        object.__setattr__(self, "variant", variants.conditional(self.variant, "eval"))
         for name in ("num_seeds", "steps", "size", "dome_lights"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -323,14 +323,14 @@ def parse_baselines(text: str) -> tuple[str, ...]:
     return tuple(name for name in BASELINES if name in names)
 
 
-def resolve_model(model: Any, variant: str) -> tuple[Any, str]:
+def resolve_model(model: Any, variant: Variant) -> tuple[Any, str]:
     """(MatviewModel, label): `model` (a model, name or path), else the embedded default of the
     variant, else a freshly built untrained small network (seed 0), labelled as such."""
     from matview import models
     from matview.capture import DEFAULT_MODELS
 
     if model is None:
-        name = DEFAULT_MODELS[variant]
+        name = DEFAULT_MODELS[variant.name]
         if name in models.available():
             return models.load(name), f"embedded {name}"
         with torch.random.fork_rng(devices=[]):
@@ -490,7 +490,8 @@ def evaluate(
     figure_dir = out.with_name(out.stem + "-figures")
     report: dict[str, Any] = {
         "format": "matview-eval", "version": 1, "complete": False,
-        "dataset": str(dataset), "model": label, "settings": {**settings.__dict__, "baselines": list(settings.baselines)},
+        "dataset": str(dataset), "model": label, "settings": {**settings.__dict__, "variant": settings.variant.name,
+                                                                  "baselines": list(settings.baselines)},
         "device": str(device), "torch": torch.__version__, "dome_renderer": renderer_name, "materials": [],
     }
     try:

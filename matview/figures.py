@@ -15,7 +15,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-DISPLAY_GAMMA = 2.2
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
+
 # Novel lights of the grid's lower rows (material spans [-1, 1]²), as in the paper's figures:
 # one raking from the upper left, one closer from the lower right.
 GRID_LIGHTS = ((-1.6, 1.6, 1.6), (1.2, -0.8, 1.4))
@@ -26,7 +27,7 @@ PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40]
 
 def _display(linear: Tensor) -> np.ndarray:
     """(3, H, W) linear → (H, W, 3) display values clip(x)^(1/2.2)."""
-    return linear.clamp(0.0, 1.0).pow(1.0 / DISPLAY_GAMMA).permute(1, 2, 0).cpu().numpy()
+    return to_display(linear).permute(1, 2, 0).cpu().numpy()
 
 
 def grid_renders(svbrdfs: Tensor, *, camera_distance: float) -> Tensor:
@@ -48,7 +49,7 @@ def comparison_grid(
     path: str | os.PathLike,
     *,
     ranks: Tensor | None = None,
-    camera_distance: float = 2.414,
+    camera_distance: float = DEFAULT_CAMERA_DISTANCE,
     gap: int = 4,
 ) -> Path:
     """Write a PNG grid like the paper's figures and return its path.

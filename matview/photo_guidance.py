@@ -38,7 +38,9 @@ import torch
 from torch import Tensor
 
 from matview.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor  # noqa: F401
-from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_count
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+from matview.core.variants import Variant
 
 Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
 
@@ -75,7 +77,7 @@ class PhotoConsistentDenoiser:
         self,
         denoiser: Denoiser,
         photos: Sequence[Tensor],
-        variant: str,
+        variant: Variant | str,
         *,
         camera_distance: float = DEFAULT_CAMERA_DISTANCE,
         strength: float = 1.0,
@@ -86,9 +88,8 @@ class PhotoConsistentDenoiser:
         warm_start: bool = False,
         fit_exposure: bool = False,
     ) -> None:
-        if variant == "unconditional":
-            raise ValueError("photo guidance needs a conditional variant (colocated, natural or flash-no-flash)")
-        check_photo_count(variant, len(photos))
+        variant = variants.conditional(variant, "photo guidance")
+        variant.check_photo_count(len(photos))
         for name, value in (("strength", strength), ("proximity", proximity), ("smoothness", smoothness), ("lr", lr)):
             if not value >= 0:
                 raise ValueError(f"photo guidance {name} must be >= 0, got {value}")

@@ -24,15 +24,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
 
 MAP_NAMES = ("diffuse", "specular", "roughness", "normals")
 #: what `matview.ranking.capture_lighting_renders` compares with the photo, per variant
-CAPTURE_RENDER_TITLES = {"colocated": "re-render (flash)", "natural": "albedo, exposed",
-                         "flash-no-flash": "no-flash photo\n+ re-rendered flash"}
+CAPTURE_RENDER_TITLES = {variants.COLOCATED: "re-render (flash)", variants.NATURAL: "albedo, exposed",
+                         variants.FLASH_NO_FLASH: "no-flash photo\n+ re-rendered flash"}
 #: the raking light of the grids' last column (material spans [-1, 1]²)
 RAKING_LIGHT = (-1.6, 1.6, 1.6)
-DISPLAY_GAMMA = 2.2
 
 
 def _figure(rows: int, columns: int, cell: float = 1.9, **options):
@@ -48,7 +48,7 @@ def _figure(rows: int, columns: int, cell: float = 1.9, **options):
 
 def display_image(linear: Tensor) -> np.ndarray:
     """(3, H, W) linear RGB → (H, W, 3) float32 display values clip(x)^(1/2.2)."""
-    return linear.detach().float().clamp(0.0, 1.0).pow(1.0 / DISPLAY_GAMMA).permute(1, 2, 0).cpu().numpy()
+    return to_display(linear.detach().float()).permute(1, 2, 0).cpu().numpy()
 
 
 def map_images(svbrdf: Tensor) -> dict[str, np.ndarray]:
@@ -171,7 +171,7 @@ def capture_grid(result: Any, *, title: str | None = None):
                                                   camera_distance=camera_distance)
     return replicate_grid(result.replicates, ranks=result.ranks, render_errors=result.render_errors, renders=renders,
                           photo=photo, camera_distance=camera_distance, labels=[f"seed {s}" for s in result.seeds],
-                          render_title=CAPTURE_RENDER_TITLES[result.variant],
+                          render_title=CAPTURE_RENDER_TITLES[variants.get(result.variant)],
                           title=title or f"{result.variant}: {len(result.seeds)} replicates, best first")
 
 

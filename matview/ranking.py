@@ -22,15 +22,18 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_count, normalize_photo
-
-DISPLAY_GAMMA = 2.2
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DISPLAY_GAMMA, to_display
+from matview.core.variants import Variant
+from matview.diffusion.conditions import normalize_photo
+from matview.lpips import lpips_distance
+from matview.render import render_colocated
 
 
 def capture_lighting_renders(
     replicates: Tensor,
     photos: Sequence[Tensor],
-    variant: str,
+    variant: Variant | str,
     *,
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
 ) -> tuple[Tensor, Tensor]:
@@ -40,26 +43,25 @@ def capture_lighting_renders(
     replicates: (N, 10, H, W) SVBRDF maps (not model space); photos: the capture's linear
     (3, H, W) photos at the replicates' resolution.
     """
-    from matview.render import render_colocated
-
-    if variant == "unconditional":
+    variant = variants.get(variant)
+    if not variant.conditional:
         raise ValueError("unconditional replicates have no photo to rank against; render errors need a conditional variant")
-    check_photo_count(variant, len(photos))
+    variant.check_photo_count(len(photos))
     if replicates.ndim != 4 or replicates.shape[1] != 10:
         raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
     photo = normalize_photo(photos[0]).to(replicates.device)
     if photo.shape != (3, *replicates.shape[2:]):
         raise ValueError(f"photo is {tuple(photo.shape)}, replicates are {tuple(replicates.shape)}; they need the same H, W")
     replicates = replicates.to(torch.float32)
-    if variant == "colocated":
+    if variant == variants.COLOCATED:
         renders = render_colocated(replicates, float(camera_distance)).clamp(0.0, 1.0)
-    elif variant == "flash-no-flash":
+    elif variant == variants.FLASH_NO_FLASH:
         ambient = normalize_photo(photos[1]).to(replicates.device)
         flash = render_colocated(replicates, float(camera_distance), clip=False)
         flash_part = photo - ambient
         strength = (flash * flash_part).sum(dim=(1, 2, 3)) / flash.square().sum(dim=(1, 2, 3)).clamp_min(1e-12)
         renders = (ambient + strength.clamp_min(0.0).view(-1, 1, 1, 1) * flash).clamp(0.0, 1.0)
-    else:
+    else:  # natural
         albedo = (replicates[:, 0:3] + replicates[:, 3:6]).clamp(0.0, 1.0)
         exposure = photo.mean() / albedo.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
         renders = (albedo * exposure).clamp(0.0, 1.0)
@@ -74,16 +76,11 @@ def display_mse(renders: Tensor, photo: Tensor) -> Tensor:
     return difference.square().mean(dim=(-3, -2, -1))
 
 
-def to_display(linear: Tensor) -> Tensor:
-    """Linear [0, 1] → display values clip(x)^(1/2.2)."""
-    return linear.clamp(0.0, 1.0).pow(1.0 / DISPLAY_GAMMA)
-
-
 @torch.no_grad()
 def render_errors(
     replicates: Tensor,
     photos: Sequence[Tensor],
-    variant: str,
+    variant: Variant | str,
     *,
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
     batch_size: int = 16,
@@ -91,10 +88,8 @@ def render_errors(
     """LPIPS between the photo and each replicate under the capture lighting: (N,) float32.
 
     replicates: (N, 10, H, W) SVBRDF maps; photos: the capture's linear (3, H, W) photos
-    (H, W ≥ 31 for LPIPS); camera_distance: of the capture (colocated / flash-no-flash).
+    (H, W ≥ 31 for LPIPS); camera_distance: of the capture (its flash, where the variant has one).
     """
-    from matview.lpips import lpips_distance
-
     renders, photo = capture_lighting_renders(replicates, photos, variant, camera_distance=camera_distance)
     target = to_display(photo)
     errors = [lpips_distance(to_display(chunk), target.expand_as(chunk)) for chunk in renders.split(batch_size)]

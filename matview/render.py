@@ -24,9 +24,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from matview.core.geometry import (  # noqa: F401 (re-exported: matview.render is where users look)
+    DEFAULT_CAMERA_DISTANCE,
+    DISPLAY_GAMMA,
+    DOME_RADIUS,
+    auto_exposure,
+    distance_to_fov,
+    fov_to_distance,
+    to_display,
+)
+
 EPS = 1e-8
-DEFAULT_CAMERA_DISTANCE = 2.414
-DOME_RADIUS = 2.41
 DOME_SOBOL_SEED = 51234
 # Elements per intermediate (..., 3, rows, W) tensor before rendering is split into row bands.
 BAND_ELEMENTS = 1 << 17
@@ -206,18 +214,8 @@ def halfway_map(
     return _normalize(2 * to_camera)
 
 
-def fov_to_distance(fov_degrees: float) -> float:
-    """Camera distance d of a camera whose full field of view spans the material: fov = 2·atan(1/d)."""
-    if not 0 < fov_degrees < 180:
-        raise ValueError(f"field of view must be in (0, 180) degrees, got {fov_degrees}")
-    return 1.0 / math.tan(math.radians(fov_degrees) / 2)
 
 
-def distance_to_fov(distance: float) -> float:
-    """Full field of view in degrees of a camera at distance d: 2·atan(1/d)."""
-    if not distance > 0:
-        raise ValueError(f"camera distance must be positive, got {distance}")
-    return math.degrees(2 * math.atan(1.0 / distance))
 
 
 def dome_angles(n: int = 128) -> np.ndarray:
@@ -258,20 +256,3 @@ def render_dome(
     lights = dome_lights(num_lights, radius, device=svbrdf.device, dtype=svbrdf.dtype)
     camera = colocated(camera_distance).to(dtype=svbrdf.dtype, device=svbrdf.device)
     return render(svbrdf.unsqueeze(-4), lights, camera, **options)
-
-
-def to_display(linear: Tensor, gamma: float | None = 2.2, *, exposure: float | Tensor = 1.0) -> Tensor:
-    """Linear RGB (..., 3, H, W) → display values in [0, 1]: clip(linear·exposure)^(1/gamma).
-
-    gamma=None keeps the clipped values linear.
-    """
-    image = (linear * exposure).clamp(0.0, 1.0)
-    return image if gamma is None else image.pow(1.0 / gamma)
-
-
-def auto_exposure(linear: Tensor, *, percentile: float = 95.0, headroom: float = 1.2) -> Tensor:
-    """Exposure that puts the white point at `percentile` × `headroom` of each image's luminance
-    (the reference's normalisation for natural-light renders). (..., 3, H, W) → (...)."""
-    luminance = linear[..., 0, :, :] * 0.2126 + linear[..., 1, :, :] * 0.7152 + linear[..., 2, :, :] * 0.0722
-    white = torch.quantile(luminance.flatten(-2).float(), percentile / 100.0, dim=-1).to(linear.dtype) * headroom
-    return 1.0 / white.clamp_min(1e-8)

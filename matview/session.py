@@ -34,8 +34,12 @@ from datetime import datetime, timezone
 from pathlib import Path
 from urllib.parse import quote
 
+from matview.core import variants
+from matview.core.variants import Variant
+
 DEFAULT_FILENAME = "matview-session.sqlite"
-VARIANTS = ("colocated", "natural", "flash-no-flash")
+#: the variants a capture may record (stored by name)
+VARIANTS = variants.CONDITIONAL_NAMES
 BUSY_TIMEOUT_S = 30.0
 
 SCHEMA_V1 = """
@@ -306,7 +310,7 @@ class SessionDB:
         session_id: int,
         *,
         inputs: Sequence[str | Path],
-        variant: str,
+        variant: Variant | str,
         model_id: str,
         steps: int,
         camera_distance: float,
@@ -319,7 +323,7 @@ class SessionDB:
         the capture id."""
         photos = [_read_input(path) for path in _check_inputs(inputs)]
         checked = _check_replicates(replicates)
-        _check_settings(variant, model_id, steps, camera_distance, photo_guidance)
+        variant = _check_settings(variant, model_id, steps, camera_distance, photo_guidance)
         with self._write():
             if self._db.execute("SELECT 1 FROM sessions WHERE id = ?", (session_id,)).fetchone() is None:
                 raise ValueError(f"{self.path}: no session with id {session_id}")
@@ -417,10 +421,10 @@ class SessionDB:
             "JOIN captures c ON c.id = p.capture_id WHERE p.id NOT IN (SELECT pick_id FROM unpicks) ORDER BY p.id"
         )
         known_first = {variant: i for i, variant in enumerate(VARIANTS)}
-        variants = sorted({variant for variant, _, _ in rows}, key=lambda v: (known_first.get(v, len(VARIANTS)), v))
+        names = sorted({variant for variant, _, _ in rows}, key=lambda v: (known_first.get(v, len(VARIANTS)), v))
         return SessionStats(
             overall=AgreementStats.of([(rank, n) for _, rank, n in rows]),
-            by_variant={v: AgreementStats.of([(rank, n) for variant, rank, n in rows if variant == v]) for v in variants},
+            by_variant={v: AgreementStats.of([(rank, n) for variant, rank, n in rows if variant == v]) for v in names},
         )
 
 
@@ -492,9 +496,11 @@ def _read_input(path: Path) -> tuple[str, str, bytes]:
     return str(path.resolve()), hashlib.sha256(data).hexdigest(), data
 
 
-def _check_settings(variant: str, model_id: str, steps: int, camera_distance: float, photo_guidance: float) -> None:
-    if variant not in VARIANTS:
-        raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+def _check_settings(variant: Variant | str, model_id: str, steps: int, camera_distance: float, photo_guidance: float) -> str:
+    """The variant's name, once every setting is checked."""
+    name = variant.name if isinstance(variant, Variant) else variant
+    if name not in VARIANTS:
+        raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {name!r}")
     if not isinstance(model_id, str) or not model_id:
         raise ValueError(f"model_id must be a non-empty string, got {model_id!r}")
     if not isinstance(steps, numbers.Integral) or steps < 1:
@@ -503,6 +509,7 @@ def _check_settings(variant: str, model_id: str, steps: int, camera_distance: fl
         raise ValueError(f"camera_distance must be a positive number, got {camera_distance!r}")
     if not isinstance(photo_guidance, numbers.Real) or not math.isfinite(photo_guidance) or photo_guidance < 0:
         raise ValueError(f"photo_guidance must be a finite number >= 0 (0: off), got {photo_guidance!r}")
+    return name
 
 
 def _check_replicates(replicates: Iterable[Replicate | Mapping]) -> list[Replicate]:

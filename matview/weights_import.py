@@ -16,6 +16,8 @@ from typing import Any
 
 import torch
 
+from matview.core import variants
+from matview.core.variants import Variant
 from matview.diffusion.network import COMPAT_TIMESTEP_SCALE, UNetConfig
 
 CONFIG_FILE = "config.json"
@@ -229,11 +231,12 @@ def read_official(src: str | Path, *, compat: bool | None = None) -> tuple[UNetC
     return config, official_config, state
 
 
-VARIANT_BY_CONDITION = {0: "unconditional", 3: "natural", 6: "colocated"}
+# The released models by condition width; 6 channels is the flash model (colocated, not flash/no-flash).
+VARIANT_BY_CONDITION = {v.condition_channels: v for v in (variants.UNCONDITIONAL, variants.NATURAL, variants.COLOCATED)}
 
 
 def import_weights(src: str | Path, dest: str | Path, *, compat: bool | None = None,
-                   variant: str | None = None) -> Path:
+                   variant: Variant | str | None = None) -> Path:
     """Convert the official checkpoint folder `src` into the matview checkpoint `dest`.
 
     variant: None infers it from the input width (10 unconditional, 13 natural, 16 colocated,

@@ -63,7 +63,8 @@ ENVIRONMENT_SEED = 11
 def make_environment_photos(out: Path) -> None:
     import tempfile
 
-    from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE
+    from matview.core import variants
+    from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
     from matview.materials import load_material
     from training.conditions import ConditionRenderer, ConditionSettings
 
@@ -73,8 +74,8 @@ def make_environment_photos(out: Path) -> None:
         settings = ConditionSettings(envmap_dir=folder, env_samples=256, occlusion_range=(0.7, 0.7),
                                      natural_distance_range=(DEFAULT_CAMERA_DISTANCE, DEFAULT_CAMERA_DISTANCE),
                                      flash_ratio_range=(0.5, 0.5))
-        natural = ConditionRenderer("natural", settings)(material, torch.Generator().manual_seed(ENVIRONMENT_SEED))
-        pair = ConditionRenderer("flash-no-flash", settings)(material, torch.Generator().manual_seed(ENVIRONMENT_SEED))
+        natural = ConditionRenderer(variants.NATURAL, settings)(material, torch.Generator().manual_seed(ENVIRONMENT_SEED))
+        pair = ConditionRenderer(variants.FLASH_NO_FLASH, settings)(material, torch.Generator().manual_seed(ENVIRONMENT_SEED))
     write_rgb(out / "natural.png", display(natural.photos[0, 0]))
     write_rgb(out / "pair-flash.png", display(pair.photos[0, 0]))
     write_rgb(out / "pair-no-flash.png", display(pair.photos[0, 1]))

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from matview.diffusion.conditions import CONDITION_CHANNELS, build_condition, photos_needed
+from matview.core import variants
+from matview.diffusion.conditions import build_condition
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
 
@@ -18,10 +19,14 @@ def photo(value=None, size=16, seed=0):
 
 
 def test_channel_counts_match_the_models():
-    from matview.models import VARIANTS
+    from matview import models
 
-    assert CONDITION_CHANNELS == VARIANTS
-    assert [photos_needed(v) for v in CONDITION_CHANNELS] == [0, 1, 1, 2]
+    # one table (matview.core.variants) gives the condition layout and the models' input width
+    assert {name: v.condition_channels for name, v in variants.VARIANTS.items()} == \
+        {"unconditional": 0, "colocated": 6, "natural": 3, "flash-no-flash": 6}
+    assert [v.photos_needed for v in variants.VARIANTS.values()] == [0, 1, 1, 2]
+    for variant in variants.VARIANTS.values():
+        assert models.build("tiny", variant).unet.config.in_channels == 10 + variant.condition_channels
 
 
 def test_colocated_is_photo_then_unit_halfway_map():

@@ -78,7 +78,7 @@ def test_torchrun_two_processes_train_checkpoint_and_resume(tmp_path):
     dest = tmp_path / "model"
     run_cli([str(config), "--run-dir", str(run_dir), "--export", str(dest)])
     exported = models.load(dest)
-    assert exported.variant == "unconditional" and exported.provenance["steps"] == 3
+    assert exported.variant.name == "unconditional" and exported.provenance["steps"] == 3
     assert exported.provenance["samples_seen"] == 12
     assert torch.equal(exported.state_dict()["unet.conv_in.weight"], resumed["ema"]["shadow"]["unet.conv_in.weight"])
 

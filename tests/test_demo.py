@@ -6,12 +6,13 @@ from __future__ import annotations
 import pytest
 
 from matview import demo
-from matview.diffusion.conditions import PHOTO_ROLES
+from matview.core import variants
 from matview.evaluate import INPUT_PHOTO, find_materials
 
 
 def test_every_conditional_variant_has_bundled_photos():
-    for variant, roles in PHOTO_ROLES.items():
+    for variant in variants.VARIANTS.values():
+        roles = variant.photo_roles
         if not roles:
             continue
         paths = demo.photos(variant)

@@ -50,7 +50,7 @@ def io() -> dict[str, np.ndarray]:
 
 def test_imported_tiny_model_reproduces_the_reference_output(imported, io):
     model = models.load(imported)
-    assert model.variant == "colocated" and model.unet.config.compat_swapped_heads
+    assert model.variant.name == "colocated" and model.unet.config.compat_swapped_heads
     x = torch.from_numpy(io["x"])
     with torch.no_grad():
         out = model(x[:, :10], torch.from_numpy(io["timestep_sched"]), x[:, 10:])

@@ -34,7 +34,7 @@ def colocated(tmp_path) -> tuple[models.MatviewModel, Path]:
 def test_build_sets_input_channels_per_variant(variant, k):
     model = models.build("tiny", variant)
     assert model.unet.config.in_channels == 10 + k
-    assert model.condition_channels == k and model.variant == variant
+    assert model.condition_channels == k and model.variant.name == variant
     assert model.config.unet == models.PRESETS["tiny"].replace(in_channels=10 + k)
 
 
@@ -106,7 +106,7 @@ def test_widen_input_keeps_the_backbone_function():
     backbone = models.build(SMALL).eval()
     for variant, k in (("colocated", 6), ("natural", 3), ("flash-no-flash", 6)):
         widened = models.widen_input(backbone, variant).eval()
-        assert widened.variant == variant and widened.unet.config.in_channels == 10 + k
+        assert widened.variant.name == variant and widened.unet.config.in_channels == 10 + k
         assert torch.count_nonzero(widened.unet.conv_in.weight[:, 10:]) == 0
         x = torch.randn(2, 10, 8, 8)
         with torch.no_grad():

@@ -45,7 +45,9 @@ from pathlib import Path
 
 import torch
 
-from matview.diffusion.conditions import check_variant
+from matview.core import variants
+from matview.core.geometry import white_point
+from matview.core.variants import Variant
 from matview.envlight import EnvironmentMap, ambient_occlusion_map, render_environment, surface_height
 from matview.io import MaterialError
 from matview.render import halfway_map, render_colocated
@@ -76,7 +78,7 @@ class ConditionSettings:
     distance_range: tuple[float, float] = (1.0, 12.0)  # clamp: 90° to 9.5° field of view
     exposure_range: tuple[float, float] = (0.5, 1.5)  # log-uniform exposure multiplier
     normalise_probability: float = 0.5  # colocated: chance of white-point normalising first
-    natural_distance_range: tuple[float, float] = (2.0, 4.0)  # natural / flash-no-flash camera
+    natural_distance_range: tuple[float, float] = (2.0, 4.0)  # environment-lit variants' camera
     flash_ratio_range: tuple[float, float] = (1 / 50, 3 / 2)  # flash / environment, log-uniform
     env_samples: int = 16  # light directions per natural render
     shadows: bool = True
@@ -125,14 +127,6 @@ def sample_camera_distance(generator: torch.Generator, count: int, settings: Con
         torch.manual_seed(seed)
         draws = gamma.sample()
     return draws.clamp(*settings.distance_range).float()
-
-
-def white_point(images: torch.Tensor) -> torch.Tensor:
-    """The reference's exposure white point of (B, 3, H, W) linear images: the 95th percentile of
-    all channel values × 1.2, (B,). Dividing by it normalises the exposure."""
-    flat = images.flatten(1).float()
-    index = (flat.shape[1] - 1) * 95 // 100
-    return torch.kthvalue(flat, index + 1, dim=1).values * 1.2
 
 
 def _device_generator(generator: torch.Generator, device: torch.device) -> torch.Generator:
@@ -210,27 +204,28 @@ class ConditionRenderer:
     renderer(svbrdfs (B, 10, H, W), generator) → Conditions. Works on any device (the
     environment light directions are drawn on the CPU from `generator`)."""
 
-    variant: str
+    variant: Variant
     settings: ConditionSettings = field(default_factory=ConditionSettings)
 
     def __post_init__(self):
-        self.channels = check_variant(self.variant)
+        self.variant = variants.get(self.variant)  # a name is parsed here
+        self.channels = self.variant.condition_channels
         self._envmaps = None
-        if self.variant in ("natural", "flash-no-flash") and self.settings.envmap_dir is not None:
+        if self.variant.needs_envmap and self.settings.envmap_dir is not None:
             self._envmaps = load_environment_maps(self.settings.envmap_dir)
 
     def __call__(self, svbrdfs: torch.Tensor, generator: torch.Generator) -> Conditions:
         if svbrdfs.dim() != 4 or svbrdfs.shape[1] != 10:
             raise ValueError(f"condition rendering expects (B, 10, H, W) SVBRDFs, got {tuple(svbrdfs.shape)}")
-        if self.variant == "unconditional":
+        if not self.variant.conditional:
             return Conditions(None, None, None)
-        if self.variant == "colocated":
+        if self.variant == variants.COLOCATED:
             photo, distance = self.colocated(svbrdfs, generator)
             halfway = halfway_map(*svbrdfs.shape[-2:], distance.to(svbrdfs.device), device=svbrdfs.device)
             return Conditions(torch.cat([photo * 2 - 1, halfway], 1), photo[:, None], distance)
         distance = _uniform(generator, svbrdfs.shape[0], *self.settings.natural_distance_range).float()
         environment = self.natural(svbrdfs, distance, generator)
-        if self.variant == "natural":
+        if self.variant == variants.NATURAL:
             photo = self._finish(environment / white_point(environment).clamp_min(1e-8)[:, None, None, None], generator)
             return Conditions(photo * 2 - 1, photo[:, None], distance)
         flash = render_colocated(svbrdfs, distance.to(svbrdfs.device), clip=False)

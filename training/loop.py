@@ -27,6 +27,8 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
+from matview.core import variants
+from matview.core.variants import Variant
 from matview.diffusion.network import keep_large_allocations
 
 from training import checkpoint, distributed
@@ -50,7 +52,7 @@ def training_loop(
     max_steps: int,
     model_preset: str = "small",
     unet_overrides: dict | None = None,
-    variant: str = "unconditional",
+    variant: Variant | str = variants.UNCONDITIONAL,
     init_from: str | Path | None = None,
     batch_size: int = 32,
     lr: float = 2e-5,
@@ -84,7 +86,7 @@ def training_loop(
         model_preset: network preset name (`matview.diffusion.network.PRESETS`);
             unet_overrides: UNetConfig fields to override in it. run.json records the resolved network, and a
             resumed run or an export rebuilds that one, whatever the presets say by then.
-        variant: "unconditional", "colocated", "natural" or "flash-no-flash".
+        variant: a `matview.core.variants.Variant` or its name.
         init_from: start a fresh run from these weights: a matview checkpoint (folder or
             embedded name) or another training run folder (its EMA). A backbone is widened
             to `variant`'s conditioning (zero-initialised new input channels).
@@ -116,6 +118,7 @@ def training_loop(
         )
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    variant = variants.get(variant)
     if num_threads is not None:
         torch.set_num_threads(num_threads)
     run_dir = Path(run_dir)
@@ -174,7 +177,7 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
         "model_preset": model_preset,
         "unet_overrides": unet_overrides,
         "unet": model.unet.config.to_dict(),
-        "variant": variant,
+        "variant": variant.name,
         "init_from": None if init_from is None else str(init_from),
         "init_provenance": None if init_from is None or resume_from is not None else model.provenance,
         "batch_size": batch_size,
@@ -363,7 +366,7 @@ def _ema_model(run_dir: Path):
 # --- the model and the loss (matview's own pieces) ----------------------------------------
 
 
-def _build(preset: str, variant: str, overrides: dict | None = None) -> nn.Module:
+def _build(preset: str, variant: Variant | str, overrides: dict | None = None) -> nn.Module:
     from matview import models
 
     return models.build(preset, variant, **_tuples(overrides or {}))
@@ -391,17 +394,17 @@ def _warn_if_not_preset(processes, model: nn.Module, preset: str, overrides: dic
               f"{differing}; training that network as recorded", file=sys.stderr)
 
 
-def _build_config(preset: str, variant: str, overrides: dict | None):
+def _build_config(preset: str, variant: Variant, overrides: dict | None):
     from matview.diffusion.network import PRESETS
-    from matview.models import SVBRDF_CHANNELS, VARIANTS
+    from matview.models import SVBRDF_CHANNELS
 
     if preset not in PRESETS:
         return None
-    return PRESETS[preset].replace(in_channels=SVBRDF_CHANNELS + VARIANTS[variant], out_channels=SVBRDF_CHANNELS,
+    return PRESETS[preset].replace(in_channels=SVBRDF_CHANNELS + variant.condition_channels, out_channels=SVBRDF_CHANNELS,
                                    **_tuples(overrides or {}))
 
 
-def _initial_model(preset: str, overrides: dict | None, variant: str, init_from: str | Path | None) -> nn.Module:
+def _initial_model(preset: str, overrides: dict | None, variant: Variant, init_from: str | Path | None) -> nn.Module:
     """A fresh model, or `init_from`'s weights widened to `variant` when starting a finetune
     (the finetune keeps init_from's architecture)."""
     if init_from is None:
@@ -435,13 +438,14 @@ def _training_alphas_cumprod(network: nn.Module) -> torch.Tensor:
 # --- data, randomness ---------------------------------------------------------------------
 
 
-def _make_batches(data: DataSpec, *, variant: str, **placement) -> Iterator[dict]:
+def _make_batches(data: DataSpec, *, variant: Variant, **placement) -> Iterator[dict]:
     """The batch source; a dict spec gets the run's variant (the conditions it must render)."""
     if isinstance(data, dict):
         kwargs = dict(data)
         factory = _import(kwargs.pop("class_name", "training.pipeline.TrainingBatches"))
-        if kwargs.setdefault("variant", variant) != variant:
-            raise ValueError(f"data variant {kwargs['variant']!r} differs from the model variant {variant!r}")
+        kwargs["variant"] = data_variant = variants.get(kwargs.get("variant", variant))
+        if data_variant != variant:
+            raise ValueError(f"data variant {data_variant.name!r} differs from the model variant {variant.name!r}")
         return factory(**kwargs, **placement)
     if callable(data):
         return data(**placement)

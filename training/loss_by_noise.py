@@ -21,6 +21,8 @@ from pathlib import Path
 
 import torch
 
+from matview.core import variants
+
 TIMESTEPS = (50, 100, 250, 500, 750, 950)
 HELD_OUT_SEED = 12345
 
@@ -37,7 +39,7 @@ def fixed_batches(config_name: str, *, batches: int = 4, batch_size: int = 8, si
     if size is not None:
         data.pop("size", None)
         data["resolution"] = size
-    stream = iter(_make_batches(data, variant=config.variant))
+    stream = iter(_make_batches(data, variant=variants.get(config.variant)))
     return [next(stream) for _ in range(batches)]
 
 

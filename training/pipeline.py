@@ -25,7 +25,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from matview.diffusion.conditions import check_variant
+from matview.core import variants
+from matview.core.variants import Variant
 from matview.maps import from_model_space, to_model_space
 from training.augment import Augmentations, mix_materials, mixture_count
 from training.conditions import ConditionRenderer, ConditionSettings
@@ -145,7 +146,7 @@ class TrainingBatches:
     seed, rank, world_size: the stream is a function of (seed, rank, step); ranks differ.
     num_workers: DataLoader worker processes (0: make batches in the calling process).
     augment: Augmentations or a dict of its fields; conditions: ConditionSettings or a dict;
-        envmap_dir: environment maps for natural / flash-no-flash (else procedural skies).
+        envmap_dir: environment maps for the variants that need them (else procedural skies).
     cache_materials: keep folders in memory (False: read files on every access).
     condition_device: render conditions batched on this device in the calling process
         (None: per sample, in the workers).
@@ -157,7 +158,7 @@ class TrainingBatches:
         weights: Sequence[float] | None = None,
         size: int | None = None,
         batch_size: int = 8,
-        variant: str = "unconditional",
+        variant: Variant | str = variants.UNCONDITIONAL,
         seed: int = 0,
         rank: int = 0,
         world_size: int = 1,
@@ -181,7 +182,7 @@ class TrainingBatches:
             raise ValueError(f"batch_size must be >= 1 and num_workers >= 0, got {batch_size}, {num_workers}")
         if not 0 <= rank < world_size:
             raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
-        check_variant(variant)
+        variant = variants.get(variant)
         specs = list(sources) + list(material_dirs)
         self.sources = build_sources(specs, size, seed, folder_size or 2 * size, cache_materials)
         weights = [1.0] * len(self.sources) if weights is None else list(weights)
@@ -196,7 +197,7 @@ class TrainingBatches:
         self.size, self.batch_size, self.variant = size, batch_size, variant
         self.seed, self.rank, self.world_size, self.num_workers = int(seed), int(rank), int(world_size), num_workers
         self.augment, self.conditions = augment, conditions
-        renderer = None if variant == "unconditional" else ConditionRenderer(variant, conditions)
+        renderer = ConditionRenderer(variant, conditions) if variant.conditional else None
         self.condition_device = None if condition_device is None or renderer is None else torch.device(condition_device)
         self._batch_renderer = renderer if self.condition_device is not None else None
         stream_seed = material_seed(material_seed(self.seed, 0x7A11), self.rank)
@@ -239,13 +240,14 @@ class TrainingBatches:
     def state_dict(self) -> dict:
         """Where the stream is: load it into a TrainingBatches of the same settings to continue."""
         return {"step": self.step, "seed": self.seed, "rank": self.rank, "batch_size": self.batch_size,
-                "size": self.size, "variant": self.variant}
+                "size": self.size, "variant": self.variant.name}
 
     def load_state_dict(self, state: dict) -> None:
+        current = self.state_dict()
         for key in ("seed", "rank", "batch_size", "size", "variant"):
-            if key in state and state[key] != getattr(self, key):
+            if key in state and state[key] != current[key]:
                 raise ValueError(
-                    f"data state was saved with {key}={state[key]!r} but this pipeline has {key}={getattr(self, key)!r}; "
+                    f"data state was saved with {key}={state[key]!r} but this pipeline has {key}={current[key]!r}; "
                     "resume with the same data settings"
                 )
         self.close()
@@ -259,6 +261,6 @@ class TrainingBatches:
         """The resolved settings, JSON-friendly."""
         names = [s.__class__.__name__ if not isinstance(s, MaterialFolder) else str(s.root) for s in self.sources]
         return {"sources": names, "weights": self._plan.weights.tolist(), "size": self.size,
-                "batch_size": self.batch_size, "variant": self.variant, "seed": self.seed, "rank": self.rank,
+                "batch_size": self.batch_size, "variant": self.variant.name, "seed": self.seed, "rank": self.rank,
                 "world_size": self.world_size, "num_workers": self.num_workers,
                 "augment": asdict(self.augment), "conditions": asdict(self.conditions)}

@@ -26,11 +26,13 @@ import traitlets
 from traitlets import Any as AnyTrait
 from traitlets import Bool, Dict, Enum, Float, HasTraits, Instance, Int, List, Unicode
 
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, distance_to_fov, fov_to_distance
 from matview.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor
 
-VARIANTS = ("colocated", "natural", "flash-no-flash")
+#: the variants the explorer offers (the `variant` trait holds a name; it is parsed when sampling starts)
+VARIANTS = variants.CONDITIONAL_NAMES
 DISPLAY_MODES = ("relit", "environment", "diffuse", "specular", "roughness", "normals", "capture")
-DEFAULT_CAMERA_DISTANCE = 2.414
 DEFAULT_SESSION_FILE = "matview-session.sqlite"
 DEFAULT_EXPORT_FOLDER = "matview-exports"
 EXPORT_FORMATS = ("gltf", "materialx")
@@ -94,14 +96,9 @@ def default_photo() -> Path:
     return Path(__file__).resolve().parents[1] / "samples" / "flash.png"
 
 
-def fov_from_distance(distance: float) -> float:
-    """Full field of view in degrees of the camera at (0, 0, distance) framing [-1, 1]²."""
-    return math.degrees(2.0 * math.atan(1.0 / distance))
-
-
-def distance_from_fov(fov_degrees: float) -> float:
-    """Camera distance whose field of view frames [-1, 1]² exactly (inverse of `fov_from_distance`)."""
-    return 1.0 / math.tan(math.radians(fov_degrees) / 2.0)
+# The camera's field of view ↔ distance, under the names the explorer has always used.
+fov_from_distance = distance_to_fov
+distance_from_fov = fov_to_distance
 
 
 def light_position(azimuth: float, elevation: float, distance: float) -> np.ndarray:
@@ -182,7 +179,7 @@ class PartialResult:
         self.settings = {"cancelled": True}
 
 
-def _rank_estimates(maps: np.ndarray, photos: list[Path], variant: str, camera_distance: float) -> np.ndarray:
+def _rank_estimates(maps: np.ndarray, photos: list[Path], variant: variants.Variant, camera_distance: float) -> np.ndarray:
     """Render errors (N,) of (N, 10, H, W) maps against the photos, as capture ranks replicates."""
     import torch
 
@@ -214,7 +211,7 @@ class ExplorerState(HasTraits):
     """
 
     photos = List(Unicode(), help="input photo path(s); flash/no-flash takes two")
-    variant = Enum(VARIANTS, default_value="colocated")
+    variant = Enum(VARIANTS, default_value=variants.COLOCATED.name)
     camera_distance = Float(DEFAULT_CAMERA_DISTANCE)
     fov = Float(fov_from_distance(DEFAULT_CAMERA_DISTANCE), help="degrees, kept in step with camera_distance")
     num_seeds = Int(4)
@@ -557,7 +554,7 @@ class ExplorerState(HasTraits):
             self.running = True
             self.error = ""
             self.status = f"sampling {len(seeds)} seed(s), {steps} steps"
-            settings = dict(variant=self.variant, seeds=seeds, steps=steps, model=self.model,
+            settings = dict(variant=variants.get(self.variant), seeds=seeds, steps=steps, model=self.model,
                             camera_distance=self.camera_distance, resolution=self.resolution,
                             batch_size=self.batch_size, device=self.device,
                             photo_guidance=self.photo_guidance,
@@ -643,7 +640,7 @@ class ExplorerState(HasTraits):
         seeds = sorted(cards)
         stack = np.stack([cards[seed].maps for seed in seeds])
         try:
-            errors = np.asarray(self.ranker(stack, photos, self.variant, float(self.camera_distance)), dtype=np.float64)
+            errors = np.asarray(self.ranker(stack, photos, variants.get(self.variant), float(self.camera_distance)), dtype=np.float64)
         except Exception as error:
             self.log_message(f"ranking the cancelled run's estimates failed: {type(error).__name__}: {error}")
             return

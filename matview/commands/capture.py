@@ -16,6 +16,8 @@ from matview.commands.arguments import (
     output_folder,
     positive_distance,
 )
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, fov_to_distance
 from matview.defaults import DEFAULT_PHOTO_GUIDANCE
 
 DESCRIPTION = """\
@@ -71,7 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the photo (flash-no-flash: the flash photo, then the no-flash photo)")
     parser.add_argument("-o", "--out", type=output_folder, required=True, metavar="OUT",
                         help="output folder for seed-NNNN/ replicate folders and ranking.json")
-    parser.add_argument("--variant", default="colocated", choices=["colocated", "natural", "flash-no-flash"],
+    parser.add_argument("--variant", default=variants.COLOCATED.name, choices=variants.CONDITIONAL_NAMES,
                         help="how the photo was lit (default: colocated, i.e. a flash next to the lens)")
     seeds = parser.add_mutually_exclusive_group()
     seeds.add_argument("--num-seeds", type=integer(1, MAX_SEEDS), default=10, metavar="N",
@@ -85,7 +87,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     geometry = parser.add_mutually_exclusive_group()
     geometry.add_argument("--camera-distance", type=positive_distance, default=None, metavar="D",
                           help="camera (and flash) distance in units of half the photographed width "
-                          "(default: 2.414, i.e. a 45° field of view)")
+                          f"(default: {DEFAULT_CAMERA_DISTANCE}, i.e. a 45° field of view)")
     geometry.add_argument("--fov", type=number(0.01, 179), default=None, metavar="DEG",
                           help="the camera's full field of view across the cropped square, in degrees "
                           "(instead of --camera-distance; distance = 1/tan(fov/2))")
@@ -122,8 +124,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from matview.capture import capture, seed_folder_name
-    from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE
-    from matview.render import fov_to_distance
 
     if args.fov is not None:
         distance = fov_to_distance(args.fov)
@@ -153,7 +153,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 def _capture(capture, args: argparse.Namespace, distance: float):
     return capture(
         args.photos,
-        variant=args.variant,
+        variant=variants.get(args.variant),
         seeds=args.seeds,
         num_seeds=args.num_seeds,
         steps=args.steps,

@@ -6,6 +6,8 @@ import argparse
 from pathlib import Path
 
 from matview.commands.arguments import MAX_SEEDS, device, integer, number, output_file, positive_distance
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 
 DESCRIPTION = """\
 Score SVBRDF estimates against reference materials like the MatFusion paper (DESIGN §6).
@@ -43,7 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("dataset", type=Path, metavar="DATASET", help="folder of reference material folders")
-    parser.add_argument("--variant", required=True, choices=["colocated", "natural", "flash-no-flash"],
+    parser.add_argument("--variant", required=True, choices=variants.CONDITIONAL_NAMES,
                         help="model variant (which input the model takes)")
     parser.add_argument("--num-seeds", type=integer(1, MAX_SEEDS), default=10, help="replicates per material, seeds 0..N-1 (default 10)")
     parser.add_argument("--steps", type=integer(1, 1000), default=20, help="sampler steps (default 20)")
@@ -55,8 +57,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--baselines", default="all",
                         help="comma-separated subset of flat,photo,first-step,optimise, or all, or none (default all)")
     parser.add_argument("--limit", type=integer(1, 10**9), default=None, help="evaluate only the first K materials (by name)")
-    parser.add_argument("--camera-distance", type=positive_distance, default=2.414,
-                        help="camera (and flash) distance, material spanning [-1, 1]² (default 2.414 ≈ 45°)")
+    parser.add_argument("--camera-distance", type=positive_distance, default=DEFAULT_CAMERA_DISTANCE,
+                        help=f"camera (and flash) distance, material spanning [-1, 1]² (default {DEFAULT_CAMERA_DISTANCE} ≈ 45°)")
     parser.add_argument("--envmap", type=Path, default=None,
                         help="equirectangular HDR (EXR) lighting the rendered inputs of the natural and flash-no-flash variants")
     parser.add_argument("--lpips-gamma", type=number(0.1, 10), default=1.0,
@@ -90,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"-o {args.output}: the report is JSON; name it REPORT.json")
     baselines = parse_baselines(args.baselines)
     settings = EvalSettings(
-        variant=args.variant, num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler, size=args.size,
+        variant=variants.get(args.variant), num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler, size=args.size,
         baselines=baselines, limit=args.limit, camera_distance=args.camera_distance, lpips_gamma=args.lpips_gamma,
         dome_lights=args.dome_lights, optimise_steps=args.optimise_steps,
         optimise_smoothness=args.optimise_smoothness, dome_renderer=args.dome_renderer,

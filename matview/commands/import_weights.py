@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from matview.core import variants
+
 DESCRIPTION = """\
 Convert an official MatFusion checkpoint released in the format of the authors' diffusers fork
 (a folder with config.json and diffusion_pytorch_model.safetensors, class UNet2DModel) into a
@@ -18,7 +20,7 @@ By default the released models' quirks are reproduced (compat mode): attention t
 fed to the network multiplied by 1/1000. The checkpoint samples like the reference JAX
 Euler-ancestral sampler."""
 
-VARIANT_CHOICES = ("unconditional", "colocated", "natural", "flash-no-flash")
+VARIANT_CHOICES = variants.NAMES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -48,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
     from matview.models import read_config
     from matview.weights_import import import_weights
 
-    dest = import_weights(args.src, args.output, compat=args.compat, variant=args.variant)
+    variant = None if args.variant is None else variants.get(args.variant)
+    dest = import_weights(args.src, args.output, compat=args.compat, variant=variant)
     config = read_config(dest)
     unet = config.unet
     print(

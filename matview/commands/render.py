@@ -92,7 +92,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def camera_distance(args: argparse.Namespace) -> float:
-    from matview.render import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, fov_to_distance
+    from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, fov_to_distance
 
     if args.fov is not None:
         return fov_to_distance(args.fov)

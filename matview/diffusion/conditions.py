@@ -1,21 +1,15 @@
 """Photos → the condition tensor each model variant is trained with (DESIGN §5, model space).
 
-| variant          | photos                   | condition channels                              |
-|------------------|--------------------------|-------------------------------------------------|
-| unconditional    | none                     | none (the model gets cond=None)                 |
-| colocated        | flash photo              | photo·2−1 (3), halfway map (3, raw unit vector) |
-| natural          | photo                    | photo·2−1 (3)                                   |
-| flash-no-flash   | flash photo, no-flash    | flash·2−1 (3), no-flash·2−1 (3)                 |
+The layout per variant is the table of `matview.core.variants`.
 
 Photos are linear RGB (3, H, W) (`matview.io.load_photo` linearises 8-bit files with v^2.2)
 and are clipped to [0, 1] before the ·2−1 map, like the reference's clipped renders.
 
 Exposure: with `normalize_exposure=True` the photos are first divided by the reference's white
-point (95th percentile of all channel values × 1.2; for a pair, the flash photo's, applied to
-both). `matview.capture` does this for natural and flash/no-flash photos, because those models
-are trained on white-point-normalised photos (`training/conditions.py`, like the reference's
-loader); colocated photos are used as they are (that model is trained on raw unit-light
-renders and normalised ones under random exposure). The default (False) is the plain layout.
+point (`matview.core.geometry.white_point`; for a pair, the flash photo's, applied to both).
+`matview.capture` does this for the variants whose models are trained on white-point-normalised
+photos (`Variant.normalizes_exposure`, like `training/conditions.py` and the reference's
+loader). The default (False) is the plain layout.
 
 Flash/no-flash order: the reference's mode (`RENDERED_OTHER_IMAGES`) concatenates its inputs
 `['render', 'other_render']`; its training loader (`train_rendered_fnf.yml`, `flash_weight:
@@ -30,52 +24,10 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-DEFAULT_CAMERA_DISTANCE = 2.414
-
-CONDITION_CHANNELS = {"unconditional": 0, "colocated": 6, "natural": 3, "flash-no-flash": 6}
-PHOTO_ROLES: dict[str, tuple[str, ...]] = {
-    "unconditional": (),
-    "colocated": ("a flash photo (flash next to the lens)",),
-    "natural": ("a photo under the ambient light",),
-    "flash-no-flash": ("the flash photo", "the no-flash photo of the same view"),
-}
-
-
-def check_variant(variant: str) -> int:
-    """The number of condition channels of `variant`; ValueError naming the choices otherwise."""
-    if variant not in CONDITION_CHANNELS:
-        raise ValueError(f"unknown variant {variant!r}: expected one of {', '.join(CONDITION_CHANNELS)}")
-    return CONDITION_CHANNELS[variant]
-
-
-def photos_needed(variant: str) -> int:
-    """How many photos `variant` takes (0, 1 or 2)."""
-    check_variant(variant)
-    return len(PHOTO_ROLES[variant])
-
-
-def check_photo_count(variant: str, count: int) -> None:
-    """ValueError, saying what the variant wants, unless `count` photos fit `variant`."""
-    wanted = photos_needed(variant)
-    if count == wanted:
-        return
-    if wanted == 0:
-        raise ValueError(f"the unconditional variant takes no photos, got {count}; use --variant colocated, natural or flash-no-flash")
-    roles = " and ".join(PHOTO_ROLES[variant])
-    hint = {
-        "colocated": "; for a flash/no-flash pair use --variant flash-no-flash",
-        "natural": "; for a flash/no-flash pair use --variant flash-no-flash",
-        "flash-no-flash": "; for a single photo use --variant colocated (flash) or natural",
-    }[variant]
-    plural = "photo" if wanted == 1 else "photos"
-    raise ValueError(f"the {variant} variant takes {wanted} {plural} ({roles}), got {count}{hint}")
-
-
-def white_point(photo: Tensor) -> Tensor:
-    """The reference's exposure white point of a linear photo (3, H, W): the 95th percentile
-    of all its channel values × 1.2, a scalar tensor."""
-    flat = photo.flatten().to(torch.float32)
-    return torch.kthvalue(flat, (flat.numel() - 1) * 95 // 100 + 1).values * 1.2
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, white_point
+from matview.core.variants import Variant
+from matview.render import halfway_map
 
 
 def normalize_photo(photo: Tensor) -> Tensor:
@@ -99,7 +51,7 @@ def _check_photos(photos: Sequence[Tensor]) -> list[Tensor]:
 
 
 def build_condition(
-    variant: str,
+    variant: Variant | str,
     photos: Sequence[Tensor],
     *,
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
@@ -107,16 +59,16 @@ def build_condition(
 ) -> Tensor | None:
     """The model-space condition for `variant`: (k, H, W) float32, or None for unconditional.
 
-    photos: linear RGB (3, H, W) tensors, as many as the variant takes (see `PHOTO_ROLES`).
+    photos: linear RGB (3, H, W) tensors, as many as the variant takes (`Variant.photo_roles`).
     camera_distance: camera (and colocated flash) distance in units where the material spans
     [−1, 1]² (2.414 ≈ a 45° field of view); it shapes the colocated halfway map.
     normalize_exposure: divide the photos by the first photo's white point first (see the
-    module doc; `matview.capture` sets it for natural and flash-no-flash).
+    module doc; `matview.capture` sets it where `variant.normalizes_exposure`).
     """
-    check_variant(variant)
+    variant = variants.get(variant)
     photos = list(photos)
-    check_photo_count(variant, len(photos))
-    if variant == "unconditional":
+    variant.check_photo_count(len(photos))
+    if not variant.conditional:
         return None
     photos = _check_photos(photos)
     if normalize_exposure:
@@ -125,11 +77,9 @@ def build_condition(
             photos = [photo / white for photo in photos]
     photos = [normalize_photo(photo) for photo in photos]
     centered = [photo * 2.0 - 1.0 for photo in photos]
-    if variant == "colocated":
+    if variant == variants.COLOCATED:
         if not camera_distance > 0:
             raise ValueError(f"camera distance must be positive, got {camera_distance}")
-        from matview.render import halfway_map
-
         height, width = photos[0].shape[1:]
         halfway = halfway_map(height, width, float(camera_distance), device=photos[0].device, dtype=torch.float32)
         centered.append(halfway)

@@ -14,9 +14,9 @@ from importlib import resources
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from matview.render import DEFAULT_CAMERA_DISTANCE
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DISPLAY_GAMMA
+from matview.maps import resize
 
 EGL_HINT = (
     "matview's GL renderer needs an OpenGL 3.3 context through EGL. Install Mesa's EGL and "
@@ -38,17 +38,12 @@ def _program_sources(fragment: str) -> tuple[str, str]:
 
 
 def _resampled(svbrdfs, size: int) -> torch.Tensor:
-    """(N, 10, H, W) torch/numpy → (N, 10, S, S) float32 CPU tensor (area when shrinking)."""
+    """(N, 10, H, W) torch/numpy → (N, 10, S, S) float32 CPU tensor (`maps.resize`: area when
+    shrinking, bilinear when enlarging)."""
     maps = svbrdfs if isinstance(svbrdfs, torch.Tensor) else torch.as_tensor(np.asarray(svbrdfs))
     if maps.dim() != 4 or maps.shape[1] != 10:
         raise ValueError(f"svbrdfs must have shape (N, 10, H, W), got {tuple(maps.shape)}")
-    maps = maps.detach().to("cpu", torch.float32)
-    if maps.shape[-2:] != (size, size):
-        if maps.shape[-2] >= size and maps.shape[-1] >= size:
-            maps = F.interpolate(maps, size=(size, size), mode="area")
-        else:
-            maps = F.interpolate(maps, size=(size, size), mode="bilinear", align_corners=False)
-    return maps
+    return resize(maps.detach().to("cpu", torch.float32), size)
 
 
 def _texture_layers(maps: torch.Tensor) -> np.ndarray:
@@ -294,7 +289,7 @@ class GLRenderer:
         *,
         camera_distance: float = DEFAULT_CAMERA_DISTANCE,
         exposure: float = 1.0,
-        gamma: float | None = 2.2,
+        gamma: float | None = DISPLAY_GAMMA,
         as_bytes: bool = False,
         environment=None,
     ):

@@ -13,6 +13,7 @@ import threading
 
 import numpy as np
 
+from matview.core.geometry import DISPLAY_GAMMA
 from matview.gl.renderer import EGL_HINT, _resampled, _shader, _texture_layers
 
 VIEW_FOV_DEGREES = 40.0
@@ -102,7 +103,7 @@ class SurfaceRenderer:
         self._side = heights.shape[0]
 
     def render(self, light, eye, *, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), fov: float = VIEW_FOV_DEGREES,
-               tiles: int = 1, height_scale: float = 1.0, exposure: float = 1.0, gamma: float = 2.2,
+               tiles: int = 1, height_scale: float = 1.0, exposure: float = 1.0, gamma: float = DISPLAY_GAMMA,
                background=(0.12, 0.12, 0.12)) -> np.ndarray:
         """(height, width, 3) uint8, top row first: the material under a point light at `light` (3,)
         seen from `eye` (3,) looking at `target`, `tiles` × `tiles` copies spanning [-1, 1]²."""

@@ -4,7 +4,7 @@ A checkpoint is a folder `NAME/` holding `config.json` and `model.safetensors` (
 
     {"format": "matview-checkpoint", "version": 1,
      "unet": {...UNetConfig...},
-     "variant": "unconditional" | "colocated" | "natural" | "flash-no-flash",
+     "variant": NAME (one of `matview.core.variants.NAMES`),
      "schedule": {"name": "linear", "zero_snr": bool, "sampler_compat": None | "jax" | ..., ...},
      "provenance": {...}}
 
@@ -27,7 +27,10 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from matview.core import variants
+from matview.core.variants import Variant
 from matview.diffusion.network import PRESETS, UNet, UNetConfig
+from matview.diffusion.schedule import sampling_mode
 from matview.io import MaterialError, atomic_path, write_text_atomic
 
 FORMAT = "matview-checkpoint"
@@ -35,8 +38,6 @@ VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 SVBRDF_CHANNELS = 10
-# Condition channels per variant (DESIGN §5).
-VARIANTS = {"unconditional": 0, "colocated": 6, "natural": 3, "flash-no-flash": 6}
 EMBEDDED_DIR = Path(__file__).resolve().parent / "embedded"
 _CONFIG_KEYS = {"format", "version", "unet", "variant", "schedule", "provenance"}
 
@@ -57,12 +58,6 @@ def compat_schedule() -> dict[str, Any]:
     return {**default_schedule(), "sampler_compat": "jax"}
 
 
-def _check_variant(variant: str) -> int:
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}: expected one of {', '.join(VARIANTS)}")
-    return VARIANTS[variant]
-
-
 MIN_RESOLUTION = 32  # LPIPS (AlexNet) needs at least 31 px to rank
 MAX_RESOLUTION = 4096
 MAX_PROVENANCE_DEPTH = 64
@@ -72,8 +67,6 @@ _SCHEDULE_TYPES = {"name": str, "num_timesteps": int, "beta_start": float, "beta
 def _check_schedule(schedule: Any) -> None:
     """Every schedule field is used or refused: this matview samples the linear DDPM schedule
     of DESIGN §4 only, so other names, lengths or betas are errors, not silently ignored."""
-    from matview.diffusion.schedule import sampling_mode
-
     if not isinstance(schedule, dict):
         raise ValueError(f"schedule must be a JSON object, got {schedule!r}")
     known = default_schedule()
@@ -133,17 +126,18 @@ class CheckpointConfig:
     """The typed content of a checkpoint's config.json."""
 
     unet: UNetConfig
-    variant: str
+    variant: Variant
     schedule: dict[str, Any] = field(default_factory=default_schedule)
     provenance: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        k = _check_variant(self.variant)
+        object.__setattr__(self, "variant", variants.get(self.variant))  # a name is parsed here
+        k = self.variant.condition_channels
         _check_schedule(self.schedule)
         _check_provenance(self.provenance, self.unet)
         if self.unet.in_channels != SVBRDF_CHANNELS + k:
             raise ValueError(
-                f"variant {self.variant!r} needs {SVBRDF_CHANNELS + k} U-Net input channels "
+                f"variant {self.variant.name!r} needs {SVBRDF_CHANNELS + k} U-Net input channels "
                 f"({SVBRDF_CHANNELS} SVBRDF + {k} condition), but unet.in_channels is {self.unet.in_channels}"
             )
         if self.unet.out_channels != SVBRDF_CHANNELS:
@@ -151,11 +145,11 @@ class CheckpointConfig:
 
     @property
     def condition_channels(self) -> int:
-        return VARIANTS[self.variant]
+        return self.variant.condition_channels
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": FORMAT, "version": VERSION, "unet": self.unet.to_dict(),
-                "variant": self.variant, "schedule": dict(self.schedule),
+                "variant": self.variant.name, "schedule": dict(self.schedule),
                 "provenance": dict(self.provenance)}
 
     @classmethod
@@ -196,11 +190,11 @@ class MatviewModel(nn.Module):
     cond (B or 1, k, H, W) or None) -> (B, 10, H, W) network output (the v-prediction).
     """
 
-    def __init__(self, unet: UNet, variant: str, *, schedule: dict[str, Any] | None = None,
+    def __init__(self, unet: UNet, variant: Variant | str, *, schedule: dict[str, Any] | None = None,
                  provenance: dict[str, Any] | None = None):
         super().__init__()
         self.unet = unet
-        self.variant = variant
+        self.variant = variants.get(variant)
         self.schedule = {**default_schedule(), **(schedule or {})}
         self.provenance = dict(provenance or {})
         _ = self.config  # raises if the variant does not fit the U-Net's input channels
@@ -213,7 +207,7 @@ class MatviewModel(nn.Module):
 
     @property
     def condition_channels(self) -> int:
-        return VARIANTS[self.variant]
+        return self.variant.condition_channels
 
     def forward(self, x: torch.Tensor, t: torch.Tensor | float, cond: torch.Tensor | None = None) -> torch.Tensor:
         k = self.condition_channels
@@ -235,13 +229,14 @@ class MatviewModel(nn.Module):
         return self.unet(torch.cat([x, cond], dim=1), t)
 
     def extra_repr(self) -> str:
-        return f"variant={self.variant!r}, condition_channels={self.condition_channels}"
+        return f"variant={self.variant.name!r}, condition_channels={self.condition_channels}"
 
 
-def build(preset: str | UNetConfig = "small", variant: str = "unconditional", **overrides: Any) -> MatviewModel:
+def build(preset: str | UNetConfig = "small", variant: Variant | str = variants.UNCONDITIONAL, **overrides: Any) -> MatviewModel:
     """A freshly initialised model: `preset` (a name in PRESETS or a UNetConfig) with
     in_channels set for `variant` and any UNetConfig field overridden."""
-    k = _check_variant(variant)
+    variant = variants.get(variant)
+    k = variant.condition_channels
     if isinstance(preset, str):
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}: expected one of {', '.join(PRESETS)}")
@@ -250,13 +245,14 @@ def build(preset: str | UNetConfig = "small", variant: str = "unconditional", **
     return MatviewModel(UNet(config), variant)
 
 
-def widen_input(model: MatviewModel, variant: str) -> MatviewModel:
+def widen_input(model: MatviewModel, variant: Variant | str) -> MatviewModel:
     """A conditional `variant` made from an unconditional backbone (DESIGN §5): a copy whose
     input conv gains the variant's condition channels with zero weights, so the new model's
     output equals the backbone's whatever the condition holds."""
-    k = _check_variant(variant)
+    variant = variants.get(variant)
+    k = variant.condition_channels
     if model.condition_channels != 0:
-        raise ValueError(f"widen_input needs an unconditional backbone, got a {model.variant!r} model")
+        raise ValueError(f"widen_input needs an unconditional backbone, got a {model.variant.name!r} model")
     if k == 0:
         raise ValueError("widen_input: the target variant must be conditional")
     config = model.unet.config.replace(in_channels=SVBRDF_CHANNELS + k)
@@ -269,8 +265,8 @@ def widen_input(model: MatviewModel, variant: str) -> MatviewModel:
     widened[:, :old.shape[1]] = old
     state["conv_in.weight"] = widened
     unet.load_state_dict(state)
-    provenance = {"widened_from": {"variant": model.variant, "provenance": dict(model.provenance)},
-                  "widened_to": variant}
+    provenance = {"widened_from": {"variant": model.variant.name, "provenance": dict(model.provenance)},
+                  "widened_to": variant.name}
     return MatviewModel(unet, variant, schedule=dict(model.schedule), provenance=provenance)
 
 

@@ -15,6 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from matview.core import variants
+from matview.core.variants import Variant
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: this project's own training data (not part of the package): ../shared/data/materials
 DEFAULT_MATERIALS = str(REPO_ROOT.parent / "shared" / "data" / "materials")
@@ -44,7 +47,7 @@ class TrainingConfig:
     run_dir: str = _help("run folder (checkpoints, logs); default runs/<name>", "")
     model_preset: str = _help("network preset (matview.diffusion.network.PRESETS)", "small")
     unet_overrides: dict = _help("UNetConfig fields to override in the preset", None, compare=False)
-    variant: str = _help("unconditional | colocated | natural | flash-no-flash", "unconditional")
+    variant: str = _help(" | ".join(variants.NAMES), variants.UNCONDITIONAL.name)
     init_from: str | None = _help("backbone to finetune from: matview model name/folder or run folder", None)
     data: dict = _help("keyword arguments for training.pipeline.TrainingBatches", None,
                        compare=False)
@@ -66,6 +69,7 @@ class TrainingConfig:
     num_threads: int | None = _help("torch CPU threads per process (none: torch default)", None)
 
     def __post_init__(self):
+        variants.get(self.variant)  # ValueError naming the choices; kept as the name (JSON, the command line)
         if not self.run_dir:
             object.__setattr__(self, "run_dir", str(Path("runs") / self.name))
         object.__setattr__(self, "data", dict(self.data or {}))
@@ -94,19 +98,19 @@ class TrainingConfig:
         return cls(**values)
 
 
-def _small_data(variant: str) -> dict:
+def _small_data(variant: Variant) -> dict:
     """Procedural materials (3/5) and the two pypbr sets (1/5 each) at 64², one loader worker.
 
     The materialgan-* materials of ../shared/data/materials are held out: they are the
     evaluation set (`matview eval`). Folders are cached at 256² so that crops vary."""
     data = {"resolution": 64, "folder_size": 256, "material_dirs": [str(Path(DEFAULT_MATERIALS) / name) for name in HELD_IN_MATERIALS],
             "weights": [3, 1, 1], "num_workers": 1}
-    if variant in ("natural", "flash-no-flash"):
+    if variant.needs_envmap:
         data.update(envmap_dir=DEFAULT_ENVMAPS, conditions={"env_samples": 8})
     return data
 
 
-def _v2_data(variant: str) -> dict:
+def _v2_data(variant: Variant) -> dict:
     """128² crops of procedural materials (3), the pypbr sets (1 each), the 37 CC0 sets (4) and
     synthetic materials on real albedos (3: the training flash photos with the falloff divided
     out and the CC0 basecolors, under albedo-correlated specular, roughness and normals;
@@ -115,15 +119,15 @@ def _v2_data(variant: str) -> dict:
     data = {"resolution": 128, "folder_size": 256, "sources": ["procedural", "photo-albedo:" + albedos],
             "material_dirs": [str(Path(DEFAULT_MATERIALS) / name) for name in HELD_IN_MATERIALS] + [DEFAULT_CC0_MATERIALS],
             "weights": [3, 3, 1, 1, 4], "num_workers": 1}
-    if variant in ("natural", "flash-no-flash"):
+    if variant.needs_envmap:
         data.update(envmap_dir=DEFAULT_ENVMAPS, conditions={"env_samples": 8})
     return data
 
 
-def _paper_data(variant: str) -> dict:
+def _paper_data(variant: Variant) -> dict:
     """The user's INRIA set and CC0 crops at 256² (folders relative to the current folder)."""
     data = {"resolution": 256, "sources": [], "material_dirs": ["data/inria", "data/cc0"], "num_workers": 8}
-    if variant in ("natural", "flash-no-flash"):
+    if variant.needs_envmap:
         data.update(envmap_dir="data/envmaps")
     return data
 
@@ -153,27 +157,27 @@ def _configs() -> list[TrainingConfig]:
     small_backbone = "small-unconditional"
     paper_backbone = "runs/backbone-paper"
     out = [
-        TrainingConfig(name="backbone-small", variant="unconditional", data=_small_data("unconditional"),
+        TrainingConfig(name="backbone-small", variant=variants.UNCONDITIONAL.name, data=_small_data(variants.UNCONDITIONAL),
                        max_steps=20_000, description="unconditional small backbone at 128² on a CPU "
                        "(procedural + material-folder SVBRDFs); embedded as small-unconditional", **_SMALL),
     ]
-    for variant in ("colocated", "natural", "flash-no-flash"):
+    for variant in variants.CONDITIONAL:
         out.append(TrainingConfig(
-            name=f"{variant}-small", variant=variant, init_from=small_backbone, data=_small_data(variant),
+            name=f"{variant}-small", variant=variant.name, init_from=small_backbone, data=_small_data(variant),
             max_steps=20_000, description=f"{variant} small model finetuned from the embedded "
             f"{small_backbone} backbone; embedded as small-{variant}", **_SMALL))
-    for variant in ("colocated", "natural", "flash-no-flash"):
+    for variant in variants.CONDITIONAL:
         out.append(TrainingConfig(
-            name=f"{variant}-v2", variant=variant, data=_v2_data(variant), max_steps=200_000,
+            name=f"{variant}-v2", variant=variant.name, data=_v2_data(variant), max_steps=200_000,
             description=f"{variant} model v2 (space-to-depth stem) from scratch at 128² on a CPU, "
             f"procedural + pypbr + CC0 + photo albedos; embedded as v2-{variant}", **_V2))
     out.append(TrainingConfig(
-        name="backbone-paper", variant="unconditional", data=_paper_data("unconditional"),
+        name="backbone-paper", variant=variants.UNCONDITIONAL.name, data=_paper_data(variants.UNCONDITIONAL),
         max_steps=50 * _PAPER_EPOCH_STEPS, description="the paper's backbone (DESIGN §5-6) at 256² on GPUs: "
         "50 epochs, ~255 h on 4 A40s in the paper", **_PAPER))
-    for variant in ("colocated", "natural", "flash-no-flash"):
+    for variant in variants.CONDITIONAL:
         out.append(TrainingConfig(
-            name=f"{variant}-paper", variant=variant, init_from=paper_backbone, data=_paper_data(variant),
+            name=f"{variant}-paper", variant=variant.name, init_from=paper_backbone, data=_paper_data(variant),
             max_steps=19 * _PAPER_EPOCH_STEPS, description=f"the paper's {variant} finetune: 19 epochs "
             "from backbone-paper's EMA, on GPUs", **_PAPER))
     return out

@@ -1,0 +1,112 @@
+"""The model variants (DESIGN §5): what each is conditioned on, in one table.
+
+A `Variant` is parsed once where a name comes in (the CLI, `capture`, the explorer's state,
+a checkpoint's config.json, the training config) and passed on as the object; the code below
+those entry points asks it questions (`variant.condition_channels`, `variant.has_flash`, …)
+instead of comparing names. This is the only module that spells the variant names out
+(`tests/test_variants.py` checks that).
+
+| variant        | photos                   | condition channels                               |
+|----------------|--------------------------|--------------------------------------------------|
+| unconditional  | none                     | none (the model gets cond=None)                  |
+| colocated      | flash photo              | photo·2−1 (3), halfway map (3, raw unit vector)  |
+| natural        | photo                    | photo·2−1 (3)                                    |
+| flash-no-flash | flash photo, no-flash    | flash·2−1 (3), no-flash·2−1 (3)                  |
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One model variant.
+
+    name: as on the command line and in config.json. condition_channels: k, the U-Net has
+    10 + k inputs. photo_roles: what each photo is, in the order capture takes them.
+    has_flash: a photo is lit by a flash at the camera (colocated render, flash baselines).
+    needs_envmap: its photos are environment-lit (training renders them from HDR maps; eval
+    needs --envmap to render the input). normalizes_exposure: its models train on
+    white-point-normalised photos, so capture normalises its photos the same way
+    (`matview.core.geometry.white_point`; the colocated model trains on raw unit-light renders
+    as well as normalised ones, so its photos are used as they are).
+    """
+
+    name: str
+    condition_channels: int
+    photo_roles: tuple[str, ...]
+    has_flash: bool
+    needs_envmap: bool
+    normalizes_exposure: bool
+
+    def __str__(self) -> str:
+        return self.name
+
+    @property
+    def conditional(self) -> bool:
+        """Whether the variant takes photos (every one but unconditional)."""
+        return self.condition_channels > 0
+
+    @property
+    def photos_needed(self) -> int:
+        """How many photos the variant takes (0, 1 or 2)."""
+        return len(self.photo_roles)
+
+    def check_photo_count(self, count: int) -> None:
+        """ValueError, saying what the variant wants, unless `count` photos fit it."""
+        wanted = self.photos_needed
+        if count == wanted:
+            return
+        if wanted == 0:
+            raise ValueError(f"the {self.name} variant takes no photos, got {count}; use --variant {_alternatives(CONDITIONAL)}")
+        roles = " and ".join(self.photo_roles)
+        if wanted == 1:
+            pairs = [v for v in CONDITIONAL if v.photos_needed == 2]
+            hint = f"; for a flash/no-flash pair use --variant {_alternatives(pairs)}"
+        else:
+            singles = [f"{v.name} (flash)" if v.has_flash else v.name for v in CONDITIONAL if v.photos_needed == 1]
+            hint = f"; for a single photo use --variant {' or '.join(singles)}"
+        plural = "photo" if wanted == 1 else "photos"
+        raise ValueError(f"the {self.name} variant takes {wanted} {plural} ({roles}), got {count}{hint}")
+
+
+UNCONDITIONAL = Variant("unconditional", 0, (), has_flash=False, needs_envmap=False, normalizes_exposure=False)
+COLOCATED = Variant("colocated", 6, ("a flash photo (flash next to the lens)",),
+                    has_flash=True, needs_envmap=False, normalizes_exposure=False)
+NATURAL = Variant("natural", 3, ("a photo under the ambient light",),
+                  has_flash=False, needs_envmap=True, normalizes_exposure=True)
+FLASH_NO_FLASH = Variant("flash-no-flash", 6, ("the flash photo", "the no-flash photo of the same view"),
+                         has_flash=True, needs_envmap=True, normalizes_exposure=True)
+
+#: every variant by name, unconditional first
+VARIANTS: dict[str, Variant] = {v.name: v for v in (UNCONDITIONAL, COLOCATED, NATURAL, FLASH_NO_FLASH)}
+#: the variants that take photos (what capture, eval, the explorer and sessions offer)
+CONDITIONAL: tuple[Variant, ...] = tuple(v for v in VARIANTS.values() if v.conditional)
+#: names, for argparse choices and traitlets enums
+NAMES: tuple[str, ...] = tuple(VARIANTS)
+CONDITIONAL_NAMES: tuple[str, ...] = tuple(v.name for v in CONDITIONAL)
+
+
+def _alternatives(variants) -> str:
+    names = [v.name for v in variants]
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} or {names[-1]}"
+
+
+def get(variant: Variant | str) -> Variant:
+    """The Variant of a name (a Variant is returned as it is); ValueError naming the choices."""
+    if isinstance(variant, Variant):
+        return variant
+    found = VARIANTS.get(variant) if isinstance(variant, str) else None
+    if found is None:
+        raise ValueError(f"unknown variant {variant!r}: expected one of {', '.join(VARIANTS)}")
+    return found
+
+
+def conditional(variant: Variant | str, what: str) -> Variant:
+    """`get(variant)`, refusing the unconditional variant: ValueError "`what` needs a conditional
+    variant (colocated, natural or flash-no-flash)"."""
+    variant = get(variant)
+    if not variant.conditional:
+        raise ValueError(f"{what} needs a conditional variant ({_alternatives(CONDITIONAL)})")
+    return variant

@@ -1,0 +1,66 @@
+"""The Variant table (matview.core.variants) and the rule that it is the only place listing the
+variant names."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+from matview.core import variants
+from matview.core.variants import Variant
+
+ROOT = Path(__file__).resolve().parents[1]
+NAME = r"(unconditional|colocated|natural|flash-no-flash)"
+QUOTED = re.compile(rf"""["']{NAME}["']""")
+# prose lists: "colocated, natural or flash-no-flash", "a | b", "a,b" (variant names side by side)
+PROSE = re.compile(rf"\b{NAME}\b(?:\s*,\s*|\s+or\s+|\s*\|\s*|\s*/\s*){NAME}\b")
+
+
+def test_the_table():
+    assert list(variants.VARIANTS) == ["unconditional", "colocated", "natural", "flash-no-flash"]
+    assert [v.condition_channels for v in variants.VARIANTS.values()] == [0, 6, 3, 6]
+    assert [v.photos_needed for v in variants.VARIANTS.values()] == [0, 1, 1, 2]
+    assert [v.name for v in variants.VARIANTS.values() if v.has_flash] == ["colocated", "flash-no-flash"]
+    assert [v.name for v in variants.VARIANTS.values() if v.normalizes_exposure] == ["natural", "flash-no-flash"]
+    assert [v.name for v in variants.VARIANTS.values() if v.needs_envmap] == ["natural", "flash-no-flash"]
+    assert variants.CONDITIONAL_NAMES == ("colocated", "natural", "flash-no-flash")
+    assert variants.get("natural") is variants.NATURAL and variants.get(variants.NATURAL) is variants.NATURAL
+    assert str(variants.COLOCATED) == "colocated"
+    with pytest.raises(ValueError, match="unknown variant 'sunlight': expected one of unconditional, colocated"):
+        variants.get("sunlight")
+    with pytest.raises(ValueError, match="eval needs a conditional variant"):
+        variants.conditional("unconditional", "eval")
+    with pytest.raises(AttributeError):
+        variants.COLOCATED.name = "x"  # frozen
+    assert isinstance(variants.COLOCATED, Variant)
+
+
+def _listings(text: str) -> list[str]:
+    """Lines that spell out two or more variant names: quoted names within three lines of
+    another quoted name, or names side by side in prose."""
+    lines = text.splitlines()
+    found = []
+    for number, line in enumerate(lines):
+        window = " ".join(lines[max(0, number - 2): number + 1])
+        if len(set(QUOTED.findall(window))) >= 2 and QUOTED.search(line) or PROSE.search(line):
+            found.append(f"{number + 1}: {line.strip()}")
+    return found
+
+
+def test_no_variant_name_list_outside_the_variants_module():
+    own = ROOT / "matview" / "core" / "variants.py"
+    offenders = {}
+    for folder in ("matview", "training", "benchmarks", "scripts"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            if path != own:
+                found = _listings(path.read_text(encoding="utf-8"))
+                if found:
+                    offenders[str(path.relative_to(ROOT))] = found
+    assert not offenders, f"variant names listed outside matview/core/variants.py (use its table): {offenders}"
+
+
+def test_the_listing_check_sees_lists():
+    assert _listings('VARIANTS = ("colocated", "natural", "flash-no-flash")')
+    assert _listings('x = {\n  "colocated": 1,\n  "natural": 2,\n}')
+    assert _listings("needs a conditional variant (colocated, natural or flash-no-flash)")
+    assert not _listings('default="colocated"  # a flash photo')
