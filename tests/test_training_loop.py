@@ -308,3 +308,16 @@ def test_resume_and_export_rebuild_the_recorded_network_when_the_preset_changes(
     assert run(tmp_path / "run", 3, unet_overrides={"widths": [16, 32, 32, 64]})["step"] == 3
     exported = models.load(loop.export_ema(tmp_path / "run", tmp_path / "model"))
     assert list(exported.unet.config.widths) == [16, 32, 32, 64]
+
+
+def test_training_config_is_the_one_home_of_the_settings():
+    """training_loop declares no setting of its own: each is a TrainingConfig field with its default there."""
+    import dataclasses
+    import inspect
+
+    from training.configs import TrainingConfig
+
+    fields = {field.name for field in dataclasses.fields(TrainingConfig)}
+    parameters = inspect.signature(loop.training_loop).parameters
+    assert not fields & set(parameters), "a training setting is declared twice"
+    assert {"config", "progress", "command"} <= set(parameters)

@@ -1,14 +1,18 @@
 """The training loop: one function, its keyword arguments documented (STYLE items 8-10).
 
-`training_loop(run_dir=..., ...)` trains a matview model with AdamW, a linear warm-up, an
-EMA of the weights and gradient clipping, on one process or under torchrun (DDP). It
-checkpoints into `run_dir`; running the same call again finds the newest checkpoint and
+`training_loop(config)` trains a matview model with AdamW, a linear warm-up, an EMA of the
+weights and gradient clipping, on one process or under torchrun (DDP); its settings, their
+defaults and their meaning are the fields of `training.configs.TrainingConfig`, declared once
+(EDM2-style keyword overrides: `training_loop(config, lr=...)`, or `training_loop(run_dir=...,
+data=..., max_steps=...)` on the defaults). It checkpoints into the run folder; running the
+same call again finds the newest checkpoint and
 continues exactly where it stopped, on the same data order. `export_ema(run_dir, dest)`
 turns a run's EMA weights into a matview checkpoint.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -21,6 +25,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,6 +37,7 @@ from matview.core.variants import Variant
 from matview.diffusion.network import keep_large_allocations
 
 from training import checkpoint, distributed
+from training.configs import TrainingConfig
 from training.ema import EMA
 from training.lr import learning_rate
 
@@ -45,123 +51,55 @@ PRECISIONS = ("fp32", "bf16")
 DataSpec = dict | Callable[..., Iterator[dict]]
 
 
-def training_loop(
-    *,
-    run_dir: str | Path,
-    data: DataSpec,
-    max_steps: int,
-    model_preset: str = "small",
-    unet_overrides: dict | None = None,
-    variant: Variant | str = variants.UNCONDITIONAL,
-    init_from: str | Path | None = None,
-    batch_size: int = 32,
-    lr: float = 2e-5,
-    warmup_steps: int = 1000,
-    weight_decay: float = 0.0,
-    adam_betas: tuple[float, float] = (0.9, 0.999),
-    ema_half_life_samples: float = 50_000,
-    ema_rampup: float | None = 0.05,
-    grad_clip: float | None = 1.0,
-    checkpoint_every: int = 500,
-    keep_checkpoints: int = 2,
-    log_every: int = 10,
-    seed: int = 0,
-    device: str = "auto",
-    precision: str = "fp32",
-    num_threads: int | None = None,
-    progress: bool = True,
-    config: dict | None = None,
-    command: list[str] | None = None,
-) -> dict:
-    """Train (or keep training) the model of `run_dir` up to `max_steps` optimiser steps.
+def training_loop(config: TrainingConfig | None = None, /, *, progress: bool = True,
+                  command: list[str] | None = None, **fields: Any) -> dict:
+    """Train (or keep training) the run of `config` up to its `max_steps` optimiser steps.
 
-    Args:
-        run_dir: folder for run.json, log.jsonl and checkpoints; an existing run resumes.
-        data: training batches: keyword arguments for `training.pipeline.TrainingBatches`
-            (batch_size, seed, rank, world_size and variant are added; "class_name":
-            "pkg.mod.Class" picks another class with that protocol), or a callable taking the four
-            keywords and returning an iterator of {"x0": (b,10,H,W) model space,
-            "cond": (b,k,H,W) or None} with state_dict()/load_state_dict().
-        max_steps: optimiser steps to reach (a resumed run stops there too).
-        model_preset: network preset name (`matview.diffusion.network.PRESETS`);
-            unet_overrides: UNetConfig fields to override in it. run.json records the resolved network, and a
-            resumed run or an export rebuilds that one, whatever the presets say by then.
-        variant: a `matview.core.variants.Variant` or its name.
-        init_from: start a fresh run from these weights: a matview checkpoint (folder or
-            embedded name) or another training run folder (its EMA). A backbone is widened
-            to `variant`'s conditioning (zero-initialised new input channels).
-        batch_size: samples per optimiser step over all processes (split evenly).
-        lr: peak AdamW learning rate; warmup_steps: steps of its linear warm-up.
-        weight_decay, adam_betas: AdamW's other settings.
-        ema_half_life_samples: EMA half-life in training samples; ema_rampup caps it at
-            ema_rampup * samples seen while training is young (None: no cap).
-        grad_clip: clip the global gradient norm to this (None: no clipping, norm still logged).
-        Timesteps are drawn uniformly from the model's training schedule (0..T-1).
-        checkpoint_every: steps between checkpoints (one is also written at max_steps);
-            keep_checkpoints: how many of the newest to keep.
-        log_every: steps between log lines (mean loss, lr, grad norm, samples/s).
-        seed: seeds model initialisation, data order, timesteps and noise.
-        device: "auto", "cpu", "cuda"; under torchrun each process takes its local GPU.
-        precision: "fp32", or "bf16" autocast of the forward pass (for GPUs).
-        num_threads: torch CPU threads per process (None: torch's default).
-        progress: show a tqdm bar (main process only).
-        config, command: recorded in run.json and in exported provenance.
-
-    SIGTERM or Ctrl-C stops after the current step and writes a checkpoint first.
+    config: a `training.configs.TrainingConfig`, where every setting, its default and its
+        meaning are declared once; keyword `fields` replace its fields. Without a config they
+        fill a fresh one named after the run folder: `training_loop(run_dir=..., data=...,
+        max_steps=...)`.
+    progress: show a tqdm bar (main process only).
+    command: recorded with the config in run.json and in exported provenance (default sys.argv).
 
     Returns: {"step", "samples_seen", "run_dir"} at the end.
     """
-    if max_steps < 0 or batch_size < 1 or checkpoint_every < 1 or log_every < 1:
+    # run.json (and so an export's provenance) records a given config; keyword-only calls record none
+    recorded = None
+    if config is None:
+        fields.setdefault("name", Path(fields.get("run_dir") or "run").name)
+        config = TrainingConfig(**fields)
+    else:
+        config = dataclasses.replace(config, **fields) if fields else config
+        recorded = config.to_dict()
+    if config.max_steps < 0 or config.batch_size < 1 or config.checkpoint_every < 1 or config.log_every < 1:
         raise ValueError(
             "max_steps must be >= 0 and batch_size, checkpoint_every, log_every >= 1; got "
-            f"max_steps={max_steps}, batch_size={batch_size}, checkpoint_every={checkpoint_every}, log_every={log_every}"
+            f"max_steps={config.max_steps}, batch_size={config.batch_size}, "
+            f"checkpoint_every={config.checkpoint_every}, log_every={config.log_every}"
         )
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    variant = variants.get(variant)
-    if num_threads is not None:
-        torch.set_num_threads(num_threads)
-    run_dir = Path(run_dir)
-    processes = distributed.start(device)
+    if config.precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {config.precision!r}")
+    variant = variants.get(config.variant)
+    if config.num_threads is not None:
+        torch.set_num_threads(config.num_threads)
+    processes = distributed.start(config.device)
     if processes.device.type == "cpu":
         keep_large_allocations()
     try:
-        if batch_size % processes.world_size:
-            raise ValueError(f"batch_size {batch_size} does not split evenly over {processes.world_size} processes")
-        return _train(
-            processes,
-            run_dir=run_dir,
-            data=data,
-            max_steps=max_steps,
-            model_preset=model_preset,
-            unet_overrides=dict(unet_overrides or {}),
-            variant=variant,
-            init_from=init_from,
-            batch_size=batch_size,
-            lr=lr,
-            warmup_steps=warmup_steps,
-            weight_decay=weight_decay,
-            adam_betas=tuple(adam_betas),
-            ema_half_life_samples=ema_half_life_samples,
-            ema_rampup=ema_rampup,
-            grad_clip=grad_clip,
-            checkpoint_every=checkpoint_every,
-            keep_checkpoints=keep_checkpoints,
-            log_every=log_every,
-            seed=seed,
-            precision=precision,
-            progress=progress,
-            config=config,
-            command=command if command is not None else list(sys.argv),
-        )
+        if config.batch_size % processes.world_size:
+            raise ValueError(f"batch_size {config.batch_size} does not split evenly over {processes.world_size} processes")
+        return _train(processes, config, variant, progress=progress, recorded=recorded,
+                      command=command if command is not None else list(sys.argv))
     finally:
         distributed.stop(processes)
 
 
-def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, model_preset, unet_overrides, variant,
-           init_from, batch_size, lr, warmup_steps, weight_decay, adam_betas, ema_half_life_samples,
-           ema_rampup, grad_clip, checkpoint_every, keep_checkpoints, log_every, seed,
-           precision, progress, config, command) -> dict:
+def _train(processes: distributed.Processes, config: TrainingConfig, variant: Variant, *, progress: bool,
+           recorded: dict | None, command: list[str]) -> dict:
+    run_dir = Path(config.run_dir)
+    model_preset, unet_overrides, init_from, seed = config.model_preset, config.unet_overrides, config.init_from, config.seed
+    batch_size, lr, warmup_steps, max_steps = config.batch_size, config.lr, config.warmup_steps, config.max_steps
     device = processes.device
     resume_from = checkpoint.latest_checkpoint(run_dir)
     _seed_everything(seed)  # every rank builds the same initial network
@@ -183,7 +121,7 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
         "batch_size": batch_size,
         "seed": seed,
         "world_size": processes.world_size,
-        "config": config,
+        "config": recorded,
         "command": command,
     }
     if resume_from is not None:
@@ -193,13 +131,13 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
 
     network = model.to(device).train()
     alphas_cumprod = _training_alphas_cumprod(network).to(device)
-    ema = EMA(network, half_life_samples=ema_half_life_samples, rampup=ema_rampup)
+    ema = EMA(network, half_life_samples=config.ema_half_life_samples, rampup=config.ema_rampup)
     optimizer = torch.optim.AdamW(
         network.parameters(), lr=learning_rate(0, base_lr=lr, warmup_steps=warmup_steps),
-        betas=adam_betas, weight_decay=weight_decay,
+        betas=config.adam_betas, weight_decay=config.weight_decay,
     )
     per_rank_batch = batch_size // processes.world_size
-    batches = _make_batches(data, variant=variant, batch_size=per_rank_batch, seed=seed, rank=processes.rank,
+    batches = _make_batches(config.data, variant=variant, batch_size=per_rank_batch, seed=seed, rank=processes.rank,
                             world_size=processes.world_size)
     _seed_everything(seed * 1_000_003 + processes.rank)
 
@@ -238,11 +176,11 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
             cond = batch.get("cond")
             cond = None if cond is None else cond.to(device, non_blocking=True)
             t, noise = _timesteps_and_noise(seed, step, processes.rank, x0, len(alphas_cumprod))
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
                 loss = loss_fn(trained, x0, cond, t.to(device), noise.to(device), alphas_cumprod=alphas_cumprod)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), grad_clip if grad_clip else math.inf)
+            grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), config.grad_clip or math.inf)
             step_lr = learning_rate(step, base_lr=lr, warmup_steps=warmup_steps)
             for group in optimizer.param_groups:
                 group["lr"] = step_lr
@@ -254,7 +192,7 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
             if bar is not None:
                 bar.update(1)
 
-            if step % log_every == 0 or step == max_steps:
+            if step % config.log_every == 0 or step == max_steps:
                 mean_loss = float(distributed.mean_over_ranks(processes, log_loss / log_steps))
                 if not math.isfinite(mean_loss):
                     raise FloatingPointError(f"training loss became {mean_loss} by step {step} ({run_dir})")
@@ -276,8 +214,8 @@ def _train(processes: distributed.Processes, *, run_dir: Path, data, max_steps, 
                 log_steps, log_start = 0, time.perf_counter()
 
             stopping = stop.agreed(processes)
-            if step % checkpoint_every == 0 or step == max_steps or stopping:
-                _save(processes, run_dir, step, network, ema, optimizer, batches, keep_checkpoints)
+            if step % config.checkpoint_every == 0 or step == max_steps or stopping:
+                _save(processes, run_dir, step, network, ema, optimizer, batches, config.keep_checkpoints)
             if stopping:
                 break
     finally:

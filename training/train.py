@@ -90,12 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                           resolution=args.export_resolution)
         print(f"exported the EMA of {config.run_dir} to {dest}")
         return 0
-    training_loop(
-        **config.loop_arguments(),
-        progress=not args.no_progress,
-        config=config.to_dict(),
-        command=command,
-    )
+    training_loop(config, progress=not args.no_progress, command=command)
     return 0
 
 

@@ -40,51 +40,61 @@ def _help(text: str, default: Any = dataclasses.MISSING, **kwargs):
 
 @dataclass(frozen=True)
 class TrainingConfig:
-    """Everything a training run needs; the fields map one to one onto `training_loop`."""
+    """Everything a training run needs, and the one place its defaults live:
+    `training.loop.training_loop(config)` reads these fields, `python -m training.train` makes
+    an option of each scalar one (its help is the field's), and the shipped configs below
+    override what they change. Timesteps are drawn uniformly from the model's training
+    schedule (0..T-1); only rank 0 logs and saves; SIGTERM or Ctrl-C stops after the current
+    step with a checkpoint."""
 
-    name: str = _help("config name")
+    name: str = _help("config name (training_loop without a config: the run folder's name)")
     description: str = _help("what this config trains", "")
-    run_dir: str = _help("run folder (checkpoints, logs); default runs/<name>", "")
-    model_preset: str = _help("network preset (matview.diffusion.network.PRESETS)", "small")
+    run_dir: str = _help("run folder (run.json, log.jsonl, checkpoints); an existing run resumes; "
+                         "default runs/<name>", "")
+    model_preset: str = _help("network preset (matview.diffusion.network.PRESETS); run.json records the resolved "
+                              "network, which a resumed run or an export rebuilds whatever the presets say by then",
+                              "small")
     unet_overrides: dict = _help("UNetConfig fields to override in the preset", None, compare=False)
-    variant: str = _help(" | ".join(variants.NAMES), variants.UNCONDITIONAL.name)
-    init_from: str | None = _help("backbone to finetune from: matview model name/folder or run folder", None)
-    data: dict = _help("keyword arguments for training.pipeline.TrainingBatches", None,
-                       compare=False)
-    batch_size: int = _help("samples per optimiser step, over all processes", 8)
+    variant: str = _help(" | ".join(variants.NAMES) + " (matview.core.variants)", variants.UNCONDITIONAL.name)
+    init_from: str | None = _help("start a fresh run from these weights: a matview model name/folder or a training "
+                                  "run folder (its EMA); a backbone is widened to the variant's conditioning "
+                                  "(zero-initialised new input channels)", None)
+    data: dict = _help("training batches: keyword arguments for training.pipeline.TrainingBatches (batch_size, "
+                       "seed, rank, world_size and variant are added; \"class_name\": \"pkg.mod.Class\" picks another "
+                       "class with that protocol), or (in Python) a callable taking those four keywords and returning "
+                       "an iterator of {\"x0\": (b,10,H,W) model space, \"cond\": (b,k,H,W) or None} with "
+                       "state_dict()/load_state_dict()", None, compare=False)
+    batch_size: int = _help("samples per optimiser step, over all processes (split evenly)", 8)
     lr: float = _help("peak AdamW learning rate", 1e-4)
     warmup_steps: int = _help("steps of linear lr warm-up", 100)
     weight_decay: float = _help("AdamW weight decay", 0.0)
     adam_betas: tuple = _help("AdamW betas", (0.9, 0.999))
     ema_half_life_samples: float = _help("EMA half-life in training samples", 10_000)
     ema_rampup: float | None = _help("cap the EMA half-life at this fraction of samples seen (none: off)", 0.05)
-    grad_clip: float | None = _help("clip the gradient norm to this (none: off)", 1.0)
-    max_steps: int = _help("optimiser steps to train to", 10_000)
-    checkpoint_every: int = _help("steps between checkpoints", 50)
+    grad_clip: float | None = _help("clip the global gradient norm to this (none: off; the norm is still logged)", 1.0)
+    max_steps: int = _help("optimiser steps to train to (a resumed run stops there too)", 10_000)
+    checkpoint_every: int = _help("steps between checkpoints (one is also written at max_steps)", 50)
     keep_checkpoints: int = _help("newest checkpoints kept", 2)
-    log_every: int = _help("steps between log lines", 5)
-    seed: int = _help("seed of initialisation, data order and noise", 0)
-    device: str = _help("auto | cpu | cuda", "auto")
-    precision: str = _help("fp32 | bf16 (autocast, for GPUs)", "fp32")
+    log_every: int = _help("steps between log lines (mean loss, lr, grad norm, samples/s)", 5)
+    seed: int = _help("seed of initialisation, data order, timesteps and noise", 0)
+    device: str = _help("auto | cpu | cuda (under torchrun each process takes its local GPU)", "auto")
+    precision: str = _help("fp32 | bf16 (autocast of the forward pass, for GPUs)", "fp32")
     num_threads: int | None = _help("torch CPU threads per process (none: torch default)", None)
 
     def __post_init__(self):
         variants.get(self.variant)  # ValueError naming the choices; kept as the name (JSON, the command line)
         if not self.run_dir:
             object.__setattr__(self, "run_dir", str(Path("runs") / self.name))
-        object.__setattr__(self, "data", dict(self.data or {}))
+        if not callable(self.data):
+            object.__setattr__(self, "data", dict(self.data or {}))
         object.__setattr__(self, "unet_overrides", dict(self.unet_overrides or {}))
         object.__setattr__(self, "adam_betas", tuple(self.adam_betas))
 
     def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)
+        """JSON-friendly fields (a callable `data` as its dotted name)."""
+        out = dataclasses.asdict(dataclasses.replace(self, data=None))
+        out["data"] = self.data if not callable(self.data) else f"{self.data.__module__}.{self.data.__qualname__}"
         out["adam_betas"] = list(self.adam_betas)
-        return out
-
-    def loop_arguments(self) -> dict:
-        """Keyword arguments for `training.loop.training_loop`."""
-        out = dataclasses.asdict(self)
-        del out["name"], out["description"]
         return out
 
     @classmethod
