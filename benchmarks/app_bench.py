@@ -245,6 +245,14 @@ def measure_views(page, seconds: float, rate: float) -> dict:
     return figures
 
 
+def run_all(quick: bool = False) -> list[dict]:
+    """`matview bench`'s app figures at the defaults (quick: 2 tiny replicates of 32², 2 steps, a
+    1 s drag; for tests)."""
+    if quick:
+        return [measure(preset="tiny", seeds=2, resolution=32, steps=2, drag_seconds=1.0)]
+    return [measure()]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="tiny", help="network preset of the stand-in model (tiny, small)")

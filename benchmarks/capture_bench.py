@@ -60,7 +60,7 @@ def capture_time(
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(0)
     model = models.build(preset, variant) if preset in PRESETS else models.load(preset)
-    variant = model.variant
+    variant = model.variant.name
     with tempfile.TemporaryDirectory() as folder:
         photo = _photo_file(Path(folder), resolution)
         settings = dict(variant=variant, model=model, resolution=resolution, sampler=sampler, device=device, progress=False,
@@ -109,10 +109,12 @@ def capture_time(
     }
 
 
-def run_all() -> list[dict]:
+def run_all(quick: bool = False) -> list[dict]:
     """The capture benchmark at its default settings (10 × 20 Euler-A steps, 256², the embedded
     small-colocated model) in float32 and bf16 autocast, and at 128², the embedded models'
-    default replicate size."""
+    default replicate size. quick: a tiny network, 2 × 2 steps at 32² (seconds; for tests)."""
+    if quick:
+        return [capture_time(preset="tiny", num_seeds=2, steps=2, resolution=32)]
     return [capture_time(), capture_time(precision="bf16"), capture_time(resolution=128)]
 
 

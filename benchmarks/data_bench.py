@@ -79,6 +79,14 @@ def measure(size: int = 128, batch_size: int = 8, batches: int = 6, workers=(0, 
             "procedural_one_thread": procedural_rate(size), "pipeline": results}
 
 
+def run_all(quick: bool = False) -> list[dict]:
+    """`matview bench`'s data figures at the defaults (quick: one colocated batch of 2 at 32²,
+    no workers; for tests)."""
+    if quick:
+        return [measure(size=32, batch_size=2, batches=1, workers=(0,), variant_names=(variants.COLOCATED.name,))]
+    return [measure()]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", type=int, default=128, help="output resolution (default 128)")

@@ -229,6 +229,16 @@ def training_rate(config: UNetConfig, size: int = 128, batch: int = 8, steps: in
     }
 
 
+def run_all(quick: bool = False) -> list[dict]:
+    """`matview bench`'s network figures: the paper forward at 256² and the embedded
+    small-colocated network's forward for 10 replicates at 256² and 128² (quick: 32², a tiny
+    network; seconds, for tests)."""
+    if quick:
+        return [paper_forward(size=32, repeats=1), forward_rate("tiny", size=32, batch=2, repeats=1)]
+    return [paper_forward(size=256, repeats=2), forward_rate("small-colocated", size=256, batch=10),
+            forward_rate("small-colocated", size=128, batch=10)]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=("paper", "forward", "train", "flops", "candidates"))

@@ -111,8 +111,11 @@ def gl_dome_time(size: int = 256, num_lights: int = 128) -> dict:
     return {"benchmark": "gl_dome_render", "size": size, "lights": num_lights, "seconds": round(seconds, 4), "gl_renderer": info["GL_RENDERER"]}
 
 
-def run_all() -> list[dict]:
-    """Every renderer benchmark at its default settings."""
+def run_all(quick: bool = False) -> list[dict]:
+    """Every renderer benchmark at its default settings (quick: the torch dome and the GL relight
+    at 32², seconds; for tests)."""
+    if quick:
+        return [torch_dome_time(size=32, num_lights=8, repeats=1), gl_relight_fps(num_replicates=2, size=32, frames=10)]
     return [torch_dome_time(), gl_relight_fps(), gl_dome_time()]
 
 

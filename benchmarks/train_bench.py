@@ -17,6 +17,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from training.configs import CONFIGS
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -47,6 +49,20 @@ def measure(config: str, processes: int, *, steps: int, warmup: int, threads: in
         "timed_steps": len(timed),
         "samples_per_s": len(timed) * step_batch / total_time,
     }
+
+
+def run_all(quick: bool = False) -> list[dict]:
+    """`matview bench`'s training figures: backbone-small with 1 and 2 processes (quick: the same
+    config on a tiny network at 32², 3 steps; for tests)."""
+    if not quick:
+        return [measure("backbone-small", n, steps=6, warmup=2, threads=2, batch_size=None, device="cpu") for n in (1, 2)]
+    values = CONFIGS["backbone-small"].to_dict()
+    values.update(name="bench-quick", model_preset="tiny", batch_size=2, num_threads=1,
+                  data={**values["data"], "resolution": 32, "num_workers": 0})
+    with tempfile.TemporaryDirectory() as folder:
+        config = Path(folder) / "bench-quick.json"
+        config.write_text(json.dumps(values))
+        return [measure(str(config), n, steps=3, warmup=1, threads=2, batch_size=2, device="cpu") for n in (1, 2)]
 
 
 def main(argv: list[str] | None = None) -> int:

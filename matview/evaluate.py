@@ -43,22 +43,13 @@ from torch import Tensor
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, auto_exposure
 from matview.core.variants import Variant
+from matview import figures as figure_module
+from matview.figures import METHOD_NAMES
 from matview.io import write_text_atomic
 
 METRICS = ("lpips_dome", "lpips_input", "rmse_diffuse", "rmse_specular", "rmse_roughness", "rmse_normals", "normal_angle_deg")
 SELECTIONS = ("fixed_seed", "render_error", "oracle", "replicate_mean")
 BASELINES = ("flat", "photo", "first_step", "optimise")
-METHOD_NAMES = {
-    "fixed_seed": "model, fixed seed 0",
-    "render_error": "model, render-error selection",
-    "oracle": "model, oracle (best dome LPIPS)",
-    "replicate_mean": "model, mean over replicates",
-    "flat": "baseline: flat material",
-    "photo": "baseline: photo as diffuse",
-    "first_step": "baseline: first-step x0",
-    "optimise": "baseline: optimisation",
-    "reference": "reference maps (re-rendered)",
-}
 INPUT_PHOTO = Path("photos") / "00.png"
 DOME_CHUNK = 16
 ENV_SAMPLES = 64
@@ -479,8 +470,6 @@ def evaluate(
     """Evaluate every material of `dataset`; write `out` (JSON, rewritten after each material,
     "complete": false until the end), the Markdown table beside it (`out` with .md) and, with
     `figures`, `<out stem>-figures/` (bars.png, NAME-grid.png). Returns the report."""
-    from matview import figures as figure_module
-
     log = log or (lambda message: print(message, file=sys.stderr, flush=True))
     out = Path(out)
     folders = find_materials(dataset)[: settings.limit]
@@ -511,8 +500,6 @@ def evaluate(
 def _evaluate_all(report: dict[str, Any], folders: list[Path], network: Any, settings: EvalSettings, *, envmap: Any,
                   device: torch.device, renderer: Any, out: Path, figure_dir: Path | None,
                   log: Callable[[str], None]) -> None:
-    from matview import figures as figure_module
-
     for index, folder in enumerate(folders):
         entry, tensors = evaluate_material(folder, network, settings, envmap=envmap, device=device,
                                            dome_renderer=renderer)

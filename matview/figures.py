@@ -7,7 +7,6 @@ numpy; `comparison_grid` is numpy + OpenImageIO only. All writes are atomic (`ma
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -16,11 +15,25 @@ import torch
 from torch import Tensor
 
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
+from matview.io import atomic_path, write_image
+from matview.render import colocated, render, render_colocated
 
 # Novel lights of the grid's lower rows (material spans [-1, 1]²), as in the paper's figures:
 # one raking from the upper left, one closer from the lower right.
 GRID_LIGHTS = ((-1.6, 1.6, 1.6), (1.2, -0.8, 1.4))
 BAR_METRICS = (("lpips_dome", "LPIPS over the dome"), ("lpips_input", "LPIPS of the re-render vs the input"))
+#: how tables and figures name each method of an eval report (`matview.evaluate`)
+METHOD_NAMES = {
+    "fixed_seed": "model, fixed seed 0",
+    "render_error": "model, render-error selection",
+    "oracle": "model, oracle (best dome LPIPS)",
+    "replicate_mean": "model, mean over replicates",
+    "flat": "baseline: flat material",
+    "photo": "baseline: photo as diffuse",
+    "first_step": "baseline: first-step x0",
+    "optimise": "baseline: optimisation",
+    "reference": "reference maps (re-rendered)",
+}
 PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
                     [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]]) / 255.0
 
@@ -33,8 +46,6 @@ def _display(linear: Tensor) -> np.ndarray:
 def grid_renders(svbrdfs: Tensor, *, camera_distance: float) -> Tensor:
     """(N, 10, H, W) → (N, 1 + len(GRID_LIGHTS), 3, H, W): under the flash at the camera,
     then under each of GRID_LIGHTS (camera at the same distance), clipped, linear."""
-    from matview.render import colocated, render, render_colocated
-
     camera = colocated(float(camera_distance))
     flash = render_colocated(svbrdfs, float(camera_distance))
     lights = torch.tensor(GRID_LIGHTS, dtype=svbrdfs.dtype)
@@ -59,8 +70,6 @@ def comparison_grid(
     first column), then the two novel lights of GRID_LIGHTS (first column left grey).
     photo (3, H, W) linear; reference (10, H, W); replicates (N, 10, H, W).
     """
-    from matview.io import write_image
-
     order = torch.argsort(ranks) if ranks is not None else torch.arange(len(replicates))
     materials = torch.cat([reference[None].cpu(), replicates.cpu()[order]], dim=0).float()
     with torch.no_grad():
@@ -91,15 +100,11 @@ def _materials_and_methods(report: dict[str, Any]) -> tuple[list[str], list[str]
 def bar_chart(report: dict[str, Any], path: str | os.PathLike) -> Path:
     """Grouped bars per material (one bar per method) of the dome LPIPS and the input LPIPS;
     returns the PNG's path."""
+    # matplotlib takes a while to import: only when a chart is drawn. No pyplot: the caller's
+    # backend (e.g. a notebook's) stays as it is.
+    from matplotlib.figure import Figure
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        from matplotlib.figure import Figure  # no pyplot: the caller's backend (e.g. a notebook's) stays as it is
-    except ImportError:
-        return _numpy_bar_chart(report, path)
-
-    from matview.evaluate import METHOD_NAMES
-
     materials, methods = _materials_and_methods(report)
     width = 0.8 / max(len(methods), 1)
     figure = Figure(figsize=(max(8.0, 0.6 * len(materials) * max(len(methods), 1) / 4 + 4), 4.2 * len(BAR_METRICS)))
@@ -117,35 +122,6 @@ def bar_chart(report: dict[str, Any], path: str | os.PathLike) -> Path:
     figure.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     figure.suptitle(f"matview eval: {report['model']}", fontsize=9)
     figure.tight_layout(rect=(0, 0.07, 1, 0.97))
-    handle, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(handle)
-    try:
-        figure.savefig(temp, dpi=110)
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def _numpy_bar_chart(report: dict[str, Any], path: Path, bar: int = 6, height: int = 160) -> Path:
-    """Text-free fallback: one panel per metric, bars coloured by method (PALETTE order of the
-    aggregate's methods), heights scaled to the panel's largest value."""
-    from matview.io import write_image
-
-    materials, methods = _materials_and_methods(report)
-    group = bar * max(len(methods), 1) + 2 * bar
-    panels = []
-    for metric, _ in BAR_METRICS:
-        values = np.array([[m["methods"].get(method, {}).get(metric, 0.0) for method in methods] for m in report["materials"]])
-        scale = float(np.nanmax(values)) if values.size and np.nanmax(values) > 0 else 1.0
-        panel = np.ones((height, max(1, len(materials)) * group, 3), np.float32)
-        for i, row in enumerate(values):
-            for j, value in enumerate(row):
-                top = height - int(round((height - 4) * np.nan_to_num(value) / scale))
-                left = i * group + bar + j * bar
-                panel[top:, left : left + bar - 1] = PALETTE[j % len(PALETTE)]
-        panels.append(panel)
-        panels.append(np.ones((8, panel.shape[1], 3), np.float32))
-    write_image(path, np.concatenate(panels[:-1], axis=0))
+    with atomic_path(path) as temp:
+        figure.savefig(temp, dpi=110, format="png")
     return path

@@ -1,4 +1,4 @@
-"""matview bench: guarded measurements, machine description, --quick figures."""
+"""matview bench (benchmarks.harness): guarded measurements, machine description, --quick figures."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from matview import bench
+from benchmarks import harness as bench
 from matview.cli import main
 
 

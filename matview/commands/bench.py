@@ -43,11 +43,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from matview import bench
+    # The measurements and their harness are the `benchmarks` package, shipped beside the library
+    # but no part of it: imported here, when the command runs, so no matview module depends on it.
+    from benchmarks import harness
 
-    report = bench.run(bench.parse_only(args.only), quick=args.quick,
-                       log=lambda message: print(message, file=sys.stderr, flush=True))
+    report = harness.run(harness.parse_only(args.only), quick=args.quick,
+                         log=lambda message: print(message, file=sys.stderr, flush=True))
     print(json.dumps(report, indent=2))
     if args.output is not None:
-        bench.write_report(args.output, report)
+        harness.write_report(args.output, report)
     return 0

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
 from matview.app.notebook import NOTEBOOK_NAME, is_legacy_copy, write_notebook
+from matview.commands import explore_app
+from matview.commands.server import prepare_workdir, serve
 
 DESCRIPTION = """\
 Start JupyterLab on the explorer notebook: sample replicates from a photo, relight them under
@@ -40,27 +40,6 @@ def register(subparsers) -> None:
     parser.set_defaults(run=run)
 
 
-def prepare_workdir(args) -> Path:
-    """The checks and the photo record both front ends share: the working folder, PHOTO (the
-    error `matview capture` gives), the port; PHOTO is saved as the explorer's current photo."""
-    workdir = args.dir.resolve()
-    if not workdir.is_dir():
-        raise FileNotFoundError(f"working folder not found: {workdir}")
-    photo = None
-    if args.photo is not None:
-        from matview.capture import check_photos
-
-        photo = args.photo.resolve()
-        check_photos([photo])
-    if not 0 < args.port < 65536:
-        raise ValueError(f"--port must be in 1..65535, got {args.port}")
-    if photo is not None:
-        from matview.app.state import save_settings
-
-        save_settings(workdir, {"photos": [str(photo)]})
-    return workdir
-
-
 def prepare(args) -> tuple[list[str], dict[str, str], Path]:
     """Write the notebook copy; return the JupyterLab command line, its environment and the notebook."""
     workdir = prepare_workdir(args)
@@ -82,8 +61,6 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
 
 def run(args) -> int:
     if args.app:
-        from matview.commands import explore_app
-
         return explore_app.run(args)
     command, env, notebook = prepare(args)
     if args.print_command:
@@ -91,25 +68,3 @@ def run(args) -> int:
         return 0
     print(f"matview explore: opening {notebook}", file=sys.stderr)
     return serve(command, env, notebook.parent)
-
-
-def serve(command: list[str], env: dict[str, str], cwd: Path) -> int:
-    """Run the server `command` until it exits; Ctrl-C or a SIGTERM to matview stops it (after
-    10 s of grace, killed). Returns its exit status."""
-    process = subprocess.Popen(command, env=env, cwd=cwd)
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        return process.wait()
-    except KeyboardInterrupt:
-        process.terminate()
-        try:
-            return process.wait(10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            return process.wait()
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt

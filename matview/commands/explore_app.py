@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from matview.app.notebook import build_notebook
-from matview.commands.explore import prepare_workdir, serve
+from matview.commands.server import prepare_workdir, serve
 from matview.io import write_text_atomic
 
 APP_NOTEBOOK_NAME = "explorer-app.ipynb"

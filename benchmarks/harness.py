@@ -1,7 +1,10 @@
-"""`matview bench`: run the project's performance measurements and collect them as JSON.
+"""The harness behind `matview bench`: run the project's performance measurements and collect
+them as JSON.
 
-The measurements live in the `benchmarks` package (one module per area, written by the owners
-of each area); this module only calls them, each guarded, and adds the machine description:
+The measurements are this package's modules (one per area, written by the owners of each
+area), each exposing `run_all(quick=False) -> list[dict]`; this module only calls them, each
+guarded, and adds the machine description. (`matview bench` is a thin command over it; the
+library itself never imports this package.)
 
 | name     | module                     | figures |
 |----------|----------------------------|---------|
@@ -15,19 +18,15 @@ of each area); this module only calls them, each guarded, and adds the machine d
 A module that is not there is reported as {"status": "missing"}; one that raises as
 {"status": "error", "error": ...}; otherwise {"status": "ok", "seconds": ..., "results": [...]}.
 `quick=True` runs every measurement at small sizes (seconds, for tests); its figures are not
-the project's performance figures. Modules without a known entry point are called through
-`run_all(quick=...)` (the convention for new benchmark modules; see benchmarks/README.md).
+the project's performance figures (see benchmarks/README.md).
 """
 
 from __future__ import annotations
 
 import importlib
-import inspect
 import json
 import os
 import platform
-import sys
-import tempfile
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -38,98 +37,26 @@ from typing import Any
 
 import torch
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+from matview.io import write_text_atomic
 
 
 @dataclass(frozen=True)
 class Measurement:
-    """One entry of `matview bench`: `run(module, quick)` returns a dict or a list of dicts."""
+    """One entry of `matview bench`: the module's `run_all(quick)` returns a dict or a list of dicts."""
 
     name: str
     module: str
     what: str
-    run: Callable[[ModuleType, bool], Any]
-
-
-def _run_all(module: ModuleType, quick: bool) -> Any:
-    """The convention for benchmark modules: `run_all(quick: bool = False) -> list[dict]`."""
-    run_all = getattr(module, "run_all", None)
-    if run_all is None:
-        raise AttributeError(f"{module.__name__} has no run_all(quick=False) entry point")
-    if "quick" in inspect.signature(run_all).parameters:
-        return run_all(quick=quick)
-    if quick:
-        raise TypeError(f"{module.__name__}.run_all() takes no quick=... argument, so it has no quick mode")
-    return run_all()
-
-
-def _supports_quick(module: ModuleType) -> bool:
-    run_all = getattr(module, "run_all", None)
-    return run_all is not None and "quick" in inspect.signature(run_all).parameters
-
-
-def _render(module: ModuleType, quick: bool) -> Any:
-    if not quick or _supports_quick(module):
-        return _run_all(module, quick)
-    return [module.torch_dome_time(size=32, num_lights=8, repeats=1),
-            module.gl_relight_fps(num_replicates=2, size=32, frames=10)]
-
-
-def _capture(module: ModuleType, quick: bool) -> Any:
-    if not quick or _supports_quick(module):
-        return _run_all(module, quick)
-    return [module.capture_time(preset="tiny", num_seeds=2, steps=2, resolution=32)]
-
-
-def _network(module: ModuleType, quick: bool) -> Any:
-    if hasattr(module, "run_all"):
-        return _run_all(module, quick)
-    if quick:
-        return [module.paper_forward(size=32, repeats=1), module.forward_rate("tiny", size=32, batch=2, repeats=1)]
-    return [module.paper_forward(size=256, repeats=2), module.forward_rate("small-colocated", size=256, batch=10),
-            module.forward_rate("small-colocated", size=128, batch=10)]
-
-
-def _data(module: ModuleType, quick: bool) -> Any:
-    if hasattr(module, "run_all"):
-        return _run_all(module, quick)
-    if quick:
-        return [module.measure(size=32, batch_size=2, batches=1, workers=(0,), variant_names=("colocated",))]
-    return [module.measure()]
-
-
-def _train(module: ModuleType, quick: bool) -> Any:
-    if _supports_quick(module) or hasattr(module, "run_all"):
-        return _run_all(module, quick)
-    if not quick:
-        return [module.measure("backbone-small", n, steps=6, warmup=2, threads=2, batch_size=None, device="cpu")
-                for n in (1, 2)]
-    from training.configs import CONFIGS
-
-    values = CONFIGS["backbone-small"].to_dict()
-    values.update(name="bench-quick", model_preset="tiny", batch_size=2, num_threads=1,
-                  data={**values["data"], "resolution": 32, "num_workers": 0})
-    with tempfile.TemporaryDirectory() as folder:
-        config = Path(folder) / "bench-quick.json"
-        config.write_text(json.dumps(values))
-        return [module.measure(str(config), n, steps=3, warmup=1, threads=2, batch_size=2, device="cpu") for n in (1, 2)]
-
-
-def _app(module: ModuleType, quick: bool) -> Any:
-    if _supports_quick(module) or hasattr(module, "run_all"):
-        return _run_all(module, quick)
-    if quick:
-        return [module.measure(preset="tiny", seeds=2, resolution=32, steps=2, drag_seconds=1.0)]
-    return [module.measure()]
+    run: Callable[[ModuleType, bool], Any] = lambda module, quick: module.run_all(quick=quick)
 
 
 MEASUREMENTS: tuple[Measurement, ...] = (
-    Measurement("network", "benchmarks.network_bench", "paper forward at 256² vs the fp32 matmul rate; small-model forwards", _network),
-    Measurement("render", "benchmarks.render_bench", "torch dome render time, GL relight fps", _render),
-    Measurement("capture", "benchmarks.capture_bench", "10-replicate capture time", _capture),
-    Measurement("data", "benchmarks.data_bench", "data-pipeline samples/s", _data),
-    Measurement("train", "benchmarks.train_bench", "training samples/s, 1 and 2 DDP processes", _train),
-    Measurement("app", "benchmarks.app_bench", "time to first preview, browser relight fps", _app),
+    Measurement("network", "benchmarks.network_bench", "paper forward at 256² vs the fp32 matmul rate; small-model forwards"),
+    Measurement("render", "benchmarks.render_bench", "torch dome render time, GL relight fps"),
+    Measurement("capture", "benchmarks.capture_bench", "10-replicate capture time"),
+    Measurement("data", "benchmarks.data_bench", "data-pipeline samples/s"),
+    Measurement("train", "benchmarks.train_bench", "training samples/s, 1 and 2 DDP processes"),
+    Measurement("app", "benchmarks.app_bench", "time to first preview, browser relight fps"),
 )
 NAMES = tuple(m.name for m in MEASUREMENTS)
 
@@ -176,8 +103,6 @@ def machine() -> dict[str, Any]:
 
 
 def _import(module_name: str) -> ModuleType | None:
-    if str(REPO_ROOT) not in sys.path and (REPO_ROOT / "benchmarks" / "__init__.py").is_file():
-        sys.path.insert(0, str(REPO_ROOT))  # a source checkout whose benchmarks package is not installed
     try:
         return importlib.import_module(module_name)
     except ModuleNotFoundError as error:
@@ -225,8 +150,6 @@ def run(only: Sequence[str] = NAMES, *, quick: bool = False, log: Callable[[str]
 
 def write_report(path: str | os.PathLike, report: dict[str, Any]) -> Path:
     """Write the report as JSON atomically (temp file in the same folder + os.replace)."""
-    from matview.io import write_text_atomic
-
     path = Path(path)
     write_text_atomic(path, json.dumps(report, indent=2) + "\n")
     return path
