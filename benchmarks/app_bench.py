@@ -143,7 +143,7 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 6
     if str(REPO / "tests") not in sys.path:
         sys.path.insert(0, str(REPO / "tests"))  # the JupyterLab + chromium helpers shared with test_browser.py
     import lab_harness as lab_tools
-    from matview import models
+    from matview.diffusion import models
 
     photo = photo or (REPO / ".." / "shared" / "data" / "photos" / "henzler-0231.jpg").resolve()
     with tempfile.TemporaryDirectory() as folder:

@@ -26,7 +26,7 @@ GOAL_SECONDS = 10.0
 
 
 def _photo_file(folder: Path, size: int) -> Path:
-    from matview.io import write_image
+    from matview.core.io import write_image
     from matview.render import render_colocated
 
     from benchmarks.render_bench import synthetic_svbrdfs
@@ -52,7 +52,7 @@ def capture_time(
 ) -> dict:
     """Seconds for one capture of `num_seeds` replicates × `steps` steps at `resolution`², split
     into sampling (first to last sampler step) and the rest (photo, maps, ranking)."""
-    from matview import models
+    from matview.diffusion import models
     from matview.capture import capture
 
     if threads is not None:

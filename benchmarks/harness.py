@@ -37,7 +37,7 @@ from typing import Any
 
 import torch
 
-from matview.io import write_text_atomic
+from matview.core.io import write_text_atomic
 
 
 @dataclass(frozen=True)

@@ -161,7 +161,7 @@ def model_config(name: str) -> UNetConfig:
         return PRESETS[name]
     if name in CANDIDATES:
         return CANDIDATES[name]
-    from matview import models
+    from matview.diffusion import models
 
     return models.load(name).unet.config
 

@@ -62,7 +62,7 @@ def torch_dome_time(size: int = 256, num_lights: int = 128, repeats: int = 3, th
 def gl_relight_fps(num_replicates: int = 10, size: int = 256, frames: int = 120) -> dict:
     """Frames per second of the GL live path: `num_replicates` size² materials uploaded once,
     relit by a light circling the material, each frame rendered and read back as uint8 RGB."""
-    from matview.gl import GLRenderer
+    from matview.render.gl import GLRenderer
 
     svbrdfs = synthetic_svbrdfs(num_replicates, size)
     with GLRenderer(size) as renderer:
@@ -97,7 +97,7 @@ def gl_dome_time(size: int = 256, num_lights: int = 128) -> dict:
     """Seconds for the GL renderer to render one size² material under the dome (float32 readback)."""
     import numpy as np
 
-    from matview.gl import GLRenderer
+    from matview.render.gl import GLRenderer
     from matview.render import dome_lights
 
     svbrdf = synthetic_svbrdfs(1, size)

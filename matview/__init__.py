@@ -1,14 +1,79 @@
 """matview: photo of a flat material in, relightable SVBRDF out.
 
-`matview.capture(...)` is the main entry point (see `matview.capture.capture`); submodules are
-imported lazily so `import matview` stays cheap.
+The packages follow the data flow, each importing only the ones before it:
+
+    core/       variants, geometry, maps, io, materials, export, demo (torch-light floor)
+    render/     the torch GGX (`matview.render`), envlight, gl/ (moderngl)
+    diffusion/  network, schedule, denoiser, samplers, models/ (checkpoints), weights_import
+    capture/    conditions, lpips, ranking, photo_guidance, baselines, uncertainty, and the
+                pipeline itself (`matview.capture.capture`)
+    evaluation/ evaluate (the paper's metrics), figures
+    app/        the explorer (state, view, ...), session (the picks database), plots
+    cli/        the `matview` command, one module per subcommand
+
+`matview.capture(...)` is the main entry point; submodules are imported lazily so
+`import matview` stays cheap. The flat module paths of earlier versions (`matview.maps`,
+`matview.io`, `matview.models`, `matview.evaluate`, ...) still import: they name the same
+module objects as their new homes (`_MOVED`).
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.abc
+import importlib.util
+import sys
 
 __version__ = "0.1.0"
+
+#: earlier module paths → their homes since the package was laid out as the data flow
+_MOVED = {
+    "matview.maps": "matview.core.maps",
+    "matview.io": "matview.core.io",
+    "matview.materials": "matview.core.materials",
+    "matview.defaults": "matview.core.defaults",
+    "matview.export": "matview.core.export",
+    "matview.demo": "matview.core.demo",
+    "matview.envlight": "matview.render.envlight",
+    "matview.gl": "matview.render.gl",
+    "matview.models": "matview.diffusion.models",
+    "matview.weights_import": "matview.diffusion.weights_import",
+    "matview.diffusion.conditions": "matview.capture.conditions",
+    "matview.lpips": "matview.capture.lpips",
+    "matview.ranking": "matview.capture.ranking",
+    "matview.photo_guidance": "matview.capture.photo_guidance",
+    "matview.baselines": "matview.capture.baselines",
+    "matview.uncertainty": "matview.capture.uncertainty",
+    "matview.evaluate": "matview.evaluation.evaluate",
+    "matview.figures": "matview.evaluation.figures",
+    "matview.session": "matview.app.session",
+    "matview.plots": "matview.app.plots",
+    "matview.commands": "matview.cli",
+}
+
+
+class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Imports an earlier path (or a submodule of one) as the module at its new home: the same
+    object, so attributes set on either are seen by both."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        old = next((name for name in _MOVED if fullname == name or fullname.startswith(name + ".")), None)
+        if old is None:
+            return None
+        return importlib.util.spec_from_loader(fullname, self)
+
+    def create_module(self, spec):
+        old = next(name for name in _MOVED if spec.name == name or spec.name.startswith(name + "."))
+        module = importlib.import_module(_MOVED[old] + spec.name[len(old):])
+        self._spec = module.__spec__  # the import system sets the alias's spec on it next
+        return module
+
+    def exec_module(self, module):
+        module.__spec__ = self._spec  # already executed at its new home; keep that home's spec
+
+
+if not any(isinstance(finder, _MovedModules) for finder in sys.meta_path):
+    sys.meta_path.insert(0, _MovedModules())
 
 
 def capture(*args, **kwargs):
@@ -17,7 +82,6 @@ def capture(*args, **kwargs):
 
 
 def __getattr__(name: str):
-    if name in {"maps", "io", "materials", "render", "envlight", "lpips", "models", "diffusion",
-                "ranking", "session", "export", "app", "gl"}:
+    if name in {"core", "render", "diffusion", "capture", "evaluation", "app", "cli"} or f"matview.{name}" in _MOVED:
         return importlib.import_module(f"matview.{name}")
     raise AttributeError(f"module 'matview' has no attribute {name!r}")

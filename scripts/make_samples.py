@@ -27,8 +27,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from matview.io import write_image  # noqa: E402
-from matview.materials import save_material  # noqa: E402
+from matview.core.io import write_image  # noqa: E402
+from matview.core.materials import save_material  # noqa: E402
 from matview.render import render, render_colocated  # noqa: E402
 from training.conditions import sensor_noise  # noqa: E402
 from training.procedural import ProceduralMaterials  # noqa: E402
@@ -65,7 +65,7 @@ def make_environment_photos(out: Path) -> None:
 
     from matview.core import variants
     from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
-    from matview.materials import load_material
+    from matview.core.materials import load_material
     from training.conditions import ConditionRenderer, ConditionSettings
 
     material = load_material(out / "material").tensor[None]

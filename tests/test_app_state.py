@@ -177,7 +177,7 @@ def test_photo_guidance_reaches_the_capture(tmp_path, photo):
     assert state.wait(20) and state.sampler.calls[-1]["photo_guidance"] == 1.5
     record = state.pick(state.cards[0].seed)                  # the session and the export record it
     assert record["photo_guidance"] == 1.5
-    from matview.session import SessionDB
+    from matview.app.session import SessionDB
 
     with SessionDB(state.session_path, create=False) as db:
         assert db.captures()[-1].photo_guidance == 1.5
@@ -281,7 +281,7 @@ def test_pick_records_the_capture_and_exports_the_maps(tmp_path, photo):
     assert folder.parent == tmp_path / "matview-exports"
     for part in ("diffuse", "specular", "roughness", "normals"):
         assert (folder / f"{part}.png").is_file()
-    from matview.materials import load_material
+    from matview.core.materials import load_material
 
     exported = load_material(folder)
     exported = getattr(exported, "tensor", exported)
@@ -324,7 +324,7 @@ def test_the_default_sampler_is_matview_capture(tmp_path, photo):
         time.sleep(0.05)
     import sys
 
-    assert "matview.capture" in sys.modules and "matview.ranking" in sys.modules
+    assert "matview.capture" in sys.modules and "matview.capture.ranking" in sys.modules
 
 
 # ---- issue 15: defects found in real use ------------------------------------------------------
@@ -384,8 +384,8 @@ def test_the_same_validation_as_matview_capture(tmp_path):
     import argparse
 
     from matview.capture import check_photos
-    from matview.commands.explore import prepare
-    from matview.io import MaterialError
+    from matview.cli.explore import prepare
+    from matview.core.io import MaterialError
 
     text = tmp_path / "README.md"
     text.write_text("# not a photo")
@@ -405,7 +405,7 @@ def test_one_record_of_the_photo_across_restarts_and_explore(tmp_path, photo):
     import argparse
 
     from matview.app.notebook import NOTEBOOK_NAME
-    from matview.commands.explore import prepare
+    from matview.cli.explore import prepare
 
     other = write_png(tmp_path / "other.png", 3)
     state = ExplorerState(sampler=FakeSampler(), workdir=tmp_path)
@@ -462,7 +462,7 @@ def test_unpick_and_repick_are_recorded_and_nothing_is_deleted(tmp_path, photo):
     assert len(rows["picks"]) == 2 and [u[0] for u in rows["unpicks"]] == [first["pick_id"]]
     assert Path(first["folder"]).is_dir()                                      # the export stays
     assert state.stats()["overall"]["count"] == 1
-    from matview.session import SessionDB
+    from matview.app.session import SessionDB
 
     with SessionDB(state.session_path, create=False) as db:
         assert [p.withdrawn_at is not None for p in db.picks()] == [True, False]
@@ -496,7 +496,7 @@ def test_defaults_come_from_the_one_photo_guidance_constant(tmp_path, photo):
     """Defect 8: the explorer and capture must not disagree on the default photo guidance."""
     import inspect
 
-    from matview import photo_guidance
+    from matview.capture import photo_guidance
     from matview.capture import capture
 
     state = make_state(tmp_path, photo, FakeSampler())

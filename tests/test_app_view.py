@@ -126,8 +126,8 @@ def test_frames_follow_the_light_and_the_display_mode(app):
     wait_for(lambda: all(row.shown_key[0][0][0] == "capture" for row in app._rows))
     import torch
 
-    from matview.ranking import capture_lighting_renders, to_display
-    from matview.io import load_photo
+    from matview.capture.ranking import capture_lighting_renders, to_display
+    from matview.core.io import load_photo
 
     for seed, view in app._card_views.items():
         renders, _ = capture_lighting_renders(torch.from_numpy(view.card.maps[None]), [load_photo(state.photos[0], SIZE)],
@@ -337,7 +337,7 @@ def test_the_3d_view_is_live_for_any_card(app):
 
 def test_environment_lighting_turns_with_the_light(app, tmp_path):
     """Issue 15: cards under an HDR map, turned by the light's azimuth (drag / Orbit)."""
-    from matview.io import write_image
+    from matview.core.io import write_image
 
     sky = np.full((16, 32, 3), 0.05, np.float32)
     sky[3:6, 0:4] = 40.0                                              # a bright patch at one azimuth
@@ -359,8 +359,8 @@ def test_environment_lighting_turns_with_the_light(app, tmp_path):
 
 def test_a_uniform_environment_lights_white_lambertian_to_its_radiance(tmp_path):
     from matview.app.environment import environment_lights
-    from matview.gl import GLRenderer
-    from matview.io import write_image
+    from matview.render.gl import GLRenderer
+    from matview.core.io import write_image
 
     path = tmp_path / "grey.exr"
     write_image(path, np.full((16, 32, 3), 0.25, np.float32))

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from matview.maps import normals_from_height
+from matview.core.maps import normals_from_height
 from training.augment import (
     Augmentations,
     crop,
@@ -198,7 +198,7 @@ def test_bad_input_raises():
 
 
 def test_unit_normals_agree_with_maps_normalize_normals():
-    from matview.maps import normalize_normals
+    from matview.core.maps import normalize_normals
     from training.augment import unit_normals
 
     torch.manual_seed(1)

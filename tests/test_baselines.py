@@ -1,12 +1,12 @@
-"""The evaluation baselines do what they promise (matview.baselines)."""
+"""The evaluation baselines do what they promise (matview.capture.baselines)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from matview import baselines
-from matview.maps import SVBRDF
+from matview.capture import baselines
+from matview.core.maps import SVBRDF
 from matview.render import render_colocated
 from synthetic_materials import smooth_material
 

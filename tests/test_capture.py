@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from matview import models
+from matview.diffusion import models
 from matview.capture import CaptureResult, capture
 from matview.cli import main
-from matview.io import write_image
-from matview.ranking import capture_lighting_renders, ranks, render_errors
+from matview.core.io import write_image
+from matview.capture.ranking import capture_lighting_renders, ranks, render_errors
 from matview.render import render_colocated
 
 SIZE = 32

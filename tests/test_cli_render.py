@@ -10,7 +10,7 @@ import torch
 
 from matview import render as R
 from matview.cli import main
-from matview.io import read_image, write_image
+from matview.core.io import read_image, write_image
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "render" / "fixtures.npz"
 
@@ -71,7 +71,7 @@ def test_dome_contact_sheet(fixture, tmp_path):
     assert main(["render", str(material), "--light", "dome", "--size", "16", "-o", str(out)]) == 0
     sheet = read_image(out)
     assert sheet.shape == (8 * 16, 16 * 16, 3)
-    from matview.materials import load_material
+    from matview.core.materials import load_material
 
     small = load_material(material, size=16).tensor
     expected = R.render_dome(small)[5].permute(1, 2, 0).numpy()  # light 5 is row 0, column 5

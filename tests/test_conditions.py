@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from matview.core import variants
-from matview.diffusion.conditions import build_condition
+from matview.capture.conditions import build_condition
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
 
@@ -19,7 +19,7 @@ def photo(value=None, size=16, seed=0):
 
 
 def test_channel_counts_match_the_models():
-    from matview import models
+    from matview.diffusion import models
 
     # one table (matview.core.variants) gives the condition layout and the models' input width
     assert {name: v.condition_channels for name, v in variants.VARIANTS.items()} == \

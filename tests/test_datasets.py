@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from matview.io import MaterialError, write_image
-from matview.materials import save_material
+from matview.core.io import MaterialError, write_image
+from matview.core.materials import save_material
 from training.datasets import MaterialFolder, find_materials
 from training.procedural import ProceduralMaterials
 

@@ -73,7 +73,7 @@ def test_torchrun_two_processes_train_checkpoint_and_resume(tmp_path):
     assert resumed["step"] == 3 and [r["data"]["step"] for r in resumed["ranks"]] == [3, 3]
     assert [s for s, _ in checkpoint.list_checkpoints(run_dir)] == [2, 3]
 
-    from matview import models
+    from matview.diffusion import models
 
     dest = tmp_path / "model"
     run_cli([str(config), "--run-dir", str(run_dir), "--export", str(dest)])

@@ -1,13 +1,13 @@
-"""matview.demo: the bundled photos per variant exist, match what `capture` takes, and the
-one-material dataset is what `matview.evaluate` reads."""
+"""matview.core.demo: the bundled photos per variant exist, match what `capture` takes, and the
+one-material dataset is what `matview.evaluation.evaluate` reads."""
 
 from __future__ import annotations
 
 import pytest
 
-from matview import demo
+from matview.core import demo
 from matview.core import variants
-from matview.evaluate import INPUT_PHOTO, find_materials
+from matview.evaluation.evaluate import INPUT_PHOTO, find_materials
 
 
 def test_every_conditional_variant_has_bundled_photos():

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from matview import envlight as E
-from matview.envlight import EnvironmentMap, render_environment
-from matview.io import MaterialError, write_image
-from matview.maps import normals_from_height
+from matview.render import envlight as E
+from matview.render.envlight import EnvironmentMap, render_environment
+from matview.core.io import MaterialError, write_image
+from matview.core.maps import normals_from_height
 
 ENVMAPS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "envmaps"
 

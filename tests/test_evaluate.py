@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from matview import evaluate
+from matview.evaluation import evaluate
 from matview.cli import main
-from matview.io import MaterialError, write_image
-from matview.lpips import lpips_distance
-from matview.materials import save_material
+from matview.core.io import MaterialError, write_image
+from matview.capture.lpips import lpips_distance
+from matview.core.materials import save_material
 from matview.render import DOME_RADIUS, colocated, dome_lights, render, render_colocated
 from synthetic_materials import smooth_material
 
@@ -102,7 +102,7 @@ def test_parse_baselines_and_settings_errors(tmp_path):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """Two tiny materials (one with a real-photo stand-in) and a tiny untrained model."""
-    from matview import models
+    from matview.diffusion import models
 
     root = tmp_path_factory.mktemp("eval")
     for index in range(2):
@@ -168,7 +168,7 @@ def test_eval_report_structure_and_selections(cli_report):
     assert table.count("\n| ") == 1 + len(report["aggregate"])
     figures = root / "report-figures"
     assert (figures / "bars.png").stat().st_size > 0
-    from matview.io import read_image
+    from matview.core.io import read_image
 
     grid = read_image(figures / "mat1-grid.png")
     assert grid.shape == (3 * SIZE + 2 * 4, 4 * SIZE + 3 * 4, 3)  # rows: 3 lights; columns: input, reference, 2 replicates
@@ -176,14 +176,14 @@ def test_eval_report_structure_and_selections(cli_report):
 
 def test_first_step_baseline_is_the_first_x0_estimate(cli_report):
     """The first-step baseline scores exactly the denoiser's x0 estimate at the first step for seed 0."""
-    from matview import models
+    from matview.diffusion import models
     from matview.capture import capture
-    from matview.diffusion.conditions import build_condition
+    from matview.capture.conditions import build_condition
     from matview.diffusion.denoiser import VDenoiser
     from matview.diffusion.samplers import SeedNoise
     from matview.diffusion.schedule import sampler_sigmas
-    from matview.maps import from_model_space
-    from matview.materials import load_material
+    from matview.core.maps import from_model_space
+    from matview.core.materials import load_material
 
     root, model_path, out = cli_report
     report = json.loads(out.read_text())
@@ -235,7 +235,7 @@ def test_photo_guided_eval_records_and_names_its_settings(cli_report, tmp_path):
 def test_eval_of_the_environment_lit_variants_end_to_end(dataset, tmp_path, variant):
     """Inputs rendered from the references under a bundled environment map (and the flash):
     the model and the naive baselines are scored like the colocated ones."""
-    from matview import models
+    from matview.diffusion import models
 
     root, _ = dataset
     torch.manual_seed(0)

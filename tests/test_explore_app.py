@@ -9,7 +9,7 @@ from pathlib import Path
 
 from matview.app.state import read_saved_settings
 from matview.cli import main
-from matview.commands.explore_app import APP_NOTEBOOK_NAME
+from matview.cli.explore_app import APP_NOTEBOOK_NAME
 
 PHOTO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "photos" / "henzler-0231.jpg"
 

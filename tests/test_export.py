@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from matview import export
-from matview.export import export_gltf, export_material, export_materialx, linear_to_srgb
-from matview.io import MaterialError, read_image
-from matview.maps import metal_rough_to_diffuse_specular
+from matview.core import export
+from matview.core.export import export_gltf, export_material, export_materialx, linear_to_srgb
+from matview.core.io import MaterialError, read_image
+from matview.core.maps import metal_rough_to_diffuse_specular
 
 H, W = 32, 48
 COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}

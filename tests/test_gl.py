@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from matview import render as R
-from matview.gl import GLRenderer
+from matview.render.gl import GLRenderer
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "render" / "fixtures.npz"
 SIZE = 32
@@ -87,7 +87,7 @@ def test_reference_fixture_including_its_edge_cases():
 
 
 def test_many_lights_and_replicates_split_into_passes(monkeypatch):
-    import matview.gl.renderer as module
+    import matview.render.gl.renderer as module
 
     monkeypatch.setattr(module, "MAX_FRAMEBUFFER_PIXELS", 3 * 16 * 16)  # at most 3 tiles per pass
     svbrdfs, lights = random_svbrdfs(4, 16, seed=4), random_lights(5, seed=5)

@@ -11,11 +11,11 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-import matview.models as models
+import matview.diffusion.models as models
 from matview.cli import main
 from matview.diffusion.schedule import sampling_mode
 from matview.diffusion.network import UNet, count_parameters, timestep_embedding
-from matview.weights_import import (
+from matview.diffusion.weights_import import (
     convert_state_dict,
     import_weights,
     matview_key,

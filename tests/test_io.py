@@ -6,7 +6,7 @@ import OpenImageIO as oiio
 import pytest
 import torch
 
-from matview.io import (
+from matview.core.io import (
     MaterialError,
     image_size,
     is_float_depth,

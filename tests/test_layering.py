@@ -1,5 +1,6 @@
 """The package's layering: matview imports neither training nor benchmarks, its import graph has
-no circle, and matview.core (the floor) imports nothing else of matview."""
+no circle, matview.core (the floor) imports nothing else of matview, and no layer of the data
+flow (core → render → diffusion → capture → evaluation → app → cli) imports a later one."""
 
 from __future__ import annotations
 
@@ -84,7 +85,23 @@ def test_the_import_graph_has_no_circle():
 
 
 def test_core_is_the_floor():
+    """matview.core imports nothing else of matview (the root package only for __version__)."""
     graph = _imports(_modules())
-    upward = {name: sorted(t for t in targets if not t.startswith("matview.core"))
+    upward = {name: sorted(t for t in targets if not t.startswith("matview.core") and t != "matview")  # __version__
               for name, targets in graph.items() if name.startswith("matview.core")}
     assert not any(upward.values()), upward
+
+
+LAYERS = ("core", "render", "diffusion", "capture", "evaluation", "app", "cli")  # the data flow, bottom up
+
+
+def test_no_layer_imports_a_later_one():
+    def layer(name: str) -> int | None:
+        parts = name.split(".")
+        return LAYERS.index(parts[1]) if len(parts) > 1 and parts[1] in LAYERS else None
+
+    graph = _imports(_modules())
+    assert set(LAYERS) | {"samples", "weights"} >= {p.name for p in PACKAGE.iterdir() if p.is_dir() and p.name != "__pycache__"}
+    upward = [(name, target) for name, targets in sorted(graph.items()) for target in sorted(targets)
+              if layer(name) is not None and layer(target) is not None and layer(target) > layer(name)]
+    assert not upward, f"imports against the data flow: {upward}"

@@ -16,7 +16,7 @@ import torch
 from safetensors import safe_open
 
 from matview.cli import main
-from matview.lpips import LPIPS, MIN_SIZE, lpips_distance, load_bundled_weights, model_on
+from matview.capture.lpips import LPIPS, MIN_SIZE, lpips_distance, load_bundled_weights, model_on
 
 ROOT = Path(__file__).resolve().parents[1]
 LPIPS_DATA = ROOT / ".." / "shared" / "data" / "lpips"

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from matview.maps import (
+from matview.core.maps import (
     DIFFUSE,
     NORMALS,
     ROUGHNESS,

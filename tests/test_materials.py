@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from matview import materials
-from matview.io import MaterialError, read_image, write_image
-from matview.maps import SVBRDF, flip_normal_convention, normalize_normals, normals_from_height
-from matview.materials import detect_layout, load_material, save_material
+from matview.core import materials
+from matview.core.io import MaterialError, read_image, write_image
+from matview.core.maps import SVBRDF, flip_normal_convention, normalize_normals, normals_from_height
+from matview.core.materials import detect_layout, load_material, save_material
 
 torch.set_num_threads(1)
 
@@ -427,7 +427,7 @@ def test_pypbr_normals_are_opengl_by_their_height_map():
     for folder in PYPBR:
         normals = load_material(folder, size=256).normals
         height = chw(folder / "height.png")[:1]
-        from matview.maps import resize
+        from matview.core.maps import resize
 
         height = resize(height, 256)
         dh_dcol = height[0, :, 2:] - height[0, :, :-2]

@@ -11,12 +11,12 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from matview import models
+from matview.diffusion import models
 from matview.capture import capture
 from matview.diffusion.network import UNet, UNetConfig
-from matview.io import MaterialError, load_photo, write_image
-from matview.maps import height_from_normals, normals_from_height
-from matview.materials import load_material
+from matview.core.io import MaterialError, load_photo, write_image
+from matview.core.maps import height_from_normals, normals_from_height
+from matview.core.materials import load_material
 from training import loop
 from training.configs import CONFIGS, DEFAULT_CC0_MATERIALS, V2_UNET
 from training.datasets import MaterialFolder

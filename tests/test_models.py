@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 
-import matview.models as models
+import matview.diffusion.models as models
 from matview.diffusion.network import UNetConfig
-from matview.io import MaterialError
+from matview.core.io import MaterialError
 
 SMALL = UNetConfig(
     widths=(8, 16), attention_levels=(1,), attention_heads=2, norm_groups=4,

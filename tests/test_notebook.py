@@ -38,7 +38,7 @@ print("PICKED", picked, app.state.last_pick["folder"])
 def tiny_model(tmp_path_factory) -> Path:
     import torch
 
-    from matview import models
+    from matview.diffusion import models
 
     torch.manual_seed(0)
     return models.save(models.build("tiny", "colocated"), tmp_path_factory.mktemp("model") / "tiny-colocated")

@@ -4,13 +4,13 @@ it works inside the sampler's inference mode, and capture/CLI pass it through.""
 import pytest
 import torch
 
-from matview import models
+from matview.diffusion import models
 from matview.capture import capture
 from matview.cli import main
-from matview.io import write_image
-from matview.maps import from_model_space, to_model_space
-from matview.photo_guidance import PhotoConsistentDenoiser
-from matview.ranking import capture_lighting_renders, display_mse
+from matview.core.io import write_image
+from matview.core.maps import from_model_space, to_model_space
+from matview.capture.photo_guidance import PhotoConsistentDenoiser
+from matview.capture.ranking import capture_lighting_renders, display_mse
 from matview.render import render_colocated
 from synthetic_materials import smooth_material
 

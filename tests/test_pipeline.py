@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from matview.materials import save_material
+from matview.core.materials import save_material
 from training.configs import CONFIGS
 from training.pipeline import TrainingBatches
 

@@ -1,4 +1,4 @@
-"""matview.plots: the notebook figures show what they claim (rows per replicate in rank order,
+"""matview.app.plots: the notebook figures show what they claim (rows per replicate in rank order,
 maps encoded for display), the relight image follows the light, the widget redraws, and the
 session figures count picks."""
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from matview import plots
-from matview.session import SessionDB
+from matview.app import plots
+from matview.app.session import SessionDB
 
 
 def flat(diffuse: float, roughness: float = 0.5, size: int = 16) -> torch.Tensor:
@@ -100,7 +100,7 @@ def test_pick_gallery_and_card_show_the_stored_photo(session):
 def test_the_eval_bar_chart_keeps_the_callers_matplotlib_backend(tmp_path):
     import matplotlib
 
-    from matview.figures import bar_chart
+    from matview.evaluation.figures import bar_chart
 
     report = {"model": "m", "aggregate": {"flat": {}}, "materials": [{"name": "a", "methods": {"flat": {"lpips_dome": 0.3, "lpips_input": 0.2}}}]}
     previous = matplotlib.get_backend()

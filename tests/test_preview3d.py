@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from matview.app.preview3d import preview_mesh, render_preview
-from matview.maps import height_from_normals, normals_from_height
+from matview.core.maps import height_from_normals, normals_from_height
 
 SIZE = 32
 BACKGROUND = 31  # round(0.12 * 255)
@@ -60,7 +60,7 @@ def test_lambertian_under_an_overhead_light_matches_the_reference_shading():
 def test_the_card_renderer_still_works_after_a_preview():
     """Defect 1 of issue 15: after a 3D preview the card renderer could no longer create
     textures ("cannot create texture"), so every card broke after the first pick."""
-    from matview.gl import GLRenderer
+    from matview.render.gl import GLRenderer
 
     maps = flat(diffuse=0.5, specular=0.0, roughness=1.0)[None]
     with GLRenderer(SIZE) as cards:

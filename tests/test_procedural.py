@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from matview.maps import normals_from_height
+from matview.core.maps import normals_from_height
 from training.procedural import FAMILIES, ProceduralMaterials, material_seed
 
 SIZE = 48

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from matview.io import MaterialError, read_image, write_image
+from matview.core.io import MaterialError, read_image, write_image
 
 REPO = Path(__file__).resolve().parents[1]
 FORMATS = {".png": (8, 16), ".tif": (8, 16, "half", "float"), ".exr": ("half", "float"), ".jpg": (8,)}
@@ -79,7 +79,7 @@ def test_full_disk_jpeg_write_is_an_error_not_an_exit(small_disk):
     earlier = path.read_bytes()
     fill(small_disk)
     result = run_python(
-        "import numpy as np\nfrom matview.io import MaterialError, write_image\n"
+        "import numpy as np\nfrom matview.core.io import MaterialError, write_image\n"
         f"try:\n    write_image({str(path)!r}, np.random.default_rng(0).random((256, 256, 3), dtype=np.float32))\n"
         "except MaterialError as error:\n    print('MaterialError:', error)\n"
     )
@@ -115,7 +115,7 @@ def test_render_cli_on_a_full_disk_fails_clearly(small_disk, capsys):
 def test_export_on_a_full_disk_keeps_the_earlier_export(small_disk):
     import torch
 
-    from matview.export import export_gltf
+    from matview.core.export import export_gltf
 
     generator = torch.Generator().manual_seed(0)
     small = torch.rand(10, 8, 8, generator=generator)
@@ -148,7 +148,7 @@ def png_bomb(path: Path, width: int, height: int) -> Path:
 
 
 def test_a_declared_size_past_the_limit_is_refused_before_decoding(tmp_path):
-    from matview.io import image_size, load_photo
+    from matview.core.io import image_size, load_photo
 
     bomb = png_bomb(tmp_path / "bomb.png", 20000, 20000)
     assert bomb.stat().st_size < 100_000 and image_size(bomb) == (20000, 20000)  # the header alone is fine
@@ -158,7 +158,7 @@ def test_a_declared_size_past_the_limit_is_refused_before_decoding(tmp_path):
 
 
 def test_the_pixel_limit_is_configurable(tmp_path, monkeypatch):
-    from matview.io import load_photo
+    from matview.core.io import load_photo
 
     bomb = png_bomb(tmp_path / "bomb.png", 2000, 1000)
     assert bomb.stat().st_size < 20_000
@@ -313,7 +313,7 @@ def test_a_users_own_ranking_json_is_not_overwritten(tmp_path):
 # --- defect 5: session databases -------------------------------------------------------------
 
 def session_with_a_pick(path: Path, photo: Path) -> None:
-    from matview.session import SessionDB
+    from matview.app.session import SessionDB
 
     with SessionDB(path) as db:
         capture = db.add_capture(db.start_session("s"), inputs=[photo], variant="colocated", model_id="m", steps=4,
@@ -344,7 +344,7 @@ def test_a_foreign_sqlite_file_is_refused_untouched(tmp_path, capsys):
     import sqlite3
 
     from matview.cli import main
-    from matview.session import SessionDB
+    from matview.app.session import SessionDB
 
     path = tmp_path / "accounts.sqlite"
     raw = sqlite3.connect(path)
@@ -363,7 +363,7 @@ def test_a_foreign_sqlite_file_is_refused_untouched(tmp_path, capsys):
 
 def test_a_session_database_on_a_read_only_disk(small_disk, photo_file, capsys):
     from matview.cli import main
-    from matview.session import SessionDB
+    from matview.app.session import SessionDB
 
     path = small_disk / "s.sqlite"
     session_with_a_pick(path, photo_file)
@@ -377,7 +377,7 @@ def test_a_session_database_on_a_read_only_disk(small_disk, photo_file, capsys):
 
 
 def test_a_pick_on_a_full_disk_is_a_clear_error_and_loses_nothing(small_disk, photo_file):
-    from matview.session import SessionDB
+    from matview.app.session import SessionDB
 
     path = small_disk / "s.sqlite"
     session_with_a_pick(path, photo_file)
@@ -398,7 +398,7 @@ def test_opening_while_another_connection_creates_the_tables(tmp_path):
     import threading
     import time
 
-    from matview import session
+    from matview.app import session
 
     path = tmp_path / "s.sqlite"
     creator = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
@@ -434,7 +434,7 @@ def test_concurrent_creation_of_one_session_database(tmp_path):
         for worker in workers:
             worker.join()
         failures += [outcome for outcome in outcomes if outcome != "ok"]
-        from matview.session import SessionDB
+        from matview.app.session import SessionDB
 
         with SessionDB(path, readonly=True) as db:
             assert len(db.sessions()) == 4
@@ -444,7 +444,7 @@ def test_concurrent_creation_of_one_session_database(tmp_path):
 def create_and_start(path, barrier, results, delay):
     import time
 
-    from matview.session import SessionDB
+    from matview.app.session import SessionDB
 
     try:
         barrier.wait()
@@ -485,7 +485,7 @@ ISSUE_CASES = [
 def tiny_checkpoint(tmp_path_factory):
     import torch
 
-    from matview import models
+    from matview.diffusion import models
 
     torch.manual_seed(0)
     return models.save(models.build("tiny", "colocated"), tmp_path_factory.mktemp("models") / "tiny",
@@ -528,7 +528,7 @@ def test_fuzzed_config_json_is_refused_clearly_or_works(tiny_checkpoint, tmp_pat
 
     import torch
 
-    from matview import models
+    from matview.diffusion import models
     from matview.capture import capture
 
     base = json.loads((tiny_checkpoint / "config.json").read_text())
@@ -618,7 +618,7 @@ def test_plain_cuda_is_accepted_only_where_there_is_a_gpu():
 
     import torch
 
-    from matview.commands.arguments import device
+    from matview.cli.arguments import device
 
     if torch.cuda.is_available():
         assert device("cuda") == "cuda"

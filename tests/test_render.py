@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from matview import render as R
+from matview.render import ggx
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "render" / "fixtures.npz"
 
@@ -175,7 +176,7 @@ def test_row_bands_give_the_same_image(monkeypatch):
     svbrdfs = random_material(16, generator, batch=(2, 1))
     lights = R.dome_lights(8)
     whole = R.render(svbrdfs, lights, R.colocated(2.41))
-    monkeypatch.setattr(R, "BAND_ELEMENTS", 2 * 8 * 3 * 16 * 3)  # three rows per band
+    monkeypatch.setattr(ggx, "BAND_ELEMENTS", 2 * 8 * 3 * 16 * 3)  # three rows per band (read by matview.render.ggx)
     banded = R.render(svbrdfs, lights, R.colocated(2.41))
     assert torch.equal(whole, banded)
     tracked = R.render(svbrdfs.clone().requires_grad_(), lights, R.colocated(2.41))  # concatenated bands

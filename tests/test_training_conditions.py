@@ -3,9 +3,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from matview.diffusion.conditions import build_condition
-from matview.envlight import EnvironmentMap
-from matview.maps import normals_from_height
+from matview.capture.conditions import build_condition
+from matview.render.envlight import EnvironmentMap
+from matview.core.maps import normals_from_height
 from matview.render import render_colocated
 from training.conditions import (
     ConditionRenderer,

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from matview.diffusion.denoiser import v_loss
-from matview.models import build
+from matview.diffusion.models import build
 from training import checkpoint, loop
 from training.ema import EMA
 from training.lr import learning_rate
@@ -237,7 +237,7 @@ def test_checkpoint_round_trips_nested_state(tmp_path):
 
 
 def test_export_ema_writes_a_loadable_matview_checkpoint(tmp_path):
-    from matview import models
+    from matview.diffusion import models
 
     run(tmp_path / "run", 4)
     dest = loop.export_ema(tmp_path / "run", tmp_path / "model", command=["export", "test"])
@@ -298,7 +298,7 @@ def test_sigterm_finishes_the_step_checkpoints_and_a_rerun_continues(tmp_path):
 
 
 def test_resume_and_export_rebuild_the_recorded_network_when_the_preset_changes(tmp_path, monkeypatch):
-    from matview import models
+    from matview.diffusion import models
     from matview.diffusion import network
 
     run(tmp_path / "run", 2, unet_overrides={"widths": [16, 32, 32, 64]})

@@ -1,4 +1,4 @@
-"""Per-pixel spread across replicates (`matview.uncertainty`) and `matview capture --uncertainty`."""
+"""Per-pixel spread across replicates (`matview.capture.uncertainty`) and `matview capture --uncertainty`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from matview.uncertainty import heat_map, replicate_spread, write_uncertainty
+from matview.capture.uncertainty import heat_map, replicate_spread, write_uncertainty
 
 from test_capture import SIZE, model_dirs, photo_path, run_cli  # noqa: F401  (fixtures)
 
@@ -45,7 +45,7 @@ def test_heat_map_runs_black_to_pale_yellow():
 
 
 def test_written_files_hold_the_spread(tmp_path):
-    from matview.io import read_image
+    from matview.core.io import read_image
 
     maps = flat_replicates(3)
     maps[0, 6] = 0.1
@@ -62,8 +62,8 @@ def test_capture_cli_writes_uncertainty(model_dirs, photo_path, tmp_path):  # no
     out = tmp_path / "out"
     assert run_cli(photo_path, "--seeds", "0,1,2", "--steps", "2", "--model", model_dirs["colocated"], "--resolution",
                    SIZE, "--device", "cpu", "--quiet", "--uncertainty", "-o", out) == 0
-    from matview.io import read_image
-    from matview.materials import load_material
+    from matview.core.io import read_image
+    from matview.core.materials import load_material
 
     replicates = torch.stack([getattr(load_material(out / f"seed-{s:04d}"), "tensor", None) for s in (0, 1, 2)])
     diffuse = read_image(out / "uncertainty" / "diffuse.exr")[..., 0]

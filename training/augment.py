@@ -11,7 +11,7 @@
   random untrained MLP of each material's (albedo, height); mixed on a 2× bilinear upsampling
   and average-downsampled, so region edges are anti-aliased.
 
-Heights come from integrating the normals (`matview.maps.height_from_normals`). Every random
+Heights come from integrating the normals (`matview.core.maps.height_from_normals`). Every random
 choice is drawn from the torch.Generator passed in, so results are reproducible.
 """
 
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from matview.maps import height_from_normals, resize
+from matview.core.maps import height_from_normals, resize
 
 __all__ = [
     "Augmentations",
@@ -47,7 +47,7 @@ def _check(svbrdf: torch.Tensor, name: str = "svbrdf") -> None:
 
 
 def unit_normals(normals: torch.Tensor, min_z: float = 1e-4) -> torch.Tensor:
-    """(..., 3, H, W) → unit normals with z > 0, like `matview.maps.normalize_normals` (z < 0
+    """(..., 3, H, W) → unit normals with z > 0, like `matview.core.maps.normalize_normals` (z < 0
     negated, z floored at min_z) but with a plain sum of squares, which torch runs ~100× faster
     than a vector norm over the channel dimension."""
     flipped = torch.where(normals[..., 2:3, :, :] < 0, -normals, normals)

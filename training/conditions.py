@@ -1,6 +1,6 @@
 """Training-time condition rendering: SVBRDF batches → the photos each variant is conditioned
 on, and their model-space condition tensor (the layout of
-`matview.diffusion.conditions.build_condition`).
+`matview.capture.conditions.build_condition`).
 
 Colocated (DESIGN §6, the reference's rasterised loader): the GGX renderer of DESIGN §3 with
 the flash at the camera, camera distance d ~ Gamma(shape 2, scale 2) (units where the
@@ -10,7 +10,7 @@ point (95th percentile × 1.2, like phone auto-exposure), otherwise it keeps the
 unit light; either way it is then scaled by a log-uniform `exposure_range` factor and clipped.
 
 Natural: direct lighting by a randomly chosen, randomly rotated HDR environment map
-(`matview.envlight.render_environment`, importance-sampled distant lights), with height-field
+(`matview.render.envlight.render_environment`, importance-sampled distant lights), with height-field
 self-shadowing and a horizon-based ambient occlusion of the height field. The paper
 path-traces height-field geometry with Blender Cycles instead; what this models and leaves
 out:
@@ -48,8 +48,8 @@ import torch
 from matview.core import variants
 from matview.core.geometry import white_point
 from matview.core.variants import Variant
-from matview.envlight import EnvironmentMap, ambient_occlusion_map, render_environment, surface_height
-from matview.io import MaterialError
+from matview.render.envlight import EnvironmentMap, ambient_occlusion_map, render_environment, surface_height
+from matview.core.io import MaterialError
 from matview.render import halfway_map, render_colocated
 
 __all__ = [

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from matview.io import atomic_path
+from matview.core.io import atomic_path
 from training.loop import read_log
 
 

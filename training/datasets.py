@@ -2,7 +2,7 @@
 
 `MaterialFolder(root, size)` finds every material under `root` — MatFusion-layout folders,
 metal-rough sets (ambientCG / Poly Haven naming) and single-image INRIA 5-panel or strip PNGs,
-anything `matview.materials.load_material` reads — loads each once, centre-crops it to a
+anything `matview.core.materials.load_material` reads — loads each once, centre-crops it to a
 square, resamples it to the working resolution `size` (area averaging when shrinking) and keeps
 it in memory as a float16 tensor (10 · size² · 2 bytes each: 1.3 MB at 256²; `cache=False`
 reads the files on every access instead, for sets too large for memory). Items come back as
@@ -17,9 +17,9 @@ from pathlib import Path
 
 import torch
 
-from matview.io import MaterialError
-from matview.maps import SVBRDF, center_crop_square
-from matview.materials import detect_layout, load_material
+from matview.core.io import MaterialError
+from matview.core.maps import SVBRDF, center_crop_square
+from matview.core.materials import detect_layout, load_material
 from training.augment import unit_normals
 
 __all__ = ["MaterialFolder", "find_materials"]

@@ -257,12 +257,12 @@ def export_ema(run_dir: str | Path, dest: str | Path, *, dtype: torch.dtype = to
                command: list[str] | None = None, resolution: int | None = None) -> Path:
     """Write the EMA weights of `run_dir`'s newest checkpoint as a matview checkpoint at `dest`.
 
-    dest gets config.json + model.safetensors (`matview.models.save`; weights stored as
+    dest gets config.json + model.safetensors (`matview.diffusion.models.save`; weights stored as
     `dtype`, e.g. float16 to halve the file — loading upcasts to float32), with provenance:
     the run's config and command, steps and samples trained, the checkpoint it came from, and
     `resolution`: the replicate size captures default to (None: the training resolution).
     """
-    from matview import models
+    from matview.diffusion import models
 
     if not dtype.is_floating_point:
         raise ValueError(f"export dtype must be a floating-point type, got {dtype}")
@@ -305,7 +305,7 @@ def _ema_model(run_dir: Path):
 
 
 def _build(preset: str, variant: Variant | str, overrides: dict | None = None) -> nn.Module:
-    from matview import models
+    from matview.diffusion import models
 
     return models.build(preset, variant, **_tuples(overrides or {}))
 
@@ -334,7 +334,7 @@ def _warn_if_not_preset(processes, model: nn.Module, preset: str, overrides: dic
 
 def _build_config(preset: str, variant: Variant, overrides: dict | None):
     from matview.diffusion.network import PRESETS
-    from matview.models import SVBRDF_CHANNELS
+    from matview.diffusion.models import SVBRDF_CHANNELS
 
     if preset not in PRESETS:
         return None
@@ -347,7 +347,7 @@ def _initial_model(preset: str, overrides: dict | None, variant: Variant, init_f
     (the finetune keeps init_from's architecture)."""
     if init_from is None:
         return _build(preset, variant, overrides)
-    from matview import models
+    from matview.diffusion import models
 
     source = Path(init_from)
     if source.is_dir() and checkpoint.latest_checkpoint(source) is not None:

@@ -45,7 +45,7 @@ def fixed_batches(config_name: str, *, batches: int = 4, batch_size: int = 8, si
 
 def load_model(source: str):
     """An embedded model name, a model folder, or a training run folder (its EMA)."""
-    from matview import models
+    from matview.diffusion import models
     from training import checkpoint
     from training.loop import _ema_model
 

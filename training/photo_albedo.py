@@ -25,8 +25,8 @@ from pathlib import Path
 import torch
 from torch.nn import functional as F
 
-from matview.io import load_photo
-from matview.maps import normals_from_height
+from matview.core.io import load_photo
+from matview.core.maps import normals_from_height
 from training.augment import uniform
 from training.procedural import material_seed
 

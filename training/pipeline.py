@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from matview.core import variants
 from matview.core.variants import Variant
-from matview.maps import from_model_space, to_model_space
+from matview.core.maps import from_model_space, to_model_space
 from training.augment import Augmentations, mix_materials, mixture_count
 from training.conditions import ConditionRenderer, ConditionSettings
 from training.datasets import MaterialFolder

@@ -10,7 +10,7 @@ weathered (scratches, dirt, rust, dust):
   dielectrics get grey ~0.04 specular and metals a coloured one and no diffuse);
 - roughness, correlated with the structure (grout, grain, wear);
 - a height field in *texture units* (the map is 1 unit wide), turned into normals with
-  `matview.maps.normals_from_height`.
+  `matview.core.maps.normals_from_height`.
 
 All noise is periodic, so every material tiles seamlessly. Fields are built from periodic
 cubic-B-spline value noise evaluated with two small matrix products per octave (fast on CPU).
@@ -25,7 +25,7 @@ from functools import lru_cache
 import torch
 import torch.nn.functional as F
 
-from matview.maps import normals_from_height
+from matview.core.maps import normals_from_height
 
 __all__ = ["FAMILIES", "ProceduralMaterials", "material_seed"]
 
@@ -871,7 +871,7 @@ class ProceduralMaterials:
 
     def height(self, index: int) -> torch.Tensor:
         """(1, size, size) the height field that sample(index)'s normals come from, in the units
-        of `matview.maps` (the material spans [-1, 1]²), periodic boundary."""
+        of `matview.core.maps` (the material spans [-1, 1]²), periodic boundary."""
         return _PLANE_UNITS * self.layers(index)[1].height[None].float()
 
     def batch(self, indices) -> torch.Tensor:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from matview.app import imaging
-from matview.uncertainty import heat_map
+from matview.capture.uncertainty import heat_map
 
 COMPARE_MODES = ("side by side", "wipe", "difference")
 DIFFERENCE_SCALE = 0.25  # |photo - render| in display units shown brightest
@@ -136,8 +136,8 @@ class CompareView:
         """(maps, photo, render) of the compared card, cached by its maps' version."""
         import torch
 
-        from matview.io import load_photo
-        from matview.ranking import capture_lighting_renders
+        from matview.core.io import load_photo
+        from matview.capture.ranking import capture_lighting_renders
 
         state = self.state
         card = state.card(state.compare_seed)

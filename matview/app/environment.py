@@ -1,4 +1,4 @@
-"""Environment lighting for the explorer's cards: an HDR map (equirectangular, `matview.envlight`)
+"""Environment lighting for the explorer's cards: an HDR map (equirectangular, `matview.render.envlight`)
 turned into a few importance-sampled distant lights, relit with the GL renderer and summed.
 
 The estimate is (1/π)·(1/K)·Σ s(ω_k)·L(ω_k)/pdf(ω_k) over K fixed samples (the same samples every
@@ -42,7 +42,7 @@ def available_envmaps() -> dict[str, str]:
 def _samples(path: str, count: int, seed: int = 0):
     import torch
 
-    from matview.envlight import EnvironmentMap
+    from matview.render.envlight import EnvironmentMap
 
     envmap = EnvironmentMap.load(path)
     directions, pdf = envmap.sample(count, generator=torch.Generator().manual_seed(seed))

@@ -83,8 +83,8 @@ def notebook_text() -> str:
 
 
 def write_notebook(path: str | os.PathLike) -> Path:
-    """Write the notebook to `path` atomically (`matview.io.write_text_atomic`)."""
-    from matview.io import write_text_atomic
+    """Write the notebook to `path` atomically (`matview.core.io.write_text_atomic`)."""
+    from matview.core.io import write_text_atomic
 
     path = Path(path)
     write_text_atomic(path, notebook_text())

@@ -1,5 +1,5 @@
 """3D preview of a material: the plane [-1, 1]² displaced by the height integrated from the
-normal map, shaded with the cards' GGX under one point light (moderngl, `matview.gl.surface`),
+normal map, shaded with the cards' GGX under one point light (moderngl, `matview.render.gl.surface`),
 rendered to an image. `preview_mesh` gives the same surface as a pyvista mesh for export or VTK.
 
 The renders go through moderngl with a context of their own: a second GL library in the kernel
@@ -37,7 +37,7 @@ def surface_heights(maps, *, height_scale: float = 1.0, max_relief: float | None
     height_from_normals(normals) (maps larger than `max_side` are area-averaged first). A relief
     (max - min) above `max_relief` is scaled down to it: noisy normals (an early or untrained
     estimate) integrate to spikes that would hide the material."""
-    from matview.maps import height_from_normals, normalize_normals, resize
+    from matview.core.maps import height_from_normals, normalize_normals, resize
 
     tensor = _maps_tensor(maps)
     if max(tensor.shape[-2:]) > max_side:
@@ -107,7 +107,7 @@ _RENDERERS: dict = {}
 
 def _surface_renderer(size: tuple[int, int]):
     """One `SurfaceRenderer` per image size, kept for later previews (call under _RENDER_LOCK)."""
-    from matview.gl.surface import SurfaceRenderer
+    from matview.render.gl.surface import SurfaceRenderer
 
     if size not in _RENDERERS:
         _RENDERERS[size] = SurfaceRenderer(size)

@@ -28,7 +28,7 @@ from traitlets import Bool, Dict, Enum, Float, HasTraits, Instance, Int, List, U
 
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, distance_to_fov, fov_to_distance
-from matview.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor
+from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor
 
 #: the variants the explorer offers (the `variant` trait holds a name; it is parsed when sampling starts)
 VARIANTS = variants.CONDITIONAL_NAMES
@@ -79,7 +79,7 @@ def read_saved_settings(workdir: str | os.PathLike) -> dict:
 
 def save_settings(workdir: str | os.PathLike, settings: dict) -> Path:
     """Merge `settings` into `workdir`/SETTINGS_FILE (atomically)."""
-    from matview.io import write_text_atomic
+    from matview.core.io import write_text_atomic
 
     path = Path(workdir) / SETTINGS_FILE
     merged = {**read_saved_settings(workdir), **{k: v for k, v in settings.items() if k in SAVED_SETTINGS}}
@@ -132,7 +132,7 @@ def _svbrdf_from_model_space(x: Any) -> np.ndarray:
     """(B, 10, H, W) model-space x0 estimate -> (B, 10, H, W) float32 SVBRDF in valid ranges."""
     import torch
 
-    from matview.maps import from_model_space
+    from matview.core.maps import from_model_space
 
     x = torch.as_tensor(x).detach().to("cpu", torch.float32)
     maps = from_model_space(x)
@@ -183,8 +183,8 @@ def _rank_estimates(maps: np.ndarray, photos: list[Path], variant: variants.Vari
     """Render errors (N,) of (N, 10, H, W) maps against the photos, as capture ranks replicates."""
     import torch
 
-    from matview.io import load_photo
-    from matview.ranking import render_errors
+    from matview.core.io import load_photo
+    from matview.capture.ranking import render_errors
 
     stack = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))
     loaded = [load_photo(path, stack.shape[-1]) for path in photos]
@@ -200,7 +200,7 @@ def _capture(*args, **kwargs):
 def _import_capture() -> None:
     """Import torch and the capture pipeline (seconds on a busy CPU) so the first Sample does not wait for it."""
     import matview.capture  # noqa: F401
-    import matview.ranking  # noqa: F401
+    import matview.capture.ranking  # noqa: F401
 
 
 class ExplorerState(HasTraits):
@@ -222,7 +222,7 @@ class ExplorerState(HasTraits):
     batch_size = Int(None, allow_none=True)
     device = Unicode(None, allow_none=True)
     photo_guidance = Float(DEFAULT_PHOTO_GUIDANCE,
-                           help="strength of capture's photo-consistency step (0: off; see matview.photo_guidance)")
+                           help="strength of capture's photo-consistency step (0: off; see matview.capture.photo_guidance)")
     photo_guidance_iterations = Int(DEFAULT_PHOTO_GUIDANCE_ITERATIONS, help="its Adam iterations per sampler step")
 
     light_azimuth = Float(45.0)
@@ -355,7 +355,7 @@ class ExplorerState(HasTraits):
         """Keep an uploaded photo in `UPLOAD_FOLDER` beside the session database under a name
         made from its sha256, so uploads of the same file name never replace each other (nor a
         photo a recorded capture points at); the same content is stored once."""
-        from matview.io import atomic_path
+        from matview.core.io import atomic_path
 
         content = bytes(content)
         digest = hashlib.sha256(content).hexdigest()
@@ -758,7 +758,7 @@ class ExplorerState(HasTraits):
 
     def _session_db(self):
         """The open session database for `session_path` (reopened when the path changes)."""
-        from matview.session import SessionDB
+        from matview.app.session import SessionDB
 
         if self._db is None or self._db_path != self.session_path:
             self.close_session()
@@ -777,8 +777,8 @@ class ExplorerState(HasTraits):
     def _export(self, maps: np.ndarray, record: dict) -> dict:
         import torch
 
-        from matview import export
-        from matview.materials import save_material
+        from matview.core import export
+        from matview.core.materials import save_material
 
         stem = Path(record["inputs"][0]).stem
         stamp = record["timestamp"].replace(":", "").replace("-", "").replace("+0000", "Z")
@@ -815,8 +815,8 @@ class ExplorerState(HasTraits):
         return self.focus
 
     def uncertainty(self) -> dict[str, np.ndarray]:
-        """`matview.uncertainty.replicate_spread` of the cards' current maps (at least 2 with maps)."""
-        from matview.uncertainty import replicate_spread
+        """`matview.capture.uncertainty.replicate_spread` of the cards' current maps (at least 2 with maps)."""
+        from matview.capture.uncertainty import replicate_spread
 
         maps = [card.maps for card in self.cards if card.maps is not None]
         if len(maps) < 2:
@@ -834,7 +834,7 @@ def _zip_folder(folder: Path) -> Path:
     """`folder`.zip beside it (written atomically), for a download from the browser."""
     import zipfile
 
-    from matview.io import atomic_path
+    from matview.core.io import atomic_path
 
     archive = folder.with_name(folder.name + ".zip")
     with atomic_path(archive) as temporary, zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as handle:

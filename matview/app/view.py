@@ -41,7 +41,7 @@ class Explorer(widgets.VBox):
 
     `Explorer(photo="flash.png", model=..., num_seeds=4)` makes its own `ExplorerState` from the
     keyword settings; pass `state=` to bind to an existing one. `renderer_factory(size)` makes
-    the GL renderer (default `matview.gl.GLRenderer`); `fps` caps the frames sent per second;
+    the GL renderer (default `matview.render.gl.GLRenderer`); `fps` caps the frames sent per second;
     `columns` cards go in a row.
     """
 
@@ -357,7 +357,7 @@ class Explorer(widgets.VBox):
             self.uncertainty_box.layout.display = "none"
             s.log_message(f"uncertainty: {error}")
             return
-        from matview.uncertainty import UNITS, heat_map
+        from matview.capture.uncertainty import UNITS, heat_map
 
         for name, values in spread.items():
             image, vmax = heat_map(values)
@@ -490,7 +490,7 @@ class Explorer(widgets.VBox):
             self._guarded("showing the input photo", self._show_input)
 
     def _show_input(self) -> None:
-        from matview.io import load_photo
+        from matview.core.io import load_photo
 
         photo = load_photo(self.state.photos[0], 256)
         image = imaging.to_display(np.moveaxis(np.asarray(photo, dtype=np.float32), 0, -1))
@@ -658,10 +658,10 @@ class Explorer(widgets.VBox):
 
     def _capture_renders(self, cards: list[ReplicateCard]) -> np.ndarray:
         """(N, H, W, 3) uint8: the cards' maps re-rendered under the capture lighting, as the
-        ranking compares them with the photo (`matview.ranking.capture_lighting_renders`)."""
+        ranking compares them with the photo (`matview.capture.ranking.capture_lighting_renders`)."""
         import torch
 
-        from matview.ranking import capture_lighting_renders
+        from matview.capture.ranking import capture_lighting_renders
 
         stack = torch.from_numpy(np.stack([card.maps for card in cards]).astype(np.float32))
         renders, _ = capture_lighting_renders(stack, self._photos_at(stack.shape[-1]), self.state.variant,
@@ -670,7 +670,7 @@ class Explorer(widgets.VBox):
 
     def _photos_at(self, size: int) -> list:
         """The input photos, linear (3, size, size), as capture loads them (cached per path and size)."""
-        from matview.io import load_photo
+        from matview.core.io import load_photo
 
         key = (tuple(self.state.photos), size)
         if self._frame_state["photo"] is None or self._frame_state["photo"][0] != key:
@@ -752,7 +752,7 @@ class Explorer(widgets.VBox):
         if card.maps is None:
             return False
         from matview.app.preview3d import surface_heights
-        from matview.gl.surface import SurfaceRenderer, orbit_camera
+        from matview.render.gl.surface import SurfaceRenderer, orbit_camera
 
         if preview["renderer"] is None:
             preview["renderer"] = SurfaceRenderer(PREVIEW_SIZE)
@@ -866,7 +866,7 @@ _DISPLAY_LABELS = {"relit": "relit", "environment": "environment", "diffuse": "d
 
 
 def _gl_renderer(size: int):
-    from matview.gl import GLRenderer
+    from matview.render.gl import GLRenderer
 
     return GLRenderer(size)
 

@@ -1,2 +1,3 @@
 """Diffusion: the U-Net (`network`), the noise schedule (`schedule`), the v-parameterisation
-(`denoiser`), samplers (`samplers`) and condition tensors per variant (`conditions`)."""
+(`denoiser`), samplers (`samplers`), checkpoints and the embedded models (`models`) and the
+converter of the official MatFusion checkpoints (`weights_import`)."""

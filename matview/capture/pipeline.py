@@ -1,0 +1,492 @@
+"""Photo(s) in, ranked replicates out (DESIGN §1, §7).
+
+`capture(photo)` loads the photo(s) at the model's resolution, builds the variant's condition,
+samples one replicate per seed (each from its own generator, so a seed gives the same
+replicate whatever the batch), converts them to SVBRDF maps, scores each by render error
+(LPIPS against the photo under the capture lighting, `matview.capture.ranking`) and, with `out`,
+writes `OUT/seed-NNNN/` (MatFusion layout) per replicate plus `OUT/ranking.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+from matview.core.variants import Variant
+from matview.capture.conditions import build_condition
+from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_resolution
+from matview.capture.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, check_iterations
+
+DEFAULT_MODELS = {name: f"small-{name}" for name in variants.NAMES}
+DEFAULT_RESOLUTION = 256
+RANKING_FILE = "ranking.json"
+
+PhotoInput = str | os.PathLike | Tensor
+
+
+@dataclass
+class CaptureResult:
+    """What `capture` made.
+
+    replicates: (N, 10, H, W) float32 SVBRDF maps (CPU), one per seed, in `seeds` order.
+    render_errors: (N,) float32 LPIPS under the capture lighting (NaN when unconditional).
+    ranks: (N,) int64, 1 = lowest render error.
+    inputs: the linear (3, H, W) photos the model was conditioned on (at H × W).
+    condition: the model-space condition (k, H, W), None when unconditional.
+    """
+
+    replicates: Tensor
+    seeds: list[int]
+    render_errors: Tensor
+    ranks: Tensor
+    inputs: list[Tensor]
+    variant: Variant
+    condition: Tensor | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+    out: Path | None = None
+
+    def ranking(self) -> list[dict[str, Any]]:
+        """[{"seed", "render_error", "rank"}, …] ordered by rank (render_error None if NaN)."""
+        rows = []
+        for seed, error, rank in zip(self.seeds, self.render_errors.tolist(), self.ranks.tolist()):
+            rows.append({"seed": int(seed), "render_error": None if math.isnan(error) else float(error), "rank": int(rank)})
+        return sorted(rows, key=lambda row: row["rank"])
+
+    def best(self) -> Tensor:
+        """The rank-1 replicate, (10, H, W)."""
+        return self.replicates[int(torch.argmin(self.ranks))]
+
+
+def seed_folder_name(seed: int) -> str:
+    """Folder of a replicate in a capture output: seed-0007."""
+    return f"seed-{int(seed):04d}"
+
+
+def _as_photo_list(photos: PhotoInput | Sequence[PhotoInput] | None) -> list[PhotoInput]:
+    if photos is None:
+        return []
+    if isinstance(photos, (str, os.PathLike)) or (isinstance(photos, Tensor) and photos.ndim == 3):
+        return [photos]
+    if isinstance(photos, Tensor) and photos.ndim == 4:
+        return list(photos)
+    return list(photos)
+
+
+def check_photos(photos: PhotoInput | Sequence[PhotoInput], variant: Variant | str = variants.COLOCATED) -> None:
+    """Refuse what `capture` would refuse about its photos, without a model: the count for
+    `variant` and each file (found, an image of at least 16x16 px). The same MaterialError /
+    ValueError as `capture`, so `matview explore` and the explorer say what `matview capture` says."""
+    variant = variants.get(variant)
+    photo_list = _as_photo_list(photos)
+    variant.check_photo_count(len(photo_list))
+    _load_photos(photo_list, variant, 16)
+
+
+def _load_photos(photos: list[PhotoInput], variant: Variant, resolution: int) -> list[Tensor]:
+    """Linear (3, S, S) photos at `resolution`; MaterialError / ValueError naming the photo."""
+    from matview.core.io import MaterialError, load_photo
+    from matview.core.maps import center_crop_square, resize
+
+    roles = variant.photo_roles
+    loaded = []
+    for index, photo in enumerate(photos):
+        role = roles[index] if index < len(roles) else f"photo {index + 1}"
+        if isinstance(photo, (str, os.PathLike)):
+            try:
+                loaded.append(load_photo(photo, resolution))
+            except MaterialError as error:
+                raise MaterialError(
+                    f"{error} — {role} for the {variant} variant must be an 8/16-bit PNG, JPEG or TIFF "
+                    "or a float EXR of at least 16x16 px"
+                ) from None
+            continue
+        tensor = torch.as_tensor(photo)
+        if tensor.ndim != 3 or tensor.shape[0] != 3 or not tensor.is_floating_point():
+            raise ValueError(f"{role}: expected a file path or a linear RGB float tensor (3, H, W), got {tuple(tensor.shape)} {tensor.dtype}")
+        if min(tensor.shape[1:]) < 16:
+            raise ValueError(f"{role} is {tensor.shape[2]}x{tensor.shape[1]} px; need at least 16 px on each side")
+        loaded.append(resize(center_crop_square(tensor.to(torch.float32).cpu()), resolution).contiguous())
+    return loaded
+
+
+def _resolve_model(model: Any, variant: Variant, warn: Callable[[str], None] | None = None) -> tuple[Any, str]:
+    """(MatviewModel for `variant`, a label for it): the given one, one loaded by name/path,
+    the embedded default, or (no embedded default yet) an untrained small preset with a warning
+    (to `warn`, else `warnings.warn`)."""
+    from matview.diffusion import models
+
+    label = str(model) if isinstance(model, (str, os.PathLike)) else "given model"
+    if model is None:
+        label = DEFAULT_MODELS[variant.name]
+        name = DEFAULT_MODELS[variant.name]
+        if name in models.available():
+            model = models.load(name)
+        else:
+            message = (f"no embedded {variant} model ({name!r}) is installed: using a freshly built, UNTRAINED "
+                       "'small' network, whose replicates are noise-like; pass model=NAME|PATH (--model) for real results")
+            if warn is not None:
+                warn(message)
+            else:
+                warnings.warn(message, stacklevel=3)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                model = models.build("small", variant)
+            label = "untrained small preset"
+    elif isinstance(model, (str, os.PathLike)):
+        model = models.load(model)
+    model_variant = getattr(model, "variant", None)
+    if model_variant != variant:
+        model_variant = getattr(model_variant, "name", model_variant)
+        raise ValueError(
+            f"the model is a {model_variant!r} model but the capture asks for variant {variant.name!r}; "
+            f"pass --variant {model_variant} or a {variant} model"
+        )
+    return model.eval(), label
+
+
+def _resolve_null_model(model: Any):
+    """The unconditional backbone for guidance: the given model, a name/path, or the embedded one."""
+    from matview.diffusion import models
+
+    if model is None:
+        name = DEFAULT_MODELS[variants.UNCONDITIONAL.name]
+        if name not in models.available():
+            raise ValueError(f"guidance needs an unconditional backbone: no embedded {name!r}; pass null_model=NAME|PATH (--null-model)")
+        model = name
+    if isinstance(model, (str, os.PathLike)):
+        model = models.load(model)
+    if getattr(model, "variant", None) != variants.UNCONDITIONAL:
+        found = getattr(model, "variant", None)
+        raise ValueError(f"the guidance null model must be unconditional, got a {getattr(found, 'name', found)!r} model")
+    return model.eval()
+
+
+def default_resolution(model: Any) -> int:
+    """The replicate size captures with `model` default to: the resolution its provenance
+    records (`models.recorded_resolution`: set at export, else the training resolution),
+    else DEFAULT_RESOLUTION."""
+    return recorded_resolution(getattr(model, "provenance", {}) or {}) or DEFAULT_RESOLUTION
+
+
+def _check_resolution(model: Any, resolution: int) -> None:
+    multiple = model.unet.config.size_multiple if hasattr(model, "unet") else 1
+    if isinstance(resolution, bool) or not isinstance(resolution, int) or not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION \
+            or resolution % multiple:
+        raise ValueError(
+            f"resolution must be an integer in {MIN_RESOLUTION}..{MAX_RESOLUTION} and a multiple of {multiple} "
+            f"for this network, got {resolution!r}"
+        )
+
+
+def _check_seeds(seeds: Sequence[int] | None, num_seeds: int) -> list[int]:
+    if seeds is None:
+        if not isinstance(num_seeds, int) or num_seeds < 1:
+            raise ValueError(f"num_seeds must be a positive integer, got {num_seeds!r}")
+        return list(range(num_seeds))
+    seeds = [int(seed) for seed in seeds]
+    if not seeds:
+        raise ValueError("seeds must list at least one seed")
+    if any(seed < 0 for seed in seeds):
+        raise ValueError(f"seeds must be non-negative integers, got {seeds}")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct (a seed always gives the same replicate), got {seeds}")
+    return seeds
+
+
+def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.device) -> int:
+    """Replicates per sampler batch: all of them unless the activations would not fit in
+    about a quarter of the free memory (a rough estimate: 40 live feature maps of the widest
+    full-resolution level per replicate)."""
+    config = model.unet.config if hasattr(model, "unet") else None
+    widths = config.widths if config else (128,)
+    top = resolution // (config.patch_size if config else 1)
+    per_item = 40 * max(widths[0] * top**2, widths[-1] * (top // 2 ** (len(widths) - 1)) ** 2) * 4
+    if device.type == "cuda":
+        free = torch.cuda.mem_get_info(device)[0]
+    else:
+        try:
+            free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            free = 8 << 30
+    return max(1, min(num_seeds, int(free // 4 // per_item)))
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The network's autocast type: "auto" is bf16 on CUDA and float32 (None) elsewhere."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "bf16" or (precision == "auto" and device.type == "cuda"):
+        return torch.bfloat16
+    return None
+
+
+class _AutocastModel:
+    """The network under autocast to `dtype` (None: as is); the sampler's arithmetic stays float32."""
+
+    def __init__(self, model: Any, device: torch.device, dtype: torch.dtype | None) -> None:
+        self.model, self.device, self.dtype = model, device, dtype
+
+    def __call__(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
+        if self.dtype is not None:
+            with torch.autocast(self.device.type, dtype=self.dtype):
+                return self.model(y, t, cond).float()
+        return self.model(y, t, cond)
+
+
+def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str = "png") -> Path:
+    """Write `OUT/seed-NNNN/` (MatFusion layout) per replicate and `OUT/ranking.json` as one
+    atomic replacement of OUT: the new capture is written into a temporary sibling folder that
+    then takes OUT's place in one exchange, so OUT always holds either the earlier capture or
+    this one, whole. Everything else in OUT is carried over (hard links): the user's files and
+    folders, and the earlier capture's seed folders that hold files of the user's. The earlier
+    capture's other seed folders and ranking go. Refusals (`check_capture_output`) come before
+    anything is written. Returns OUT."""
+    from matview.core.io import atomic_path, write_text_atomic
+    from matview.core.materials import foreign_files, save_material
+
+    out = check_capture_output(out, result.seeds)
+    earlier = _earlier_seed_folders(out)
+    current = {seed_folder_name(seed) for seed in result.seeds}
+    with atomic_path(out, folder=True) as staging:
+        for seed, maps in zip(result.seeds, result.replicates):
+            save_material(maps, staging / seed_folder_name(seed), format=format)
+        write_text_atomic(staging / RANKING_FILE, json.dumps(result.ranking(), indent=2) + "\n")
+        for entry in sorted(out.iterdir()) if out.is_dir() else []:
+            replaced = entry.name in (RANKING_FILE, *current) or _CAPTURE_TEMPORARY.match(entry.name)
+            dropped = entry.name in earlier and entry.is_dir() and not entry.is_symlink() and not foreign_files(entry)
+            if not replaced and not dropped:
+                _link_copy(entry, staging / entry.name)
+    result.out = out
+    return out
+
+
+# Temporaries of seed folders and rankings (this version's and earlier ones'), never carried over.
+_CAPTURE_TEMPORARY = re.compile(r"^\.(seed-\d+|ranking)\.(.*\.)?(tmp|old)")
+
+
+def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
+    """The folder a capture of `seeds` will replace, checked before any work. MaterialError
+    naming the problem if OUT is a file or lies under one, its parent cannot be written (a
+    read-only disk, no permission), it holds a ranking.json that is not matview's, or one of
+    this capture's seed folders holds other files. Clears what killed captures left behind.
+    Returns OUT with symlinks resolved."""
+    from matview.core.io import check_writable, remove_stale_temporaries
+    from matview.core.materials import check_replaceable
+
+    out = check_writable(os.path.realpath(out), folder=True)
+    if out.is_dir():
+        remove_stale_temporaries(out)
+        _earlier_seed_folders(out)
+        for seed in seeds:
+            check_replaceable(out / seed_folder_name(seed))
+    return out
+
+
+def _earlier_seed_folders(out: Path) -> set[str]:
+    """The seed folder names the ranking.json in OUT lists (none if OUT has none); MaterialError
+    if that file is not a matview ranking, so it is never overwritten."""
+    from matview.core.io import MaterialError
+
+    path = out / RANKING_FILE
+    if not path.exists() and not path.is_symlink():
+        return set()
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))
+        ours = isinstance(rows, list) and all(
+            isinstance(row, dict) and set(row) == {"seed", "render_error", "rank"}
+            and isinstance(row["seed"], int) and row["seed"] >= 0 for row in rows)
+    except (OSError, ValueError, RecursionError):
+        ours = False
+    if not ours:
+        raise MaterialError(f"{path}: not a matview ranking (a list of {{seed, render_error, rank}}); refusing to "
+                            "overwrite it: move it away or choose another output folder (-o)")
+    return {seed_folder_name(row["seed"]) for row in rows}
+
+
+def _link_copy(source: Path, target: Path) -> None:
+    """Hard-link `source` (a file, a symlink or a folder tree) at `target`, copying where a
+    link cannot be made."""
+    if source.is_symlink():
+        os.symlink(os.readlink(source), target)
+    elif source.is_dir():
+        shutil.copytree(source, target, symlinks=True, copy_function=_link_or_copy)
+    else:
+        _link_or_copy(source, target)
+
+
+def _link_or_copy(source: str | os.PathLike, target: str | os.PathLike) -> None:
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
+def capture(
+    photos: PhotoInput | Sequence[PhotoInput] | None,
+    *,
+    variant: Variant | str = variants.COLOCATED,
+    seeds: Sequence[int] | None = None,
+    num_seeds: int = 10,
+    steps: int = 20,
+    sampler: str = "euler_a",
+    model: Any = None,
+    camera_distance: float = DEFAULT_CAMERA_DISTANCE,
+    batch_size: int | None = None,
+    device: str | torch.device | None = None,
+    resolution: int | None = None,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+    progress: bool = True,
+    out: str | os.PathLike | None = None,
+    format: str = "png",
+    guidance_scale: float = 1.0,
+    null_model: Any = None,
+    on_warning: Callable[[str], None] | None = None,
+    precision: str = "auto",
+    photo_guidance: float = DEFAULT_PHOTO_GUIDANCE,
+    photo_guidance_iterations: int | None = None,
+) -> CaptureResult:
+    """Sample ranked replicate SVBRDFs for one capture.
+
+    photos: a path or a linear (3, H, W) tensor, or a list of them (flash-no-flash: flash
+        first, then no-flash); none for the unconditional variant.
+    variant: a `matview.core.variants.Variant` or its name.
+    seeds: explicit replicate seeds (distinct, ≥ 0); default range(num_seeds).
+    steps, sampler: sampler steps and name (`matview.diffusion.samplers.SAMPLERS`).
+    model: a MatviewModel, a checkpoint name/path, or None for the embedded default of the
+        variant (an untrained small network, with a warning, while none is installed).
+        A given model is moved to `device`.
+    camera_distance: camera/flash distance, material spanning [−1, 1]² (2.414 ≈ 45° fov).
+    batch_size: replicates per sampler batch (default: all that fit); results do not depend on it.
+    device: torch device (default cuda if available, else cpu). On CPU the process keeps freed
+        large blocks for reuse (`keep_large_allocations`).
+    precision: the network's arithmetic: "auto" (bf16 autocast on CUDA, float32 on CPU), "fp32",
+        or "bf16" (autocast; on CPUs with bf16 instructions ~1.5× faster, replicates differ slightly).
+    resolution: replicate size (default: `default_resolution(model)`).
+    callback: called per sampler step with {"i", "sigma", "x", "denoised" (model space,
+        the batch's x0 estimates), "seeds" (the batch's seeds), "batch", "num_batches", "steps"}.
+    progress: tqdm progress bar on stderr.
+    out: folder to write replicates and ranking.json to (see `write_capture`), in `format`.
+    guidance_scale: classifier-free guidance against an unconditional backbone,
+        x0 = null + s·(cond − null); 1 (the paper's setting) is plain conditional sampling.
+    null_model: the unconditional backbone for guidance (model, name or path; default the
+        embedded unconditional model).
+    on_warning: receives capture's warnings (e.g. an app's log) instead of `warnings.warn`.
+    photo_guidance: strength of the photo-consistency step on every x0 estimate
+        (`matview.capture.photo_guidance`); 0 samples the model as the paper does.
+    photo_guidance_iterations: Adam steps of that step per sampler step (default 32; fewer is
+        faster and fits the photo less closely).
+    """
+    from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
+    from matview.diffusion.network import keep_large_allocations
+    from matview.diffusion.samplers import SeedNoise, get_sampler
+    from matview.diffusion.schedule import sampler_sigmas
+    from matview.core.maps import from_model_space
+    from matview.capture.ranking import ranks as rank_errors
+    from matview.capture.ranking import render_errors
+
+    variant = variants.get(variant)
+    photo_list = _as_photo_list(photos)
+    variant.check_photo_count(len(photo_list))
+    sample = get_sampler(sampler)
+    seed_list = _check_seeds(seeds, num_seeds)
+    if out is not None:
+        check_capture_output(out, seed_list)
+    if not 0 < camera_distance < math.inf:
+        raise ValueError(f"camera distance must be a positive finite number, got {camera_distance}")
+    if not 0 <= photo_guidance < math.inf:
+        raise ValueError(f"photo guidance must be >= 0 and finite (0: off), got {photo_guidance}")
+    if not math.isfinite(guidance_scale):
+        raise ValueError(f"guidance scale must be a finite number (1: off), got {guidance_scale}")
+    guidance_iterations = DEFAULT_ITERATIONS if photo_guidance_iterations is None else check_iterations(photo_guidance_iterations)
+    if photo_guidance and not variant.conditional:
+        raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")
+    device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+    network_dtype = autocast_dtype(precision, device)
+    network, model_label = _resolve_model(model, variant, on_warning)
+    network = network.to(device)
+    if device.type == "cpu":
+        keep_large_allocations()
+    resolution = default_resolution(network) if resolution is None else resolution
+    _check_resolution(network, resolution)
+    sigmas = sampler_sigmas(network, steps)
+    inputs = _load_photos(photo_list, variant, resolution)
+    condition = build_condition(variant, inputs, camera_distance=camera_distance,
+                                normalize_exposure=variant.normalizes_exposure)
+    cond = None if condition is None else condition[None].to(device)
+    if batch_size is None:
+        batch_size = auto_batch_size(network, resolution, len(seed_list), device)
+    if not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    denoiser = VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule)
+    if guidance_scale != 1.0:
+        backbone = _resolve_null_model(null_model).to(device)
+        null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
+        denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
+    if photo_guidance:
+        from matview.capture.photo_guidance import PhotoConsistentDenoiser
+
+        denoiser = PhotoConsistentDenoiser(denoiser, [photo.to(device) for photo in inputs], variant,
+                                           camera_distance=camera_distance, strength=photo_guidance,
+                                           iterations=guidance_iterations)
+    batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)
+    samples = []
+    try:
+        for index, batch_seeds in enumerate(batches):
+            def on_step(event: dict[str, Any], batch_seeds=batch_seeds, index=index) -> None:
+                bar.update(1)
+                if callback is not None:
+                    callback({**event, "seeds": list(batch_seeds), "batch": index, "num_batches": len(batches), "steps": steps})
+
+            noise = SeedNoise(batch_seeds, device=device)
+            x = noise((10, resolution, resolution)) * sigmas[0].item()
+            with torch.inference_mode():
+                samples.append(sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu())
+    finally:
+        bar.close()
+    replicates = from_model_space(torch.cat(samples))
+    if not variant.conditional:
+        errors = torch.full((len(seed_list),), float("nan"))
+    else:
+        errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance)
+    result = CaptureResult(
+        replicates=replicates,
+        seeds=seed_list,
+        render_errors=errors,
+        ranks=rank_errors(errors),
+        inputs=inputs,
+        variant=variant,
+        condition=condition,
+        settings={
+            "variant": variant.name, "steps": steps, "sampler": sampler, "camera_distance": float(camera_distance),
+            "resolution": resolution, "batch_size": batch_size, "device": str(device),
+            "precision": "fp32" if network_dtype is None else "bf16",
+            "model": model_label,
+            "guidance_scale": float(guidance_scale),
+            "photo_guidance": float(photo_guidance),
+            "photo_guidance_iterations": guidance_iterations if photo_guidance else None,
+            "schedule": dict(network.schedule),
+        },
+    )
+    if out is not None:
+        write_capture(result, out, format=format)
+    return result

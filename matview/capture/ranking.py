@@ -1,0 +1,106 @@
+"""Render error: how well each replicate explains the input photo (DESIGN §1, §6).
+
+Each replicate is re-rendered under the capture lighting and compared with the photo by LPIPS
+in display space (clip to [0, 1], gamma 2.2), so lower is better:
+
+* colocated: the GGX render under the flash at the camera (`render_colocated`);
+* flash-no-flash: the flash photo (the first photo) is the no-flash photo's ambient light plus
+  the flash: it is predicted as no-flash + k·(colocated render), with k ≥ 0 the least-squares
+  flash strength per replicate (the pair's flash-to-ambient ratio is unknown);
+* natural: the lighting is unknown. We use the uniform-white-environment approximation:
+  under light of equal radiance from every direction a surface's radiance is its albedo,
+  about (diffuse + specular) per pixel, and does not depend on its normal or roughness. The
+  image is (diffuse + specular) scaled by one exposure per replicate that matches the photo's
+  mean brightness (a natural photo's exposure is arbitrary). It therefore ranks albedo
+  agreement only; normals and roughness, which uniform light hides, do not count.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DISPLAY_GAMMA, to_display
+from matview.core.variants import Variant
+from matview.capture.conditions import normalize_photo
+from matview.capture.lpips import lpips_distance
+from matview.render import render_colocated
+
+
+def capture_lighting_renders(
+    replicates: Tensor,
+    photos: Sequence[Tensor],
+    variant: Variant | str,
+    *,
+    camera_distance: float = DEFAULT_CAMERA_DISTANCE,
+) -> tuple[Tensor, Tensor]:
+    """(renders (N, 3, H, W), photo (3, H, W)): the replicates re-rendered under the capture
+    lighting and the photo they should match, both linear and clipped to [0, 1].
+
+    replicates: (N, 10, H, W) SVBRDF maps (not model space); photos: the capture's linear
+    (3, H, W) photos at the replicates' resolution.
+    """
+    variant = variants.get(variant)
+    if not variant.conditional:
+        raise ValueError("unconditional replicates have no photo to rank against; render errors need a conditional variant")
+    variant.check_photo_count(len(photos))
+    if replicates.ndim != 4 or replicates.shape[1] != 10:
+        raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
+    photo = normalize_photo(photos[0]).to(replicates.device)
+    if photo.shape != (3, *replicates.shape[2:]):
+        raise ValueError(f"photo is {tuple(photo.shape)}, replicates are {tuple(replicates.shape)}; they need the same H, W")
+    replicates = replicates.to(torch.float32)
+    if variant == variants.COLOCATED:
+        renders = render_colocated(replicates, float(camera_distance)).clamp(0.0, 1.0)
+    elif variant == variants.FLASH_NO_FLASH:
+        ambient = normalize_photo(photos[1]).to(replicates.device)
+        flash = render_colocated(replicates, float(camera_distance), clip=False)
+        flash_part = photo - ambient
+        strength = (flash * flash_part).sum(dim=(1, 2, 3)) / flash.square().sum(dim=(1, 2, 3)).clamp_min(1e-12)
+        renders = (ambient + strength.clamp_min(0.0).view(-1, 1, 1, 1) * flash).clamp(0.0, 1.0)
+    else:  # natural
+        albedo = (replicates[:, 0:3] + replicates[:, 3:6]).clamp(0.0, 1.0)
+        exposure = photo.mean() / albedo.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
+        renders = (albedo * exposure).clamp(0.0, 1.0)
+    return renders, photo
+
+
+def display_mse(renders: Tensor, photo: Tensor) -> Tensor:
+    """Mean squared difference of renders and photo after display gamma 2.2 (so dark and bright
+    regions weigh alike), per image: (..., 3, H, W) × (3, H, W) → (...). Unclipped, so it stays
+    differentiable for fitting (the optimisation baseline, photo guidance)."""
+    difference = (renders + 1e-4).pow(1 / DISPLAY_GAMMA) - (photo + 1e-4).pow(1 / DISPLAY_GAMMA)
+    return difference.square().mean(dim=(-3, -2, -1))
+
+
+@torch.no_grad()
+def render_errors(
+    replicates: Tensor,
+    photos: Sequence[Tensor],
+    variant: Variant | str,
+    *,
+    camera_distance: float = DEFAULT_CAMERA_DISTANCE,
+    batch_size: int = 16,
+) -> Tensor:
+    """LPIPS between the photo and each replicate under the capture lighting: (N,) float32.
+
+    replicates: (N, 10, H, W) SVBRDF maps; photos: the capture's linear (3, H, W) photos
+    (H, W ≥ 31 for LPIPS); camera_distance: of the capture (its flash, where the variant has one).
+    """
+    renders, photo = capture_lighting_renders(replicates, photos, variant, camera_distance=camera_distance)
+    target = to_display(photo)
+    errors = [lpips_distance(to_display(chunk), target.expand_as(chunk)) for chunk in renders.split(batch_size)]
+    return torch.cat(errors).to(torch.float32).cpu()
+
+
+def ranks(errors: Tensor | Sequence[float]) -> Tensor:
+    """Rank of each error, 1 = lowest; ties keep index order, NaN ranks last. (N,) → (N,) int64."""
+    errors = torch.as_tensor(errors, dtype=torch.float64).flatten()
+    keys = torch.where(torch.isnan(errors), torch.full_like(errors, float("inf")), errors)
+    order = torch.sort(keys, stable=True).indices
+    result = torch.empty_like(order)
+    result[order] = torch.arange(1, len(order) + 1)
+    return result

@@ -1,0 +1,90 @@
+"""Argument types shared by the subcommands: every value is checked while the command line is
+parsed, before any work, and a bad one is a single argparse error naming the flag and what
+was expected (no traceback, nothing written)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+MAX_SEEDS = 1000  # replicates per capture or evaluation
+MAX_SEED = 2**63 - 1  # seeds are stored as 64-bit integers
+MAX_IMAGE_SIZE = 8192  # renders and evaluation maps, pixels per side
+MAX_DISTANCE = 1e4  # camera distance in half-widths of the material (fov 0.01°)
+MAX_COORDINATE = 1e4
+
+
+def integer(low: int, high: int):
+    """An argparse type: an integer in low..high."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected an integer in {low}..{high}, got {text!r}")
+        return value
+
+    return parse
+
+
+def number(low: float = -math.inf, high: float = math.inf, *, above: float | None = None):
+    """An argparse type: a finite number in low..high (and greater than `above`)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value) or not low <= value <= high or (above is not None and not value > above):
+            bounds = f"{low:g}..{high:g}" if above is None else f"({above:g}, {high:g}]"
+            raise argparse.ArgumentTypeError(f"expected a finite number in {bounds}, got {text!r}")
+        return value
+
+    return parse
+
+
+positive_distance = number(high=MAX_DISTANCE, above=0)
+
+
+def device(text: str) -> str:
+    """An argparse type: a torch device that exists on this machine (cpu, cuda, cuda:N, mps)."""
+    import torch
+
+    try:
+        parsed = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected a torch device such as cpu, cuda or cuda:0, got {text!r}") from None
+    if parsed.type == "cpu":
+        return text
+    backend = getattr(torch, parsed.type, None)
+    available = backend is not None and hasattr(backend, "is_available") and backend.is_available()
+    if parsed.type == "mps":
+        available = torch.backends.mps.is_available()
+    if available and parsed.index is not None and hasattr(backend, "device_count"):
+        available = parsed.index < backend.device_count()
+    if not available:
+        raise argparse.ArgumentTypeError(f"{text} is not available on this machine; use --device cpu")
+    return text
+
+
+def output_file(text: str) -> Path:
+    """An argparse type: a file path `matview.core.io.atomic_path` can write (checked, not created)."""
+    from matview.core.io import MaterialError, check_writable
+
+    try:
+        return check_writable(text)
+    except MaterialError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def output_folder(text: str) -> Path:
+    """An argparse type: a folder path that can be created or replaced (checked, not created)."""
+    from matview.core.io import MaterialError, check_writable
+
+    try:
+        return check_writable(text, folder=True)
+    except MaterialError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None

@@ -1,0 +1,112 @@
+"""`matview eval DATASET --variant V -o report.json`: score a model and baselines on reference materials."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from matview.cli.arguments import MAX_SEEDS, device, integer, number, output_file, positive_distance
+from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+
+DESCRIPTION = """\
+Score SVBRDF estimates against reference materials like the MatFusion paper (DESIGN §6).
+
+DATASET is a folder of material folders (MatFusion layout NAME/{diffuse,specular,roughness,
+normals}.png, or metal-rough sets), or one material folder. For the colocated variant a
+folder's photos/00.png (a real flash photo) is the input when present; otherwise the input is
+the reference rendered under the variant's lighting (colocated: the flash at the camera;
+natural and flash-no-flash: direct light from --envmap). The model samples --num-seeds
+replicates (seeds 0..N-1) per material; every replicate and every baseline is scored:
+
+  RMSE per map on [0, 1] maps (diffuse/specular linear, normals encoded n*0.5+0.5),
+  mean normal angle (degrees), mean LPIPS over the 128-light evaluation dome, and LPIPS of
+  the re-render under the capture lighting against the input.
+
+Selections: fixed seed 0, render-error (the capture's ranking) and oracle (best dome LPIPS).
+Baselines: flat (constant diffuse whose flash render has the photo's mean), photo (the photo
+as diffuse), first-step (the model's x0 estimate at the first sampler step), optimise
+(gradient descent on the maps through the differentiable renderer, TV prior).
+
+Writes the JSON report (rewritten after each material), a Markdown table next to it
+(.md) and figures in <report>-figures/: bars.png and NAME-grid.png (columns: input,
+reference, replicates in rank order; rows: capture lighting and two novel lights).
+Real photos: the camera distance is a guess (2.414, about 45 degrees); their framing may
+differ from the render geometry, which shows in the input LPIPS of the reference row."""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION
+
+    parser = subparsers.add_parser(
+        "eval",
+        help="score a model and baselines on a folder of reference materials (JSON + Markdown + figures)",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("dataset", type=Path, metavar="DATASET", help="folder of reference material folders")
+    parser.add_argument("--variant", required=True, choices=variants.CONDITIONAL_NAMES,
+                        help="model variant (which input the model takes)")
+    parser.add_argument("--num-seeds", type=integer(1, MAX_SEEDS), default=10, help="replicates per material, seeds 0..N-1 (default 10)")
+    parser.add_argument("--steps", type=integer(1, 1000), default=20, help="sampler steps (default 20)")
+    parser.add_argument("--model", default=None,
+                        help="model name or checkpoint folder (default: the embedded model of the variant; "
+                             "an untrained small network, said so in the report, while none is embedded)")
+    parser.add_argument("--sampler", default="euler_a", help="sampler name (default euler_a)")
+    parser.add_argument("--size", type=integer(MIN_RESOLUTION, MAX_RESOLUTION), default=256, help="evaluation resolution, maps and photos (default 256)")
+    parser.add_argument("--baselines", default="all",
+                        help="comma-separated subset of flat,photo,first-step,optimise, or all, or none (default all)")
+    parser.add_argument("--limit", type=integer(1, 10**9), default=None, help="evaluate only the first K materials (by name)")
+    parser.add_argument("--camera-distance", type=positive_distance, default=DEFAULT_CAMERA_DISTANCE,
+                        help=f"camera (and flash) distance, material spanning [-1, 1]² (default {DEFAULT_CAMERA_DISTANCE} ≈ 45°)")
+    parser.add_argument("--envmap", type=Path, default=None,
+                        help="equirectangular HDR (EXR) lighting the rendered inputs of the natural and flash-no-flash variants")
+    parser.add_argument("--lpips-gamma", type=number(0.1, 10), default=1.0,
+                        help="LPIPS compares clip(render)^(1/gamma); 1 (default) compares linear renders like the "
+                             "reference score.py, 2.2 display-encoded ones")
+    parser.add_argument("--dome-lights", type=integer(1, 4096), default=128, help="evaluation dome lights (default 128, the paper's)")
+    parser.add_argument("--dome-renderer", choices=["auto", "gl", "torch"], default="auto",
+                        help="renderer of the dome images: gl (OpenGL, same formulas, faster on a CPU), torch, or "
+                             "auto (gl when an OpenGL context can be made; default)")
+    parser.add_argument("--optimise-steps", type=integer(0, 100000), default=200, help="Adam steps of the optimisation baseline (default 200)")
+    parser.add_argument("--optimise-smoothness", type=number(0, 1e6), default=0.02, metavar="W",
+                        help="weight of the optimisation baseline's total-variation prior (default 0.02)")
+    parser.add_argument("--photo-guidance", type=number(0, 100), default=0.0, metavar="S",
+                        help="strength of the photo-consistency step on the model's x0 estimates "
+                             "(matview.capture.photo_guidance; default 0: the model sampled as the paper does)")
+    parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
+                        help="Adam steps of that step per sampler step (default 32)")
+    parser.add_argument("--guidance-scale", type=number(-100, 100), default=1.0, metavar="S",
+                        help="classifier-free guidance against the embedded unconditional backbone (default 1: off)")
+    parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, help="replicates per sampler batch (default: all that fit)")
+    parser.add_argument("--device", type=device, default=None, help="torch device (default cuda if available, else cpu)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the bar chart and the grid images")
+    parser.add_argument("-o", "--output", type=output_file, required=True, metavar="REPORT.json", help="report file to write")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from matview.evaluation.evaluate import EvalSettings, evaluate, markdown_table, parse_baselines
+
+    if args.output.suffix.lower() != ".json":
+        raise ValueError(f"-o {args.output}: the report is JSON; name it REPORT.json")
+    baselines = parse_baselines(args.baselines)
+    settings = EvalSettings(
+        variant=variants.get(args.variant), num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler, size=args.size,
+        baselines=baselines, limit=args.limit, camera_distance=args.camera_distance, lpips_gamma=args.lpips_gamma,
+        dome_lights=args.dome_lights, optimise_steps=args.optimise_steps,
+        optimise_smoothness=args.optimise_smoothness, dome_renderer=args.dome_renderer,
+        batch_size=args.batch_size, device=args.device, photo_guidance=args.photo_guidance,
+        guidance_scale=args.guidance_scale, photo_guidance_iterations=args.photo_guidance_iterations,
+    )
+    envmap = None
+    if args.envmap is not None:
+        from matview.render.envlight import EnvironmentMap
+
+        envmap = EnvironmentMap.load(args.envmap)
+    report = evaluate(args.dataset, settings, model=args.model, out=args.output, envmap=envmap,
+                      figures=not args.no_figures)
+    print(markdown_table(report))
+    print(f"report: {args.output}; table: {args.output.with_suffix('.md')}"
+          + ("" if args.no_figures else f"; figures: {args.output.with_name(args.output.stem + '-figures')}"))
+    return 0

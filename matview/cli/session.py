@@ -1,0 +1,60 @@
+"""`matview session stats [DB]`: how the manual picks agree with the render-error ranking."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from matview.app.session import DEFAULT_FILENAME, AgreementStats, SessionDB
+
+STATS_DESCRIPTION = f"""\
+Print how often the replicate you picked by hand was the one the render-error ranking put
+first (rank 1), and the mean rank of your picks, per capture variant and overall. "chance
+rank-1" is the rate that picking at random would give (the mean of 1 / number of replicates).
+DB defaults to ./{DEFAULT_FILENAME}, where a session database is kept by default (the working folder)."""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "session",
+        help="inspect the session database of manual picks",
+        description="Inspect a matview session database (the manual picks recorded by the explorer).",
+    )
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    stats = actions.add_parser(
+        "stats",
+        help="agreement of the manual picks with the render-error ranking",
+        description=STATS_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    stats.add_argument("db", nargs="?", type=Path, default=Path(DEFAULT_FILENAME), metavar="DB", help="session database file")
+    stats.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    stats.set_defaults(run=run_stats)
+
+
+def run_stats(args: argparse.Namespace) -> int:
+    with SessionDB(args.db, readonly=True) as db:
+        stats = db.stats()
+    if args.json:
+        print(json.dumps(stats.to_dict(), indent=2))
+        return 0
+    rows = [(variant, s) for variant, s in stats.by_variant.items()] + [("all", stats.overall)]
+    print(format_table(rows))
+    return 0
+
+
+def format_table(rows: list[tuple[str, AgreementStats]]) -> str:
+    header = ("variant", "picks", "rank-1 rate", "mean rank", "chance rank-1")
+    cells = [header] + [
+        (name, str(s.count), _percent(s.rank1_rate), "-" if s.mean_rank is None else f"{s.mean_rank:.2f}", _percent(s.chance_rank1_rate))
+        for name, s in rows
+    ]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(header))]
+    lines = ["  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths))) for row in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(line.rstrip() for line in lines)
+
+
+def _percent(rate: float | None) -> str:
+    return "-" if rate is None else f"{100 * rate:.1f}%"

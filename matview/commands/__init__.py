@@ -1,1 +1,0 @@
-"""CLI subcommands: each module defines `register(subparsers)`, which adds its parser and sets `run`."""

@@ -1,0 +1,26 @@
+"""Defaults that the API, the CLI and the explorer share, in a module that imports nothing heavy
+(the explorer reads them before torch is loaded). Change a value here and every user follows."""
+
+from __future__ import annotations
+
+# Photo guidance (matview.capture.photo_guidance): the strength `capture`, `matview capture` and the
+# explorer use unless told otherwise (0: the paper's plain sampling), and the Adam iterations
+# of its photo-consistency step per sampler step.
+DEFAULT_PHOTO_GUIDANCE = 0.0
+DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 32
+# Sampling time with photo guidance relative to plain sampling, by iterations per sampler step
+# (small models on this project's 2-core CPU; matview.capture.photo_guidance, benchmarks/README.md).
+MEASURED_TIME_FACTORS = {0: 1.0, 8: 1.7, 32: 3.0}
+
+
+def time_factor(strength: float, iterations: int = DEFAULT_PHOTO_GUIDANCE_ITERATIONS) -> float:
+    """About how many times plain sampling's time a capture with photo guidance `strength` and
+    `iterations` takes (1 when the strength is 0): MEASURED_TIME_FACTORS, linear between and
+    beyond its points."""
+    if not strength:
+        return 1.0
+    points = sorted(MEASURED_TIME_FACTORS.items())
+    for (x0, y0), (x1, y1) in zip(points, points[1:]):
+        if iterations <= x1 or (x1, y1) == points[-1]:
+            return y0 + (y1 - y0) * (iterations - x0) / (x1 - x0)
+    raise AssertionError("unreachable")

@@ -1,0 +1,466 @@
+"""Image files through OpenImageIO: reading with clear errors, atomic writes, photo loading.
+
+No material logic lives here (see `matview.core.materials`). Guarantees and limits (atomic
+writes, the decoding limit `MATVIEW_MAX_IMAGE_PIXELS`): docs/reliability.md. Depth names, shared by reading and
+writing: 8 and 16 (unsigned integer, values mapped to [0, 1]), "half" and "float" (raw
+values). Formats follow the file extension: .png (8/16), .jpg/.jpeg (8), .tif/.tiff
+(8/16/half/float; OpenImageIO stores TIFF "half" as 32-bit float), .exr (half/float).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import io
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import torch
+
+from matview.core.maps import resample_weights
+
+Depth = int | str
+MIN_PHOTO_SIDE = 16
+PHOTO_GAMMA = 2.2
+
+DEFAULT_MAX_IMAGE_PIXELS = 1 << 28
+MAX_PIXELS_VARIABLE = "MATVIEW_MAX_IMAGE_PIXELS"
+MAX_CHANNELS = 64
+PHOTO_STRIP_ROWS = 256
+
+_INTEGER_DEPTHS = {"uint8": 8, "uint16": 16}
+_FLOAT_DEPTHS = {"half": "half", "float": "float", "double": "float"}
+_WRITE_DEPTHS = {
+    ".png": (8, 16),
+    ".jpg": (8,),
+    ".jpeg": (8,),
+    ".tif": (8, 16, "half", "float"),
+    ".tiff": (8, 16, "half", "float"),
+    ".exr": ("half", "float"),
+}
+_DEFAULT_DEPTH = {".png": 8, ".jpg": 8, ".jpeg": 8, ".tif": 8, ".tiff": 8, ".exr": "float"}
+_OIIO_TYPE = {8: "uint8", 16: "uint16", "half": "half", "float": "float"}
+
+
+class MaterialError(ValueError):
+    """A file or material that cannot be used; the message names the file and the problem."""
+
+
+def is_float_depth(depth: Depth) -> bool:
+    """True for "half"/"float" (values stored linear, as is), False for 8/16-bit integers."""
+    return depth in ("half", "float")
+
+
+def _oiio_message(handle) -> str:
+    message = (_decoded(handle.geterror) if handle is not None else "") or _decoded(oiio.geterror)
+    return " ".join(message.split()) or "unknown OpenImageIO error"
+
+
+def _decoded(geterror) -> str:
+    """OpenImageIO's error text; it may quote undecodable bytes of a corrupt file."""
+    try:
+        return geterror()
+    except UnicodeDecodeError as error:
+        return error.object.decode("utf-8", "replace")
+
+
+def max_image_pixels() -> int:
+    """The largest width x height decoded: $MATVIEW_MAX_IMAGE_PIXELS, else 2^28 (16384²)."""
+    text = os.environ.get(MAX_PIXELS_VARIABLE)
+    if text is None:
+        return DEFAULT_MAX_IMAGE_PIXELS
+    value = int(text) if text.strip().isdigit() else 0
+    if value < 1:
+        raise ValueError(f"{MAX_PIXELS_VARIABLE}={text!r}: expected a positive integer (pixels per image)")
+    return value
+
+
+def _open_image(path: Path):
+    """(ImageInput, spec, depth) of an image file whose declared size is within the limit."""
+    if not path.exists():
+        raise MaterialError(f"{path}: no such file")
+    if not path.is_file():
+        raise MaterialError(f"{path}: not a file")
+    image_input = oiio.ImageInput.open(str(path))
+    if image_input is None:
+        raise MaterialError(f"{path}: cannot read as an image: not an image, an unsupported format or a truncated file ({_oiio_message(None)})")
+    spec = image_input.spec()
+    limit = max_image_pixels()
+    type_name = str(spec.format)
+    problem = None
+    if spec.width * spec.height * max(spec.depth, 1) > limit:
+        problem = (f"declares {spec.width}x{spec.height} px, past the decoding limit of {limit:,} px "
+                   f"(set {MAX_PIXELS_VARIABLE} to allow larger images)")
+    elif spec.nchannels > MAX_CHANNELS:
+        problem = f"has {spec.nchannels} channels; at most {MAX_CHANNELS} are read"
+    elif type_name not in _INTEGER_DEPTHS and type_name not in _FLOAT_DEPTHS:
+        problem = f"unsupported pixel type {type_name} (expected 8/16-bit unsigned, half or float)"
+    if problem:
+        image_input.close()
+        raise MaterialError(f"{path}: {problem}")
+    return image_input, spec, _INTEGER_DEPTHS.get(type_name) or _FLOAT_DEPTHS[type_name]
+
+
+def read_image_and_depth(path: str | os.PathLike) -> tuple[np.ndarray, Depth]:
+    """Read the first subimage of `path` -> ((H, W, C) float32, depth).
+
+    8/16-bit integer files come back in [0, 1]; half/float files as stored (raw).
+    Raises MaterialError naming the file for a missing file, an unreadable, truncated or
+    unsupported file, a declared size past `max_image_pixels()` (checked before decoding)
+    and NaN/Inf values.
+    """
+    path = Path(path)
+    image_input, spec, depth = _open_image(path)
+    try:
+        pixels = image_input.read_image(0, 0, 0, spec.nchannels, "float")
+        failed = pixels is None or image_input.has_error
+        message = _oiio_message(image_input) if failed else ""
+    finally:
+        image_input.close()
+    if failed:
+        raise MaterialError(f"{path}: unreadable or truncated image ({message})")
+    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    if not np.isfinite(pixels).all():
+        bad = int((~np.isfinite(pixels)).sum())
+        raise MaterialError(f"{path}: {bad} NaN/Inf values in the image")
+    return pixels, depth
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file from its header; MaterialError if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise MaterialError(f"{path}: no such file")
+    image_input = oiio.ImageInput.open(str(path))
+    if image_input is None:
+        raise MaterialError(f"{path}: cannot read as an image: not an image, an unsupported format or a truncated file ({_oiio_message(None)})")
+    spec = image_input.spec()
+    image_input.close()
+    return spec.width, spec.height
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """(H, W, C) float32 pixels of `path`; see `read_image_and_depth`."""
+    return read_image_and_depth(path)[0]
+
+
+def _check_depth(path: Path, bits: Depth | None) -> Depth:
+    extension = path.suffix.lower()
+    if extension not in _WRITE_DEPTHS:
+        raise ValueError(f"{path}: unsupported extension {extension!r} (expected one of {sorted(_WRITE_DEPTHS)})")
+    depth = _DEFAULT_DEPTH[extension] if bits is None else bits
+    if depth not in _WRITE_DEPTHS[extension]:
+        raise ValueError(f"{path}: {extension} files cannot hold depth {depth!r} (supported: {_WRITE_DEPTHS[extension]})")
+    return depth
+
+
+def _encode(hwc: np.ndarray, depth: Depth) -> np.ndarray:
+    if depth == 8:
+        return np.round(np.clip(hwc, 0, 1) * 255).astype(np.uint8)
+    if depth == 16:
+        return np.round(np.clip(hwc, 0, 1) * 65535).astype(np.uint16)
+    return hwc.astype(np.float32)
+
+
+def write_image(path: str | os.PathLike, hwc: np.ndarray | torch.Tensor, bits: Depth | None = None) -> None:
+    """Write (H, W, C) (or (H, W)) values to `path` atomically (`atomic_path`): the file is
+    read back before it replaces `path`, and a failed write (a full or read-only disk) is a
+    MaterialError naming `path`, which keeps its earlier content.
+
+    `bits`: 8 or 16 (values clipped to [0, 1] and rounded), "half" or "float" (as is);
+    None picks 8, or "float" for .exr. The format follows the extension. No colour
+    transform is applied: callers encode gamma themselves.
+    """
+    path = Path(path)
+    depth = _check_depth(path, bits)
+    if isinstance(hwc, torch.Tensor):
+        hwc = hwc.detach().cpu().numpy()
+    array = np.asarray(hwc, dtype=np.float32)
+    if array.ndim == 2:
+        array = array[:, :, None]
+    if array.ndim != 3 or array.shape[2] not in (1, 2, 3, 4) or 0 in array.shape:
+        raise ValueError(f"{path}: expected an (H, W, C) array with 1-4 channels, got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{path}: refusing to write NaN/Inf values")
+    pixels = np.ascontiguousarray(_encode(array, depth))
+    height, width, channels = pixels.shape
+    spec = oiio.ImageSpec(width, height, channels, _OIIO_TYPE[depth])
+    extension = path.suffix.lower()
+    if extension == ".exr":
+        spec.attribute("compression", "zip")
+    elif extension in (".tif", ".tiff"):
+        spec.attribute("compression", "zip")
+        spec.attribute("tiff:write_exif", 0)
+    try:
+        with atomic_path(path) as temp_name:
+            if extension in (".jpg", ".jpeg"):
+                _write_jpeg(temp_name, pixels)
+            else:
+                _write_oiio(path, temp_name, pixels, spec)
+    except OSError as error:
+        raise _write_error(path, error.strerror or str(error)) from None
+
+
+def _write_oiio(path: Path, temp_name: Path, pixels: np.ndarray, spec) -> None:
+    """Write with OpenImageIO, then read the file back in full: its PNG writer reports success
+    on a full disk while leaving an empty or truncated file."""
+    image_output = oiio.ImageOutput.create(str(path))
+    if image_output is None:
+        raise MaterialError(f"{path}: cannot create a writer ({_oiio_message(None)})")
+    ok = image_output.open(str(temp_name), spec) and image_output.write_image(pixels)
+    ok = image_output.close() and ok
+    if not ok:
+        raise _write_error(path, _oiio_message(image_output))
+    check = oiio.ImageInput.open(str(temp_name))
+    if check is None:
+        raise _write_error(path, f"the written file does not read back: {_oiio_message(None)}")
+    try:
+        written = check.spec()
+        same_shape = (written.width, written.height, written.nchannels) == (spec.width, spec.height, spec.nchannels)
+        complete = same_shape and check.read_image(0, 0, 0, written.nchannels, "float") is not None and not check.has_error
+        message = "" if complete else (_oiio_message(check) if same_shape else "wrong size")
+    finally:
+        check.close()
+    if not complete:
+        raise _write_error(path, f"the written file is truncated or damaged: {message}")
+
+
+def _write_jpeg(temp_name: Path, pixels: np.ndarray) -> None:
+    """JPEG through Pillow into memory, then an ordinary file write: libjpeg inside
+    OpenImageIO ends the process when a write fails. Grey (+alpha) -> grey, RGB(A) -> RGB."""
+    from PIL import Image
+
+    channels = pixels.shape[2]
+    image = Image.fromarray(np.ascontiguousarray(pixels[:, :, 0] if channels <= 2 else pixels[:, :, :3]))
+    buffer = io.BytesIO()
+    image.save(buffer, format="JPEG", quality=95)
+    Path(temp_name).write_bytes(buffer.getbuffer())
+
+
+def _write_error(path: Path, detail: str) -> MaterialError:
+    try:
+        usage = os.statvfs(path.parent)
+        free = f"; {usage.f_bavail * usage.f_frsize:,} bytes free on its disk"
+    except OSError:
+        free = ""
+    return MaterialError(f"{path}: writing failed ({detail}){free}; the earlier file, if any, is unchanged")
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def _temporary_prefix(path: Path, kind: str = "tmp") -> str:
+    return f".{path.name}.{kind}-{os.getpid()}-"
+
+
+def _fsync(path: Path) -> None:
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike, *, folder: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside `path` to write to; on success it replaces `path`, on
+    error it is removed, so `path` is never half-written. Creates the parent folder.
+
+    A file is flushed to disk and renamed over `path` (with a new file's permissions, 0666
+    less the umask). With `folder=True` the temporary is an empty folder, swapped with an
+    existing `path` in one atomic exchange (`replace_folder`; the earlier folder's mode is
+    kept) and the earlier folder is then deleted. Temporaries are named `.NAME.tmp-PID-*`
+    (earlier folders on their way out `.NAME.old-PID-*`); `remove_stale_temporaries` clears
+    those of dead processes and is called before a folder is written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if folder:
+        remove_stale_temporaries(path)
+        temp = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temporary_prefix(path)))
+    else:
+        descriptor, temp_name = tempfile.mkstemp(dir=path.parent, prefix=_temporary_prefix(path), suffix=path.suffix)
+        os.close(descriptor)
+        temp = Path(temp_name)
+    try:
+        yield temp
+        if folder:
+            os.chmod(temp, path.stat().st_mode & 0o7777 if path.is_dir() else 0o777 & ~_umask())
+            replace_folder(temp, path)
+        else:
+            _fsync(temp)
+            os.chmod(temp, 0o666 & ~_umask())
+            os.replace(temp, path)
+    except BaseException:
+        if temp.is_dir() and not temp.is_symlink():
+            shutil.rmtree(temp, ignore_errors=True)
+        else:
+            temp.unlink(missing_ok=True)
+        raise
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+def replace_folder(new: Path, path: Path) -> None:
+    """Put the folder `new` at `path` (a sibling), replacing the folder there, and delete the
+    earlier one. Where the file system cannot exchange two names in one step, `path` is
+    missing for the instant between two renames; `remove_stale_temporaries` puts the earlier
+    folder back if a process dies there."""
+    if not path.exists() and not path.is_symlink():
+        os.rename(new, path)
+        return
+    if _exchange(new, path):
+        shutil.rmtree(new, ignore_errors=True)
+        return
+    retired = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temporary_prefix(path, "old")))
+    os.rmdir(retired)
+    os.rename(path, retired)
+    try:
+        os.rename(new, path)
+    except BaseException:
+        os.rename(retired, path)
+        raise
+    shutil.rmtree(retired, ignore_errors=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Delete the `.NAME.tmp-PID-*` / `.NAME.old-PID-*` temporaries of `path` left by processes
+    that died (a kill -9). If `path` is missing because one died between the two renames of
+    `replace_folder`, its earlier folder is put back first. Returns what was removed."""
+    path = Path(path)
+    stale: dict[str, list[Path]] = {"tmp": [], "old": []}
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return []
+    for entry in entries:
+        for kind, found in stale.items():
+            prefix = f".{path.name}.{kind}-"
+            pid = entry.name[len(prefix):].split("-", 1)[0] if entry.name.startswith(prefix) else ""
+            if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
+                found.append(entry)
+    if stale["old"] and not path.exists() and not path.is_symlink():
+        earlier = max(stale["old"], key=lambda entry: entry.stat().st_mtime)
+        os.rename(earlier, path)
+        stale["old"].remove(earlier)
+    removed = stale["tmp"] + stale["old"]
+    for entry in removed:
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+    return removed
+
+
+def check_writable(path: str | os.PathLike, *, folder: bool = False) -> Path:
+    """Check, before any work, that `path` (a file, or with `folder=True` a folder) can be
+    written by `atomic_path`: MaterialError naming the problem if it is the wrong kind (a
+    folder where a file goes, or the reverse), lies under a file, or its folder is read-only
+    or not ours to write. Returns `path`."""
+    path = Path(path)
+    if path.is_dir() and not folder:
+        raise MaterialError(f"{path}: is a folder; name an image file to write")
+    if path.exists() and folder and not path.is_dir():
+        raise MaterialError(f"{path}: exists and is not a folder; choose another output folder (-o)")
+    existing = path.parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise MaterialError(f"{path}: {existing} is a file, not a folder; choose another output path (-o)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise MaterialError(f"{path}: cannot write in {existing} (read-only or no permission); choose another output path (-o)")
+    return path
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write UTF-8 `text` to `path` atomically (`atomic_path`); MaterialError naming `path`
+    if the disk is full or not writable."""
+    try:
+        with atomic_path(path) as temp_name, open(temp_name, "w", encoding="utf-8") as handle:
+            handle.write(text)
+    except OSError as error:
+        raise _write_error(Path(path), error.strerror or str(error)) from None
+
+
+def load_photo(path: str | os.PathLike, size: int, *, linearize: bool = True) -> torch.Tensor:
+    """A photograph -> (3, size, size) float32 linear RGB.
+
+    8/16-bit files are linearised with v^2.2 (the reference's convention; `linearize=False`
+    keeps the stored values), float files are taken as linear. Grey images become 3 equal
+    channels, alpha is dropped. The photo is centre-cropped to a square and resized with
+    area averaging when shrinking (bilinear when enlarging), decoded in strips so a large
+    photo needs little memory. Raises MaterialError for files that are not images, smaller
+    than 16 px on a side or past `max_image_pixels()`.
+    """
+    if not isinstance(size, int) or size < 1:
+        raise ValueError(f"load_photo: size must be a positive int, got {size!r}")
+    path = Path(path)
+    image_input, spec, depth = _open_image(path)
+    try:
+        return _read_photo(path, image_input, spec, linearize and not is_float_depth(depth), size)
+    finally:
+        image_input.close()
+
+
+def _read_photo(path: Path, image_input, spec, linearize: bool, size: int) -> torch.Tensor:
+    """Decode the centre square in strips of PHOTO_STRIP_ROWS rows, each resampled at once
+    (`resize` is separable), so memory stays near one strip whatever the photo's size."""
+    width, height, channels = spec.width, spec.height, spec.nchannels
+    if min(height, width) < MIN_PHOTO_SIDE:
+        raise MaterialError(f"{path}: photo is {width}x{height} px; need at least {MIN_PHOTO_SIDE} px on each side")
+    if channels > 4:
+        raise MaterialError(f"{path}: photo has {channels} channels; expected grey, RGB or RGBA")
+    side = min(height, width)
+    top, left = (height - side) // 2, (width - side) // 2
+    rows = resample_weights(side, size).to(torch.float32)
+    cols = resample_weights(side, size).to(torch.float32).T.contiguous()
+    photo = torch.zeros(3, size, size)
+    for start in range(0, side, PHOTO_STRIP_ROWS):
+        end = min(start + PHOTO_STRIP_ROWS, side)
+        first = spec.y + top + start
+        strip = image_input.read_scanlines(0, 0, first, first + end - start, 0, 0, channels, "float")
+        if strip is None or image_input.has_error:
+            raise MaterialError(f"{path}: unreadable or truncated image ({_oiio_message(image_input)})")
+        strip = np.asarray(strip, dtype=np.float32).reshape(end - start, width, channels)[:, left : left + side]
+        if not np.isfinite(strip).all():
+            raise MaterialError(f"{path}: NaN/Inf values in the image")
+        rgb = np.repeat(strip[:, :, :1], 3, axis=2) if channels <= 2 else strip[:, :, :3]
+        if linearize:
+            rgb = np.power(rgb, PHOTO_GAMMA)
+        photo += rows[:, start:end] @ (torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1) @ cols)
+    return photo

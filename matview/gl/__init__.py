@@ -1,5 +1,0 @@
-"""Headless moderngl GGX renderer (GLSL resources in this package): see `GLRenderer`."""
-
-from matview.gl.renderer import EGL_HINT, GLRenderer
-
-__all__ = ["EGL_HINT", "GLRenderer"]
