@@ -13,24 +13,12 @@ from matview.cli import main
 from matview.core.io import write_image
 from matview.capture.ranking import capture_lighting_renders, ranks, render_errors
 from matview.render import render_colocated
+from synthetic_materials import smooth_svbrdf
 
 SIZE = 32
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def smooth_svbrdf(size=SIZE, seed=0):
-    """A valid SVBRDF (10, S, S) with smooth spatial variation."""
-    g = torch.Generator().manual_seed(seed)
-    y, x = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
-    wave = lambda: torch.sin(3 * x * torch.rand(1, generator=g) + 2 * y * torch.rand(1, generator=g) + 6 * torch.rand(1, generator=g))
-    diffuse = torch.stack([0.35 + 0.25 * wave() for _ in range(3)])
-    specular = torch.stack([0.08 + 0.04 * wave()] * 3)
-    roughness = (0.45 + 0.3 * wave())[None]
-    normals = torch.stack([0.2 * wave(), 0.2 * wave(), torch.ones(size, size)])
-    normals = normals / normals.norm(dim=0, keepdim=True)
-    return torch.cat([diffuse, specular, roughness, normals])
 
 
 @pytest.fixture(scope="module")

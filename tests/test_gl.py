@@ -11,6 +11,7 @@ import torch.nn.functional as F
 
 from matview import render as R
 from matview.render.gl import GLRenderer
+from synthetic_materials import random_svbrdfs
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "render" / "fixtures.npz"
 SIZE = 32
@@ -28,15 +29,6 @@ def gl():
     renderer = open_renderer(SIZE)
     yield renderer
     renderer.close()
-
-
-def random_svbrdfs(count: int, size: int, seed: int) -> torch.Tensor:
-    generator = torch.Generator().manual_seed(seed)
-    maps = torch.rand(count, 7, size, size, generator=generator)
-    maps[:, 6] = maps[:, 6] * 0.95 + 0.05
-    normal = torch.randn(count, 3, size, size, generator=generator) * 0.4
-    normal[:, 2] = normal[:, 2].abs() + 0.3
-    return torch.cat((maps, normal / normal.norm(dim=1, keepdim=True)), dim=1)
 
 
 def random_lights(count: int, seed: int) -> torch.Tensor:

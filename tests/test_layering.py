@@ -101,7 +101,9 @@ def test_no_layer_imports_a_later_one():
         return LAYERS.index(parts[1]) if len(parts) > 1 and parts[1] in LAYERS else None
 
     graph = _imports(_modules())
-    assert set(LAYERS) | {"samples", "weights"} >= {p.name for p in PACKAGE.iterdir() if p.is_dir() and p.name != "__pycache__"}
+    folders = {path.name for path in PACKAGE.iterdir() if path.is_dir()  # (an old checkout's folders may hold only __pycache__)
+               and any("__pycache__" not in f.parts for f in path.rglob("*") if f.is_file())}
+    assert set(LAYERS) | {"samples", "weights"} >= folders, "a folder of matview that is no layer"
     upward = [(name, target) for name, targets in sorted(graph.items()) for target in sorted(targets)
               if layer(name) is not None and layer(target) is not None and layer(target) > layer(name)]
     assert not upward, f"imports against the data flow: {upward}"

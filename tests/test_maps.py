@@ -20,6 +20,7 @@ from matview.core.maps import (
     resize,
     to_model_space,
 )
+from synthetic_materials import random_svbrdf
 
 torch.set_num_threads(1)
 
@@ -33,13 +34,6 @@ def pixel_coordinates(h, w):
 
 def analytic_normals(dh_dx, dh_dy):
     return torch.nn.functional.normalize(torch.stack([-dh_dx, -dh_dy, torch.ones_like(dh_dx)]), dim=0)
-
-
-def random_svbrdf(*batch, size=(16, 20), seed=0):
-    g = torch.Generator().manual_seed(seed)
-    values = torch.rand(*batch, 7, *size, generator=g)
-    normals = normalize_normals(torch.randn(*batch, 3, *size, generator=g) + torch.tensor([0, 0, 2.0]).view(3, 1, 1))
-    return SVBRDF(torch.cat([values, normals], dim=-3))
 
 
 # --- SVBRDF type ---------------------------------------------------------------------

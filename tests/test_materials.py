@@ -8,31 +8,13 @@ from matview.core import materials
 from matview.core.io import MaterialError, read_image, write_image
 from matview.core.maps import SVBRDF, flip_normal_convention, normalize_normals, normals_from_height
 from matview.core.materials import detect_layout, load_material, save_material
+from synthetic_materials import smooth_field, synthetic_svbrdf
 
 torch.set_num_threads(1)
 
 SHARED_MATERIALS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "materials"
 MATERIALGAN = sorted(SHARED_MATERIALS.glob("materialgan-*"))
 PYPBR = sorted(SHARED_MATERIALS.glob("pypbr-*"))
-
-
-def smooth_field(size, channels, seed, low=0.05, high=0.95):
-    """(channels, size, size) smooth random values in [low, high]."""
-    g = torch.Generator().manual_seed(seed)
-    coarse = torch.rand(1, channels, 4, 4, generator=g, dtype=torch.float64)
-    field = torch.nn.functional.interpolate(coarse, size=(size, size), mode="bicubic", align_corners=False)[0]
-    field = (field - field.amin()) / (field.amax() - field.amin())
-    return (low + (high - low) * field).float()
-
-
-def synthetic_svbrdf(size=32, seed=0) -> SVBRDF:
-    height = (smooth_field(size, 1, seed + 3) - 0.5) * 0.3
-    return SVBRDF.from_parts(
-        smooth_field(size, 3, seed),
-        smooth_field(size, 3, seed + 1, 0.02, 0.6),
-        smooth_field(size, 1, seed + 2),
-        normals_from_height(height),
-    )
 
 
 def hwc(chw: torch.Tensor) -> np.ndarray:

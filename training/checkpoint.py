@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,8 @@ import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
+
+from matview.core.io import atomic_path
 
 _NAME = re.compile(r"^checkpoint-(\d{8})\.safetensors$")
 _META_KEY = "training_state"
@@ -51,14 +52,8 @@ def save_checkpoint(state: Any, run_dir: Path, step: int, *, keep: int = 2) -> P
     tensors: dict[str, torch.Tensor] = {}
     skeleton = _encode(state, tensors)
     dest = checkpoint_path(run_dir, step)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=run_dir)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={_META_KEY: json.dumps(skeleton)})
-        os.replace(tmp, dest)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(dest) as temporary:
+        save_file(tensors, str(temporary), metadata={_META_KEY: json.dumps(skeleton)})
     for _, old in list_checkpoints(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
     return dest

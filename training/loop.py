@@ -16,11 +16,9 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import random
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -33,6 +31,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 from matview.core import variants
+from matview.core.io import write_text_atomic
 from matview.core.variants import Variant
 from matview.diffusion.network import keep_large_allocations
 
@@ -467,11 +466,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _write_json_atomic(path: Path, value: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(value, f, indent=2, default=str)
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(value, indent=2, default=str))
 
 
 def _append_log(path: Path, entry: dict) -> None:
@@ -484,10 +479,7 @@ def _truncate_log(path: Path, step: int) -> None:
     if not path.exists():
         return
     kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".jsonl", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write("".join(line + "\n" for line in kept))
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(line + "\n" for line in kept))
 
 
 def read_log(run_dir: str | Path) -> list[dict]:

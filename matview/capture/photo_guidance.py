@@ -19,15 +19,13 @@ TV(z[3:]): total variation of the specular, roughness and normal channels, which
     shows as glitter under other lights).
 
 The sampler then steps with the corrected estimate. Defaults (strength 1, proximity 1,
-smoothness 0.1, 32 iterations at lr 0.05) are the best of the settings tried on four held-out
-materials (benchmarks/README.md): more iterations keep helping up to ~32 (8: 0.324, 16: 0.313,
-32: 0.302, 64: 0.301 dome LPIPS there), a larger lr or strength does not. Two options aim
-at cheaper, truer guidance and are not yet measured on the eval set (so off by default):
-`warm_start` carries each step's correction and Adam moments into the next step, and
-`fit_exposure` fits one brightness factor per replicate between photo and render (clipped photo
-pixels only bound the render from below). It runs with autograd even inside the sampler's
-inference mode; at 32 iterations a capture of the small models takes
-about 3× as long as plain sampling on a CPU (8 iterations: 1.7×).
+smoothness 0.1, 32 iterations at lr 0.05) are the best of the settings tried on held-out
+materials; the measurements behind them are in benchmarks/README.md. Two options aim at
+cheaper, truer guidance and are off by default: `warm_start` carries each step's correction
+and Adam moments into the next step, and `fit_exposure` fits one brightness factor per
+replicate between photo and render (clipped photo pixels only bound the render from below).
+It runs with autograd even inside the sampler's inference mode; what it costs next to plain
+sampling is `time_factor(strength, iterations)` (measured figures in `matview.core.defaults`).
 """
 
 from __future__ import annotations
@@ -37,9 +35,11 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
-from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor  # noqa: F401
+from matview.capture.ranking import capture_lighting_renders, display_mse
 from matview.core import variants
+from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor  # noqa: F401
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+from matview.core.maps import from_model_space, total_variation
 from matview.core.variants import Variant
 
 Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
@@ -118,9 +118,6 @@ class PhotoConsistentDenoiser:
 
     def corrected(self, estimate: Tensor, sigma: Tensor) -> Tensor:
         """The photo-consistent x0: estimate (N, 10, H, W) model space, sigma (N,) → (N, 10, H, W)."""
-        from matview.core.maps import from_model_space, total_variation
-        from matview.capture.ranking import capture_lighting_renders, display_mse
-
         photos = [photo.to(estimate.device) for photo in self.photos]
         closeness = self.proximity * SIGMA_DATA**2 / (sigma.float() ** 2 + SIGMA_DATA**2)
         carried = self._carried if self.warm_start else None

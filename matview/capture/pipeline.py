@@ -22,13 +22,29 @@ from typing import Any
 
 import torch
 from torch import Tensor
+from tqdm.auto import tqdm
 
+from matview.capture.conditions import build_condition
+from matview.capture.photo_guidance import (
+    DEFAULT_ITERATIONS,
+    DEFAULT_PHOTO_GUIDANCE,
+    PhotoConsistentDenoiser,
+    check_iterations,
+)
+from matview.capture.ranking import ranks as rank_errors
+from matview.capture.ranking import render_errors
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+from matview.core.io import MaterialError, atomic_path, check_writable, load_photo, remove_stale_temporaries, write_text_atomic
+from matview.core.maps import center_crop_square, from_model_space, resize
+from matview.core.materials import check_replaceable, foreign_files, save_material
 from matview.core.variants import Variant
-from matview.capture.conditions import build_condition
+from matview.diffusion import models
+from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
 from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_resolution
-from matview.capture.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, check_iterations
+from matview.diffusion.network import keep_large_allocations
+from matview.diffusion.samplers import SeedNoise, get_sampler
+from matview.diffusion.schedule import sampler_sigmas
 
 DEFAULT_MODELS = {name: f"small-{name}" for name in variants.NAMES}
 DEFAULT_RESOLUTION = 256
@@ -97,9 +113,6 @@ def check_photos(photos: PhotoInput | Sequence[PhotoInput], variant: Variant | s
 
 def _load_photos(photos: list[PhotoInput], variant: Variant, resolution: int) -> list[Tensor]:
     """Linear (3, S, S) photos at `resolution`; MaterialError / ValueError naming the photo."""
-    from matview.core.io import MaterialError, load_photo
-    from matview.core.maps import center_crop_square, resize
-
     roles = variant.photo_roles
     loaded = []
     for index, photo in enumerate(photos):
@@ -122,12 +135,10 @@ def _load_photos(photos: list[PhotoInput], variant: Variant, resolution: int) ->
     return loaded
 
 
-def _resolve_model(model: Any, variant: Variant, warn: Callable[[str], None] | None = None) -> tuple[Any, str]:
+def resolve_model(model: Any, variant: Variant, warn: Callable[[str], None] | None = None) -> tuple[Any, str]:
     """(MatviewModel for `variant`, a label for it): the given one, one loaded by name/path,
     the embedded default, or (no embedded default yet) an untrained small preset with a warning
     (to `warn`, else `warnings.warn`)."""
-    from matview.diffusion import models
-
     label = str(model) if isinstance(model, (str, os.PathLike)) else "given model"
     if model is None:
         label = DEFAULT_MODELS[variant.name]
@@ -159,8 +170,6 @@ def _resolve_model(model: Any, variant: Variant, warn: Callable[[str], None] | N
 
 def _resolve_null_model(model: Any):
     """The unconditional backbone for guidance: the given model, a name/path, or the embedded one."""
-    from matview.diffusion import models
-
     if model is None:
         name = DEFAULT_MODELS[variants.UNCONDITIONAL.name]
         if name not in models.available():
@@ -257,9 +266,6 @@ def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str 
     folders, and the earlier capture's seed folders that hold files of the user's. The earlier
     capture's other seed folders and ranking go. Refusals (`check_capture_output`) come before
     anything is written. Returns OUT."""
-    from matview.core.io import atomic_path, write_text_atomic
-    from matview.core.materials import foreign_files, save_material
-
     out = check_capture_output(out, result.seeds)
     earlier = _earlier_seed_folders(out)
     current = {seed_folder_name(seed) for seed in result.seeds}
@@ -286,9 +292,6 @@ def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
     read-only disk, no permission), it holds a ranking.json that is not matview's, or one of
     this capture's seed folders holds other files. Clears what killed captures left behind.
     Returns OUT with symlinks resolved."""
-    from matview.core.io import check_writable, remove_stale_temporaries
-    from matview.core.materials import check_replaceable
-
     out = check_writable(os.path.realpath(out), folder=True)
     if out.is_dir():
         remove_stale_temporaries(out)
@@ -301,8 +304,6 @@ def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
 def _earlier_seed_folders(out: Path) -> set[str]:
     """The seed folder names the ranking.json in OUT lists (none if OUT has none); MaterialError
     if that file is not a matview ranking, so it is never overwritten."""
-    from matview.core.io import MaterialError
-
     path = out / RANKING_FILE
     if not path.exists() and not path.is_symlink():
         return set()
@@ -392,14 +393,6 @@ def capture(
     photo_guidance_iterations: Adam steps of that step per sampler step (default 32; fewer is
         faster and fits the photo less closely).
     """
-    from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
-    from matview.diffusion.network import keep_large_allocations
-    from matview.diffusion.samplers import SeedNoise, get_sampler
-    from matview.diffusion.schedule import sampler_sigmas
-    from matview.core.maps import from_model_space
-    from matview.capture.ranking import ranks as rank_errors
-    from matview.capture.ranking import render_errors
-
     variant = variants.get(variant)
     photo_list = _as_photo_list(photos)
     variant.check_photo_count(len(photo_list))
@@ -418,7 +411,7 @@ def capture(
         raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")
     device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
     network_dtype = autocast_dtype(precision, device)
-    network, model_label = _resolve_model(model, variant, on_warning)
+    network, model_label = resolve_model(model, variant, on_warning)
     network = network.to(device)
     if device.type == "cpu":
         keep_large_allocations()
@@ -439,14 +432,10 @@ def capture(
         null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
     if photo_guidance:
-        from matview.capture.photo_guidance import PhotoConsistentDenoiser
-
         denoiser = PhotoConsistentDenoiser(denoiser, [photo.to(device) for photo in inputs], variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
                                            iterations=guidance_iterations)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
-
-    from tqdm.auto import tqdm
 
     bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)
     samples = []

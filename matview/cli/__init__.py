@@ -49,6 +49,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"matview {args.command}: error: {error}", file=sys.stderr)
         return 1
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -40,12 +40,21 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from matview.capture import DEFAULT_MODELS, baselines, capture
+from matview.capture import resolve_model as capture_resolve_model
+from matview.capture.lpips import lpips_distance, model_on
+from matview.capture.photo_guidance import DEFAULT_ITERATIONS
+from matview.capture.ranking import capture_lighting_renders
 from matview.core import variants
-from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, auto_exposure
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure
+from matview.core.io import MaterialError, load_photo, write_text_atomic
+from matview.core.maps import from_model_space
+from matview.core.materials import detect_layout, load_material
 from matview.core.variants import Variant
 from matview.evaluation import figures as figure_module
 from matview.evaluation.figures import METHOD_NAMES
-from matview.core.io import write_text_atomic
+from matview.render import colocated, dome_lights, render, render_colocated
+from matview.render.envlight import render_environment
 
 METRICS = ("lpips_dome", "lpips_input", "rmse_diffuse", "rmse_specular", "rmse_roughness", "rmse_normals", "normal_angle_deg")
 SELECTIONS = ("fixed_seed", "render_error", "oracle", "replicate_mean")
@@ -83,16 +92,12 @@ def map_errors(reference: Tensor, estimates: Tensor) -> dict[str, Tensor]:
 
 def _lpips_units(images: Tensor) -> list[Tensor]:
     """Channel-normalised AlexNet features of (N, 3, H, W) images in [0, 1] (LPIPS internals)."""
-    from matview.capture.lpips import model_on
-
     model = model_on(images.device)
     x = (images * 2 - 1 - model.shift) / model.scale
     return [feature / (feature.square().sum(dim=1, keepdim=True).sqrt() + 1e-10) for feature in model.features(x)]
 
 
 def _lpips_from_units(units_a: list[Tensor], units_b: list[Tensor]) -> Tensor:
-    from matview.capture.lpips import model_on
-
     model = model_on(units_a[0].device)
     return sum(lin((a - b).square()).mean(dim=(1, 2, 3)) for lin, a, b in zip(model.lins, units_a, units_b))
 
@@ -115,8 +120,6 @@ class DomeScorer:
 
     def __init__(self, reference: Tensor, *, num_lights: int = 128, gamma: float = 1.0, chunk: int = DOME_CHUNK,
                  renderer: Any = None):
-        from matview.render import DOME_RADIUS, colocated, dome_lights
-
         self.gamma, self.chunk, self.renderer = gamma, chunk, renderer
         self.lights = dome_lights(num_lights, device=reference.device)
         self.camera = colocated(DOME_RADIUS).to(reference.device)
@@ -124,8 +127,6 @@ class DomeScorer:
             self.reference_units = [self._units(reference, lights) for lights in self.lights.split(chunk)]
 
     def _units(self, svbrdf: Tensor, lights: Tensor) -> list[Tensor]:
-        from matview.render import DOME_RADIUS, render
-
         if self.renderer is None:
             renders = render(svbrdf[None], lights, self.camera)
         else:
@@ -154,7 +155,7 @@ def open_dome_renderer(choice: str, size: int) -> tuple[Any, str]:
     if choice == "torch":
         return None, "torch"
     try:
-        from matview.render.gl import GLRenderer
+        from matview.render.gl import GLRenderer  # moderngl and EGL may be missing: then torch renders the dome
 
         return GLRenderer(size), "gl"
     except (RuntimeError, ImportError):
@@ -168,9 +169,6 @@ def input_lpips(estimates: Tensor, photos: Sequence[Tensor], variant: Variant | 
     """LPIPS between the input photo and each estimate (N, 10, H, W) re-rendered under the
     capture lighting (`matview.capture.ranking.capture_lighting_renders`), both clipped and raised to
     1/gamma: (N,)."""
-    from matview.capture.lpips import lpips_distance
-    from matview.capture.ranking import capture_lighting_renders
-
     renders, photo = capture_lighting_renders(estimates, photos, variant, camera_distance=camera_distance)
     return lpips_distance(_gamma(renders, gamma), _gamma(photo, gamma).expand_as(renders)).float().cpu()
 
@@ -199,9 +197,6 @@ def _mean_metrics(rows: Sequence[dict[str, float]]) -> dict[str, float]:
 def find_materials(dataset: str | os.PathLike) -> list[Path]:
     """The material folders of `dataset` (sorted by name), or [dataset] if it is one itself.
     MaterialError if there are none."""
-    from matview.core.io import MaterialError
-    from matview.core.materials import detect_layout
-
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise MaterialError(f"{dataset}: not a folder; expected a folder of material folders (MatFusion layout)")
@@ -226,8 +221,6 @@ def render_inputs(reference: Tensor, variant: Variant | str, *, camera_distance:
     linear (3, H, W) each: colocated — the flash at the camera, clipped; natural — direct
     light of `envmap` (an `EnvironmentMap`) with self-shadowing, exposed to the reference's
     95th-percentile white point; flash-no-flash — [the flash render, the natural render]."""
-    from matview.render import render_colocated
-
     variant = variants.get(variant)
     if not variant.conditional:
         raise ValueError("the unconditional variant takes no input photo; evaluate a conditional variant")
@@ -236,8 +229,6 @@ def render_inputs(reference: Tensor, variant: Variant | str, *, camera_distance:
         return [flash]
     if envmap is None:
         raise ValueError(f"rendering the {variant} variant's input needs an environment map (--envmap FILE.exr)")
-    from matview.render.envlight import render_environment
-
     generator = torch.Generator().manual_seed(0)
     natural = render_environment(reference, envmap, num_samples=ENV_SAMPLES, camera_distance=camera_distance, generator=generator)
     natural = (natural * auto_exposure(natural)[..., None, None, None]).clamp(0.0, 1.0)
@@ -249,8 +240,6 @@ def material_inputs(
 ) -> tuple[list[Tensor], str]:
     """(linear input photos at size², "photo" or "rendered"): the real `photos/00.png` for
     the colocated variant when the folder has one, else `render_inputs`."""
-    from matview.core.io import load_photo
-
     photo_path = folder / INPUT_PHOTO
     if variants.get(variant) == variants.COLOCATED and photo_path.is_file():
         return [load_photo(photo_path, size)], "photo"
@@ -315,22 +304,14 @@ def parse_baselines(text: str) -> tuple[str, ...]:
 
 
 def resolve_model(model: Any, variant: Variant) -> tuple[Any, str]:
-    """(MatviewModel, label): `model` (a model, name or path), else the embedded default of the
-    variant, else a freshly built untrained small network (seed 0), labelled as such."""
-    from matview.diffusion import models
-    from matview.capture import DEFAULT_MODELS
-
+    """(MatviewModel, the report's label for it): `capture.resolve_model` (the given model, a
+    name or path, the variant's embedded default, else a freshly built untrained small network,
+    seed 0), its default labelled as embedded or UNTRAINED (the report says so, no warning)."""
+    network, label = capture_resolve_model(model, variant, warn=lambda message: None)
     if model is None:
         name = DEFAULT_MODELS[variant.name]
-        if name in models.available():
-            return models.load(name), f"embedded {name}"
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
-            built = models.build("small", variant)
-        return built.eval(), f"UNTRAINED small preset (freshly built, seed 0; no embedded {name})"
-    if isinstance(model, (str, os.PathLike)):
-        return models.load(model), str(model)
-    return model.eval(), "given model"
+        label = f"embedded {name}" if label == name else f"UNTRAINED small preset (freshly built, seed 0; no embedded {name})"
+    return network, label
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -343,11 +324,6 @@ def evaluate_material(
 ) -> tuple[dict[str, Any], dict[str, Tensor]]:
     """Score one material: (its report entry, tensors for the figures: "inputs" list,
     "reference" (10,H,W), "replicates" (N,10,H,W), "ranks" (N,))."""
-    from matview.capture import baselines
-    from matview.capture import capture
-    from matview.core.maps import from_model_space
-    from matview.core.materials import load_material
-
     started = time.perf_counter()
     reference = load_material(folder, settings.size).tensor.to(device)
     photos, source = material_inputs(folder, reference, settings.variant, size=settings.size,
@@ -427,8 +403,6 @@ def aggregate(materials: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]
 def _guidance_note(settings: dict[str, Any]) -> str:
     notes = []
     if settings.get("photo_guidance"):
-        from matview.capture.photo_guidance import DEFAULT_ITERATIONS
-
         note = f"photo guidance {settings['photo_guidance']:g}"
         if "photo_guidance_iterations" in settings:  # reports before it was a setting ran 8
             note += f" ({settings['photo_guidance_iterations'] or DEFAULT_ITERATIONS} iterations)"
