@@ -25,6 +25,7 @@ from torch import Tensor
 
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, PHOTO_ROLES, build_condition, check_photo_count, check_variant
 from matview.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_resolution
+from matview.defaults import DEFAULT_FIT_EXPOSURE, DEFAULT_PHOTO_GUIDANCE_WARM_START
 from matview.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, check_iterations
 
 DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
@@ -356,6 +357,8 @@ def capture(
     precision: str = "auto",
     photo_guidance: float = DEFAULT_PHOTO_GUIDANCE,
     photo_guidance_iterations: int | None = None,
+    photo_guidance_warm_start: bool = DEFAULT_PHOTO_GUIDANCE_WARM_START,
+    fit_exposure: bool = DEFAULT_FIT_EXPOSURE,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -387,6 +390,10 @@ def capture(
         (`matview.photo_guidance`); 0 samples the model as the paper does.
     photo_guidance_iterations: Adam steps of that step per sampler step (default 32; fewer is
         faster and fits the photo less closely).
+    photo_guidance_warm_start: start each step's iterations where the previous step's ended.
+    fit_exposure: the photo's brightness over the assumed flash is unknown (real flash photos
+        are 0.5–3× brighter): photo guidance fits a factor per replicate, and the ranking
+        compares each colocated render at its least-squares brightness (`matview.ranking`).
     """
     from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
     from matview.diffusion.network import keep_large_allocations
@@ -439,7 +446,8 @@ def capture(
 
         denoiser = PhotoConsistentDenoiser(denoiser, [photo.to(device) for photo in inputs], variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
-                                           iterations=guidance_iterations)
+                                           iterations=guidance_iterations, warm_start=photo_guidance_warm_start,
+                                           fit_exposure=fit_exposure)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     from tqdm.auto import tqdm
@@ -463,7 +471,8 @@ def capture(
     if variant == "unconditional":
         errors = torch.full((len(seed_list),), float("nan"))
     else:
-        errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance)
+        errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance,
+                               fit_exposure=fit_exposure)
     result = CaptureResult(
         replicates=replicates,
         seeds=seed_list,
@@ -480,6 +489,8 @@ def capture(
             "guidance_scale": float(guidance_scale),
             "photo_guidance": float(photo_guidance),
             "photo_guidance_iterations": guidance_iterations if photo_guidance else None,
+            "photo_guidance_warm_start": bool(photo_guidance_warm_start) if photo_guidance else None,
+            "fit_exposure": bool(fit_exposure),
             "schedule": dict(network.schedule),
         },
     )

@@ -8,6 +8,10 @@ from __future__ import annotations
 # of its photo-consistency step per sampler step.
 DEFAULT_PHOTO_GUIDANCE = 0.0
 DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 32
+# Whether each sampler step's guidance starts where the previous one ended, and whether the
+# photo's brightness is fitted (guidance and ranking) rather than taken as the assumed flash's.
+DEFAULT_PHOTO_GUIDANCE_WARM_START = False
+DEFAULT_FIT_EXPOSURE = False
 # Sampling time with photo guidance relative to plain sampling, by iterations per sampler step
 # (small models on this project's 2-core CPU; matview.photo_guidance, benchmarks/README.md).
 MEASURED_TIME_FACTORS = {0: 1.0, 8: 1.7, 32: 3.0}

@@ -285,6 +285,8 @@ class EvalSettings:
     optimise_smoothness: float = 0.02
     photo_guidance: float = 0.0
     photo_guidance_iterations: int | None = None  # None: matview.photo_guidance.DEFAULT_ITERATIONS
+    photo_guidance_warm_start: bool = False
+    fit_exposure: bool = False
     guidance_scale: float = 1.0
     dome_renderer: str = "auto"
     batch_size: int | None = None
@@ -373,7 +375,8 @@ def evaluate_material(
                      camera_distance=settings.camera_distance, batch_size=settings.batch_size, device=device,
                      resolution=settings.size, callback=keep_first_step, progress=False,
                      photo_guidance=settings.photo_guidance, guidance_scale=settings.guidance_scale,
-                     photo_guidance_iterations=settings.photo_guidance_iterations)
+                     photo_guidance_iterations=settings.photo_guidance_iterations,
+                     photo_guidance_warm_start=settings.photo_guidance_warm_start, fit_exposure=settings.fit_exposure)
     sampling_seconds = time.perf_counter() - started
     dome = DomeScorer(reference, num_lights=settings.dome_lights, gamma=settings.lpips_gamma, renderer=dome_renderer)
 
@@ -440,8 +443,11 @@ def _guidance_note(settings: dict[str, Any]) -> str:
 
         note = f"photo guidance {settings['photo_guidance']:g}"
         if "photo_guidance_iterations" in settings:  # reports before it was a setting ran 8
-            note += f" ({settings['photo_guidance_iterations'] or DEFAULT_ITERATIONS} iterations)"
+            note += f" ({settings['photo_guidance_iterations'] or DEFAULT_ITERATIONS} iterations"
+            note += ", warm start)" if settings.get("photo_guidance_warm_start") else ")"
         notes.append(note)
+    if settings.get("fit_exposure"):
+        notes.append("fitted exposure")
     if settings.get("guidance_scale", 1.0) != 1.0:
         notes.append(f"classifier-free guidance {settings['guidance_scale']:g}")
     return "".join(f", {note}" for note in notes)

@@ -39,13 +39,13 @@ from torch import Tensor
 
 from matview.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor  # noqa: F401
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_count
+from matview.ranking import SATURATED
 
 Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
 
 SIGMA_DATA = 0.5  # typical spread of model-space maps: where the proximity weight turns over
 # One home for the defaults, shared with the CLI and the explorer (importable without torch).
 DEFAULT_ITERATIONS = DEFAULT_PHOTO_GUIDANCE_ITERATIONS
-SATURATED = 0.99  # photo values at or above this (any channel) are taken as clipped
 
 
 def check_iterations(iterations: int) -> int:

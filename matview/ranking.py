@@ -25,6 +25,8 @@ from torch import Tensor
 from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_photo_count, normalize_photo
 
 DISPLAY_GAMMA = 2.2
+SATURATED = 0.99  # photo values at or above this (any channel) are taken as clipped
+EXPOSURE_RANGE = (0.25, 4.0)  # the flash photo's brightness over the assumed light's, when fitted
 
 
 def capture_lighting_renders(
@@ -33,12 +35,15 @@ def capture_lighting_renders(
     variant: str,
     *,
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
+    fit_exposure: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """(renders (N, 3, H, W), photo (3, H, W)): the replicates re-rendered under the capture
     lighting and the photo they should match, both linear and clipped to [0, 1].
 
     replicates: (N, 10, H, W) SVBRDF maps (not model space); photos: the capture's linear
-    (3, H, W) photos at the replicates' resolution.
+    (3, H, W) photos at the replicates' resolution. fit_exposure (colocated): scale each
+    render by the least-squares brightness factor to the photo (`fitted_exposures`), for
+    photos whose exposure is unknown; the other variants always fit their light's strength.
     """
     from matview.render import render_colocated
 
@@ -51,7 +56,10 @@ def capture_lighting_renders(
     if photo.shape != (3, *replicates.shape[2:]):
         raise ValueError(f"photo is {tuple(photo.shape)}, replicates are {tuple(replicates.shape)}; they need the same H, W")
     replicates = replicates.to(torch.float32)
-    if variant == "colocated":
+    if variant == "colocated" and fit_exposure:
+        renders = render_colocated(replicates, float(camera_distance), clip=False)
+        renders = (renders * fitted_exposures(renders, photo).view(-1, 1, 1, 1)).clamp(0.0, 1.0)
+    elif variant == "colocated":
         renders = render_colocated(replicates, float(camera_distance)).clamp(0.0, 1.0)
     elif variant == "flash-no-flash":
         ambient = normalize_photo(photos[1]).to(replicates.device)
@@ -64,6 +72,16 @@ def capture_lighting_renders(
         exposure = photo.mean() / albedo.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
         renders = (albedo * exposure).clamp(0.0, 1.0)
     return renders, photo
+
+
+def fitted_exposures(renders: Tensor, photo: Tensor) -> Tensor:
+    """(N,): per render (N, 3, H, W, linear, unclipped) the factor e minimising Σ(e·render −
+    photo)² over the photo's unsaturated pixels, within EXPOSURE_RANGE (1 where nothing fits)."""
+    unsaturated = (photo < SATURATED).all(dim=0).to(renders.dtype)[None, None]
+    numerator = (renders * photo[None] * unsaturated).sum(dim=(1, 2, 3))
+    denominator = (renders.square() * unsaturated).sum(dim=(1, 2, 3))
+    exposures = torch.where(denominator > 1e-12, numerator / denominator.clamp_min(1e-12), torch.ones_like(numerator))
+    return exposures.clamp(*EXPOSURE_RANGE)
 
 
 def display_mse(renders: Tensor, photo: Tensor) -> Tensor:
@@ -87,15 +105,18 @@ def render_errors(
     *,
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
     batch_size: int = 16,
+    fit_exposure: bool = False,
 ) -> Tensor:
     """LPIPS between the photo and each replicate under the capture lighting: (N,) float32.
 
     replicates: (N, 10, H, W) SVBRDF maps; photos: the capture's linear (3, H, W) photos
-    (H, W ≥ 31 for LPIPS); camera_distance: of the capture (colocated / flash-no-flash).
+    (H, W ≥ 31 for LPIPS); camera_distance: of the capture (colocated / flash-no-flash);
+    fit_exposure: compare each render at its fitted brightness (`capture_lighting_renders`).
     """
     from matview.lpips import lpips_distance
 
-    renders, photo = capture_lighting_renders(replicates, photos, variant, camera_distance=camera_distance)
+    renders, photo = capture_lighting_renders(replicates, photos, variant, camera_distance=camera_distance,
+                                              fit_exposure=fit_exposure)
     target = to_display(photo)
     errors = [lpips_distance(to_display(chunk), target.expand_as(chunk)) for chunk in renders.split(batch_size)]
     return torch.cat(errors).to(torch.float32).cpu()

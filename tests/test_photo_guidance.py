@@ -103,6 +103,17 @@ def test_capture_and_cli_pass_photo_guidance(tmp_path):
     code = main(["capture", str(path), "--model", str(model), "--resolution", str(SIZE), "--num-seeds", "1",
                  "--steps", "2", "--photo-guidance", "1", "--quiet", "--device", "cpu", "-o", str(tmp_path / "out")])
     assert code == 0 and (tmp_path / "out" / "seed-0000" / "diffuse.png").is_file()
+    # the exposure fit and the warm start reach the guidance and the ranking
+    fitted = capture(photo * 2.0, photo_guidance=1.0, photo_guidance_iterations=2, photo_guidance_warm_start=True,
+                     fit_exposure=True, **common)
+    assert fitted.settings["fit_exposure"] is True and fitted.settings["photo_guidance_warm_start"] is True
+    from matview.ranking import render_errors
+    assert torch.allclose(fitted.render_errors, render_errors(fitted.replicates, fitted.inputs, "colocated",
+                                                              fit_exposure=True))
+    code = main(["capture", str(path), "--model", str(model), "--resolution", str(SIZE), "--num-seeds", "1",
+                 "--steps", "2", "--photo-guidance", "1", "--photo-guidance-iterations", "2", "--fit-exposure",
+                 "--photo-guidance-warm-start", "--quiet", "--device", "cpu", "-o", str(tmp_path / "fitted")])
+    assert code == 0 and (tmp_path / "fitted" / "ranking.json").is_file()
 
 
 def test_warm_start_continues_the_previous_steps_optimisation():
@@ -142,3 +153,32 @@ def test_exposure_fit_recovers_a_known_photo_brightness(brightness):
     assert fitted.exposures.item() == pytest.approx(brightness, rel=0.03)
     diffuse_shift = lambda x0: abs(float(from_model_space(x0)[0, 0:3].mean() - truth[0:3].mean()))
     assert diffuse_shift(kept) < 0.005 < diffuse_shift(moved)
+
+
+@pytest.mark.parametrize("brightness", [0.5, 1.0, 2.5])
+def test_ranking_exposure_recovers_a_known_photo_brightness(brightness):
+    """The ranking's closed-form exposure: the least-squares factor over unsaturated pixels (a
+    2.5× photo clips at its highlight), so a right replicate in a too-bright photo ranks by shape."""
+    from matview.ranking import fitted_exposures
+
+    truth = smooth_material(4, SIZE)
+    render = render_colocated(truth[None], 2.414, clip=False)
+    photo = (brightness * render[0]).clamp(0, 1)
+    assert fitted_exposures(render, photo).item() == pytest.approx(brightness, rel=1e-3)
+    assert fitted_exposures(torch.zeros_like(render), photo).item() == 1.0     # nothing to fit
+
+
+def test_render_error_at_fitted_exposure_prefers_the_true_maps_in_a_bright_photo():
+    """A real photo 2× brighter than the assumed flash: plain render error prefers a replicate
+    with the brightness baked into its albedo; at the fitted exposure the true maps win."""
+    from matview.ranking import render_errors
+
+    truth = smooth_material(4, 64)
+    photo = (2.0 * render_colocated(truth[None], 2.414, clip=False)[0]).clamp(0, 1)
+    baked = truth.clone()
+    baked[0:3] = (2.0 * truth[0:3]).clamp(0, 1)
+    baked[3:6] = (2.0 * truth[3:6]).clamp(0, 1)
+    replicates = torch.stack([truth, baked])
+    plain = render_errors(replicates, [photo], "colocated")
+    fitted = render_errors(replicates, [photo], "colocated", fit_exposure=True)
+    assert plain[1] < plain[0] and fitted[0] < fitted[1]

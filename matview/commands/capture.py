@@ -16,7 +16,7 @@ from matview.commands.arguments import (
     output_folder,
     positive_distance,
 )
-from matview.defaults import DEFAULT_PHOTO_GUIDANCE
+from matview.defaults import DEFAULT_FIT_EXPOSURE, DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_WARM_START
 
 DESCRIPTION = """\
 Estimate SVBRDFs (diffuse, specular, roughness, normal maps) of a flat material from a photo
@@ -111,6 +111,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
                         help="Adam steps of the photo-consistency step per sampler step (default 32; "
                         "8 takes about 1.7x the plain sampling time and fits the photo less closely)")
+    parser.add_argument("--photo-guidance-warm-start", action=argparse.BooleanOptionalAction,
+                        default=DEFAULT_PHOTO_GUIDANCE_WARM_START,
+                        help="start each sampler step's photo-consistency iterations where the previous step's ended "
+                        "(default: %(default)s)")
+    parser.add_argument("--fit-exposure", action=argparse.BooleanOptionalAction, default=DEFAULT_FIT_EXPOSURE,
+                        help="treat the photo's brightness as unknown (real flash photos are 0.5-3x brighter than the "
+                        "assumed flash): photo guidance fits it per replicate and the ranking compares renders at their "
+                        "best brightness (default: %(default)s)")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
     parser.add_argument("--uncertainty", action="store_true",
@@ -171,4 +179,6 @@ def _capture(capture, args: argparse.Namespace, distance: float):
         precision=args.precision,
         photo_guidance=args.photo_guidance,
         photo_guidance_iterations=args.photo_guidance_iterations,
+        photo_guidance_warm_start=args.photo_guidance_warm_start,
+        fit_exposure=args.fit_exposure,
     )

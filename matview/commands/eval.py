@@ -74,6 +74,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(matview.photo_guidance; default 0: the model sampled as the paper does)")
     parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
                         help="Adam steps of that step per sampler step (default 32)")
+    parser.add_argument("--photo-guidance-warm-start", action="store_true",
+                        help="start each sampler step's photo-consistency iterations where the previous step's ended")
+    parser.add_argument("--fit-exposure", action="store_true",
+                        help="fit the photo's brightness: in photo guidance per replicate, and in the render-error "
+                             "ranking (each colocated render at its least-squares brightness)")
     parser.add_argument("--guidance-scale", type=number(-100, 100), default=1.0, metavar="S",
                         help="classifier-free guidance against the embedded unconditional backbone (default 1: off)")
     parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, help="replicates per sampler batch (default: all that fit)")
@@ -96,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
         optimise_smoothness=args.optimise_smoothness, dome_renderer=args.dome_renderer,
         batch_size=args.batch_size, device=args.device, photo_guidance=args.photo_guidance,
         guidance_scale=args.guidance_scale, photo_guidance_iterations=args.photo_guidance_iterations,
+        photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure,
     )
     envmap = None
     if args.envmap is not None:
