@@ -9,6 +9,7 @@ import sys
 SUBCOMMANDS = [
     "render",
     "capture",
+    "export",
     "lpips",
     "eval",
     "import_weights",

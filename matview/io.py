@@ -81,13 +81,19 @@ def max_image_pixels() -> int:
     return value
 
 
+# Read every file as data: OpenImageIO would otherwise multiply the colour of a PNG with an
+# alpha channel by it (and its writer divide by it), which corrupts packed maps.
+_DATA_CONFIG = oiio.ImageSpec()
+_DATA_CONFIG.attribute("oiio:UnassociatedAlpha", 1)
+
+
 def _open_image(path: Path):
     """(ImageInput, spec, depth) of an image file whose declared size is within the limit."""
     if not path.exists():
         raise MaterialError(f"{path}: no such file")
     if not path.is_file():
         raise MaterialError(f"{path}: not a file")
-    image_input = oiio.ImageInput.open(str(path))
+    image_input = oiio.ImageInput.open(str(path), _DATA_CONFIG)
     if image_input is None:
         raise MaterialError(f"{path}: cannot read as an image: not an image, an unsupported format or a truncated file ({_oiio_message(None)})")
     spec = image_input.spec()
@@ -191,6 +197,7 @@ def write_image(path: str | os.PathLike, hwc: np.ndarray | torch.Tensor, bits: D
     pixels = np.ascontiguousarray(_encode(array, depth))
     height, width, channels = pixels.shape
     spec = oiio.ImageSpec(width, height, channels, _OIIO_TYPE[depth])
+    spec.attribute("oiio:UnassociatedAlpha", 1)  # a 4th channel is data (e.g. smoothness), never premultiplied
     extension = path.suffix.lower()
     if extension == ".exr":
         spec.attribute("compression", "zip")

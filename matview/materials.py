@@ -17,6 +17,10 @@ Layouts `load_material` recognises (how each file's values are read):
   `matview.maps.metal_rough_to_diffuse_specular` (diffuse = base·(1 - m),
   specular = base·m + 0.04, clipped to [0, 1]). The normal convention comes from the name
   (gl/dx); a name without a hint is read as OpenGL.
+* **matview export presets** (`matview.export_presets`): a folder with `matview-material.json`,
+  the manifest naming each file's role and packing (ORM: roughness G, metallic B; Unity's
+  metallic-smoothness: metallic R, roughness 1 − A), the normal convention and the base colour
+  encoding (sRGB, or linear in EXR files). The manifest wins over the file names.
 * **INRIA 5-panel PNG** (Deschaintre et al. 2018), one image 5H wide: photo | normals |
   diffuse | roughness | specular. All four maps are stored linear (no gamma): Deschaintre's
   renderer uses the stored values directly and MatFusion's loader reads this set with
@@ -61,14 +65,20 @@ ROLE_WORDS = {
     "metallic": ("metallic", "metalness", "metal"),
     "roughness": ("roughness", "rough"),
     "normal": ("normal", "normals", "nor", "nrm", "normalgl", "normaldx", "norgl", "nordx"),
+    # packed maps, read when there is no separate roughness (metallic) map
+    "orm": ("orm", "arm", "occlusionroughnessmetallic"),  # R occlusion, G roughness, B metallic
+    "metallic_smoothness": ("metallicsmoothness",),  # Unity: R metallic, A smoothness = 1 - roughness
 }
 # Words naming other kinds of map: a file whose last map word is one of these plays no role,
 # so "rusty_metal_disp_2k" is a displacement map, not a metallic one.
 OTHER_MAP_WORDS = (
-    "disp", "displacement", "height", "bump", "ao", "ambientocclusion", "occlusion", "arm", "orm",
+    "disp", "displacement", "height", "bump", "ao", "ambientocclusion", "occlusion",
     "opacity", "alpha", "mask", "spec", "specular", "gloss", "glossiness", "emission", "emissive",
     "translucency", "transmission", "sss", "diffuse", "preview", "thumb", "thumbnail", "idmap", "cavity",
 )
+EXPORT_MANIFEST = "matview-material.json"  # written by matview.export_presets
+# Roles a manifest may list that loading uses (displacement and normal_dx are not needed).
+MANIFEST_ROLES = ("base", "roughness", "metallic", "normal", "orm", "metallic_smoothness")
 GL_HINTS = ("gl", "opengl", "normalgl", "norgl")
 DX_HINTS = ("dx", "directx", "normaldx", "nordx")
 
@@ -81,6 +91,7 @@ class MaterialLayout:
     kind: Literal["matfusion", "metal-rough", "inria", "strip"]
     files: dict[str, Path] = field(default_factory=dict)
     normal_convention: Literal["gl", "dx"] = "gl"
+    base_encoding: Literal["gamma", "srgb", "linear"] = "gamma"  # of 8/16-bit base colour files
 
 
 def _tokens(path: Path) -> list[str]:
@@ -141,6 +152,8 @@ def detect_layout(path: str | os.PathLike, normal_convention: NormalConvention =
         raise MaterialError(f"{path}: no such file or folder")
     if path.is_file():
         return _detect_single_image(path)
+    if (path / EXPORT_MANIFEST).is_file():
+        return _manifest_layout(path / EXPORT_MANIFEST)
 
     matfusion = _matfusion_files(path)
     if all(matfusion.values()):
@@ -153,12 +166,18 @@ def detect_layout(path: str | os.PathLike, normal_convention: NormalConvention =
         if role is not None:
             roles[role].append(candidate)
     if roles["base"]:
+        if not roles["roughness"] and (roles["orm"] or roles["metallic_smoothness"]):
+            roles["roughness"] = roles["orm"] or roles["metallic_smoothness"]  # a stand-in for the check below
         missing = [role for role in ("roughness", "normal") if not roles[role]]
         if missing:
             looked_for = "; ".join(f"{role}: names containing {'/'.join(ROLE_WORDS[role])}" for role in missing)
             raise MaterialError(f"{path}: metal-rough set without a {' or '.join(missing)} map (looked for {looked_for})")
         prefer = "gl" if normal_convention == "auto" else normal_convention  # GL first when both exist
         files = {role: _pick(role, found, prefer if role == "normal" else None) for role, found in roles.items() if found}
+        if files["roughness"] in (files.get("orm"), files.get("metallic_smoothness")):
+            del files["roughness"]
+        if "roughness" in files and "metallic" in files:  # separate maps: the packed ones are not needed
+            files.pop("orm", None), files.pop("metallic_smoothness", None)
         return MaterialLayout("metal-rough", files, _convention_hint(files["normal"]) or "gl")
 
     if any(matfusion.values()):
@@ -171,6 +190,29 @@ def detect_layout(path: str | os.PathLike, normal_convention: NormalConvention =
         f"({'/'.join(MATFUSION_PARTS)} with extension {'/'.join(MATFUSION_EXTENSIONS)}) and for "
         f"metal-rough sets (a base colour named {'/'.join(ROLE_WORDS['base'])}, plus roughness and normal maps)"
     )
+
+
+def _manifest_layout(manifest: Path) -> MaterialLayout:
+    """The layout a matview export manifest describes (`matview.export_presets`)."""
+    import json
+
+    try:
+        record = json.loads(manifest.read_text())
+        files = {role: manifest.parent / name for role, name in record["files"].items() if role in MANIFEST_ROLES}
+        convention, encoding = record["normal_convention"], record["base_color_encoding"]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        raise MaterialError(f"{manifest}: not a readable matview export manifest ({type(error).__name__}: {error})") from error
+    if convention not in ("gl", "dx") or encoding not in ("srgb", "linear", "gamma"):
+        raise MaterialError(f"{manifest}: normal_convention {convention!r} / base_color_encoding {encoding!r} "
+                            "must be gl|dx / srgb|linear|gamma")
+    has_roughness = "roughness" in files or "orm" in files or "metallic_smoothness" in files
+    if "base" not in files or "normal" not in files or not has_roughness:
+        raise MaterialError(f"{manifest}: lists {sorted(files)}; a material needs base, normal and roughness "
+                            "(a roughness, orm or metallic_smoothness file)")
+    missing = [path.name for path in files.values() if not path.is_file()]
+    if missing:
+        raise MaterialError(f"{manifest}: lists files that are not there: {', '.join(missing)}")
+    return MaterialLayout("metal-rough", files, convention, encoding)
 
 
 def _detect_single_image(path: Path) -> MaterialLayout:
@@ -244,10 +286,38 @@ def _load_metal_rough(layout: MaterialLayout, convention: str) -> SVBRDF:
         pixels, depth = read[role]
         return _decode(pixels, depth, as_role, layout.files[role], gamma_if_integer=True)
 
-    base = decode("base", "base").clamp(0, 1)
-    metallic = decode("metallic", "metallic").clamp(0, 1) if "metallic" in read else torch.zeros_like(base[:1])
-    diffuse, specular = metal_rough_to_diffuse_specular(base, metallic)
-    return _assemble(diffuse, specular, decode("roughness", "roughness"), decode("normal", "normals"), convention)
+    def channel(role: str, index: int) -> torch.Tensor:
+        pixels, _ = read[role]
+        if pixels.shape[2] <= index:
+            raise MaterialError(f"{layout.files[role]}: a packed {role} map needs {index + 1} channels, has {pixels.shape[2]}")
+        return torch.from_numpy(np.ascontiguousarray(pixels[None, :, :, index]))
+
+    if layout.base_encoding == "srgb" and not is_float_depth(read["base"][1]):
+        base = srgb_to_linear(torch.from_numpy(_channels(read["base"][0], 3, layout.files["base"], "base")))
+    else:
+        base = decode("base", "base").clamp(0, 1)
+    if "metallic" in read:
+        metallic = decode("metallic", "metallic")
+    elif "orm" in read:
+        metallic = channel("orm", 2)
+    elif "metallic_smoothness" in read:
+        metallic = channel("metallic_smoothness", 0)
+    else:
+        metallic = torch.zeros_like(base[:1])
+    if "roughness" in read:
+        roughness = decode("roughness", "roughness")
+    elif "orm" in read:
+        roughness = channel("orm", 1)
+    else:
+        roughness = 1.0 - channel("metallic_smoothness", 3)
+    diffuse, specular = metal_rough_to_diffuse_specular(base.clamp(0, 1), metallic.clamp(0, 1))
+    return _assemble(diffuse, specular, roughness, decode("normal", "normals"), convention)
+
+
+def srgb_to_linear(encoded: torch.Tensor) -> torch.Tensor:
+    """The inverse sRGB transfer function (IEC 61966-2-1) on values clamped to [0, 1]."""
+    c = encoded.clamp(0, 1)
+    return torch.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 def _load_panels(layout: MaterialLayout, convention: str) -> SVBRDF:

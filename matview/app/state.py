@@ -33,7 +33,9 @@ DISPLAY_MODES = ("relit", "environment", "diffuse", "specular", "roughness", "no
 DEFAULT_CAMERA_DISTANCE = 2.414
 DEFAULT_SESSION_FILE = "matview-session.sqlite"
 DEFAULT_EXPORT_FOLDER = "matview-exports"
-EXPORT_FORMATS = ("gltf", "materialx")
+# what a pick exports besides the MatFusion-layout maps: a glTF or MaterialX document beside them,
+# or a texture set of `matview.export_presets` in a subfolder named after the preset
+EXPORT_FORMATS = ("gltf", "materialx", "polyhaven", "ambientcg", "unreal", "unity", "blender")
 MAX_LOG_LINES = 200
 SETTINGS_FILE = "matview-explorer.json"
 UPLOAD_FOLDER = "matview-uploads"
@@ -795,8 +797,13 @@ class ExplorerState(HasTraits):
         save_material(svbrdf, folder)
         if self.export_format == "gltf":
             target = export.export_gltf(svbrdf, folder / "material.gltf")
-        else:
+        elif self.export_format == "materialx":
             target = export.export_materialx(svbrdf, folder / "material.mtlx")
+        else:
+            from matview.export_presets import export_preset
+
+            target = folder / self.export_format
+            export_preset(svbrdf, target, re.sub(r"[^A-Za-z0-9_-]+", "_", stem).strip("_") or "material", self.export_format)
         return {"folder": str(folder), "export": str(target or ""), "archive": str(_zip_folder(folder))}
 
     def card_labels(self) -> dict[int, str]:

@@ -133,7 +133,9 @@ class Explorer(widgets.VBox):
         self.resolution = styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
                                                          tooltip="replicate size; 0: the model's own", layout=narrow),
                                   "matview-resolution")
-        self.export_format = styled(widgets.Dropdown(options=[("glTF 2.0", "gltf"), ("MaterialX", "materialx")],
+        self.export_format = styled(widgets.Dropdown(options=[("glTF 2.0", "gltf"), ("MaterialX", "materialx"), ("Poly Haven", "polyhaven"),
+                                                               ("ambientCG", "ambientcg"), ("Unreal", "unreal"),
+                                                               ("Unity", "unity"), ("Blender", "blender")],
                                                       description="export", layout=narrow,
                                                       tooltip="what a pick exports besides the map images"),
                                     "matview-export-format")
