@@ -30,6 +30,7 @@ from matview.photo_guidance import DEFAULT_ITERATIONS, DEFAULT_PHOTO_GUIDANCE, c
 
 DEFAULT_MODELS = {variant: f"small-{variant}" for variant in PHOTO_ROLES}
 DEFAULT_RESOLUTION = 256
+MAX_WINDOWS_PER_CALL = 256  # tiled diffusion: windows (times replicates) per network call, memory permitting
 RANKING_FILE = "ranking.json"
 # Variants whose models train on white-point-normalised photos (see matview.diffusion.conditions).
 EXPOSURE_NORMALIZED_VARIANTS = ("natural", "flash-no-flash")
@@ -186,6 +187,25 @@ def _check_resolution(model: Any, resolution: int) -> None:
             f"resolution must be an integer in {MIN_RESOLUTION}..{MAX_RESOLUTION} and a multiple of {multiple} "
             f"for this network, got {resolution!r}"
         )
+
+
+def default_tile(model: Any) -> int:
+    """Window of tiled diffusion for `model`: twice its own size (`default_resolution`)."""
+    return 2 * default_resolution(model)
+
+
+def denoiser_overlap(window: int, overlap: int | None) -> int:
+    return window // 4 if overlap is None else int(overlap)
+
+
+def _tile_window(model: Any, resolution: int, tile: int | None) -> int:
+    """The window tiled diffusion uses at `resolution` (0: untiled)."""
+    if tile is None:
+        tile = default_tile(model)
+        return tile if resolution > tile else 0
+    if isinstance(tile, bool) or not isinstance(tile, int) or tile < 0:
+        raise ValueError(f"tile must be a window size in pixels (0: untiled), got {tile!r}")
+    return tile if 0 < tile < resolution else 0
 
 
 def _check_seeds(seeds: Sequence[int] | None, num_seeds: int) -> list[int]:
@@ -359,6 +379,8 @@ def capture(
     photo_guidance_iterations: int | None = None,
     photo_guidance_warm_start: bool = DEFAULT_PHOTO_GUIDANCE_WARM_START,
     fit_exposure: bool = DEFAULT_FIT_EXPOSURE,
+    tile: int | None = None,
+    tile_overlap: int | None = None,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -391,6 +413,10 @@ def capture(
     photo_guidance_iterations: Adam steps of that step per sampler step (default 32; fewer is
         faster and fits the photo less closely).
     photo_guidance_warm_start: start each step's iterations where the previous step's ended.
+    tile: window size of tiled diffusion (`matview.diffusion.tiled`): replicates larger than it
+        are denoised in overlapping windows blended at every step. None: windows of
+        `default_tile(model)` (twice the model's own size) once the resolution exceeds that;
+        0: never tile. tile_overlap: pixels neighbouring windows share (default tile/4).
     fit_exposure: the photo's brightness over the assumed flash is unknown (real flash photos
         are 0.5–3× brighter): photo guidance fits a factor per replicate, and the ranking
         compares each colocated render at its least-squares brightness (`matview.ranking`).
@@ -432,8 +458,11 @@ def capture(
     condition = build_condition(variant, inputs, camera_distance=camera_distance,
                                 normalize_exposure=variant in EXPOSURE_NORMALIZED_VARIANTS)
     cond = None if condition is None else condition[None].to(device)
+    window = _tile_window(network, resolution, tile)
+    if window:
+        _check_resolution(network, window)
     if batch_size is None:
-        batch_size = auto_batch_size(network, resolution, len(seed_list), device)
+        batch_size = auto_batch_size(network, window or resolution, len(seed_list), device)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     denoiser = VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule)
@@ -441,6 +470,11 @@ def capture(
         backbone = _resolve_null_model(null_model).to(device)
         null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
+    if window:
+        from matview.diffusion.tiled import TiledDenoiser
+
+        windows_per_call = max(1, auto_batch_size(network, window, MAX_WINDOWS_PER_CALL, device) // batch_size)
+        denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call)
     if photo_guidance:
         from matview.photo_guidance import PhotoConsistentDenoiser
 
@@ -491,6 +525,8 @@ def capture(
             "photo_guidance_iterations": guidance_iterations if photo_guidance else None,
             "photo_guidance_warm_start": bool(photo_guidance_warm_start) if photo_guidance else None,
             "fit_exposure": bool(fit_exposure),
+            "tile": window or None,
+            "tile_overlap": (denoiser_overlap(window, tile_overlap) if window else None),
             "schedule": dict(network.schedule),
         },
     )

@@ -92,6 +92,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--resolution", type=integer(1, MAX_RESOLUTION), default=None, metavar="S",
                         help="replicate size in pixels (default: the model's own, recorded at export; "
                         "the embedded models: 128)")
+    parser.add_argument("--tile", type=integer(0, MAX_RESOLUTION), default=None, metavar="W",
+                        help="tiled diffusion: denoise replicates larger than W in overlapping W x W windows, "
+                        "each with its part of the photo's geometry (default: twice the model's own size, so "
+                        "the embedded models tile above 256; 0: never)")
+    parser.add_argument("--tile-overlap", type=integer(0, MAX_RESOLUTION), default=None, metavar="P",
+                        help="pixels neighbouring windows share (default: W/4)")
     parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
     parser.add_argument("--device", type=device, default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
@@ -181,4 +187,6 @@ def _capture(capture, args: argparse.Namespace, distance: float):
         photo_guidance_iterations=args.photo_guidance_iterations,
         photo_guidance_warm_start=args.photo_guidance_warm_start,
         fit_exposure=args.fit_exposure,
+        tile=args.tile,
+        tile_overlap=args.tile_overlap,
     )
