@@ -19,8 +19,15 @@ if ! ls "$run"/checkpoint-*.safetensors >/dev/null 2>&1 && [ -d "matview/models/
   echo "train-v2: $run has no checkpoint; starting from the embedded v2-$variant weights"
 fi
 export OMP_NUM_THREADS=1
+# With autogroup scheduling (Linux's default for desktops and many servers) nice only ranks
+# processes within one session: the run gets a session of its own whose autogroup is niced
+# to 19, else it takes half the CPU from whatever else the machine runs (measured: 40 % per
+# process at nice 19 against 7 % for a nice-10 eval in another session).
+low_priority() {
+  setsid -w bash -c 'echo 19 > /proc/self/autogroup 2>/dev/null; exec nice -n 19 "$@"' low_priority "$@"
+}
 status=0
-nice -n 19 timeout --foreground -s TERM "$box" \
+low_priority timeout --foreground -s TERM "$box" \
   .venv/bin/torchrun --nproc-per-node 2 -m training.train "$config" --run-dir "$run" --no-progress "${init[@]}" || status=$?
 # 124: the time box ended the run (it checkpointed its last step); anything else is a failure
 if [ "$status" -ne 0 ] && [ "$status" -ne 124 ]; then
