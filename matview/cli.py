@@ -9,6 +9,7 @@ import sys
 SUBCOMMANDS = [
     "render",
     "capture",
+    "capture_batch",
     "export",
     "lpips",
     "eval",

@@ -56,11 +56,6 @@ def _seed_list(text: str) -> list[int]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from matview.capture import PRECISIONS
-    from matview.models import MAX_RESOLUTION
-    from matview.diffusion.samplers import SAMPLERS
-    from matview.materials import SAVE_FORMATS
-
     parser = subparsers.add_parser(
         "capture",
         help="photo(s) of a flat material in, ranked replicate SVBRDFs out",
@@ -71,6 +66,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the photo (flash-no-flash: the flash photo, then the no-flash photo)")
     parser.add_argument("-o", "--out", type=output_folder, required=True, metavar="OUT",
                         help="output folder for seed-NNNN/ replicate folders and ranking.json")
+    add_capture_options(parser)
+    parser.add_argument("--uncertainty", action="store_true",
+                        help="also write OUT/uncertainty/{diffuse,specular,roughness,normals}.png|exr: the per-pixel "
+                        "spread across the replicates (std; normals: mean angle in degrees), see matview.uncertainty")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
+    parser.set_defaults(run=run)
+
+
+def add_capture_options(parser: argparse.ArgumentParser) -> None:
+    """The sampling, geometry, guidance and output options `capture` and `capture-batch` share."""
+    from matview.capture import PRECISIONS
+    from matview.diffusion.samplers import SAMPLERS
+    from matview.materials import SAVE_FORMATS
+    from matview.models import MAX_RESOLUTION
+
     parser.add_argument("--variant", default="colocated", choices=["colocated", "natural", "flash-no-flash"],
                         help="how the photo was lit (default: colocated, i.e. a flash next to the lens)")
     seeds = parser.add_mutually_exclusive_group()
@@ -127,22 +137,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "best brightness (default: %(default)s)")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
-    parser.add_argument("--uncertainty", action="store_true",
-                        help="also write OUT/uncertainty/{diffuse,specular,roughness,normals}.png|exr: the per-pixel "
-                        "spread across the replicates (std; normals: mean angle in degrees), see matview.uncertainty")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
-    parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from matview.capture import capture, seed_folder_name
-    from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE
-    from matview.render import fov_to_distance
 
-    if args.fov is not None:
-        distance = fov_to_distance(args.fov)
-    else:
-        distance = args.camera_distance if args.camera_distance is not None else DEFAULT_CAMERA_DISTANCE
+    distance = camera_distance_of(args)
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         result = _capture(capture, args, distance)
@@ -164,29 +164,28 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     print(f"matview capture: warning: {message}", file=sys.stderr, flush=True)
 
 
-def _capture(capture, args: argparse.Namespace, distance: float):
-    return capture(
-        args.photos,
-        variant=args.variant,
-        seeds=args.seeds,
-        num_seeds=args.num_seeds,
-        steps=args.steps,
-        sampler=args.sampler,
-        model=args.model,
-        camera_distance=distance,
-        batch_size=args.batch_size,
-        device=args.device,
-        resolution=args.resolution,
-        progress=not args.quiet,
-        out=args.out,
-        format=args.format,
-        guidance_scale=args.guidance_scale,
-        null_model=args.null_model,
-        precision=args.precision,
-        photo_guidance=args.photo_guidance,
+def camera_distance_of(args: argparse.Namespace) -> float:
+    """--camera-distance, or the distance of --fov, or the default."""
+    from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE
+    from matview.render import fov_to_distance
+
+    if args.fov is not None:
+        return fov_to_distance(args.fov)
+    return args.camera_distance if args.camera_distance is not None else DEFAULT_CAMERA_DISTANCE
+
+
+def capture_arguments(args: argparse.Namespace, distance: float) -> dict:
+    """`matview.capture.capture` keyword arguments of the shared options (no photos, out, progress)."""
+    return dict(
+        variant=args.variant, seeds=args.seeds, num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler,
+        model=args.model, camera_distance=distance, batch_size=args.batch_size, device=args.device,
+        resolution=args.resolution, format=args.format, guidance_scale=args.guidance_scale, null_model=args.null_model,
+        precision=args.precision, photo_guidance=args.photo_guidance,
         photo_guidance_iterations=args.photo_guidance_iterations,
-        photo_guidance_warm_start=args.photo_guidance_warm_start,
-        fit_exposure=args.fit_exposure,
-        tile=args.tile,
+        photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure, tile=args.tile,
         tile_overlap=args.tile_overlap,
     )
+
+
+def _capture(capture, args: argparse.Namespace, distance: float):
+    return capture(args.photos, progress=not args.quiet, out=args.out, **capture_arguments(args, distance))
