@@ -164,6 +164,12 @@ def _configs() -> list[TrainingConfig]:
             f"{small_backbone} backbone; embedded as small-{variant}", **_SMALL))
     for variant in ("colocated", "natural", "flash-no-flash"):
         out.append(TrainingConfig(
+            name=f"{variant}-small-128", variant=variant, init_from=f"small-{variant}", data=_v2_data(variant),
+            max_steps=200_000, description=f"the embedded small-{variant} continued at 128² (the capture "
+            f"size) on the v2 data: procedural + pypbr + CC0 + photo albedos; embedded as small-{variant}",
+            **dict(_SMALL, lr=1e-4, warmup_steps=50)))
+    for variant in ("colocated", "natural", "flash-no-flash"):
+        out.append(TrainingConfig(
             name=f"{variant}-v2", variant=variant, data=_v2_data(variant), max_steps=200_000,
             description=f"{variant} model v2 (space-to-depth stem) from scratch at 128² on a CPU, "
             f"procedural + pypbr + CC0 + photo albedos; embedded as v2-{variant}", **_V2))
