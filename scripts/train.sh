@@ -22,12 +22,11 @@ if [[ "$config" == *-v2 ]]; then
 fi
 export OMP_NUM_THREADS=1
 # With autogroup scheduling (Linux's default for desktops and many servers) nice only ranks
-# processes within one session: the run gets a session of its own whose autogroup is niced
-# to 19, else it takes half the CPU from whatever else the machine runs (measured: 40 % per
-# process at nice 19 against 7 % for a nice-10 eval in another session).
-low_priority() {
-  setsid -w bash -c 'echo 19 > /proc/self/autogroup 2>/dev/null; exec nice -n 19 "$@"' low_priority "$@"
-}
+# processes within one session, and torchrun starts each worker in a session of its own: the
+# workers give their autogroup their niceness (training.distributed.share_niceness_with_autogroup),
+# else they take half the CPU from whatever else the machine runs (measured: 40 % per process
+# at nice 19 against 7 % for a nice-10 eval in another session).
+low_priority() { nice -n 19 "$@"; }
 status=0
 low_priority timeout --foreground -s TERM "$box" \
   .venv/bin/torchrun --nproc-per-node 2 -m training.train "$config" --run-dir "$run" --no-progress "${init[@]}" || status=$?

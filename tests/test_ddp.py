@@ -105,3 +105,23 @@ def test_sigterm_to_torchrun_checkpoints_the_last_step(tmp_path):
     saved = checkpoint.latest_checkpoint(run_dir)
     assert saved is not None, output[-3000:]
     assert checkpoint.load_checkpoint(saved)["step"] == logged >= 3, output[-3000:]
+
+
+def test_a_niced_process_gives_its_autogroup_its_niceness(tmp_path):
+    """torchrun starts each worker in a session (autogroup) of its own, where plain nice
+    no longer ranks it below other sessions' jobs: a niced worker shares its niceness."""
+    autogroup = tmp_path / "autogroup"
+    script = ("from training.distributed import share_niceness_with_autogroup as share; "
+              f"print(share({str(autogroup)!r}))")
+
+    def run(*prefix: str) -> str:
+        autogroup.write_text("untouched")
+        done = subprocess.run([*prefix, sys.executable, "-c", script], capture_output=True, text=True,
+                              cwd=REPO, check=True)
+        return done.stdout.strip()
+
+    assert run("nice", "-n", "7") == "True"
+    assert autogroup.read_text() == str(min(19, os.nice(0) + 7))
+    if os.nice(0) == 0:
+        assert run() == "False"
+        assert autogroup.read_text() == "untouched"

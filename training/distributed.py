@@ -31,6 +31,23 @@ class Processes:
         return self.world_size > 1
 
 
+def share_niceness_with_autogroup(autogroup: str = "/proc/self/autogroup") -> bool:
+    """Give this process's scheduling autogroup its own nice value; True when it changed.
+
+    Under autogroup scheduling (Linux's default on many machines) nice only ranks processes
+    within one session, and torchrun starts every worker in a session of its own: a run
+    started with `nice -n 19` would otherwise take as much CPU as any foreground job."""
+    niceness = os.nice(0)
+    if niceness <= 0:
+        return False
+    try:
+        with open(autogroup, "w") as file:
+            file.write(str(niceness))
+    except OSError:  # no autogroup scheduling here, or not allowed: plain nice still applies
+        return False
+    return True
+
+
 def start(device: str = "auto") -> Processes:
     """Join torchrun's process group if there is one; pick this process's device.
 
@@ -43,6 +60,7 @@ def start(device: str = "auto") -> Processes:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} asked for, but torch sees no CUDA GPU")
+    share_niceness_with_autogroup()
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
