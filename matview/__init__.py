@@ -2,11 +2,11 @@
 
 The packages follow the data flow, each importing only the ones before it:
 
-    core/       variants, geometry, maps, io, materials, export, demo (torch-light floor)
+    core/       variants, geometry, maps, io, materials, export, export_presets, demo (torch-light floor)
     render/     the torch GGX (`matview.render`), envlight, gl/ (moderngl)
-    diffusion/  network, schedule, denoiser, samplers, models/ (checkpoints), weights_import
-    capture/    conditions, lpips, ranking, photo_guidance, baselines, uncertainty, and the
-                pipeline itself (`matview.capture.capture`)
+    diffusion/  network, schedule, denoiser, samplers, tiled, models/ (checkpoints), weights_import
+    capture/    conditions, lpips, ranking, photo_guidance, baselines, uncertainty, the
+                pipeline itself (`matview.capture.capture`) and batch (many photos)
     evaluation/ evaluate (the paper's metrics), figures
     app/        the explorer (state, view, ...), session (the picks database), plots
     cli/        the `matview` command, one module per subcommand
@@ -33,6 +33,7 @@ _MOVED = {
     "matview.materials": "matview.core.materials",
     "matview.defaults": "matview.core.defaults",
     "matview.export": "matview.core.export",
+    "matview.export_presets": "matview.core.export_presets",
     "matview.demo": "matview.core.demo",
     "matview.envlight": "matview.render.envlight",
     "matview.gl": "matview.render.gl",
@@ -44,6 +45,7 @@ _MOVED = {
     "matview.photo_guidance": "matview.capture.photo_guidance",
     "matview.baselines": "matview.capture.baselines",
     "matview.uncertainty": "matview.capture.uncertainty",
+    "matview.batch": "matview.capture.batch",
     "matview.evaluate": "matview.evaluation.evaluate",
     "matview.figures": "matview.evaluation.figures",
     "matview.session": "matview.app.session",

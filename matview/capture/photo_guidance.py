@@ -35,7 +35,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
-from matview.capture.ranking import capture_lighting_renders, display_mse
+from matview.capture.ranking import SATURATED, capture_lighting_renders, display_mse
 from matview.core import variants
 from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor  # noqa: F401
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
@@ -47,7 +47,6 @@ Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
 SIGMA_DATA = 0.5  # typical spread of model-space maps: where the proximity weight turns over
 # One home for the defaults, shared with the CLI and the explorer (importable without torch).
 DEFAULT_ITERATIONS = DEFAULT_PHOTO_GUIDANCE_ITERATIONS
-SATURATED = 0.99  # photo values at or above this (any channel) are taken as clipped
 
 
 def check_iterations(iterations: int) -> int:

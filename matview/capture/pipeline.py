@@ -34,6 +34,7 @@ from matview.capture.photo_guidance import (
 from matview.capture.ranking import ranks as rank_errors
 from matview.capture.ranking import render_errors
 from matview.core import variants
+from matview.core.defaults import DEFAULT_FIT_EXPOSURE, DEFAULT_PHOTO_GUIDANCE_WARM_START
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.io import MaterialError, atomic_path, check_writable, load_photo, remove_stale_temporaries, write_text_atomic
 from matview.core.maps import center_crop_square, from_model_space, resize
@@ -45,9 +46,11 @@ from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_re
 from matview.diffusion.network import keep_large_allocations
 from matview.diffusion.samplers import SeedNoise, get_sampler
 from matview.diffusion.schedule import sampler_sigmas
+from matview.diffusion.tiled import TiledDenoiser
 
 DEFAULT_MODELS = {name: f"small-{name}" for name in variants.NAMES}
 DEFAULT_RESOLUTION = 256
+MAX_WINDOWS_PER_CALL = 256  # tiled diffusion: windows (times replicates) per network call, memory permitting
 RANKING_FILE = "ranking.json"
 
 PhotoInput = str | os.PathLike | Tensor
@@ -198,6 +201,25 @@ def _check_resolution(model: Any, resolution: int) -> None:
             f"resolution must be an integer in {MIN_RESOLUTION}..{MAX_RESOLUTION} and a multiple of {multiple} "
             f"for this network, got {resolution!r}"
         )
+
+
+def default_tile(model: Any) -> int:
+    """Window of tiled diffusion for `model`: twice its own size (`default_resolution`)."""
+    return 2 * default_resolution(model)
+
+
+def denoiser_overlap(window: int, overlap: int | None) -> int:
+    return window // 4 if overlap is None else int(overlap)
+
+
+def _tile_window(model: Any, resolution: int, tile: int | None) -> int:
+    """The window tiled diffusion uses at `resolution` (0: untiled)."""
+    if tile is None:
+        tile = default_tile(model)
+        return tile if resolution > tile else 0
+    if isinstance(tile, bool) or not isinstance(tile, int) or tile < 0:
+        raise ValueError(f"tile must be a window size in pixels (0: untiled), got {tile!r}")
+    return tile if 0 < tile < resolution else 0
 
 
 def _check_seeds(seeds: Sequence[int] | None, num_seeds: int) -> list[int]:
@@ -361,6 +383,10 @@ def capture(
     precision: str = "auto",
     photo_guidance: float = DEFAULT_PHOTO_GUIDANCE,
     photo_guidance_iterations: int | None = None,
+    photo_guidance_warm_start: bool = DEFAULT_PHOTO_GUIDANCE_WARM_START,
+    fit_exposure: bool = DEFAULT_FIT_EXPOSURE,
+    tile: int | None = None,
+    tile_overlap: int | None = None,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -392,6 +418,14 @@ def capture(
         (`matview.capture.photo_guidance`); 0 samples the model as the paper does.
     photo_guidance_iterations: Adam steps of that step per sampler step (default 32; fewer is
         faster and fits the photo less closely).
+    photo_guidance_warm_start: start each step's iterations where the previous step's ended.
+    tile: window size of tiled diffusion (`matview.diffusion.tiled`): replicates larger than it
+        are denoised in overlapping windows blended at every step. None: windows of
+        `default_tile(model)` (twice the model's own size) once the resolution exceeds that;
+        0: never tile. tile_overlap: pixels neighbouring windows share (default tile/4).
+    fit_exposure: the photo's brightness over the assumed flash is unknown (real flash photos
+        are 0.5–3× brighter): photo guidance fits a factor per replicate, and the ranking
+        compares each colocated render at its least-squares brightness (`matview.capture.ranking`).
     """
     variant = variants.get(variant)
     photo_list = _as_photo_list(photos)
@@ -422,8 +456,11 @@ def capture(
     condition = build_condition(variant, inputs, camera_distance=camera_distance,
                                 normalize_exposure=variant.normalizes_exposure)
     cond = None if condition is None else condition[None].to(device)
+    window = _tile_window(network, resolution, tile)
+    if window:
+        _check_resolution(network, window)
     if batch_size is None:
-        batch_size = auto_batch_size(network, resolution, len(seed_list), device)
+        batch_size = auto_batch_size(network, window or resolution, len(seed_list), device)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     denoiser = VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule)
@@ -431,10 +468,14 @@ def capture(
         backbone = _resolve_null_model(null_model).to(device)
         null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
+    if window:
+        windows_per_call = max(1, auto_batch_size(network, window, MAX_WINDOWS_PER_CALL, device) // batch_size)
+        denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call)
     if photo_guidance:
         denoiser = PhotoConsistentDenoiser(denoiser, [photo.to(device) for photo in inputs], variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
-                                           iterations=guidance_iterations)
+                                           iterations=guidance_iterations, warm_start=photo_guidance_warm_start,
+                                           fit_exposure=fit_exposure)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)
@@ -456,7 +497,8 @@ def capture(
     if not variant.conditional:
         errors = torch.full((len(seed_list),), float("nan"))
     else:
-        errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance)
+        errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance,
+                               fit_exposure=fit_exposure)
     result = CaptureResult(
         replicates=replicates,
         seeds=seed_list,
@@ -473,6 +515,10 @@ def capture(
             "guidance_scale": float(guidance_scale),
             "photo_guidance": float(photo_guidance),
             "photo_guidance_iterations": guidance_iterations if photo_guidance else None,
+            "photo_guidance_warm_start": bool(photo_guidance_warm_start) if photo_guidance else None,
+            "fit_exposure": bool(fit_exposure),
+            "tile": window or None,
+            "tile_overlap": (denoiser_overlap(window, tile_overlap) if window else None),
             "schedule": dict(network.schedule),
         },
     )

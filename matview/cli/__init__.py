@@ -9,6 +9,8 @@ import sys
 SUBCOMMANDS = [
     "render",
     "capture",
+    "capture_batch",
+    "export",
     "lpips",
     "eval",
     "import_weights",

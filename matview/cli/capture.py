@@ -17,8 +17,8 @@ from matview.cli.arguments import (
     positive_distance,
 )
 from matview.core import variants
+from matview.core.defaults import DEFAULT_FIT_EXPOSURE, DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_WARM_START
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, fov_to_distance
-from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE
 
 DESCRIPTION = """\
 Estimate SVBRDFs (diffuse, specular, roughness, normal maps) of a flat material from a photo
@@ -58,11 +58,6 @@ def _seed_list(text: str) -> list[int]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from matview.capture import PRECISIONS
-    from matview.diffusion.models import MAX_RESOLUTION
-    from matview.diffusion.samplers import SAMPLERS
-    from matview.core.materials import SAVE_FORMATS
-
     parser = subparsers.add_parser(
         "capture",
         help="photo(s) of a flat material in, ranked replicate SVBRDFs out",
@@ -73,6 +68,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the photo (flash-no-flash: the flash photo, then the no-flash photo)")
     parser.add_argument("-o", "--out", type=output_folder, required=True, metavar="OUT",
                         help="output folder for seed-NNNN/ replicate folders and ranking.json")
+    add_capture_options(parser)
+    parser.add_argument("--uncertainty", action="store_true",
+                        help="also write OUT/uncertainty/{diffuse,specular,roughness,normals}.png|exr: the per-pixel "
+                        "spread across the replicates (std; normals: mean angle in degrees), see matview.capture.uncertainty")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
+    parser.set_defaults(run=run)
+
+
+def add_capture_options(parser: argparse.ArgumentParser) -> None:
+    """The sampling, geometry, guidance and output options `capture` and `capture-batch` share."""
+    from matview.capture import PRECISIONS
+    from matview.diffusion.samplers import SAMPLERS
+    from matview.core.materials import SAVE_FORMATS
+    from matview.diffusion.models import MAX_RESOLUTION
+
     parser.add_argument("--variant", default=variants.COLOCATED.name, choices=variants.CONDITIONAL_NAMES,
                         help="how the photo was lit (default: colocated, i.e. a flash next to the lens)")
     seeds = parser.add_mutually_exclusive_group()
@@ -94,6 +104,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--resolution", type=integer(1, MAX_RESOLUTION), default=None, metavar="S",
                         help="replicate size in pixels (default: the model's own, recorded at export; "
                         "the embedded models: 128)")
+    parser.add_argument("--tile", type=integer(0, MAX_RESOLUTION), default=None, metavar="W",
+                        help="tiled diffusion: denoise replicates larger than W in overlapping W x W windows, "
+                        "each with its part of the photo's geometry (default: twice the model's own size, so "
+                        "the embedded models tile above 256; 0: never)")
+    parser.add_argument("--tile-overlap", type=integer(0, MAX_RESOLUTION), default=None, metavar="P",
+                        help="pixels neighbouring windows share (default: W/4)")
     parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
     parser.add_argument("--device", type=device, default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
@@ -113,22 +129,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
                         help="Adam steps of the photo-consistency step per sampler step (default 32; "
                         "8 takes about 1.7x the plain sampling time and fits the photo less closely)")
+    parser.add_argument("--photo-guidance-warm-start", action=argparse.BooleanOptionalAction,
+                        default=DEFAULT_PHOTO_GUIDANCE_WARM_START,
+                        help="start each sampler step's photo-consistency iterations where the previous step's ended "
+                        "(default: %(default)s)")
+    parser.add_argument("--fit-exposure", action=argparse.BooleanOptionalAction, default=DEFAULT_FIT_EXPOSURE,
+                        help="treat the photo's brightness as unknown (real flash photos are 0.5-3x brighter than the "
+                        "assumed flash): photo guidance fits it per replicate and the ranking compares renders at their "
+                        "best brightness (default: %(default)s)")
     parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
                         help="map file format (default: png, 8-bit)")
-    parser.add_argument("--uncertainty", action="store_true",
-                        help="also write OUT/uncertainty/{diffuse,specular,roughness,normals}.png|exr: the per-pixel "
-                        "spread across the replicates (std; normals: mean angle in degrees), see matview.capture.uncertainty")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar or ranking table")
-    parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from matview.capture import capture, seed_folder_name
 
-    if args.fov is not None:
-        distance = fov_to_distance(args.fov)
-    else:
-        distance = args.camera_distance if args.camera_distance is not None else DEFAULT_CAMERA_DISTANCE
+    distance = camera_distance_of(args)
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         result = _capture(capture, args, distance)
@@ -150,25 +166,25 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     print(f"matview capture: warning: {message}", file=sys.stderr, flush=True)
 
 
-def _capture(capture, args: argparse.Namespace, distance: float):
-    return capture(
-        args.photos,
-        variant=variants.get(args.variant),
-        seeds=args.seeds,
-        num_seeds=args.num_seeds,
-        steps=args.steps,
-        sampler=args.sampler,
-        model=args.model,
-        camera_distance=distance,
-        batch_size=args.batch_size,
-        device=args.device,
-        resolution=args.resolution,
-        progress=not args.quiet,
-        out=args.out,
-        format=args.format,
-        guidance_scale=args.guidance_scale,
-        null_model=args.null_model,
-        precision=args.precision,
-        photo_guidance=args.photo_guidance,
+def camera_distance_of(args: argparse.Namespace) -> float:
+    """--camera-distance, or the distance of --fov, or the default."""
+    if args.fov is not None:
+        return fov_to_distance(args.fov)
+    return args.camera_distance if args.camera_distance is not None else DEFAULT_CAMERA_DISTANCE
+
+
+def capture_arguments(args: argparse.Namespace, distance: float) -> dict:
+    """`matview.capture.capture` keyword arguments of the shared options (no photos, out, progress)."""
+    return dict(
+        variant=variants.get(args.variant), seeds=args.seeds, num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler,
+        model=args.model, camera_distance=distance, batch_size=args.batch_size, device=args.device,
+        resolution=args.resolution, format=args.format, guidance_scale=args.guidance_scale, null_model=args.null_model,
+        precision=args.precision, photo_guidance=args.photo_guidance,
         photo_guidance_iterations=args.photo_guidance_iterations,
+        photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure, tile=args.tile,
+        tile_overlap=args.tile_overlap,
     )
+
+
+def _capture(capture, args: argparse.Namespace, distance: float):
+    return capture(args.photos, progress=not args.quiet, out=args.out, **capture_arguments(args, distance))
