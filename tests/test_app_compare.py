@@ -66,7 +66,9 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         assert state.wipe == pytest.approx(0.25) and "roughness" in app.compare.readout.value
         state.compare_mode = "difference"
         assert png(app.compare.main_image.value).shape == (8, 8, 3)
-        app._key({"type": "keydown", "key": "ArrowRight"})            # the large view follows the focus
+        app.shortcuts._handle_custom_msg({"type": "keydown", "key": "x"}, [])   # not a shortcut: ignored
+        assert state.compare_seed == seed
+        app.shortcuts._handle_custom_msg({"type": "keydown", "key": "ArrowRight"}, [])  # as the browser sends it
         assert state.compare_seed == state.focus and state.focus != seed
         app._key({"type": "keydown", "key": "Escape"})
         assert state.compare_seed is None and app.compare.box.layout.display == "none"
@@ -74,6 +76,9 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         row._pointer({"type": "dblclick", "relativeX": 8 * 2 + 1, "relativeY": 3, "boundingRectWidth": 8 * 3,
                       "boundingRectHeight": 8}, app._pointer)
         assert state.compare_seed == row.seeds[2]
+        row._pointer({"type": "mousedown", "buttons": 1, "relativeX": 8 + 1, "relativeY": 3, "boundingRectWidth": 8 * 3,
+                      "boundingRectHeight": 8}, app._pointer)                # a click focuses the card
+        assert state.focus == row.seeds[1]
         app._key({"type": "keydown", "key": "Escape"})
         app._key({"type": "keydown", "key": "p"})
         assert state.selection == state.focus

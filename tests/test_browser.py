@@ -217,6 +217,31 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             page.locator(".matview-sort button", has_text="by seed").click()
             page.locator(".matview-sort button", has_text="by rank").click()
 
+            def focused_seed() -> str:
+                return next(c for c in page.locator(".matview-card.matview-focused").get_attribute("class").split()
+                            if c.startswith("matview-seed-"))
+
+            strip = page.locator(".matview-card-image").first           # keyboard: a click on a card, then keys
+            strip.click(position={"x": 5, "y": 5})
+            wait_until(lambda: page.locator(".matview-card.matview-focused").count() == 1, 20, "the card's focus")
+            first = focused_seed()
+            page.keyboard.press("ArrowRight")
+            wait_until(lambda: focused_seed() != first, 20, "ArrowRight to focus the next card")
+            second = focused_seed()
+            photo_field = page.locator(".matview-photo input")          # typing over the cards stays typing
+            photo = photo_field.input_value()
+            photo_field.click()
+            strip.hover()
+            picks = len(lab_tools.picks_in(database))
+            uncertainty_shown = page.locator(".matview-uncertainty").is_visible()
+            page.keyboard.type("up")                                    # u: uncertainty, p: pick, were they shortcuts
+            page.keyboard.press("ArrowLeft")
+            assert photo_field.input_value() == photo + "up"
+            time.sleep(1.0)
+            assert focused_seed() == second and len(lab_tools.picks_in(database)) == picks
+            assert page.locator(".matview-uncertainty").is_visible() == uncertainty_shown
+            photo_field.fill(photo)
+
             layout = page.evaluate("""() => ({
               nulls: document.querySelectorAll('.matview-explorer [title="null"]').length,
               overflowing: Array.from(document.querySelectorAll('.matview-card, .matview-explorer, .matview-row'))

@@ -133,12 +133,14 @@ class CardView:
 class CardRow:
     """A row of cards: one strip image (tile k shows card k) above the cards' controls. Drags
     and wheel turns on the strip call `on_pointer(event, card_index, u, v)` with (u, v) in
-    [0, 1]² of that card's tile (top-left origin); a double click calls `on_open(seed)`."""
+    [0, 1]² of that card's tile (top-left origin); a press calls `on_press(seed)` first (the
+    keyboard then acts on that card), a double click calls `on_open(seed)`."""
 
     def __init__(self, cards: list[CardView], on_pointer: Callable[[dict, int, float, float], None],
-                 on_open: Callable[[int], None] | None = None):
+                 on_open: Callable[[int], None] | None = None, on_press: Callable[[int], None] | None = None):
         self.cards = cards
         self._on_open = on_open
+        self._on_press = on_press
         width = CARD_PIXELS * len(cards)
         self.image = styled(widgets.Image(format="url", value=b"",
                                           layout=widgets.Layout(width=f"{width}px", height=f"{CARD_PIXELS}px", margin="0")),
@@ -167,6 +169,8 @@ class CardRow:
             if self._on_open is not None:
                 self._on_open(self.seeds[index])
             return
+        if event.get("type") == "mousedown" and self._on_press is not None:
+            self._on_press(self.seeds[index])
         on_pointer(event, index, x - index, v)
 
     def show(self, tiles: list[np.ndarray], key: Any) -> None:

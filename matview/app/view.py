@@ -23,6 +23,8 @@ from matview.app import imaging
 from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled, without_tooltips
 from matview.app.compare import CompareView
 from matview.app.frames import FrameLoop
+from matview.app.keyboard import ROOT_CLASS as KEYBOARD_ROOT_CLASS
+from matview.app.keyboard import KeyboardShortcuts
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
 
 ACK_EVERY = 8  # ~4 echoes a second at 30 fps
@@ -32,6 +34,9 @@ SLIDER_SYNC_S = 0.2
 DEFAULT_COLUMNS = 5
 PREVIEW_SIZE = (320, 240)
 PREVIEW_CAMERA = (-90.0, 40.0, 3.4)  # azimuth, elevation (degrees), distance: oblique from -y
+#: the keys `Explorer._key` handles (HELP lists them)
+SHORTCUT_KEYS = ("ArrowRight", "ArrowDown", "ArrowLeft", "ArrowUp", "p", "P", "Enter", "o", "O", "u", "U",
+                 "Escape", "?", "h", "H")
 CLOSE_DELAY_S = 5.0  # replaced widgets close later: the browser may still send them events
 PICKED_FRAME = np.array([26, 143, 79], dtype=np.uint8)
 
@@ -72,16 +77,12 @@ class Explorer(widgets.VBox):
         self._frame_in.observe(self._frame_acked, names="value")
         self._build()
         self.compare = CompareView(self.state)
+        self.shortcuts = KeyboardShortcuts(SHORTCUT_KEYS, self._key)
         super().__init__([widgets.HTML(CSS), self.help_box, self.controls, self.light_box, self.display_box,
                           self.input_box, self.pick_info, self.compare.box, self.uncertainty_box, self.runbar, self.grid,
-                          self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in])
-        # Keys only over the cards and the large views: ipyevents takes the focus and every key while
-        # the pointer is over its source, which over the whole explorer swallowed typing in its fields.
-        self.key_events = [Event(source=source, watched_events=["keydown"])
-                           for source in (self.grid, self.compare.box, self.uncertainty_box)]
-        for events in self.key_events:
-            events.on_dom_event(self._key)
-        self.add_class("matview-explorer")
+                          self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in,
+                          self.shortcuts])
+        self.add_class(KEYBOARD_ROOT_CLASS)
         without_tooltips(self)
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
         self._preview = {"seed": None, "renderer": None, "material": None, "camera": list(PREVIEW_CAMERA), "last": None}
@@ -322,7 +323,8 @@ class Explorer(widgets.VBox):
             if not force and [row.seeds for row in self._rows] == layout:
                 return
             old = self._rows
-            self._rows = [CardRow(ordered[i:i + self.columns], self._pointer, self._open_compare)
+            self._rows = [CardRow(ordered[i:i + self.columns], self._pointer, self._open_compare,
+                                  self._set_focus)
                           for i in range(0, len(ordered), self.columns)]
             self.grid.children = [row.box for row in self._rows]
             self._close_later(old)
@@ -336,6 +338,9 @@ class Explorer(widgets.VBox):
             self.envmap.options = [*known, (Path(path).stem, path)]
         if path:
             self.envmap.value = path
+
+    def _set_focus(self, seed: int) -> None:
+        self.state.focus = seed
 
     def _open_compare(self, seed: int) -> None:
         self.state.focus = seed
@@ -816,9 +821,7 @@ class Explorer(widgets.VBox):
         self._frames3d.close()
         self._preview_events.close()
         self.compare.close()
-        for events in self.key_events:
-            events.close()
-        for widget in (self._frame_link, self._frame_out, self._frame_in):
+        for widget in (self._frame_link, self._frame_out, self._frame_in, self.shortcuts):
             widget.close()
         for link in self._links:
             link.unlink()
@@ -846,7 +849,7 @@ photo (wipe, difference, the values under the pointer). <b>Uncertainty</b> shows
 <tr><td><kbd>Esc</kbd></td><td>close the compare view; otherwise cancel sampling</td></tr>
 <tr><td><kbd>?</kbd></td><td>this help</td></tr>
 </table>
-Keys reach the explorer while the pointer is over the cards, the compare view or the uncertainty maps.
+Keys reach the explorer after a click on a card or on a large view, never while you type in a field.
 </div>"""
 
 _DISPLAY_TIPS = {"relit": "the replicates under the shared point light",

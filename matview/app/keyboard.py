@@ -1,0 +1,81 @@
+"""Keyboard shortcuts for the explorer that never take keys from its text fields.
+
+ipyevents' key events focus their source on mouseenter and take every key on the page while
+the pointer is over it, so typing a photo path with the pointer resting on the cards went to
+the shortcuts. `KeyboardShortcuts` instead listens on the explorer's root element: a key
+counts as a shortcut only when the explorer itself has the focus (a click on a card or a
+large view gives it), never while a text field, menu or slider does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+
+import anywidget
+import traitlets
+
+ROOT_CLASS = "matview-explorer"
+
+_ESM = """
+// Elements whose keys are their own: text entry, menus, sliders (their arrows move them).
+const OWN_KEYS = "input, textarea, select, [contenteditable=''], [contenteditable='true'], [role='slider']";
+
+function render({ model, el }) {
+  let root = null;
+  let tries = 0;
+  const ownsKeys = (target) => Boolean(target.closest && target.closest(OWN_KEYS));
+  const onKey = (event) => {
+    if (ownsKeys(event.target) || event.ctrlKey || event.metaKey || event.altKey) return;
+    if (event.target.closest && event.target.closest("button") && (event.key === "Enter" || event.key === " ")) return;
+    if (!model.get("shortcut_keys").includes(event.key)) return;
+    model.send({ type: "keydown", key: event.key });
+    event.preventDefault();
+    event.stopPropagation();   // JupyterLab handles its shortcuts when the event bubbles to the document
+  };
+  const onPress = (event) => {
+    if (!ownsKeys(event.target) && !(event.target.closest && event.target.closest("button"))) {
+      root.focus({ preventScroll: true });   // the cards cancel mousedown's default, which would focus
+    }
+  };
+  const attach = () => {
+    root = el.closest("." + model.get("root_class"));
+    if (root === null) {
+      if (tries++ < 600) requestAnimationFrame(attach);   // not in the page yet
+      return;
+    }
+    if (!root.hasAttribute("tabindex")) root.setAttribute("tabindex", "-1");
+    root.addEventListener("keydown", onKey);
+    root.addEventListener("mousedown", onPress, true);
+  };
+  attach();
+  return () => {
+    if (root !== null) {
+      root.removeEventListener("keydown", onKey);
+      root.removeEventListener("mousedown", onPress, true);
+    }
+  };
+}
+export default { render };
+"""
+
+_CSS = f".{ROOT_CLASS}:focus {{ outline: none; }}"
+
+
+class KeyboardShortcuts(anywidget.AnyWidget):
+    """Calls `on_key({"type": "keydown", "key": KEY})` for each of `keys` pressed while the
+    nearest `.matview-explorer` ancestor of this (invisible) widget has the focus."""
+
+    _esm = traitlets.Unicode(_ESM).tag(sync=True)
+    _css = traitlets.Unicode(_CSS).tag(sync=True)
+    shortcut_keys = traitlets.List(traitlets.Unicode()).tag(sync=True)
+    root_class = traitlets.Unicode(ROOT_CLASS).tag(sync=True)
+
+    def __init__(self, keys: Iterable[str], on_key: Callable[[dict], None]):
+        super().__init__(shortcut_keys=list(keys))
+        self.layout.display = "none"
+        self._on_key = on_key
+        self.on_msg(self._message)
+
+    def _message(self, _widget, content: dict, _buffers) -> None:
+        if isinstance(content, dict) and content.get("type") == "keydown" and content.get("key") in self.shortcut_keys:
+            self._on_key(content)
