@@ -9,6 +9,7 @@ writes `OUT/seed-NNNN/` (MatFusion layout) per replicate plus `OUT/ranking.json`
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -60,10 +61,15 @@ class CaptureResult:
     out: Path | None = None
 
     def ranking(self) -> list[dict[str, Any]]:
-        """[{"seed", "render_error", "rank"}, …] ordered by rank (render_error None if NaN)."""
+        """[{"seed", "render_error", "rank"}, …] ordered by rank (render_error None if NaN); a
+        tileable capture's rows also hold "seams", the seam metric per map (`matview.tileable`)."""
+        from matview.tileable import seam_ratios
+
         rows = []
-        for seed, error, rank in zip(self.seeds, self.render_errors.tolist(), self.ranks.tolist()):
+        for index, (seed, error, rank) in enumerate(zip(self.seeds, self.render_errors.tolist(), self.ranks.tolist())):
             rows.append({"seed": int(seed), "render_error": None if math.isnan(error) else float(error), "rank": int(rank)})
+            if self.settings.get("tileable"):
+                rows[-1]["seams"] = seam_ratios(self.replicates[index])
         return sorted(rows, key=lambda row: row["rank"])
 
     def best(self) -> Tensor:
@@ -381,6 +387,7 @@ def capture(
     fit_exposure: bool = DEFAULT_FIT_EXPOSURE,
     tile: int | None = None,
     tile_overlap: int | None = None,
+    tileable: bool = False,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -417,12 +424,16 @@ def capture(
         are denoised in overlapping windows blended at every step. None: windows of
         `default_tile(model)` (twice the model's own size) once the resolution exceeds that;
         0: never tile. tile_overlap: pixels neighbouring windows share (default tile/4).
+    tileable: maps that tile seamlessly (`matview.tileable`): the condition (photo and geometry)
+        is cross-faded with its mirror image near the edges so that it is periodic, the network pads circularly (or,
+        when tiled, the windows wrap around the edges); the ranking still compares with the
+        photo as taken.
     fit_exposure: the photo's brightness over the assumed flash is unknown (real flash photos
         are 0.5–3× brighter): photo guidance fits a factor per replicate, and the ranking
         compares each colocated render at its least-squares brightness (`matview.ranking`).
     """
     from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
-    from matview.diffusion.network import keep_large_allocations
+    from matview.diffusion.network import circular_padding, keep_large_allocations
     from matview.diffusion.samplers import SeedNoise, get_sampler
     from matview.diffusion.schedule import sampler_sigmas
     from matview.maps import from_model_space
@@ -457,6 +468,10 @@ def capture(
     inputs = _load_photos(photo_list, variant, resolution)
     condition = build_condition(variant, inputs, camera_distance=camera_distance,
                                 normalize_exposure=variant in EXPOSURE_NORMALIZED_VARIANTS)
+    if tileable and condition is not None:
+        from matview.tileable import tileable_condition
+
+        condition = tileable_condition(condition)
     cond = None if condition is None else condition[None].to(device)
     window = _tile_window(network, resolution, tile)
     if window:
@@ -466,19 +481,26 @@ def capture(
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     denoiser = VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule)
+    circular_networks = [network]
     if guidance_scale != 1.0:
         backbone = _resolve_null_model(null_model).to(device)
+        circular_networks.append(backbone)
         null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
     if window:
         from matview.diffusion.tiled import TiledDenoiser
 
         windows_per_call = max(1, auto_batch_size(network, window, MAX_WINDOWS_PER_CALL, device) // batch_size)
-        denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call)
+        denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call, wrap=tileable)
     if photo_guidance:
         from matview.photo_guidance import PhotoConsistentDenoiser
 
-        denoiser = PhotoConsistentDenoiser(denoiser, [photo.to(device) for photo in inputs], variant,
+        targets = [photo.to(device) for photo in inputs]
+        if tileable:  # the photos as the periodic condition shows them
+            from matview.tileable import periodic_blend
+
+            targets = [periodic_blend(photo) for photo in targets]
+        denoiser = PhotoConsistentDenoiser(denoiser, targets, variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
                                            iterations=guidance_iterations, warm_start=photo_guidance_warm_start,
                                            fit_exposure=fit_exposure)
@@ -497,7 +519,9 @@ def capture(
 
             noise = SeedNoise(batch_seeds, device=device)
             x = noise((10, resolution, resolution)) * sigmas[0].item()
-            with torch.inference_mode():
+            with torch.inference_mode(), contextlib.ExitStack() as padding:
+                for net in (circular_networks if tileable and not window else []):
+                    padding.enter_context(circular_padding(net))
                 samples.append(sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu())
     finally:
         bar.close()
@@ -527,6 +551,7 @@ def capture(
             "fit_exposure": bool(fit_exposure),
             "tile": window or None,
             "tile_overlap": (denoiser_overlap(window, tile_overlap) if window else None),
+            "tileable": bool(tileable),
             "schedule": dict(network.schedule),
         },
     )

@@ -44,12 +44,14 @@ class FakeSampler:
 
     def __call__(self, photos, *, variant, seeds=None, num_seeds=None, steps=20, sampler=None, model=None,
                  camera_distance=2.414, batch_size=None, device=None, resolution=None, callback=None,
-                 progress=True, out=None, on_warning=None, photo_guidance=0.0, photo_guidance_iterations=None):
+                 progress=True, out=None, on_warning=None, photo_guidance=0.0, photo_guidance_iterations=None,
+                 tileable=False):
         if self.warning is not None:
             on_warning(self.warning)
         self.calls.append(dict(photos=photos, variant=variant, seeds=list(seeds), steps=steps, model=model,
                                camera_distance=camera_distance, batch_size=batch_size, progress=progress,
-                               photo_guidance=photo_guidance, photo_guidance_iterations=photo_guidance_iterations))
+                               photo_guidance=photo_guidance, photo_guidance_iterations=photo_guidance_iterations,
+                               tileable=tileable))
         if self.gate is not None:
             self.gate.wait(10)
         if self.fail is not None:
@@ -166,6 +168,15 @@ def test_batches_update_only_their_own_cards(tmp_path, photo):
     assert [0.5, 0.5, 1.0] not in progress_by_step       # seed 2 waits for batch 1
     assert progress_by_step[3] == [1.0, 1.0, 0.0]
     assert state.sampler.calls[0]["batch_size"] == 2
+
+
+def test_tileable_reaches_the_capture(tmp_path, photo):
+    state = make_state(tmp_path, photo, FakeSampler(), num_seeds=1, steps=1)
+    state.start_sampling()
+    assert state.wait(20) and state.sampler.calls[-1]["tileable"] is False
+    state.tileable = True
+    state.start_sampling()
+    assert state.wait(20) and state.sampler.calls[-1]["tileable"] is True
 
 
 def test_photo_guidance_reaches_the_capture(tmp_path, photo):

@@ -42,7 +42,7 @@ UPLOAD_FOLDER = "matview-uploads"
 # What the working folder's SETTINGS_FILE keeps across kernel restarts: the one record of the
 # current photo and settings (`matview explore PHOTO` writes the photo there too).
 SAVED_SETTINGS = ("photos", "variant", "camera_distance", "num_seeds", "first_seed", "steps", "resolution",
-                  "photo_guidance", "photo_guidance_iterations", "export_format", "model", "envmap")
+                  "photo_guidance", "photo_guidance_iterations", "tileable", "export_format", "model", "envmap")
 
 
 def explorer_wording(message: str) -> str:
@@ -229,6 +229,7 @@ class ExplorerState(HasTraits):
     photo_guidance = Float(DEFAULT_PHOTO_GUIDANCE,
                            help="strength of capture's photo-consistency step (0: off; see matview.photo_guidance)")
     photo_guidance_iterations = Int(DEFAULT_PHOTO_GUIDANCE_ITERATIONS, help="its Adam iterations per sampler step")
+    tileable = Bool(False, help="sample maps that tile without a seam (capture's tileable; matview.tileable)")
 
     light_azimuth = Float(45.0)
     light_elevation = Float(60.0)
@@ -563,7 +564,8 @@ class ExplorerState(HasTraits):
                             camera_distance=self.camera_distance, resolution=self.resolution,
                             batch_size=self.batch_size, device=self.device,
                             photo_guidance=self.photo_guidance,
-                            photo_guidance_iterations=self.photo_guidance_iterations if self.photo_guidance else None)
+                            photo_guidance_iterations=self.photo_guidance_iterations if self.photo_guidance else None,
+                            tileable=self.tileable)
             cards = {card.seed: card for card in self.cards}
             thread = threading.Thread(target=self._run, name=f"matview-capture-{run_id}", daemon=True,
                                       args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter()))

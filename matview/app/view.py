@@ -128,6 +128,9 @@ class Explorer(widgets.VBox):
                     "estimate towards re-rendering the photo (sharper, truer colours, ~3x the time)"),
             "matview-photo-guidance")
         self.photo_guidance_cost = styled(widgets.HTML(), "matview-photo-guidance-cost")
+        self.tileable = styled(widgets.Checkbox(description="tileable", indent=False, layout=widgets.Layout(width="90px"),
+                                                tooltip="maps that tile without a seam (see them with 3D preview, tile 3×3)"),
+                               "matview-tileable")
         self.model = styled(widgets.Text(description="model", placeholder="default", layout=wide,
                                          tooltip="a model name or checkpoint folder; empty: the default model"),
                             "matview-model")
@@ -154,7 +157,7 @@ class Explorer(widgets.VBox):
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
-            widgets.HBox([self.model, self.resolution, self.export_format]),
+            widgets.HBox([self.model, self.resolution, self.tileable, self.export_format]),
             self.message,
         ]), "matview-controls")
         self.pick_info = styled(widgets.HTML(), "matview-pick-info")
@@ -248,7 +251,7 @@ class Explorer(widgets.VBox):
         self._links.append(widgets.link((s, "fov"), (self.fov, "value"), transform=(lambda v: round(v, 2), lambda v: v)))
         for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance),
                               ("num_seeds", self.num_seeds), ("first_seed", self.first_seed), ("steps", self.steps),
-                              ("photo_guidance", self.photo_guidance),
+                              ("photo_guidance", self.photo_guidance), ("tileable", self.tileable),
                               ("orbit", self.orbit), ("display", self.display), ("show_input", self.show_input),
                               ("sort_order", self.sort), ("export_format", self.export_format)]:
             self._links.append(widgets.link((s, trait), (widget, "value")))

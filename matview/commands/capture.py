@@ -108,6 +108,10 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
                         "the embedded models tile above 256; 0: never)")
     parser.add_argument("--tile-overlap", type=integer(0, MAX_RESOLUTION), default=None, metavar="P",
                         help="pixels neighbouring windows share (default: W/4)")
+    parser.add_argument("--tileable", action="store_true",
+                        help="maps that tile without a seam: the photo is cross-faded with its mirror image near the "
+                        "edges, the network wraps around them (circular padding, or windows that wrap when tiled); "
+                        "the seam metric (matview.tileable.seam_ratios) goes into ranking.json")
     parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
     parser.add_argument("--device", type=device, default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
@@ -153,10 +157,14 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"{len(result.seeds)} replicates ({result.settings['model']}, {args.steps} {args.sampler} steps, "
               f"{result.settings['resolution']}²) in {args.out}")
-        print("rank  seed  render error  folder")
+        print("rank  seed  render error  folder" + ("     worst seam ratio (1: seamless)" if args.tileable else ""))
         for row in result.ranking():
             error = "n/a" if row["render_error"] is None else f"{row['render_error']:.4f}"
-            print(f"{row['rank']:>4}  {row['seed']:>4}  {error:>12}  {seed_folder_name(row['seed'])}")
+            seam = ""
+            if "seams" in row:
+                name = max(row["seams"], key=row["seams"].get)
+                seam = f"  {row['seams'][name]:>6.2f} ({name})"
+            print(f"{row['rank']:>4}  {row['seed']:>4}  {error:>12}  {seed_folder_name(row['seed'])}{seam}")
     return 0
 
 
@@ -183,7 +191,7 @@ def capture_arguments(args: argparse.Namespace, distance: float) -> dict:
         precision=args.precision, photo_guidance=args.photo_guidance,
         photo_guidance_iterations=args.photo_guidance_iterations,
         photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure, tile=args.tile,
-        tile_overlap=args.tile_overlap,
+        tile_overlap=args.tile_overlap, tileable=args.tileable,
     )
 
 

@@ -23,6 +23,8 @@ products over (B·H·W, C)); the output is returned contiguous.
 
 from __future__ import annotations
 
+import contextlib
+
 import ctypes
 import ctypes.util
 import dataclasses
@@ -367,6 +369,22 @@ class SelfAttention(nn.Module):
         return out.permute(0, 3, 1, 2)
 
 
+@contextlib.contextmanager
+def circular_padding(network: nn.Module):
+    """Within the block, every padded convolution of `network` wraps around (circular padding):
+    the network then maps a periodic input to a periodic output, the same under any circular
+    shift of its input (sizes divisible by its total downsampling), so its maps tile."""
+    convs = [m for m in network.modules() if isinstance(m, nn.Conv2d)]
+    before = [conv.padding_mode for conv in convs]
+    try:
+        for conv in convs:
+            conv.padding_mode = "circular"
+        yield network
+    finally:
+        for conv, mode in zip(convs, before):
+            conv.padding_mode = mode
+
+
 class Downsample(nn.Module):
     """Stride-2 3×3 conv; padding 0 pads right/bottom by one first (the released models)."""
 
@@ -377,7 +395,7 @@ class Downsample(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.padding == 0:
-            x = F.pad(x, (0, 1, 0, 1))
+            x = F.pad(x, (0, 1, 0, 1), mode="circular" if self.conv.padding_mode == "circular" else "constant")
         return self.conv(x)
 
 
@@ -432,7 +450,10 @@ class Upsample(nn.Module):
         out_channels = self.conv.out_channels
         kernel, bias = self._kernel()
         # (B, 4·O, H+1, W+1): block (a, b) at position (i + a, j + b) is output (2i + a, 2j + b)
-        y = F.conv2d(_channels_last(x), kernel, bias, padding=1).permute(0, 2, 3, 1)
+        if self.conv.padding_mode == "circular":
+            y = F.conv2d(_channels_last(F.pad(x, (1, 1, 1, 1), mode="circular")), kernel, bias).permute(0, 2, 3, 1)
+        else:
+            y = F.conv2d(_channels_last(x), kernel, bias, padding=1).permute(0, 2, 3, 1)
         y = y.reshape(b, h + 1, w + 1, 2, 2, out_channels)
         if torch.is_grad_enabled():
             # slices and a stack: cheap to differentiate (an as_strided backward is not)
