@@ -45,6 +45,7 @@ _MOVED = {
     "matview.photo_guidance": "matview.capture.photo_guidance",
     "matview.baselines": "matview.capture.baselines",
     "matview.uncertainty": "matview.capture.uncertainty",
+    "matview.tileable": "matview.capture.tileable",
     "matview.batch": "matview.capture.batch",
     "matview.evaluate": "matview.evaluation.evaluate",
     "matview.figures": "matview.evaluation.figures",
