@@ -8,6 +8,7 @@ of each area); this module only calls them, each guarded, and adds the machine d
 | network  | benchmarks.network_bench   | paper forward at 256² vs the fp32 matmul rate; embedded-model forward, 10 replicates |
 | render   | benchmarks.render_bench    | torch dome render time, GL live-relight fps (and GL dome time) |
 | capture  | benchmarks.capture_bench   | 10-replicate × 20-step capture time, end to end |
+| production | benchmarks.production_bench | tiled capture at 512²-2048²: s/step, peak RSS; seams vs --tileable |
 | data     | benchmarks.data_bench      | data-pipeline samples/s |
 | train    | benchmarks.train_bench     | training samples/s with 1 and 2 DDP processes |
 | app      | benchmarks.app_bench       | time to first preview, browser relight fps |
@@ -130,6 +131,8 @@ MEASUREMENTS: tuple[Measurement, ...] = (
     Measurement("data", "benchmarks.data_bench", "data-pipeline samples/s", _data),
     Measurement("train", "benchmarks.train_bench", "training samples/s, 1 and 2 DDP processes", _train),
     Measurement("app", "benchmarks.app_bench", "time to first preview, browser relight fps", _app),
+    Measurement("production", "benchmarks.production_bench", "tiled capture at 512²-2048² (s/step, peak RSS); seam ratio "
+                "ordinary vs tileable", _run_all),
 )
 NAMES = tuple(m.name for m in MEASUREMENTS)
 

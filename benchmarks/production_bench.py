@@ -1,0 +1,112 @@
+"""Production captures for `matview bench --only production` (issue 16): tiled diffusion at large
+sizes (seconds per sampler step and peak memory) and the seam metric of ordinary against
+`--tileable` captures.
+
+    .venv/bin/python -m benchmarks.production_bench [--quick] [--sizes 512,1024,2048]
+
+Each large capture runs in a subprocess of its own so that its peak resident memory (the
+child's maximum RSS) is its own. Steps are few (the cost per step is what scales; a capture is
+`steps` times it, plus ranking); the seam figures use real sampling (20 steps). Prints JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+_CHILD = """
+import json, resource, sys, time
+import torch
+from matview.capture import capture
+photo, resolution, seeds, steps, model, tile = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], int(sys.argv[6])
+times = []
+start = time.perf_counter()
+result = capture(photo, num_seeds=seeds, steps=steps, resolution=resolution, model=model, progress=False,
+                 tile=tile or None, callback=lambda event: times.append(time.perf_counter()))
+total = time.perf_counter() - start
+per_step = (times[-1] - times[0]) / max(1, len(times) - 1) if len(times) > 1 else None
+print(json.dumps({"seconds": total, "seconds_per_step": per_step, "first_step_seconds": times[0] - start,
+                  "tile": result.settings["tile"], "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def _photo(folder: Path) -> Path:
+    from benchmarks.capture_bench import _photo_file
+
+    return _photo_file(folder, 256)
+
+
+def large_capture(resolution: int, *, num_seeds: int = 10, steps: int = 2, model: str = "small-colocated",
+                  tile: int = 0, photo: Path | None = None) -> dict:
+    """One tiled capture of `num_seeds` replicates at `resolution`² in a subprocess: seconds,
+    seconds per sampler step (between step callbacks), peak RSS of that process."""
+    with tempfile.TemporaryDirectory() as folder:
+        photo = photo or _photo(Path(folder))
+        done = subprocess.run([sys.executable, "-c", _CHILD, str(photo), str(resolution), str(num_seeds), str(steps),
+                               model, str(tile)], capture_output=True, text=True, cwd=REPO)
+    if done.returncode != 0:
+        raise RuntimeError(f"capture at {resolution}² failed: {done.stderr.strip()[-2000:]}")
+    figures = json.loads(done.stdout.strip().splitlines()[-1])
+    return {"name": f"tiled capture {resolution}²", "resolution": resolution, "replicates": num_seeds,
+            "steps": steps, "model": model, **figures}
+
+
+def seam_figures(*, num_seeds: int = 4, steps: int = 20, resolution: int | None = None,
+                 model: str = "small-colocated", photo: str | Path | None = None) -> dict:
+    """The seam metric per map (mean over replicates) of an ordinary and a tileable capture, and
+    their mean render error (LPIPS against the photo as taken: what tiling costs in fidelity)."""
+    from matview.capture import capture
+    from matview.tileable import seam_ratios
+
+    with tempfile.TemporaryDirectory() as folder:
+        photo = photo or _photo(Path(folder))
+        out = {"name": "seam ratio, ordinary vs tileable", "replicates": num_seeds, "steps": steps, "model": model,
+               "photo": str(photo)}
+        for label, tileable in (("ordinary", False), ("tileable", True)):
+            start = time.perf_counter()
+            result = capture(photo, num_seeds=num_seeds, steps=steps, resolution=resolution, model=model,
+                             tileable=tileable, progress=False)
+            ratios = [seam_ratios(replicate) for replicate in result.replicates]
+            out[label] = {name: sum(r[name] for r in ratios) / len(ratios) for name in ratios[0]}
+            out[f"{label}_render_error"] = float(result.render_errors.nanmean())   # vs the photo as taken
+            out[f"{label}_seconds"] = time.perf_counter() - start
+    return out
+
+
+def run_all(quick: bool = False, sizes: tuple[int, ...] = (512, 1024, 2048)) -> list[dict]:
+    if quick:
+        import torch
+
+        from matview import models
+
+        with tempfile.TemporaryDirectory() as folder:
+            torch.manual_seed(0)
+            tiny = str(models.save(models.build("tiny", "colocated"), Path(folder) / "tiny-colocated"))
+            return [large_capture(64, num_seeds=2, steps=2, model=tiny, tile=32),
+                    seam_figures(num_seeds=1, steps=2, resolution=32, model=tiny)]
+    # 2048²: one replicate (ten take ~10x the time; the memory of tiled sampling is bounded by
+    # the windows per network call, not by the replicates)
+    figures = [large_capture(size, num_seeds=10 if size <= 1024 else 1, steps=2) for size in sizes]
+    photo = REPO.parent / "shared" / "data" / "photos" / "henzler-2001.jpg"
+    figures.append(seam_figures(photo=photo if photo.is_file() else None))
+    return figures
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--sizes", default="512,1024,2048")
+    args = parser.parse_args(argv)
+    print(json.dumps(run_all(args.quick, tuple(int(s) for s in args.sizes.split(","))), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
