@@ -44,11 +44,12 @@ from matview.diffusion.conditions import DEFAULT_CAMERA_DISTANCE, check_variant
 from matview.io import write_text_atomic
 
 METRICS = ("lpips_dome", "lpips_input", "rmse_diffuse", "rmse_specular", "rmse_roughness", "rmse_normals", "normal_angle_deg")
-SELECTIONS = ("fixed_seed", "render_error", "oracle", "replicate_mean")
+SELECTIONS = ("fixed_seed", "render_error", "consensus", "oracle", "replicate_mean")
 BASELINES = ("flat", "photo", "first_step", "optimise")
 METHOD_NAMES = {
     "fixed_seed": "model, fixed seed 0",
     "render_error": "model, render-error selection",
+    "consensus": "model, consensus selection (the medoid)",
     "oracle": "model, oracle (best dome LPIPS)",
     "replicate_mean": "model, mean over replicates",
     "flat": "baseline: flat material",
@@ -358,6 +359,7 @@ def evaluate_material(
     from matview.capture import capture
     from matview.maps import from_model_space
     from matview.materials import load_material
+    from matview.selection import pick, replicate_features
 
     started = time.perf_counter()
     reference = load_material(folder, settings.size).tensor.to(device)
@@ -384,13 +386,19 @@ def evaluate_material(
         return score(reference, estimates, photos, settings.variant, camera_distance=settings.camera_distance, dome=dome)
 
     rows = score_all(result.replicates)
-    replicates = [{"seed": int(seed), "render_error": float(error), "rank": int(rank), **row}
-                  for seed, error, rank, row in zip(result.seeds, result.render_errors, result.ranks, rows)]
+    features = replicate_features(result.replicates.to(device), photos, settings.variant,
+                                  render_errors=result.render_errors, camera_distance=settings.camera_distance,
+                                  denoiser=_consistency_denoiser(model, device), condition=result.condition)
+    replicates = [{"seed": int(seed), "render_error": float(error), "rank": int(rank), **row,
+                   "features": {name: values[index] for name, values in features.items()}}
+                  for index, (seed, error, rank, row) in enumerate(zip(result.seeds, result.render_errors, result.ranks, rows))]
     oracle = min(range(len(rows)), key=lambda i: rows[i]["lpips_dome"])
     chosen = int(torch.argmin(result.ranks))
+    consensus = pick(features, "consensus")
     methods: dict[str, dict[str, Any]] = {
         "fixed_seed": {"seed": result.seeds[0], **rows[0]},
         "render_error": {"seed": result.seeds[chosen], **rows[chosen]},
+        "consensus": {"seed": result.seeds[consensus], **rows[consensus]},
         "oracle": {"seed": result.seeds[oracle], **rows[oracle]},
         "replicate_mean": _mean_metrics(rows),
     }
@@ -424,6 +432,16 @@ def evaluate_material(
     tensors = {"inputs": [p.cpu() for p in photos], "reference": reference.cpu(), "replicates": result.replicates,
                "ranks": result.ranks}
     return entry, tensors
+
+
+def _consistency_denoiser(model: Any, device: torch.device):
+    """The model's own denoiser for the denoising-consistency feature (None without a schedule)."""
+    from matview.diffusion.denoiser import VDenoiser
+
+    if not hasattr(model, "schedule"):
+        return None
+    network = model.to(device)
+    return VDenoiser.for_model(network, network.schedule)
 
 
 def aggregate(materials: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -469,6 +487,14 @@ def markdown_table(report: dict[str, Any]) -> str:
     for name, metrics in report["aggregate"].items():
         cells = [METHOD_NAMES[name]] + [f"{metrics[m]:.4f}" if m != "normal_angle_deg" else f"{metrics[m]:.2f}" for m in METRICS]
         lines.append("| " + " | ".join(cells) + " |")
+    selection = report.get("selection")
+    if selection:
+        lines += ["", f"Selection, leave-one-material-out over {selection['materials']} materials (the learned ranker "
+                  "is fitted on the other materials' oracle picks, `matview.selection.cross_validate`):", "",
+                  "| ranker | LPIPS dome of its pick | picks the oracle | gap to the oracle closed |", "|---|---|---|---|"]
+        for name, row in selection["rankers"].items():
+            closed = "n/a" if row["gap_closed"] is None else f"{100 * row['gap_closed']:.0f} %"
+            lines.append(f"| {name} | {row[selection['metric']]:.4f} | {row['oracle_hits']}/{selection['materials']} | {closed} |")
     return "\n".join(lines) + "\n"
 
 
@@ -543,3 +569,9 @@ def _finish(report: dict[str, Any]) -> None:
     report["inputs"] = {kind: sum(m["input"] == kind for m in materials) for kind in ("photo", "rendered")}
     finite = [m["seconds"] for m in materials if math.isfinite(m["seconds"])]
     report["seconds"] = round(sum(finite), 3)
+    with_features = [m for m in materials if m.get("replicates") and all("features" in r for r in m["replicates"])
+                     and len(m["replicates"]) >= 2]
+    if len(with_features) >= 2:
+        from matview.selection import cross_validate
+
+        report["selection"] = cross_validate(with_features)

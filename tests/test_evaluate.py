@@ -14,6 +14,7 @@ from matview.cli import main
 from matview.io import MaterialError, write_image
 from matview.lpips import lpips_distance
 from matview.materials import save_material
+from matview.selection import FEATURES
 from matview.render import DOME_RADIUS, colocated, dome_lights, render, render_colocated
 from synthetic_materials import smooth_material
 
@@ -165,7 +166,18 @@ def test_eval_report_structure_and_selections(cli_report):
         assert metrics["lpips_dome"] == pytest.approx(mean)
     table = out.with_suffix(".md").read_text()
     assert "Model: " + str(root / "tiny") in table and "| model, render-error selection |" in table
-    assert table.count("\n| ") == 1 + len(report["aggregate"])
+    aggregate_table, selection_table = table.split("Selection, leave-one-material-out")
+    assert aggregate_table.count("\n| ") == 1 + len(report["aggregate"])
+    assert selection_table.count("\n| ") == 1 + 4                    # render_error, consensus, learned, oracle
+    selection = report["selection"]                                  # issue 17: the rankers' evidence
+    assert all(fold["held_out"] not in fold["trained_on"] for fold in selection["folds"])
+    assert selection["rankers"]["oracle"]["lpips_dome"] == pytest.approx(
+        sum(m["methods"]["oracle"]["lpips_dome"] for m in report["materials"]) / 2)
+    assert selection["rankers"]["render_error"]["lpips_dome"] == pytest.approx(report["aggregate"]["render_error"]["lpips_dome"])
+    for material in report["materials"]:
+        assert all(set(r["features"]) == set(FEATURES) for r in material["replicates"])
+        closest = min(material["replicates"], key=lambda r: r["features"]["consensus_distance"])
+        assert material["methods"]["consensus"]["seed"] == closest["seed"]
     figures = root / "report-figures"
     assert (figures / "bars.png").stat().st_size > 0
     from matview.io import read_image
