@@ -47,6 +47,7 @@ _MOVED = {
     "matview.uncertainty": "matview.capture.uncertainty",
     "matview.tileable": "matview.capture.tileable",
     "matview.batch": "matview.capture.batch",
+    "matview.selection": "matview.capture.selection",
     "matview.evaluate": "matview.evaluation.evaluate",
     "matview.figures": "matview.evaluation.figures",
     "matview.session": "matview.app.session",

@@ -6,7 +6,7 @@
 # (RUN_DIR overrides); rerunning the same command resumes it. A v2 run folder without a
 # checkpoint starts from the embedded v2-VARIANT weights when they exist (a fresh clone
 # continues the shipped model). The export goes to out/CONFIG; copy it to
-# matview/models/embedded/NAME to ship it.
+# matview/diffusion/models/embedded/NAME to ship it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 config=${1:?usage: scripts/train.sh CONFIG [TIME_BOX]}
@@ -15,7 +15,7 @@ run=${RUN_DIR:-runs/$config}
 init=()
 if [[ "$config" == *-v2 ]]; then
   shipped="v2-${config%-v2}"
-  if ! ls "$run"/checkpoint-*.safetensors >/dev/null 2>&1 && [ -d "matview/models/embedded/$shipped" ]; then
+  if ! ls "$run"/checkpoint-*.safetensors >/dev/null 2>&1 && [ -d "matview/diffusion/models/embedded/$shipped" ]; then
     init=(--init-from "$shipped")
     echo "train: $run has no checkpoint; starting from the embedded $shipped weights"
   fi

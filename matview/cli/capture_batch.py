@@ -9,6 +9,7 @@ from pathlib import Path
 
 from matview.cli.arguments import output_folder
 from matview.cli.capture import add_capture_options, camera_distance_of, capture_arguments
+from matview.core import variants
 
 DESCRIPTION = """\
 Capture every photo of a folder (its .jpg/.png/.tif/.exr files) or of a list file (one path per
@@ -45,8 +46,9 @@ def run(args: argparse.Namespace) -> int:
 
     from matview.capture.batch import Shard, capture_batch, find_photos, read_records
 
-    if args.variant == "flash-no-flash":
-        raise ValueError("capture-batch takes one photo per capture; flash-no-flash pairs need `matview capture`")
+    variant = variants.get(args.variant)
+    if variant.photos_needed != 1:
+        raise ValueError(f"capture-batch takes one photo per capture; {variant} pairs need `matview capture`")
     shard = Shard.from_environment()
     photos = find_photos(args.source)
     kwargs = capture_arguments(args, camera_distance_of(args))

@@ -45,19 +45,21 @@ from matview.capture import resolve_model as capture_resolve_model
 from matview.capture.lpips import lpips_distance, model_on
 from matview.capture.photo_guidance import DEFAULT_ITERATIONS
 from matview.capture.ranking import capture_lighting_renders
+from matview.capture.selection import cross_validate, pick, replicate_features
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure
 from matview.core.io import MaterialError, load_photo, write_text_atomic
 from matview.core.maps import from_model_space
 from matview.core.materials import detect_layout, load_material
 from matview.core.variants import Variant
+from matview.diffusion.denoiser import VDenoiser
 from matview.evaluation import figures as figure_module
 from matview.evaluation.figures import METHOD_NAMES
 from matview.render import colocated, dome_lights, render, render_colocated
 from matview.render.envlight import render_environment
 
 METRICS = ("lpips_dome", "lpips_input", "rmse_diffuse", "rmse_specular", "rmse_roughness", "rmse_normals", "normal_angle_deg")
-SELECTIONS = ("fixed_seed", "render_error", "oracle", "replicate_mean")
+SELECTIONS = ("fixed_seed", "render_error", "consensus", "oracle", "replicate_mean")
 BASELINES = ("flat", "photo", "first_step", "optimise")
 INPUT_PHOTO = Path("photos") / "00.png"
 DOME_CHUNK = 16
@@ -351,13 +353,19 @@ def evaluate_material(
         return score(reference, estimates, photos, settings.variant, camera_distance=settings.camera_distance, dome=dome)
 
     rows = score_all(result.replicates)
-    replicates = [{"seed": int(seed), "render_error": float(error), "rank": int(rank), **row}
-                  for seed, error, rank, row in zip(result.seeds, result.render_errors, result.ranks, rows)]
+    features = replicate_features(result.replicates.to(device), photos, settings.variant,
+                                  render_errors=result.render_errors, camera_distance=settings.camera_distance,
+                                  denoiser=_consistency_denoiser(model, device), condition=result.condition)
+    replicates = [{"seed": int(seed), "render_error": float(error), "rank": int(rank), **row,
+                   "features": {name: values[index] for name, values in features.items()}}
+                  for index, (seed, error, rank, row) in enumerate(zip(result.seeds, result.render_errors, result.ranks, rows))]
     oracle = min(range(len(rows)), key=lambda i: rows[i]["lpips_dome"])
     chosen = int(torch.argmin(result.ranks))
+    consensus = pick(features, "consensus")
     methods: dict[str, dict[str, Any]] = {
         "fixed_seed": {"seed": result.seeds[0], **rows[0]},
         "render_error": {"seed": result.seeds[chosen], **rows[chosen]},
+        "consensus": {"seed": result.seeds[consensus], **rows[consensus]},
         "oracle": {"seed": result.seeds[oracle], **rows[oracle]},
         "replicate_mean": _mean_metrics(rows),
     }
@@ -391,6 +399,14 @@ def evaluate_material(
     tensors = {"inputs": [p.cpu() for p in photos], "reference": reference.cpu(), "replicates": result.replicates,
                "ranks": result.ranks}
     return entry, tensors
+
+
+def _consistency_denoiser(model: Any, device: torch.device):
+    """The model's own denoiser for the denoising-consistency feature (None without a schedule)."""
+    if not hasattr(model, "schedule"):
+        return None
+    network = model.to(device)
+    return VDenoiser.for_model(network, network.schedule)
 
 
 def aggregate(materials: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -434,6 +450,14 @@ def markdown_table(report: dict[str, Any]) -> str:
     for name, metrics in report["aggregate"].items():
         cells = [METHOD_NAMES[name]] + [f"{metrics[m]:.4f}" if m != "normal_angle_deg" else f"{metrics[m]:.2f}" for m in METRICS]
         lines.append("| " + " | ".join(cells) + " |")
+    selection = report.get("selection")
+    if selection:
+        lines += ["", f"Selection, leave-one-material-out over {selection['materials']} materials (the learned ranker "
+                  "is fitted on the other materials' oracle picks, `matview.capture.selection.cross_validate`):", "",
+                  "| ranker | LPIPS dome of its pick | picks the oracle | gap to the oracle closed |", "|---|---|---|---|"]
+        for name, row in selection["rankers"].items():
+            closed = "n/a" if row["gap_closed"] is None else f"{100 * row['gap_closed']:.0f} %"
+            lines.append(f"| {name} | {row[selection['metric']]:.4f} | {row['oracle_hits']}/{selection['materials']} | {closed} |")
     return "\n".join(lines) + "\n"
 
 
@@ -505,3 +529,7 @@ def _finish(report: dict[str, Any]) -> None:
     report["inputs"] = {kind: sum(m["input"] == kind for m in materials) for kind in ("photo", "rendered")}
     finite = [m["seconds"] for m in materials if math.isfinite(m["seconds"])]
     report["seconds"] = round(sum(finite), 3)
+    with_features = [m for m in materials if m.get("replicates") and all("features" in r for r in m["replicates"])
+                     and len(m["replicates"]) >= 2]
+    if len(with_features) >= 2:
+        report["selection"] = cross_validate(with_features)

@@ -26,6 +26,7 @@ BAR_METRICS = (("lpips_dome", "LPIPS over the dome"), ("lpips_input", "LPIPS of 
 METHOD_NAMES = {
     "fixed_seed": "model, fixed seed 0",
     "render_error": "model, render-error selection",
+    "consensus": "model, consensus selection (the medoid)",
     "oracle": "model, oracle (best dome LPIPS)",
     "replicate_mean": "model, mean over replicates",
     "flat": "baseline: flat material",
