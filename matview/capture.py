@@ -48,6 +48,8 @@ class CaptureResult:
     ranks: (N,) int64, 1 = lowest render error.
     inputs: the linear (3, H, W) photos the model was conditioned on (at H × W).
     condition: the model-space condition (k, H, W), None when unconditional.
+    features: per replicate, the features the rankers choose by (`matview.selection`).
+    ranks follow `settings["ranking"]` (render error unless another ranker was asked for).
     """
 
     replicates: Tensor
@@ -59,6 +61,7 @@ class CaptureResult:
     condition: Tensor | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     out: Path | None = None
+    features: dict[str, list[float]] | None = None
 
     def ranking(self) -> list[dict[str, Any]]:
         """[{"seed", "render_error", "rank"}, …] ordered by rank (render_error None if NaN); a
@@ -70,6 +73,8 @@ class CaptureResult:
             rows.append({"seed": int(seed), "render_error": None if math.isnan(error) else float(error), "rank": int(rank)})
             if self.settings.get("tileable"):
                 rows[-1]["seams"] = seam_ratios(self.replicates[index])
+            if self.features is not None:
+                rows[-1]["features"] = {name: values[index] for name, values in self.features.items()}
         return sorted(rows, key=lambda row: row["rank"])
 
     def best(self) -> Tensor:
@@ -321,6 +326,10 @@ def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
     return out
 
 
+RANKING_KEYS = {"seed", "render_error", "rank"}
+OPTIONAL_RANKING_KEYS = {"features", "seams"}  # per replicate: what rankers choose by; tileable seams
+
+
 def _earlier_seed_folders(out: Path) -> set[str]:
     """The seed folder names the ranking.json in OUT lists (none if OUT has none); MaterialError
     if that file is not a matview ranking, so it is never overwritten."""
@@ -332,7 +341,7 @@ def _earlier_seed_folders(out: Path) -> set[str]:
     try:
         rows = json.loads(path.read_text(encoding="utf-8"))
         ours = isinstance(rows, list) and all(
-            isinstance(row, dict) and set(row) == {"seed", "render_error", "rank"}
+            isinstance(row, dict) and RANKING_KEYS <= set(row) <= RANKING_KEYS | OPTIONAL_RANKING_KEYS
             and isinstance(row["seed"], int) and row["seed"] >= 0 for row in rows)
     except (OSError, ValueError, RecursionError):
         ours = False
@@ -388,6 +397,8 @@ def capture(
     tile: int | None = None,
     tile_overlap: int | None = None,
     tileable: bool = False,
+    ranking: str = "render_error",
+    ranker: Any = None,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -428,6 +439,9 @@ def capture(
         is cross-faded with its mirror image near the edges so that it is periodic, the network pads circularly (or,
         when tiled, the windows wrap around the edges); the ranking still compares with the
         photo as taken.
+    ranking: how the replicates are ranked (`matview.selection`): "render_error" (the paper's),
+        "consensus" (the medoid first) or "learned" with `ranker` (a PairwiseRanker or the JSON
+        file `matview session fit-ranker` writes).
     fit_exposure: the photo's brightness over the assumed flash is unknown (real flash photos
         are 0.5–3× brighter): photo guidance fits a factor per replicate, and the ranking
         compares each colocated render at its least-squares brightness (`matview.ranking`).
@@ -439,8 +453,10 @@ def capture(
     from matview.maps import from_model_space
     from matview.ranking import ranks as rank_errors
     from matview.ranking import render_errors
+    from matview.selection import PairwiseRanker, ranking_keys, replicate_features, resolve_ranker
 
     check_variant(variant)
+    learned_ranker = resolve_ranker(ranking, ranker)
     photo_list = _as_photo_list(photos)
     check_photo_count(variant, len(photo_list))
     sample = get_sampler(sampler)
@@ -492,6 +508,7 @@ def capture(
 
         windows_per_call = max(1, auto_batch_size(network, window, MAX_WINDOWS_PER_CALL, device) // batch_size)
         denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call, wrap=tileable)
+    model_denoiser = denoiser  # without photo guidance: the denoising-consistency feature
     if photo_guidance:
         from matview.photo_guidance import PhotoConsistentDenoiser
 
@@ -531,14 +548,18 @@ def capture(
     else:
         errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance,
                                fit_exposure=fit_exposure)
+    with torch.inference_mode():
+        features = replicate_features(replicates.to(device), inputs, variant, render_errors=errors,
+                                      camera_distance=camera_distance, denoiser=model_denoiser, condition=condition)
     result = CaptureResult(
         replicates=replicates,
         seeds=seed_list,
         render_errors=errors,
-        ranks=rank_errors(errors),
+        ranks=rank_errors(ranking_keys(features, ranking, learned_ranker)),
         inputs=inputs,
         variant=variant,
         condition=condition,
+        features=features,
         settings={
             "variant": variant, "steps": steps, "sampler": sampler, "camera_distance": float(camera_distance),
             "resolution": resolution, "batch_size": batch_size, "device": str(device),
@@ -552,6 +573,8 @@ def capture(
             "tile": window or None,
             "tile_overlap": (denoiser_overlap(window, tile_overlap) if window else None),
             "tileable": bool(tileable),
+            "ranking": ranking,
+            "ranker": None if learned_ranker is None else (str(ranker) if not isinstance(ranker, PairwiseRanker) else "given"),
             "schedule": dict(network.schedule),
         },
     )

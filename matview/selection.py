@@ -203,16 +203,36 @@ class PairwiseRanker:
 def pick(features: Mapping[str, Sequence[float]], ranker: str = "render_error",
          learned: PairwiseRanker | None = None) -> int:
     """Index of the replicate `ranker` chooses among one capture's (features per replicate)."""
+    return int(torch.argmin(torch.nan_to_num(ranking_keys(features, ranker, learned), nan=math.inf)))
+
+
+def ranking_keys(features: Mapping[str, Sequence[float]], ranker: str = "render_error",
+                 learned: PairwiseRanker | None = None) -> Tensor:
+    """(N,) float64, lower = preferred, for `matview.ranking.ranks`: the render error, the
+    distance to the other replicates, or minus the learned score."""
     if ranker == "render_error":
-        values = torch.tensor(features["render_error"], dtype=torch.float64)
-        return int(torch.argmin(torch.nan_to_num(values, nan=math.inf)))
+        return torch.tensor(features["render_error"], dtype=torch.float64)
     if ranker == "consensus":
-        return int(torch.argmin(torch.tensor(features["consensus_distance"], dtype=torch.float64)))
+        return torch.tensor(features["consensus_distance"], dtype=torch.float64)
     if ranker == "learned":
         if learned is None:
             raise ValueError("the learned ranker needs a fitted PairwiseRanker (--ranker ranker.json)")
-        return int(torch.argmax(learned.scores(features)))
+        return -learned.scores(features)
     raise ValueError(f"unknown ranker {ranker!r}: expected one of {', '.join(RANKERS)}")
+
+
+def resolve_ranker(ranking: str, ranker: str | Path | PairwiseRanker | None) -> PairwiseRanker | None:
+    """Check a capture's ranking choice before any work: the learned ranking needs a ranker
+    (a PairwiseRanker or its JSON file); the others take none."""
+    if ranking not in RANKERS:
+        raise ValueError(f"unknown ranking {ranking!r}: expected one of {', '.join(RANKERS)}")
+    if ranking != "learned":
+        if ranker is not None:
+            raise ValueError(f"a ranker file is for --ranking learned, not {ranking}")
+        return None
+    if ranker is None:
+        raise ValueError("--ranking learned needs --ranker RANKER.json (made by matview session fit-ranker)")
+    return ranker if isinstance(ranker, PairwiseRanker) else PairwiseRanker.load(ranker)
 
 
 def cross_validate(materials: Sequence[dict[str, Any]], *, metric: str = "lpips_dome",

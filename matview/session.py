@@ -20,6 +20,7 @@ The schema version is SQLite's `user_version`; opening a file migrates it forwar
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import numbers
 import os
@@ -96,18 +97,25 @@ CREATE TABLE unpicks (
     unpicked_at TEXT NOT NULL
 );
 """
-MIGRATIONS = (SCHEMA_V1, SCHEMA_V2, SCHEMA_V3)  # MIGRATIONS[v] takes a database from version v to v + 1
+# Version 4 records each replicate's features (matview.selection, a JSON object), what a learned
+# ranker is fitted on (`ranker_groups`); replicates recorded before it have none (NULL).
+SCHEMA_V4 = """
+ALTER TABLE replicates ADD COLUMN features TEXT CHECK (features IS NULL OR json_valid(features));
+"""
+MIGRATIONS = (SCHEMA_V1, SCHEMA_V2, SCHEMA_V3, SCHEMA_V4)  # MIGRATIONS[v] takes a database from version v to v + 1
 MATVIEW_TABLES = {"inputs", "sessions", "captures", "capture_inputs", "replicates", "picks"}  # since version 1
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
 @dataclass(frozen=True)
 class Replicate:
-    """One candidate of a capture: its seed, its render error and its rank (1 = best)."""
+    """One candidate of a capture: its seed, its render error, its rank (1 = best) and its
+    features for the rankers ({name: value}, `matview.selection`; None when not recorded)."""
 
     seed: int
     render_error: float
     rank: int
+    features: Mapping[str, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -314,8 +322,8 @@ class SessionDB:
         photo_guidance: float = 0.0,
     ) -> int:
         """Record a capture: its input photo file(s) (copied into the database), settings and
-        every replicate (Replicate or {"seed", "render_error", "rank"}, e.g. ranking.json's
-        entries). photo_guidance: the sampler's photo-consistency strength (0: off). Returns
+        every replicate (Replicate or {"seed", "render_error", "rank"[, "features"]}, e.g.
+        ranking.json's entries). photo_guidance: the sampler's photo-consistency strength (0: off). Returns
         the capture id."""
         photos = [_read_input(path) for path in _check_inputs(inputs)]
         checked = _check_replicates(replicates)
@@ -337,8 +345,9 @@ class SessionDB:
                     (capture_id, position, path, digest),
                 )
             self._db.executemany(
-                "INSERT INTO replicates (capture_id, seed, render_error, rank) VALUES (?, ?, ?, ?)",
-                [(capture_id, r.seed, r.render_error, r.rank) for r in checked],
+                "INSERT INTO replicates (capture_id, seed, render_error, rank, features) VALUES (?, ?, ?, ?, ?)",
+                [(capture_id, r.seed, r.render_error, r.rank, None if r.features is None else json.dumps(dict(r.features)))
+                 for r in checked],
             )
             return capture_id
 
@@ -384,9 +393,11 @@ class SessionDB:
         records = []
         for row in rows:
             inputs = self._read("SELECT path, sha256 FROM capture_inputs WHERE capture_id = ? ORDER BY position", (row[0],))
-            replicates = self._read(
-                "SELECT seed, render_error, rank FROM replicates WHERE capture_id = ? ORDER BY rank", (row[0],)
-            )
+            features = "features" if self._version >= 4 else "NULL"
+            replicates = [
+                (seed, error, rank, None if stored is None else json.loads(stored)) for seed, error, rank, stored in self._read(
+                    f"SELECT seed, render_error, rank, {features} FROM replicates WHERE capture_id = ? ORDER BY rank", (row[0],))
+            ]
             records.append(
                 CaptureRecord(*row, inputs=tuple(InputRecord(*i) for i in inputs), replicates=tuple(Replicate(*r) for r in replicates))
             )
@@ -408,6 +419,20 @@ class SessionDB:
         if not rows:
             raise KeyError(f"{self.path}: no input photo with sha256 {sha256}")
         return bytes(rows[0][0])
+
+    def ranker_groups(self) -> list[tuple[dict[str, list[float]], int]]:
+        """What a learned ranker is fitted on (`matview.selection.PairwiseRanker.fit`): per
+        capture whose latest pick stands and whose replicates all carry features, (features
+        per replicate {name: [values]}, index of the picked replicate)."""
+        groups = []
+        standing = {pick.capture_id: pick.seed for pick in self.picks() if pick.withdrawn_at is None}
+        for capture in self.captures():
+            if capture.id not in standing or any(r.features is None for r in capture.replicates):
+                continue
+            names = sorted(set.intersection(*(set(r.features) for r in capture.replicates)))
+            table = {name: [r.features[name] for r in capture.replicates] for name in names}
+            groups.append((table, [r.seed for r in capture.replicates].index(standing[capture.id])))
+        return groups
 
     def stats(self) -> SessionStats:
         """Agreement of the picks (not the withdrawn ones) with the render-error ranking, overall and per variant."""
@@ -512,12 +537,19 @@ def _check_replicates(replicates: Iterable[Replicate | Mapping]) -> list[Replica
             missing = {"seed", "render_error", "rank"} - entry.keys()
             if missing:
                 raise ValueError(f"replicate {dict(entry)!r} lacks {', '.join(sorted(missing))}")
-            entry = Replicate(entry["seed"], entry["render_error"], entry["rank"])
+            entry = Replicate(entry["seed"], entry["render_error"], entry["rank"], entry.get("features"))
         if not all(isinstance(v, numbers.Integral) for v in (entry.seed, entry.rank)) or not -(2**63) <= entry.seed < 2**63:
             raise ValueError(f"replicate seed and rank must be integers (seed within 64 bits), got {entry!r}")
         if not isinstance(entry.render_error, numbers.Real) or not math.isfinite(entry.render_error):
             raise ValueError(f"replicate render_error must be a finite number, got {entry!r}")
-        checked.append(Replicate(int(entry.seed), float(entry.render_error), int(entry.rank)))
+        features = entry.features
+        if features is not None:
+            if not isinstance(features, Mapping) or not all(
+                    isinstance(k, str) and isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+                    for k, v in features.items()):
+                raise ValueError(f"replicate features must map names to finite numbers, got {features!r}")
+            features = {k: float(v) for k, v in features.items()}
+        checked.append(Replicate(int(entry.seed), float(entry.render_error), int(entry.rank), features))
     if not checked:
         raise ValueError("a capture needs at least one replicate")
     seeds = [r.seed for r in checked]

@@ -280,9 +280,9 @@ def test_pick_records_the_capture_and_exports_the_maps(tmp_path, photo):
     (_, _, path, digest), = rows["capture_inputs"]
     assert Path(path) == photo.resolve() and digest == hashlib.sha256(photo.read_bytes()).hexdigest()
     assert rows["inputs"][0][1] == photo.read_bytes()           # the image copy
-    assert sorted((seed, rank) for _, seed, _, rank in rows["replicates"]) == sorted(
+    assert sorted((seed, rank) for _, seed, _, rank, _ in rows["replicates"]) == sorted(
         (card.seed, card.rank) for card in state.cards)
-    for _, seed, error, _ in rows["replicates"]:
+    for _, seed, error, _, _ in rows["replicates"]:
         assert error == pytest.approx(state.card(seed).render_error)
     assert rows["picks"][0][2] == other.seed
     assert state.selection == other.seed and state.card(other.seed).picked

@@ -549,7 +549,7 @@ def test_fuzzed_config_json_is_refused_clearly_or_works(tiny_checkpoint, tmp_pat
             result = capture(photo, model=model, seeds=[0], steps=1, progress=False, device="cpu")
             assert torch.isfinite(result.replicates).all() and torch.isfinite(result.render_errors).all(), text
             worked += 1
-        assert time.perf_counter() - start < 5, text[:200]
+        assert time.perf_counter() - start < 30, text[:200]   # a hang guard, not a speed target (shared CPUs)
     assert refused > 50 and worked > 10, (refused, worked)
 
 

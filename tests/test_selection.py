@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import random
+from pathlib import Path
 
 import pytest
 import torch
@@ -15,6 +16,8 @@ from matview.selection import FEATURES, PairwiseRanker, cross_validate, pick, re
 from synthetic_materials import smooth_material
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+PHOTO_FILE = Path(__file__).resolve().parents[1] / "matview" / "samples" / "flash.png"
 
 
 def test_features_are_deterministic_per_seed_and_name_every_feature():
@@ -80,3 +83,57 @@ def test_leave_one_out_never_trains_on_the_held_out_material():
     learned, consensus = result["rankers"]["learned"], result["rankers"]["consensus"]
     assert learned["oracle_hits"] >= 22 > consensus["oracle_hits"]   # learnable from the other materials
     assert learned["gap_closed"] > 0.5
+
+
+def test_capture_ranks_by_the_chosen_ranker(tmp_path, capsys):
+    from matview.capture import capture
+    from matview.cli import main
+
+    torch.manual_seed(0)
+    model = models.save(models.build("tiny", "colocated"), tmp_path / "tiny")
+    photo = render_colocated(smooth_material(3), 2.414).clamp(0, 1)
+    common = dict(seeds=[0, 1, 2, 3], steps=2, model=str(model), resolution=32, progress=False)
+    consensus = capture(photo, ranking="consensus", **common)
+    closest = min(range(4), key=lambda i: consensus.features["consensus_distance"][i])
+    assert int(consensus.ranks[closest]) == 1 and consensus.settings["ranking"] == "consensus"
+    ranker = PairwiseRanker(features=("render_mse",), mean=[0.0], std=[1.0], weights=[-1.0])  # prefers a low MSE
+    learned = capture(photo, ranking="learned", ranker=ranker.save(tmp_path / "ranker.json"), **common)
+    best = min(range(4), key=lambda i: learned.features["render_mse"][i])
+    assert int(learned.ranks[best]) == 1 and learned.settings["ranker"] == str(tmp_path / "ranker.json")
+    torch.testing.assert_close(learned.replicates, consensus.replicates)        # ranking never changes sampling
+    assert main(["capture", str(PHOTO_FILE), "--ranking", "learned", "-o", str(tmp_path / "out")]) != 0
+    assert "--ranking learned needs --ranker RANKER.json" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()                                      # refused before any work
+
+
+def test_fit_ranker_learns_from_recorded_picks_and_capture_uses_it(tmp_path, capsys):
+    from matview.cli import main
+    from matview.session import SessionDB
+
+    rng = random.Random(2)
+    database = tmp_path / "picks.sqlite"
+    with SessionDB(database) as db:
+        session = db.start_session()
+        for table, chosen in synthetic_groups(30, rng):               # the user picks the lowest render_mse
+            rows = [{"seed": i, "render_error": 0.1 + i, "rank": i + 1, "features": {n: table[n][i] for n in FEATURES}}
+                    for i in range(6)]
+            capture = db.add_capture(session, inputs=[PHOTO_FILE], variant="colocated", model_id="m", steps=20,
+                                     camera_distance=2.414, replicates=rows)
+            db.record_pick(capture, chosen)
+    out = tmp_path / "ranker.json"
+    assert main(["session", "fit-ranker", str(database), "-o", str(out)]) == 0
+    assert "30 picks" in capsys.readouterr().out
+    ranker = PairwiseRanker.load(out)
+    assert ranker.provenance["databases"][0]["picks"] == 30 and len(ranker.provenance["databases"][0]["sha256"]) == 64
+    assert min(zip(ranker.weights, ranker.features))[1] == "render_mse"
+    empty = tmp_path / "empty.sqlite"
+    SessionDB(empty).close()
+    assert main(["session", "fit-ranker", str(empty), "-o", str(tmp_path / "none.json")]) != 0
+    assert "no picks with replicate features" in capsys.readouterr().err
+    torch.manual_seed(0)
+    model = models.save(models.build("tiny", "colocated"), tmp_path / "tiny")
+    assert main(["capture", str(PHOTO_FILE), "--model", str(model), "--num-seeds", "3", "--steps", "1", "--resolution",
+                 "32", "--ranking", "learned", "--ranker", str(out), "-o", str(tmp_path / "cap"), "--quiet"]) == 0
+    rows = json.loads((tmp_path / "cap" / "ranking.json").read_text())
+    scores = ranker.scores({n: [row["features"][n] for row in rows] for n in FEATURES})
+    assert [row["rank"] for row in rows] == [1, 2, 3] and scores.tolist() == sorted(scores.tolist(), reverse=True)

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from matview.cli import main
-from matview.session import SCHEMA_VERSION, AgreementStats, Replicate, SessionDB
+from matview.session import SCHEMA_V1, SCHEMA_V2, SCHEMA_V3, SCHEMA_VERSION, AgreementStats, Replicate, SessionDB
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -266,13 +266,48 @@ def test_a_version_1_database_migrates_and_keeps_its_captures(tmp_path, photo):
     """)
     raw.close()
     with SessionDB(path) as db:
-        assert db.schema_version == SCHEMA_VERSION == 3
+        assert db.schema_version == SCHEMA_VERSION == 4
         (old,) = db.captures()
         assert (old.variant, old.steps, old.camera_distance, old.photo_guidance) == ("natural", 12, 3.0, 0.0)
         assert db.input_bytes(digest) == b"old photo"
         assert [(p.capture_id, p.seed, p.rank) for p in db.picks()] == [(1, 7, 1)]
         new = add(db, db.start_session(), photo, photo_guidance=1.0)
         assert db.captures()[-1].id == new and db.captures()[-1].photo_guidance == 1.0
+
+
+def test_replicate_features_are_recorded_and_give_the_ranker_its_picks(tmp_path, photo):
+    """Issue 17: schema 4 keeps each replicate's features; a version-3 file migrates and keeps
+    its rows (their features read as None); ranker_groups pairs features with standing picks."""
+    path = tmp_path / "v3.sqlite"
+    raw = sqlite3.connect(path)
+    raw.executescript(SCHEMA_V1 + SCHEMA_V2 + SCHEMA_V3)
+    digest = hashlib.sha256(b"old photo").hexdigest()
+    raw.executescript(f"""
+        INSERT INTO inputs VALUES ('{digest}', x'6f6c642070686f746f', 9);
+        INSERT INTO sessions VALUES (1, 'old', '2026-01-01T00:00:00+00:00');
+        INSERT INTO captures VALUES (1, 1, '2026-01-01T00:00:01+00:00', 'colocated', 'm', 12, 3.0, 1.0);
+        INSERT INTO capture_inputs VALUES (1, 0, '/photos/old.png', '{digest}');
+        INSERT INTO replicates VALUES (1, 7, 0.25, 1), (1, 8, 0.5, 2);
+        INSERT INTO picks VALUES (1, 1, 8, '2026-01-01T00:00:02+00:00');
+        PRAGMA user_version = 3;
+    """)
+    raw.close()
+    with SessionDB(path) as db:
+        (old,) = db.captures()
+        assert [(r.seed, r.rank, r.features) for r in old.replicates] == [(7, 1, None), (8, 2, None)]
+        assert db.ranker_groups() == []                               # no features: nothing to learn from
+        rows = [{"seed": s, "render_error": e, "rank": r, "features": {"render_mse": m, "consensus_distance": c}}
+                for s, e, r, m, c in [(0, 0.1, 1, 0.3, 0.2), (1, 0.2, 2, 0.1, 0.1), (2, 0.3, 3, 0.2, 0.3)]]
+        capture = db.add_capture(db.start_session(), inputs=[photo], variant="colocated", model_id="m", steps=20,
+                                 camera_distance=2.414, replicates=rows)
+        first = db.record_pick(capture, seed=2)
+        db.record_unpick(first)
+        db.record_pick(capture, seed=1)                               # the standing pick
+        ((table, picked),) = db.ranker_groups()
+        assert table == {"consensus_distance": [0.2, 0.1, 0.3], "render_mse": [0.3, 0.1, 0.2]} and picked == 1
+        with pytest.raises(ValueError, match="features must map names to finite numbers"):
+            db.add_capture(1, inputs=[photo], variant="colocated", model_id="m", steps=20, camera_distance=2.414,
+                           replicates=[{"seed": 0, "render_error": 0.1, "rank": 1, "features": {"x": float("nan")}}])
 
 
 def test_refuses_newer_schema_and_non_databases(tmp_path):

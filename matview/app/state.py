@@ -760,8 +760,12 @@ class ExplorerState(HasTraits):
     def _replicates(result: Any) -> list[dict]:
         errors = _to_numpy(result.render_errors).reshape(-1)
         ranks = _to_numpy(result.ranks).reshape(-1).astype(int)
-        return [{"seed": int(s), "render_error": float(e), "rank": int(r)}
-                for s, e, r in zip(result.seeds, errors, ranks)]
+        rows = [{"seed": int(s), "render_error": float(e), "rank": int(r)} for s, e, r in zip(result.seeds, errors, ranks)]
+        features = getattr(result, "features", None)  # what a learned ranker fits on (matview.selection)
+        if features:
+            for index, row in enumerate(rows):
+                row["features"] = {name: float(values[index]) for name, values in features.items()}
+        return rows
 
     def _session_db(self):
         """The open session database for `session_path` (reopened when the path changes)."""

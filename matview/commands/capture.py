@@ -24,7 +24,8 @@ with a MatFusion-style diffusion model. One replicate is sampled per seed; each 
 under the capture lighting and ranked by its LPIPS render error against the photo (1 = best).
 
 Writes OUT/seed-NNNN/{diffuse,specular,roughness,normals}.png per replicate (MatFusion layout)
-and OUT/ranking.json: a list of {"seed", "render_error", "rank"} ordered by rank. A capture
+and OUT/ranking.json: a list of {"seed", "render_error", "rank", "features"} ordered by rank
+(--ranking: render error, the paper's; consensus; or a learned ranker). A capture
 into the folder of an earlier one replaces it as a whole, in one step: an interruption leaves
 the earlier capture or the new one, never a mix. Other files in OUT are kept; a ranking.json
 that is not matview's, or a seed folder holding other files, is refused before sampling.
@@ -108,6 +109,12 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
                         "the embedded models tile above 256; 0: never)")
     parser.add_argument("--tile-overlap", type=integer(0, MAX_RESOLUTION), default=None, metavar="P",
                         help="pixels neighbouring windows share (default: W/4)")
+    parser.add_argument("--ranking", default="render_error", choices=["render_error", "consensus", "learned"],
+                        help="how the replicates are ranked: render_error (the paper's: LPIPS under the capture "
+                        "lighting), consensus (the medoid, closest to the other replicates first) or learned "
+                        "(with --ranker; see matview session fit-ranker)")
+    parser.add_argument("--ranker", default=None, metavar="RANKER.json",
+                        help="the learned ranker for --ranking learned (written by matview session fit-ranker)")
     parser.add_argument("--tileable", action="store_true",
                         help="maps that tile without a seam: the photo is cross-faded with its mirror image near the "
                         "edges, the network wraps around them (circular padding, or windows that wrap when tiled); "
@@ -191,7 +198,7 @@ def capture_arguments(args: argparse.Namespace, distance: float) -> dict:
         precision=args.precision, photo_guidance=args.photo_guidance,
         photo_guidance_iterations=args.photo_guidance_iterations,
         photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure, tile=args.tile,
-        tile_overlap=args.tile_overlap, tileable=args.tileable,
+        tile_overlap=args.tile_overlap, tileable=args.tileable, ranking=args.ranking, ranker=args.ranker,
     )
 
 

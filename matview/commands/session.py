@@ -1,4 +1,5 @@
-"""`matview session stats [DB]`: how the manual picks agree with the render-error ranking."""
+"""`matview session stats [DB]`: how the manual picks agree with the render-error ranking;
+`matview session fit-ranker DB... -o ranker.json`: a learned ranker from the picks."""
 
 from __future__ import annotations
 
@@ -31,6 +32,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     stats.add_argument("db", nargs="?", type=Path, default=Path(DEFAULT_FILENAME), metavar="DB", help="session database file")
     stats.add_argument("--json", action="store_true", help="print JSON instead of a table")
     stats.set_defaults(run=run_stats)
+    fit = actions.add_parser(
+        "fit-ranker",
+        help="fit a ranker on the recorded picks (for capture --ranking learned --ranker FILE)",
+        description="Fit a pairwise ranker (logistic regression on the differences of the replicates' "
+                    "features, matview.selection) to the standing picks of one or more session databases, "
+                    "and write it as JSON with the provenance of its training data. Captures recorded "
+                    "before replicate features were kept (session schema 4) are skipped.",
+    )
+    fit.add_argument("dbs", nargs="+", type=Path, metavar="DB", help="session database file(s)")
+    fit.add_argument("-o", "--out", type=Path, required=True, metavar="RANKER.json", help="where to write the ranker")
+    fit.add_argument("--l2", type=float, default=0.01, help="ridge penalty on the (standardised) weights (default 0.01)")
+    fit.set_defaults(run=run_fit_ranker)
 
 
 def run_stats(args: argparse.Namespace) -> int:
@@ -41,6 +54,31 @@ def run_stats(args: argparse.Namespace) -> int:
         return 0
     rows = [(variant, s) for variant, s in stats.by_variant.items()] + [("all", stats.overall)]
     print(format_table(rows))
+    return 0
+
+
+def run_fit_ranker(args: argparse.Namespace) -> int:
+    import hashlib
+
+    from matview.selection import PairwiseRanker
+
+    if not (args.l2 >= 0 and args.l2 < float("inf")):
+        raise ValueError(f"--l2 must be a finite number >= 0, got {args.l2}")
+    groups, sources = [], []
+    for path in args.dbs:
+        with SessionDB(path, create=False, readonly=True) as db:
+            found = db.ranker_groups()
+        groups += found
+        sources.append({"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "picks": len(found)})
+    usable = [g for g in groups if len(next(iter(g[0].values()), [])) >= 2]
+    if not usable:
+        raise ValueError(f"no picks with replicate features in {', '.join(map(str, args.dbs))}: pick among "
+                         "replicates in the explorer first (captures recorded before session schema 4 have no features)")
+    names = sorted(set.intersection(*(set(table) for table, _ in usable)))
+    ranker = PairwiseRanker.fit(usable, features=names, l2=args.l2, provenance={"trained_on": "picks", "databases": sources})
+    ranker.save(args.out)
+    weights = sorted(zip(ranker.features, ranker.weights), key=lambda item: -abs(item[1]))
+    print(f"wrote {args.out}: {len(usable)} picks, weights " + ", ".join(f"{n} {w:+.2f}" for n, w in weights[:5]))
     return 0
 
 
