@@ -217,16 +217,17 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             page.locator(".matview-sort button", has_text="by seed").click()
             page.locator(".matview-sort button", has_text="by rank").click()
 
-            def focused_seed() -> str:
-                return next(c for c in page.locator(".matview-card.matview-focused").get_attribute("class").split()
-                            if c.startswith("matview-seed-"))
+            def focused_seed() -> str | None:
+                """The seed class of the one focused card (None while none or two are: an update in flight)."""
+                classes = page.locator(".matview-card.matview-focused").evaluate_all("cards => cards.map(c => c.className)")
+                seeds = {c for names in classes for c in names.split() if c.startswith("matview-seed-")}
+                return seeds.pop() if len(seeds) == 1 else None
 
             strip = page.locator(".matview-card-image").first           # keyboard: a click on a card, then keys
             strip.click(position={"x": 5, "y": 5})
-            wait_until(lambda: page.locator(".matview-card.matview-focused").count() == 1, 20, "the card's focus")
-            first = focused_seed()
+            first = wait_until(focused_seed, 20, "the card's focus")
             page.keyboard.press("ArrowRight")
-            wait_until(lambda: focused_seed() != first, 20, "ArrowRight to focus the next card")
+            wait_until(lambda: focused_seed() not in (None, first), 20, "ArrowRight to focus the next card")
             second = focused_seed()
             photo_field = page.locator(".matview-photo input")          # typing over the cards stays typing
             photo = photo_field.input_value()

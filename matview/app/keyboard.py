@@ -32,9 +32,16 @@ function render({ model, el }) {
     event.preventDefault();
     event.stopPropagation();   // JupyterLab handles its shortcuts when the event bubbles to the document
   };
+  const focusRoot = () => {
+    const active = document.activeElement;
+    if (!(active && root.contains(active) && active !== root && ownsKeys(active))) root.focus({ preventScroll: true });
+  };
   const onPress = (event) => {
     if (!ownsKeys(event.target) && !(event.target.closest && event.target.closest("button"))) {
-      root.focus({ preventScroll: true });   // the cards cancel mousedown's default, which would focus
+      // the cards cancel mousedown's default, which would focus; JupyterLab's notebook may focus
+      // itself after this handler (its own mousedown handling), so focus again once it has run
+      focusRoot();
+      setTimeout(focusRoot, 0);
     }
   };
   const attach = () => {
@@ -46,12 +53,14 @@ function render({ model, el }) {
     if (!root.hasAttribute("tabindex")) root.setAttribute("tabindex", "-1");
     root.addEventListener("keydown", onKey);
     root.addEventListener("mousedown", onPress, true);
+    root.addEventListener("click", onPress);
   };
   attach();
   return () => {
     if (root !== null) {
       root.removeEventListener("keydown", onKey);
       root.removeEventListener("mousedown", onPress, true);
+      root.removeEventListener("click", onPress);
     }
   };
 }
