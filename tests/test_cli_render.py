@@ -115,3 +115,11 @@ def test_help_explains_the_output_formats(capsys):
         main(["render", "--help"])
     text = capsys.readouterr().out
     assert "linear float" in text and "--light=-1,0.5,2" in text and "dome" in text
+
+
+def test_python_dash_m_matview_is_the_matview_command():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "matview", "--help"], capture_output=True, text=True, check=False)
+    assert done.returncode == 0 and "usage: matview" in done.stdout

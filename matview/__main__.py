@@ -1,0 +1,7 @@
+"""`python -m matview ...`: the `matview` command."""
+
+import sys
+
+from matview.cli import main
+
+sys.exit(main())
