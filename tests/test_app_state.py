@@ -45,13 +45,13 @@ class FakeSampler:
     def __call__(self, photos, *, variant, seeds=None, num_seeds=None, steps=20, sampler=None, model=None,
                  camera_distance=2.414, batch_size=None, device=None, resolution=None, callback=None,
                  progress=True, out=None, on_warning=None, photo_guidance=0.0, photo_guidance_iterations=None,
-                 tileable=False):
+                 tileable=False, ranking="render_error", ranker=None):
         if self.warning is not None:
             on_warning(self.warning)
         self.calls.append(dict(photos=photos, variant=variant, seeds=list(seeds), steps=steps, model=model,
                                camera_distance=camera_distance, batch_size=batch_size, progress=progress,
                                photo_guidance=photo_guidance, photo_guidance_iterations=photo_guidance_iterations,
-                               tileable=tileable))
+                               tileable=tileable, ranking=ranking, ranker=ranker))
         if self.gate is not None:
             self.gate.wait(10)
         if self.fail is not None:
@@ -175,8 +175,13 @@ def test_tileable_reaches_the_capture(tmp_path, photo):
     state.start_sampling()
     assert state.wait(20) and state.sampler.calls[-1]["tileable"] is False
     state.tileable = True
+    state.ranking = "consensus"
     state.start_sampling()
     assert state.wait(20) and state.sampler.calls[-1]["tileable"] is True
+    assert state.sampler.calls[-1]["ranking"] == "consensus" and state.sampler.calls[-1]["ranker"] is None
+    state.ranking, state.ranker_file = "learned", "my-ranker.json"
+    state.start_sampling()
+    assert state.wait(20) and (state.sampler.calls[-1]["ranking"], state.sampler.calls[-1]["ranker"]) == ("learned", "my-ranker.json")
 
 
 def test_photo_guidance_reaches_the_capture(tmp_path, photo):

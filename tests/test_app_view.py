@@ -409,3 +409,15 @@ def test_a_step_landing_during_a_frame_is_uploaded_by_the_next(app):
     finally:
         fresh.close()
     np.testing.assert_array_equal(latest, expected)
+
+
+def test_a_cards_rank_names_its_features_on_hover():
+    """Issue 17: the features the rankers choose by, in the rank's tooltip."""
+    from matview.app.cards import CardView
+    from matview.app.state import ReplicateCard
+
+    card = ReplicateCard(seed=3, steps=1)
+    view = CardView(card, on_pick=lambda seed: None)
+    card.rank, card.features = 2, {"render_error": 0.1234, "consensus_distance": 0.05}
+    assert "title='render error 0.1234; consensus distance 0.05'>rank 2</span>" in view.label.value
+    view.close()

@@ -9,6 +9,8 @@ right above its cards, tile k over card k, so each card still shows its own imag
 
 from __future__ import annotations
 
+import html
+
 from typing import Any, Callable
 
 import ipywidgets as widgets
@@ -68,7 +70,7 @@ def without_tooltips(widget: widgets.Widget) -> None:
 class CardView:
     """Progress, label and Pick button of one replicate, kept in step with its `ReplicateCard`."""
 
-    WATCHED = ["step", "progress", "render_error", "rank", "done", "pickable", "picked", "version"]
+    WATCHED = ["step", "progress", "render_error", "rank", "done", "pickable", "picked", "version", "features"]
 
     def __init__(self, card: ReplicateCard, on_pick: Callable[[int], None],
                  error_label: Callable[[ReplicateCard], tuple[str, float | None]] | None = None,
@@ -93,7 +95,9 @@ class CardView:
     def _update(self, change=None) -> None:
         card = self.card
         badge = " <span class='matview-picked-badge'>✓ picked</span>" if card.picked else ""
-        title = f"<b>seed {card.seed}</b>" + (f" · rank {card.rank}" if card.rank is not None else "") + badge
+        features = "; ".join(f"{name.replace('_', ' ')} {value:.4g}" for name, value in card.features.items())
+        rank = f" · <span title='{html.escape(features, quote=True)}'>rank {card.rank}</span>" if card.rank is not None else ""
+        title = f"<b>seed {card.seed}</b>{rank}{badge}"
         text, relative = self._error_label(card)
         detail = f"<span title='render error: LPIPS between the photo and this replicate re-rendered under the capture light (lower is closer)'>{text}</span>"
         if relative is not None:

@@ -44,7 +44,8 @@ UPLOAD_FOLDER = "matview-uploads"
 # What the working folder's SETTINGS_FILE keeps across kernel restarts: the one record of the
 # current photo and settings (`matview explore PHOTO` writes the photo there too).
 SAVED_SETTINGS = ("photos", "variant", "camera_distance", "num_seeds", "first_seed", "steps", "resolution",
-                  "photo_guidance", "photo_guidance_iterations", "tileable", "export_format", "model", "envmap")
+                  "photo_guidance", "photo_guidance_iterations", "tileable", "ranking", "ranker_file", "export_format", "model",
+                  "envmap")
 
 
 def explorer_wording(message: str) -> str:
@@ -163,7 +164,8 @@ class ReplicateCard(HasTraits):
     steps = Int(1)
     progress = Float(0.0, help="fraction of sampler steps done, 0..1")
     render_error = Float(None, allow_none=True)
-    rank = Int(None, allow_none=True, help="1 = lowest render error")
+    rank = Int(None, allow_none=True, help="1 = preferred by the capture's ranking (render error unless chosen otherwise)")
+    features = Dict(help="the replicate's features for the rankers (matview.capture.selection), once ranked")
     done = Bool(False)
     pickable = Bool(False, help="ranked maps that may be picked: a finished run, or a cancelled run's last estimates")
     picked = Bool(False)
@@ -227,6 +229,9 @@ class ExplorerState(HasTraits):
                            help="strength of capture's photo-consistency step (0: off; see matview.capture.photo_guidance)")
     photo_guidance_iterations = Int(DEFAULT_PHOTO_GUIDANCE_ITERATIONS, help="its Adam iterations per sampler step")
     tileable = Bool(False, help="sample maps that tile without a seam (capture's tileable; matview.capture.tileable)")
+    ranking = Enum(("render_error", "consensus", "learned"), "render_error",
+                   help="how capture ranks the replicates (matview.capture.selection); learned needs `ranker_file`")
+    ranker_file = Unicode(None, allow_none=True, help="the learned ranker's JSON file (matview session fit-ranker)")
 
     light_azimuth = Float(45.0)
     light_elevation = Float(60.0)
@@ -562,7 +567,8 @@ class ExplorerState(HasTraits):
                             batch_size=self.batch_size, device=self.device,
                             photo_guidance=self.photo_guidance,
                             photo_guidance_iterations=self.photo_guidance_iterations if self.photo_guidance else None,
-                            tileable=self.tileable)
+                            tileable=self.tileable, ranking=self.ranking,
+                            ranker=self.ranker_file if self.ranking == "learned" else None)
             cards = {card.seed: card for card in self.cards}
             thread = threading.Thread(target=self._run, name=f"matview-capture-{run_id}", daemon=True,
                                       args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter()))
@@ -666,12 +672,14 @@ class ExplorerState(HasTraits):
         replicates = clean_svbrdf(_to_numpy(result.replicates))
         errors = _to_numpy(result.render_errors).reshape(-1)
         ranks = _to_numpy(result.ranks).reshape(-1).astype(int)
-        for seed, maps, error, rank in zip(result.seeds, replicates, errors, ranks):
+        features = getattr(result, "features", None) or {}
+        for index, (seed, maps, error, rank) in enumerate(zip(result.seeds, replicates, errors, ranks)):
             card = cards.get(int(seed))
             if card is None:
                 continue
             with card.hold_trait_notifications():
                 card.set_maps(maps)
+                card.features = {name: float(values[index]) for name, values in features.items()}
                 card.render_error = float(error)
                 card.rank = int(rank)
                 card.step = card.steps

@@ -128,6 +128,12 @@ class Explorer(widgets.VBox):
                     "estimate towards re-rendering the photo (sharper, truer colours, ~3x the time)"),
             "matview-photo-guidance")
         self.photo_guidance_cost = styled(widgets.HTML(), "matview-photo-guidance-cost")
+        self.ranking = styled(widgets.Dropdown(options=[("render error", "render_error"), ("consensus", "consensus"),
+                                                        ("learned", "learned")], description="rank by", layout=narrow,
+                                               tooltip="how the cards are ranked: render error (the paper's), consensus "
+                                                       "(the medoid first), learned (a ranker file from matview session "
+                                                       "fit-ranker, set as ranker_file=). Hover a card's rank for its features."),
+                              "matview-ranking")
         self.tileable = styled(widgets.Checkbox(description="tileable", indent=False, layout=widgets.Layout(width="90px"),
                                                 tooltip="maps that tile without a seam (see them with 3D preview, tile 3×3)"),
                                "matview-tileable")
@@ -157,7 +163,7 @@ class Explorer(widgets.VBox):
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
-            widgets.HBox([self.model, self.resolution, self.tileable, self.export_format]),
+            widgets.HBox([self.model, self.resolution, self.tileable, self.ranking, self.export_format]),
             self.message,
         ]), "matview-controls")
         self.pick_info = styled(widgets.HTML(), "matview-pick-info")
@@ -252,6 +258,7 @@ class Explorer(widgets.VBox):
         for trait, widget in [("variant", self.variant), ("camera_distance", self.camera_distance),
                               ("num_seeds", self.num_seeds), ("first_seed", self.first_seed), ("steps", self.steps),
                               ("photo_guidance", self.photo_guidance), ("tileable", self.tileable),
+                              ("ranking", self.ranking),
                               ("orbit", self.orbit), ("display", self.display), ("show_input", self.show_input),
                               ("sort_order", self.sort), ("export_format", self.export_format)]:
             self._links.append(widgets.link((s, trait), (widget, "value")))
