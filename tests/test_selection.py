@@ -83,6 +83,8 @@ def test_leave_one_out_never_trains_on_the_held_out_material():
     learned, consensus = result["rankers"]["learned"], result["rankers"]["consensus"]
     assert learned["oracle_hits"] >= 22 > consensus["oracle_hits"]   # learnable from the other materials
     assert learned["gap_closed"] > 0.5
+    subset = cross_validate(materials, features=("render_mse", "highlight_leak"))  # the fixed rankers keep theirs
+    assert subset["rankers"]["consensus"] == consensus and subset["features"] == ["render_mse", "highlight_leak"]
 
 
 def test_capture_ranks_by_the_chosen_ranker(tmp_path, capsys):

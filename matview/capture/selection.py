@@ -251,8 +251,8 @@ def cross_validate(materials: Sequence[dict[str, Any]], *, metric: str = "lpips_
     def oracle_index(entry) -> int:
         return min(range(len(entry["replicates"])), key=lambda i: entry["replicates"][i][metric])
 
-    def feature_table(entry) -> dict[str, list[float]]:
-        return {name: [r["features"][name] for r in entry["replicates"]] for name in features}
+    def feature_table(entry) -> dict[str, list[float]]:  # every recorded feature: the fixed rankers need theirs
+        return {name: [r["features"][name] for r in entry["replicates"]] for name in entry["replicates"][0]["features"]}
 
     rows, folds = [], []
     for held_out, entry in enumerate(entries):
