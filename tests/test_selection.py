@@ -117,8 +117,9 @@ def test_fit_ranker_learns_from_recorded_picks_and_capture_uses_it(tmp_path, cap
     with SessionDB(database) as db:
         session = db.start_session()
         for table, chosen in synthetic_groups(30, rng):               # the user picks the lowest render_mse
-            rows = [{"seed": i, "render_error": 0.1 + i, "rank": i + 1, "features": {n: table[n][i] for n in FEATURES}}
-                    for i in range(6)]
+            order = sorted(range(6), key=lambda i: table["render_error"][i])
+            rows = [{"seed": i, "render_error": table["render_error"][i], "rank": order.index(i) + 1,
+                     "features": {n: table[n][i] for n in FEATURES}} for i in range(6)]
             capture = db.add_capture(session, inputs=[PHOTO_FILE], variant="colocated", model_id="m", steps=20,
                                      camera_distance=2.414, replicates=rows)
             db.record_pick(capture, chosen)
@@ -126,6 +127,12 @@ def test_fit_ranker_learns_from_recorded_picks_and_capture_uses_it(tmp_path, cap
     assert main(["session", "fit-ranker", str(database), "-o", str(out)]) == 0
     assert "30 picks" in capsys.readouterr().out
     ranker = PairwiseRanker.load(out)
+    assert main(["session", "stats", str(database), "--json", "--ranker", str(out)]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    agreement = stats["rankers"]                                      # how often each first choice was the pick
+    assert agreement["render_error"] == {"agree": round(30 * stats["overall"]["rank1_rate"]), "count": 30}
+    assert agreement["learned"]["count"] == 30 and agreement["learned"]["agree"] >= 25  # it learned the user's taste
+    assert set(agreement) == {"render_error", "consensus", "learned"}
     assert ranker.provenance["databases"][0]["picks"] == 30 and len(ranker.provenance["databases"][0]["sha256"]) == 64
     assert min(zip(ranker.weights, ranker.features))[1] == "render_mse"
     empty = tmp_path / "empty.sqlite"

@@ -846,9 +846,14 @@ class ExplorerState(HasTraits):
 
     def stats(self) -> dict:
         """Agreement of all picks in the session database with the render-error ranking
-        (`SessionDB.stats().to_dict()`: overall and per variant)."""
+        (`SessionDB.stats().to_dict()`: overall and per variant) and, under "rankers", how
+        often each ranker's first choice was the pick (`selection.ranker_agreement`)."""
+        from matview.capture.selection import PairwiseRanker, ranker_agreement
+
         with self.logged("reading session statistics"), self._lock:
-            return self._session_db().stats().to_dict()
+            db = self._session_db()
+            learned = PairwiseRanker.load(self.ranker_file) if self.ranker_file else None
+            return {**db.stats().to_dict(), "rankers": ranker_agreement(db.ranker_groups(), learned)}
 
 
 def _zip_folder(folder: Path) -> Path:

@@ -895,5 +895,7 @@ def _stats_html(stats: dict) -> str:
                 f"<td>{fmt(entry['chance_rank1_rate'], '.0%')}</td><td>{fmt(entry['mean_rank'], '.2f')}</td></tr>")
 
     rows = [row("all", stats["overall"])] + [row(v, e) for v, e in stats.get("by_variant", {}).items()]
+    rankers = ", ".join(f"{name.replace('_', ' ')} {row['agree']}/{row['count']}" for name, row in stats.get("rankers", {}).items())
     return ("<table class='matview-stats-table'><tr><th></th><th>picks</th><th>picked rank 1</th>"
-            "<th>by chance</th><th>mean rank picked</th></tr>" + "".join(rows) + "</table>")
+            "<th>by chance</th><th>mean rank picked</th></tr>" + "".join(rows) + "</table>"
+            + (f"<div class='matview-ranker-agreement'>first choice = your pick: {rankers}</div>" if rankers else ""))

@@ -235,6 +235,22 @@ def resolve_ranker(ranking: str, ranker: str | Path | PairwiseRanker | None) -> 
     return ranker if isinstance(ranker, PairwiseRanker) else PairwiseRanker.load(ranker)
 
 
+def ranker_agreement(groups: Sequence[tuple[Mapping[str, Sequence[float]], int]],
+                     learned: PairwiseRanker | None = None) -> dict[str, dict[str, int]]:
+    """How often each ranker's first choice is the replicate the user picked, over `groups`
+    ([(features per replicate, picked index)], e.g. `SessionDB.ranker_groups()`): {ranker:
+    {"agree", "count"}}; "learned" only with a `learned` ranker."""
+    out = {}
+    for name in RANKERS:
+        if name == "learned" and learned is None:
+            continue
+        usable = [(table, picked) for table, picked in groups
+                  if all(f in table for f in ({"render_error": ("render_error",), "consensus": ("consensus_distance",),
+                                               "learned": learned.features if learned else ()}[name]))]
+        out[name] = {"agree": sum(pick(table, name, learned) == picked for table, picked in usable), "count": len(usable)}
+    return out
+
+
 def cross_validate(materials: Sequence[dict[str, Any]], *, metric: str = "lpips_dome",
                    features: Sequence[str] = FEATURES, l2: float = 0.01) -> dict[str, Any]:
     """Leave-one-material-out evidence for the rankers on eval report entries (each with

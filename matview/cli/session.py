@@ -31,6 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     stats.add_argument("db", nargs="?", type=Path, default=Path(DEFAULT_FILENAME), metavar="DB", help="session database file")
     stats.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    stats.add_argument("--ranker", type=Path, default=None, metavar="RANKER.json",
+                       help="also count how often this learned ranker's first choice was your pick")
     stats.set_defaults(run=run_stats)
     fit = actions.add_parser(
         "fit-ranker",
@@ -47,14 +49,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_stats(args: argparse.Namespace) -> int:
+    from matview.capture.selection import PairwiseRanker, ranker_agreement  # torch: only when stats run
+
+    learned = None if args.ranker is None else PairwiseRanker.load(args.ranker)
     with SessionDB(args.db, readonly=True) as db:
         stats = db.stats()
+        agreement = ranker_agreement(db.ranker_groups(), learned)
     if args.json:
-        print(json.dumps(stats.to_dict(), indent=2))
+        print(json.dumps({**stats.to_dict(), "rankers": agreement}, indent=2))
         return 0
     rows = [(variant, s) for variant, s in stats.by_variant.items()] + [("all", stats.overall)]
     print(format_table(rows))
+    print(format_agreement(agreement))
     return 0
+
+
+def format_agreement(agreement: dict[str, dict[str, int]]) -> str:
+    """One line: how often each ranker's first choice was the pick (picks with features only)."""
+    parts = [f"{name} {row['agree']}/{row['count']}" for name, row in agreement.items()]
+    return "ranker's first choice = your pick (picks recorded with features): " + ", ".join(parts)
 
 
 def run_fit_ranker(args: argparse.Namespace) -> int:
