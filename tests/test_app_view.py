@@ -421,3 +421,11 @@ def test_a_cards_rank_names_its_features_on_hover():
     card.rank, card.features = 2, {"render_error": 0.1234, "consensus_distance": 0.05}
     assert "title='render error 0.1234; consensus distance 0.05'>rank 2</span>" in view.label.value
     view.close()
+
+
+def test_the_ranker_file_field_sets_the_learned_ranker(app):
+    app.ranking.value = "learned"
+    app.ranker_file.value = " my-ranker.json "
+    assert (app.state.ranking, app.state.ranker_file) == ("learned", "my-ranker.json")
+    app.ranker_file.value = ""
+    assert app.state.ranker_file is None

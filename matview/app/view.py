@@ -134,6 +134,9 @@ class Explorer(widgets.VBox):
                                                        "(the medoid first), learned (a ranker file from matview session "
                                                        "fit-ranker, set as ranker_file=). Hover a card's rank for its features."),
                               "matview-ranking")
+        self.ranker_file = styled(widgets.Text(placeholder="ranker.json (for learned)", layout=widgets.Layout(width="170px"),
+                                               tooltip="the learned ranker: a file written by matview session fit-ranker"),
+                                  "matview-ranker-file")
         self.tileable = styled(widgets.Checkbox(description="tileable", indent=False, layout=widgets.Layout(width="90px"),
                                                 tooltip="maps that tile without a seam (see them with 3D preview, tile 3×3)"),
                                "matview-tileable")
@@ -163,7 +166,8 @@ class Explorer(widgets.VBox):
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
-            widgets.HBox([self.model, self.resolution, self.tileable, self.ranking, self.export_format]),
+            widgets.HBox([self.model, self.resolution, self.tileable, self.ranking, self.ranker_file,
+                          self.export_format]),
             self.message,
         ]), "matview-controls")
         self.pick_info = styled(widgets.HTML(), "matview-pick-info")
@@ -279,6 +283,8 @@ class Explorer(widgets.VBox):
         self.model.value = "" if s.model is None else s.model_id
         self.model.disabled = s.model is not None and not isinstance(s.model, (str, Path))
         self.model.observe(self._model_edited, names="value")
+        self.ranker_file.value = s.ranker_file or ""
+        self.ranker_file.observe(lambda change: setattr(self.state, "ranker_file", change.new.strip() or None), names="value")
         self.photo_path.observe(self._photo_edited, names="value")
         self.photo_path2.observe(self._photo_edited, names="value")
         s.observe(self._photos_changed, names="photos")
