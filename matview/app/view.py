@@ -129,7 +129,7 @@ class Explorer(widgets.VBox):
             "matview-photo-guidance")
         self.photo_guidance_cost = styled(widgets.HTML(), "matview-photo-guidance-cost")
         self.ranking = styled(widgets.Dropdown(options=[("render error", "render_error"), ("consensus", "consensus"),
-                                                        ("learned", "learned")], description="rank by", layout=narrow,
+                                                        ("learned", "learned")], description="rank by", layout=widgets.Layout(width="230px"),
                                                tooltip="how the cards are ranked: render error (the paper's), consensus "
                                                        "(the medoid first), learned (a ranker file from matview session "
                                                        "fit-ranker, set as ranker_file=). Hover a card's rank for its features."),
@@ -166,8 +166,8 @@ class Explorer(widgets.VBox):
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
-            widgets.HBox([self.model, self.resolution, self.tileable, self.ranking, self.ranker_file,
-                          self.export_format]),
+            widgets.HBox([self.model, self.resolution, self.export_format]),
+            widgets.HBox([self.ranking, self.ranker_file, self.tileable]),
             self.message,
         ]), "matview-controls")
         self.pick_info = styled(widgets.HTML(), "matview-pick-info")
