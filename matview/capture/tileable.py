@@ -47,8 +47,7 @@ def periodic_blend(image: Tensor, band: int | None = None) -> Tensor:
 def tileable_condition(condition: Tensor, band: int | None = None) -> Tensor:
     """A model-space condition (k, H, W) made periodic by `periodic_blend`, every channel: the
     photos and the colocated halfway map alike (with the halfway map left as the true geometry
-    the specular and normal maps kept a seam, ratio 2.4–2.9 against ≤ 1.07 blended; henzler-2001,
-    small-colocated, 2 seeds at 128²)."""
+    the specular and normal maps kept a seam; benchmarks/README.md, "Production captures")."""
     return periodic_blend(condition, band)
 
 
