@@ -45,14 +45,13 @@ from matview.capture import resolve_model as capture_resolve_model
 from matview.capture.lpips import lpips_distance, model_on
 from matview.capture.photo_guidance import DEFAULT_ITERATIONS
 from matview.capture.ranking import capture_lighting_renders
-from matview.capture.selection import cross_validate, pick, replicate_features
+from matview.capture.selection import cross_validate, pick
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure
 from matview.core.io import MaterialError, load_photo, write_text_atomic
 from matview.core.maps import from_model_space
 from matview.core.materials import detect_layout, load_material
 from matview.core.variants import Variant
-from matview.diffusion.denoiser import VDenoiser
 from matview.evaluation import figures as figure_module
 from matview.evaluation.figures import METHOD_NAMES
 from matview.render import colocated, dome_lights, render, render_colocated
@@ -353,9 +352,7 @@ def evaluate_material(
         return score(reference, estimates, photos, settings.variant, camera_distance=settings.camera_distance, dome=dome)
 
     rows = score_all(result.replicates)
-    features = replicate_features(result.replicates.to(device), photos, settings.variant,
-                                  render_errors=result.render_errors, camera_distance=settings.camera_distance,
-                                  denoiser=_consistency_denoiser(model, device), condition=result.condition)
+    features = result.features  # capture computed them (matview.capture.selection)
     replicates = [{"seed": int(seed), "render_error": float(error), "rank": int(rank), **row,
                    "features": {name: values[index] for name, values in features.items()}}
                   for index, (seed, error, rank, row) in enumerate(zip(result.seeds, result.render_errors, result.ranks, rows))]
@@ -399,14 +396,6 @@ def evaluate_material(
     tensors = {"inputs": [p.cpu() for p in photos], "reference": reference.cpu(), "replicates": result.replicates,
                "ranks": result.ranks}
     return entry, tensors
-
-
-def _consistency_denoiser(model: Any, device: torch.device):
-    """The model's own denoiser for the denoising-consistency feature (None without a schedule)."""
-    if not hasattr(model, "schedule"):
-        return None
-    network = model.to(device)
-    return VDenoiser.for_model(network, network.schedule)
 
 
 def aggregate(materials: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
