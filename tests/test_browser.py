@@ -226,12 +226,14 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             strip = page.locator(".matview-card-image").first           # keyboard: a click on a card, then keys
             strip.click(position={"x": 5, "y": 5})
             first = wait_until(focused_seed, 20, "the card's focus")
+            page.evaluate("document.querySelector('.jp-Notebook').focus()")  # JupyterLab may take the focus after a click
             page.keyboard.press("ArrowRight")
             wait_until(lambda: focused_seed() not in (None, first), 20, "ArrowRight to focus the next card")
             second = focused_seed()
             photo_field = page.locator(".matview-photo input")          # typing over the cards stays typing
             photo = photo_field.input_value()
             photo_field.click()
+            page.keyboard.press("End")                                  # the caret where typing appends, however long the path
             strip.hover()
             picks = len(lab_tools.picks_in(database))
             uncertainty_shown = page.locator(".matview-uncertainty").is_visible()

@@ -2,9 +2,9 @@
 
 ipyevents' key events focus their source on mouseenter and take every key on the page while
 the pointer is over it, so typing a photo path with the pointer resting on the cards went to
-the shortcuts. `KeyboardShortcuts` instead listens on the explorer's root element: a key
-counts as a shortcut only when the explorer itself has the focus (a click on a card or a
-large view gives it), never while a text field, menu or slider does.
+the shortcuts. With `KeyboardShortcuts` a key counts as a shortcut only after a click on the
+explorer (a card or a large view; it also takes the focus) and until a click elsewhere, and
+never while a text field, menu or slider has the focus.
 """
 
 from __future__ import annotations
@@ -23,27 +23,37 @@ const OWN_KEYS = "input, textarea, select, [contenteditable=''], [contenteditabl
 function render({ model, el }) {
   let root = null;
   let tries = 0;
-  const ownsKeys = (target) => Boolean(target.closest && target.closest(OWN_KEYS));
+  // Armed by a press on the explorer outside its own-key elements, disarmed by a press
+  // anywhere else or by focus entering a text field: JupyterLab may move the focus to its
+  // notebook after a click (later still on a loaded machine), and the keys typed next are
+  // still meant for the explorer.
+  let armed = false;
+  const ownsKeys = (target) => Boolean(target && target.closest && target.closest(OWN_KEYS));
+  const shown = () => root.isConnected && root.getClientRects().length > 0;
+  const forExplorer = (event) => root.contains(event.target) || (armed && shown());
   const onKey = (event) => {
-    if (ownsKeys(event.target) || event.ctrlKey || event.metaKey || event.altKey) return;
+    if (!forExplorer(event) || ownsKeys(event.target) || event.ctrlKey || event.metaKey || event.altKey) return;
     if (event.target.closest && event.target.closest("button") && (event.key === "Enter" || event.key === " ")) return;
     if (!model.get("shortcut_keys").includes(event.key)) return;
     model.send({ type: "keydown", key: event.key });
     event.preventDefault();
-    event.stopPropagation();   // JupyterLab handles its shortcuts when the event bubbles to the document
+    event.stopPropagation();   // JupyterLab handles its shortcuts when the event reaches the document
   };
   const focusRoot = () => {
     const active = document.activeElement;
     if (!(active && root.contains(active) && active !== root && ownsKeys(active))) root.focus({ preventScroll: true });
   };
   const onPress = (event) => {
-    if (!ownsKeys(event.target) && !(event.target.closest && event.target.closest("button"))) {
+    if (!root.contains(event.target)) { armed = false; return; }
+    armed = !ownsKeys(event.target);
+    if (armed && !(event.target.closest && event.target.closest("button"))) {
       // the cards cancel mousedown's default, which would focus; JupyterLab's notebook may focus
       // itself after this handler (its own mousedown handling), so focus again once it has run
       focusRoot();
       setTimeout(focusRoot, 0);
     }
   };
+  const onFocusIn = (event) => { if (ownsKeys(event.target)) armed = false; };
   const attach = () => {
     root = el.closest("." + model.get("root_class"));
     if (root === null) {
@@ -51,17 +61,15 @@ function render({ model, el }) {
       return;
     }
     if (!root.hasAttribute("tabindex")) root.setAttribute("tabindex", "-1");
-    root.addEventListener("keydown", onKey);
-    root.addEventListener("mousedown", onPress, true);
-    root.addEventListener("click", onPress);
+    window.addEventListener("keydown", onKey, true);
+    window.addEventListener("mousedown", onPress, true);
+    window.addEventListener("focusin", onFocusIn, true);
   };
   attach();
   return () => {
-    if (root !== null) {
-      root.removeEventListener("keydown", onKey);
-      root.removeEventListener("mousedown", onPress, true);
-      root.removeEventListener("click", onPress);
-    }
+    window.removeEventListener("keydown", onKey, true);
+    window.removeEventListener("mousedown", onPress, true);
+    window.removeEventListener("focusin", onFocusIn, true);
   };
 }
 export default { render };
@@ -71,8 +79,9 @@ _CSS = f".{ROOT_CLASS}:focus {{ outline: none; }}"
 
 
 class KeyboardShortcuts(anywidget.AnyWidget):
-    """Calls `on_key({"type": "keydown", "key": KEY})` for each of `keys` pressed while the
-    nearest `.matview-explorer` ancestor of this (invisible) widget has the focus."""
+    """Calls `on_key({"type": "keydown", "key": KEY})` for each of `keys` pressed after a click
+    on the nearest `.matview-explorer` ancestor of this (invisible) widget and before a click
+    elsewhere, unless a text field, menu or slider has the focus."""
 
     _esm = traitlets.Unicode(_ESM).tag(sync=True)
     _css = traitlets.Unicode(_CSS).tag(sync=True)
