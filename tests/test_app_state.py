@@ -41,11 +41,13 @@ class FakeSampler:
         self.step_delay, self.fail, self.gate, self.warning = step_delay, fail, gate, warning
         self.calls: list[dict] = []
         self.steps_seen: list[tuple[int, tuple[int, ...]]] = []
+        self.previews_seen: list[tuple[int, ...]] = []
+        self.preview_gate: threading.Event | None = None  # holds the run after the first preview chunk
 
     def __call__(self, photos, *, variant, seeds=None, num_seeds=None, steps=20, sampler=None, model=None,
                  camera_distance=2.414, batch_size=None, device=None, resolution=None, callback=None,
                  progress=True, out=None, on_warning=None, photo_guidance=0.0, photo_guidance_iterations=None,
-                 tileable=False, ranking="render_error", ranker=None):
+                 tileable=False, ranking="render_error", ranker=None, preview=None):
         if self.warning is not None:
             on_warning(self.warning)
         self.calls.append(dict(photos=photos, variant=variant, seeds=list(seeds), steps=steps, model=model,
@@ -61,6 +63,14 @@ class FakeSampler:
         replicates = []
         for batch, start in enumerate(range(0, len(seeds), batch_size)):
             batch_seeds = seeds[start:start + batch_size]
+            if preview is not None and batch == 0:  # as capture does: the first pass, 2 replicates at a time
+                for first in range(0, len(batch_seeds), 2):
+                    chunk = batch_seeds[first:first + 2]
+                    preview({"seeds": chunk, "denoised": torch.stack([torch.full((10, SIZE, SIZE), model_space_level(s, 0))
+                                                                     for s in chunk])})
+                    self.previews_seen.append(tuple(chunk))
+                    if self.preview_gate is not None and first == 0:
+                        self.preview_gate.wait(10)
             for i in range(steps):
                 x = torch.stack([torch.full((10, SIZE, SIZE), model_space_level(s, i)) for s in batch_seeds])
                 x[:, 7:10] = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
@@ -147,12 +157,32 @@ def test_cards_appear_at_once_and_stream_each_step(tmp_path, photo):
     assert Path(call["photos"]) == photo
     for seed in (5, 6, 7):
         streamed = [(step, level) for s, step, level in seen if s == seed]
-        # four live x0 estimates (albedo = (x + 1) / 2 of the model-space value), then the result
-        assert [step for step, _ in streamed] == [1, 2, 3, 4, 4]
-        for step, level in streamed[:4]:
+        # the first pass's preview (step 0), four live x0 estimates (albedo = (x + 1) / 2 of the
+        # model-space value), then the result
+        assert [step for step, _ in streamed] == [0, 1, 2, 3, 4, 4]
+        assert streamed[0][1] == pytest.approx((model_space_level(seed, 0) + 1) / 2, abs=1e-6)
+        for step, level in streamed[1:5]:
             assert level == pytest.approx((model_space_level(seed, step - 1) + 1) / 2, abs=1e-6)
     assert all(card.progress == 1.0 and card.done for card in state.cards)
     assert state.first_preview_seconds is not None and state.first_preview_seconds >= 0
+
+
+def test_the_first_replicates_show_before_the_first_step_ends(tmp_path, photo):
+    sampler = FakeSampler()
+    sampler.preview_gate = threading.Event()
+    state = make_state(tmp_path, photo, sampler, num_seeds=5, steps=3)
+    state.start_sampling()
+    deadline = time.monotonic() + 20
+    while not sampler.previews_seen and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert sampler.previews_seen == [(0, 1)]
+    assert [card.maps is not None for card in state.cards] == [True, True, False, False, False]
+    assert all(card.step == 0 and card.progress == 0 for card in state.cards)
+    assert state.first_preview_seconds is not None and any("first live estimate" in line for line in state.log)
+    sampler.preview_gate.set()
+    assert state.wait(20) and state.status == "done"
+    assert sampler.previews_seen == [(0, 1), (2, 3), (4,)]
+    assert all(card.done for card in state.cards)
 
 
 def test_batches_update_only_their_own_cards(tmp_path, photo):
@@ -164,6 +194,9 @@ def test_batches_update_only_their_own_cards(tmp_path, photo):
         card.observe(lambda change: progress_by_step.append([c.progress for c in state.cards]), names="version")
     gate.set()
     assert state.wait(20)
+    assert progress_by_step[:2] == [[0.0, 0.0, 0.0]] * 2  # batch 0's preview: seeds 0 and 1 only
+    assert state.sampler.previews_seen == [(0, 1)]
+    del progress_by_step[:2]
     assert progress_by_step[0] == [0.5, 0.0, 0.0]        # batch 0 (seeds 0, 1), step 1: seed 0
     assert [0.5, 0.5, 1.0] not in progress_by_step       # seed 2 waits for batch 1
     assert progress_by_step[3] == [1.0, 1.0, 0.0]

@@ -132,6 +132,20 @@ def test_callback_streams_each_step_with_its_seeds(model_dirs, photo_path):
     torch.testing.assert_close(maps[:, 7:].norm(dim=1), torch.ones(3, SIZE, SIZE))
 
 
+def test_preview_shows_the_first_pass_two_replicates_at_a_time(model_dirs, photo_path):
+    previews, events = [], []
+    result = capture(photo_path, variant="colocated", seeds=[2, 3, 8, 9, 11], batch_size=4, steps=2,
+                     model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False,
+                     callback=events.append, preview=previews.append)
+    plain = capture(photo_path, variant="colocated", seeds=[2, 3, 8, 9, 11], batch_size=4, steps=2,
+                    model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False)
+    assert [p["seeds"] for p in previews] == [[2, 3], [8, 9]]     # the first batch's first pass only
+    first_step = events[0]["denoised"]
+    # equal up to float rounding of batched convolutions (test_seed_reproducible_across_batch_sizes)
+    torch.testing.assert_close(torch.cat([p["denoised"] for p in previews]), first_step, rtol=1e-4, atol=2e-4)
+    torch.testing.assert_close(result.replicates, plain.replicates, rtol=1e-4, atol=2e-4)
+
+
 @pytest.mark.parametrize("variant, count", [("natural", 1), ("flash-no-flash", 2)])
 def test_other_variants_capture(model_dirs, photo_path, variant, count, tmp_path):
     result = capture([photo_path] * count, variant=variant, num_seeds=2, steps=2, model=str(model_dirs[variant]),

@@ -285,3 +285,29 @@ def test_replays_reference_euler_ancestral_trajectory(fixture, mode):
     passed = torch.stack(model.timesteps)[:, 0].double() / 1000
     expected = ref["toy_s"] if mode == "jax" else ref["timestep_passed_to_model"]
     np.testing.assert_allclose(passed.numpy(), expected, atol=1e-6)
+
+
+def test_preview_denoiser_splits_only_the_armed_call():
+    from matview.diffusion.denoiser import PreviewDenoiser
+
+    calls = []
+
+    def denoiser(x, sigma, cond):
+        calls.append((x.shape[0], tuple(sigma.shape) if torch.is_tensor(sigma) else sigma,
+                      None if cond is None else cond.shape[0]))
+        return x * 2 + (0 if cond is None else cond.mean())
+
+    previewed = PreviewDenoiser(denoiser)
+    x, cond = torch.randn(5, 10, 4, 4), torch.randn(5, 3, 4, 4)
+    chunks = []
+    previewed.preview_next(2, lambda start, stop, x0: chunks.append((start, stop, x0.shape[0])))
+    out = previewed(x, torch.full((5,), 0.5), cond)
+    assert chunks == [(0, 2, 2), (2, 4, 2), (4, 5, 1)]
+    assert calls == [(2, (2,), 2), (2, (2,), 2), (1, (1,), 1)]      # each chunk with its own sigmas and condition
+    expected = torch.cat([x[a:b] * 2 + cond[a:b].mean() for a, b in ((0, 2), (2, 4), (4, 5))])
+    torch.testing.assert_close(out, expected)
+    calls.clear()
+    previewed(x, 0.5, None)                                         # disarmed: one plain call
+    assert calls == [(5, 0.5, None)] and len(chunks) == 3
+    with pytest.raises(ValueError, match="positive"):
+        previewed.preview_next(0, print)

@@ -81,14 +81,24 @@ class CardView:
                                "matview-card-progress")
         self.label = styled(widgets.HTML(), "matview-card-label")
         self.pick_button = styled(widgets.Button(description="Pick", button_style="success"), "matview-pick")
-        self.pick_button.on_click(lambda _: on_pick(card.seed))
+        self.pick_button.on_click(lambda _: on_pick(self.card.seed))
         self.open_button = styled(widgets.Button(description="Compare", icon="search-plus",
                                                  tooltip="open large beside the photo: wipe, difference, pixel values (Enter)"),
                                   "matview-open")
-        self.open_button.on_click(lambda _: on_open(card.seed) if on_open else None)
+        self.open_button.on_click(lambda _: on_open(self.card.seed) if on_open else None)
         self.box = styled(widgets.VBox([self.progress, self.label, self.pick_button, self.open_button],
                                        layout=widgets.Layout(margin="0")),
                           "matview-card", f"matview-seed-{card.seed}")
+        card.observe(self._update, names=self.WATCHED)
+        self._update()
+
+    def bind(self, card: ReplicateCard) -> None:
+        """Show `card` instead (a new run): the widgets stay, so the browser keeps its elements."""
+        self.card.unobserve(self._update, names=self.WATCHED)
+        if card.seed != self.card.seed:
+            self.box.remove_class(f"matview-seed-{self.card.seed}")
+            self.box.add_class(f"matview-seed-{card.seed}")
+        self.card = card
         card.observe(self._update, names=self.WATCHED)
         self._update()
 

@@ -207,6 +207,45 @@ def _import_capture() -> None:
     import matview.capture.ranking  # noqa: F401
 
 
+class _ModelCache:
+    """Models the explorer has loaded, by (name or path or None for the embedded default,
+    variant): a Sample does not load the model again (0.1–0.4 s) and the first one finds the
+    network's kernels already prepared (`warm_up`)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._loaded: dict[tuple[str | None, str], tuple[Any, str]] = {}
+
+    def get(self, model: Any, variant: Any, warn: Callable[[str], None]) -> tuple[Any, str | None]:
+        """(the model to sample with, its label for the session database; None: capture's)."""
+        if model is not None and not isinstance(model, (str, os.PathLike)):
+            return model, None  # a loaded model: as given
+        from matview.capture.pipeline import resolve_model
+
+        key = (None if model is None else str(model), variant.name)
+        with self._lock:
+            if key not in self._loaded:
+                self._loaded[key] = resolve_model(model, variant, warn)
+            return self._loaded[key]
+
+    def warm_up(self, model: Any, variant: Any, resolution: int | None, device: str | None,
+                warn: Callable[[str], None]) -> None:
+        """Load the model and run its network once at the size of the first preview's calls."""
+        import torch
+
+        from matview.capture.pipeline import PREVIEW_CHUNK, default_resolution
+
+        network, _ = self.get(model, variant, warn)
+        device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        network = network.to(device)
+        size = resolution or default_resolution(network)
+        channels = getattr(network, "condition_channels", 0)
+        x = torch.zeros(PREVIEW_CHUNK, 10, size, size, device=device)
+        cond = torch.zeros(1, channels, size, size, device=device) if channels else None
+        with torch.inference_mode():
+            network(x, torch.zeros(PREVIEW_CHUNK, device=device), cond)
+
+
 class ExplorerState(HasTraits):
     """Capture settings, light, replicate cards and selection of the explorer (no widgets).
 
@@ -293,6 +332,7 @@ class ExplorerState(HasTraits):
         else:
             self.fov = fov_from_distance(self.camera_distance)
         self.sampler = sampler or _capture
+        self._models = _ModelCache() if sampler is None else None  # the real pipeline: load each model once
         self.ranker = ranker or _rank_estimates
         self._lock = threading.RLock()
         self._run_id = 0
@@ -471,6 +511,10 @@ class ExplorerState(HasTraits):
         except Exception as error:  # sampling will report it again, with its context
             self.log_message(f"loading the capture pipeline failed: {type(error).__name__}: {error}")
         self._check_input()
+        try:
+            self._models.warm_up(self.model, variants.get(self.variant), self.resolution, self.device, self.log_message)
+        except Exception as error:  # sampling will report it again, with its context
+            self.log_message(f"loading the model failed: {type(error).__name__}: {error}")
         with self._lock:
             if self.status == "loading the capture pipeline":
                 self.status = "ready"
@@ -614,11 +658,33 @@ class ExplorerState(HasTraits):
             with self.hold_trait_notifications():
                 self.overall_progress = done
                 self.seconds_left = elapsed * (1.0 - done) / done if done > 0 else None
+            note_first_estimate()
+
+        def on_preview(info: dict) -> None:
+            """The first replicates' estimates while the first step still runs for the others."""
+            if cancel.is_set():
+                raise SamplingCancelled()
+            for seed, replicate in zip(info["seeds"], _svbrdf_from_model_space(info["denoised"])):
+                card = cards.get(int(seed))
+                if card is not None and card.maps is None:
+                    card.set_maps(replicate)
+            note_first_estimate()
+
+        def note_first_estimate() -> None:
             if self.first_preview_seconds is None:
                 self.first_preview_seconds = time.perf_counter() - started
                 self.log_message(f"first live estimate after {self.first_preview_seconds:.2f} s")
 
         kwargs = {key: value for key, value in settings.items() if value is not None}
+        kwargs["preview"] = on_preview
+        chosen_label = None
+        if self._models is not None:
+            try:
+                kwargs["model"], chosen_label = self._models.get(settings["model"], settings["variant"], self.log_message)
+            except Exception as error:
+                detail = explorer_wording(traceback.format_exception_only(type(error), error)[-1].strip())
+                self._finish(run_id, "error", f"sampling failed: {detail}")
+                return
         photo_arg = photos[0] if len(photos) == 1 else photos
         try:
             if cancel.is_set():
@@ -635,7 +701,7 @@ class ExplorerState(HasTraits):
             return
         if run_id != self._run_id:
             return
-        label = (getattr(result, "settings", None) or {}).get("model")
+        label = chosen_label or (getattr(result, "settings", None) or {}).get("model")
         if self.model is None and isinstance(label, str) and label:
             self._run_settings["model_id"] = label  # what capture chose for "the default model"
         self._apply_result(result, cards)

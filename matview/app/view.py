@@ -318,16 +318,27 @@ class Explorer(widgets.VBox):
 
     def _rebuild_cards(self, change=None) -> None:
         with self._views_lock:
-            old = self._card_views
-            self._card_views = {card.seed: CardView(card, self._pick, self._error_label, self._open_compare)
-                                for card in self.state.cards}
-            for card in self.state.cards:
-                card.observe(self._card_changed, names=["version", "rank"])
+            old = dict(self._card_views)
             for view in old.values():
                 view.card.unobserve(self._card_changed, names=["version", "rank"])
+            seeds = {card.seed for card in self.state.cards}
+            spare = [view for seed, view in old.items() if seed not in seeds]
+            views = {}
+            for card in self.state.cards:  # the widgets of the last run show the new one (same seed first)
+                view = old.pop(card.seed, None) or (spare.pop(0) if spare else None)
+                if view is None:
+                    view = CardView(card, self._pick, self._error_label, self._open_compare)
+                else:
+                    view.bind(card)
+                views[card.seed] = view
+                card.observe(self._card_changed, names=["version", "rank"])
+            self._card_views = views
             self._frame_state["uploaded"] = None
+            for row in self._rows:
+                row.shown_key = None
             self._layout_rows(force=True)
-            self._close_later(old.values())
+            self._close_later(spare)
+        self._focus_changed()
         self._clear_preview()
         self._redraw()
 
@@ -336,7 +347,9 @@ class Explorer(widgets.VBox):
         with self._views_lock:
             ordered = [self._card_views[c.seed] for c in self.state.ordered_cards() if c.seed in self._card_views]
             layout = [[v.card.seed for v in ordered[i:i + self.columns]] for i in range(0, len(ordered), self.columns)]
-            if not force and [row.seeds for row in self._rows] == layout:
+            if [row.seeds for row in self._rows] == layout and (
+                    not force or [row.cards for row in self._rows] == [ordered[i:i + self.columns]
+                                                                        for i in range(0, len(ordered), self.columns)]):
                 return
             old = self._rows
             self._rows = [CardRow(ordered[i:i + self.columns], self._pointer, self._open_compare,

@@ -44,7 +44,7 @@ from matview.core.maps import center_crop_square, from_model_space, resize
 from matview.core.materials import check_replaceable, foreign_files, save_material
 from matview.core.variants import Variant
 from matview.diffusion import models
-from matview.diffusion.denoiser import GuidedDenoiser, VDenoiser
+from matview.diffusion.denoiser import GuidedDenoiser, PreviewDenoiser, VDenoiser
 from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_resolution
 from matview.diffusion.network import circular_padding, keep_large_allocations
 from matview.diffusion.samplers import SeedNoise, get_sampler
@@ -278,6 +278,9 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return None
 
 
+PREVIEW_CHUNK = 2  # replicates per network call in the previewed first pass
+
+
 class _AutocastModel:
     """The network under autocast to `dtype` (None: as is); the sampler's arithmetic stays float32."""
 
@@ -389,6 +392,7 @@ def capture(
     device: str | torch.device | None = None,
     resolution: int | None = None,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    preview: Callable[[dict[str, Any]], None] | None = None,
     progress: bool = True,
     out: str | os.PathLike | None = None,
     format: str = "png",
@@ -425,6 +429,10 @@ def capture(
     resolution: replicate size (default: `default_resolution(model)`).
     callback: called per sampler step with {"i", "sigma", "x", "denoised" (model space,
         the batch's x0 estimates), "seeds" (the batch's seeds), "batch", "num_batches", "steps"}.
+    preview: called during the first network pass (first step, first batch) each time a
+        network chunk of replicates is ready, with {"seeds", "denoised" (their x0 estimates,
+        model space, before photo guidance)}: a live view shows them before the step ends.
+        Not called for tiled or classifier-free-guided captures.
     progress: tqdm progress bar on stderr.
     out: folder to write replicates and ranking.json to (see `write_capture`), in `format`.
     guidance_scale: classifier-free guidance against an unconditional backbone,
@@ -491,7 +499,8 @@ def capture(
         batch_size = auto_batch_size(network, window or resolution, len(seed_list), device)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
-    denoiser = VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule)
+    previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule))
+    denoiser = previewed
     circular_networks = [network]
     if guidance_scale != 1.0:
         backbone = _resolve_null_model(null_model).to(device)
@@ -521,6 +530,10 @@ def capture(
                 if callback is not None:
                     callback({**event, "seeds": list(batch_seeds), "batch": index, "num_batches": len(batches), "steps": steps})
 
+            if preview is not None and index == 0 and not window and guidance_scale == 1.0:
+                def on_chunk(start: int, stop: int, x0: Tensor, batch_seeds=batch_seeds) -> None:
+                    preview({"seeds": list(batch_seeds[start:stop]), "denoised": x0})
+                previewed.preview_next(PREVIEW_CHUNK, on_chunk)
             noise = SeedNoise(batch_seeds, device=device)
             x = noise((10, resolution, resolution)) * sigmas[0].item()
             with torch.inference_mode(), contextlib.ExitStack() as padding:

@@ -97,6 +97,40 @@ class VDenoiser:
         return a * y - (s * a) * v
 
 
+class PreviewDenoiser:
+    """`denoiser` whose next call, once `preview_next(chunk, on_chunk)` has armed it, runs on
+    `chunk` items of the batch at a time and hands each chunk's x0 estimate to
+    `on_chunk(start, stop, x0)` as soon as it is ready (x0: (stop - start, C, H, W)), so a
+    live view shows the first replicates long before the whole batch's step ends. Each item's
+    x0 does not depend on the others, so the result is the batch's; every other call is the
+    plain `denoiser` (measured in `matview.capture`: splitting every call gains nothing on a
+    CPU once allocations are cached, so only the previewed call is split)."""
+
+    def __init__(self, denoiser: Denoiser) -> None:
+        self.denoiser = denoiser
+        self._armed: tuple[int, Callable[[int, int, Tensor], None]] | None = None
+
+    def preview_next(self, chunk: int, on_chunk: Callable[[int, int, Tensor], None]) -> None:
+        if chunk < 1:
+            raise ValueError(f"chunk must be a positive number of items, got {chunk}")
+        self._armed = (chunk, on_chunk)
+
+    def __call__(self, x: Tensor, sigma: Tensor | float, cond: Tensor | None = None) -> Tensor:
+        if self._armed is None:
+            return self.denoiser(x, sigma, cond)
+        (chunk, on_chunk), self._armed = self._armed, None
+        batch = x.shape[0]
+        sigma = _per_item(sigma, batch, x)
+        per_item_cond = cond is not None and cond.shape[0] == batch and batch > 1
+        parts = []
+        for start in range(0, batch, chunk):
+            stop = min(start + chunk, batch)
+            part = self.denoiser(x[start:stop], sigma[start:stop], cond[start:stop] if per_item_cond else cond)
+            on_chunk(start, stop, part)
+            parts.append(part)
+        return torch.cat(parts)
+
+
 class GuidedDenoiser:
     """Classifier-free guidance: out = null + scale·(cond − null) (DESIGN §4).
 
