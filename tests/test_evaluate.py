@@ -269,3 +269,28 @@ def test_eval_of_the_environment_lit_variants_end_to_end(dataset, tmp_path, vari
         # so the reference maps score near zero, below the untrained model
         reference, model = material["methods"]["reference"], material["methods"]["render_error"]
         assert reference["lpips_input"] < min(0.02, model["lpips_input"])
+
+
+def test_a_larger_capture_is_scored_at_the_eval_size(dataset, tmp_path):
+    root, model = dataset
+    out = tmp_path / "large.json"
+    code = main(["eval", str(root / "data"), "--variant", "colocated", "--num-seeds", "1", "--steps", "2",
+                 "--model", str(model), "--size", str(SIZE), "--capture-size", str(2 * SIZE), "--dome-lights", "2",
+                 "--baselines", "first-step", "--no-figures", "-o", str(out)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert report["settings"]["capture_size"] == 2 * SIZE and report["settings"]["size"] == SIZE
+    assert f"at {SIZE}² (captured at {2 * SIZE}², area-averaged to {SIZE}²)" in out.with_suffix(".md").read_text()
+    for material in report["materials"]:
+        assert math.isfinite(material["methods"]["render_error"]["lpips_dome"])
+        assert math.isfinite(material["methods"]["first_step"]["lpips_dome"])
+
+
+def test_downsampled_maps_average_and_keep_unit_normals():
+    maps = torch.rand(2, 10, 8, 8)
+    maps[:, 7:10] = torch.nn.functional.normalize(maps[:, 7:10] + torch.tensor([0, 0, 1.0]).view(1, 3, 1, 1), dim=1)
+    small = evaluate.downsampled(maps, 4)
+    assert small.shape == (2, 10, 4, 4)
+    torch.testing.assert_close(small[:, :7], maps[:, :7].unflatten(-1, (4, 2)).unflatten(-3, (4, 2)).mean((-3, -1)))
+    torch.testing.assert_close(small[:, 7:10].norm(dim=1), torch.ones(2, 4, 4))
+    assert evaluate.downsampled(maps, 8) is maps

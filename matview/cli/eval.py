@@ -83,6 +83,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "ranking (each colocated render at its least-squares brightness)")
     parser.add_argument("--guidance-scale", type=number(-100, 100), default=1.0, metavar="S",
                         help="classifier-free guidance against the embedded unconditional backbone (default 1: off)")
+    parser.add_argument("--capture-size", type=integer(MIN_RESOLUTION, MAX_RESOLUTION), default=None,
+                        help="capture at this size (e.g. 1024: tiled diffusion) and score its replicates "
+                             "area-averaged to --size (default: capture at --size)")
     parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, help="replicates per sampler batch (default: all that fit)")
     parser.add_argument("--device", type=device, default=None, help="torch device (default cuda if available, else cpu)")
     parser.add_argument("--no-figures", action="store_true", help="skip the bar chart and the grid images")
@@ -104,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size, device=args.device, photo_guidance=args.photo_guidance,
         guidance_scale=args.guidance_scale, photo_guidance_iterations=args.photo_guidance_iterations,
         photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure,
+        capture_size=args.capture_size,
     )
     envmap = None
     if args.envmap is not None:

@@ -49,7 +49,7 @@ from matview.capture.selection import cross_validate, pick
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure
 from matview.core.io import MaterialError, load_photo, write_text_atomic
-from matview.core.maps import from_model_space
+from matview.core.maps import from_model_space, normalize_normals, resize
 from matview.core.materials import detect_layout, load_material
 from matview.core.variants import Variant
 from matview.evaluation import figures as figure_module
@@ -274,6 +274,7 @@ class EvalSettings:
     dome_renderer: str = "auto"
     batch_size: int | None = None
     device: str | None = None
+    capture_size: int | None = None  # None: capture at `size`; else capture at it and score at `size`
 
     def __post_init__(self):
         object.__setattr__(self, "variant", variants.conditional(self.variant, "eval"))
@@ -281,6 +282,8 @@ class EvalSettings:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.capture_size is not None and (not isinstance(self.capture_size, int) or self.capture_size < 1):
+            raise ValueError(f"capture_size must be a positive integer or None, got {self.capture_size!r}")
         if self.limit is not None and (not isinstance(self.limit, int) or self.limit < 1):
             raise ValueError(f"limit must be a positive integer, got {self.limit!r}")
         unknown = sorted(set(self.baselines) - set(BASELINES))
@@ -321,6 +324,14 @@ def _write_json(path: Path, data: Any) -> None:
     write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
+def downsampled(maps: Tensor, size: int) -> Tensor:
+    """(..., 10, H, W) SVBRDF maps area-averaged to size² (normals renormalised); as is at H = size."""
+    if maps.shape[-1] == size and maps.shape[-2] == size:
+        return maps
+    small = resize(maps, size)
+    return torch.cat([small[..., :7, :, :], normalize_normals(small[..., 7:10, :, :])], dim=-3)
+
+
 def evaluate_material(
     folder: Path, model: Any, settings: EvalSettings, *, envmap: Any = None, device: torch.device,
     dome_renderer: Any = None,
@@ -332,16 +343,22 @@ def evaluate_material(
     photos, source = material_inputs(folder, reference, settings.variant, size=settings.size,
                                      camera_distance=settings.camera_distance, envmap=envmap)
     photos = [photo.to(device) for photo in photos]
+    capture_size = settings.capture_size or settings.size
+    capture_photos = photos
+    if capture_size != settings.size:  # the same input at the capture's size (a real photo: from its file)
+        capture_photos, _ = material_inputs(folder, load_material(folder, capture_size).tensor.to(device),
+                                            settings.variant, size=capture_size,
+                                            camera_distance=settings.camera_distance, envmap=envmap)
     first_step: dict[str, Tensor] = {}
 
     def keep_first_step(event: dict[str, Any]) -> None:
         if event["i"] == 0 and event["seeds"] and event["seeds"][0] == 0 and "x0" not in first_step:
             first_step["x0"] = from_model_space(event["denoised"][0].detach().float().cpu().clone())
 
-    result = capture([photo.cpu() for photo in photos], variant=settings.variant, num_seeds=settings.num_seeds,
+    result = capture([photo.cpu() for photo in capture_photos], variant=settings.variant, num_seeds=settings.num_seeds,
                      steps=settings.steps, sampler=settings.sampler, model=model,
                      camera_distance=settings.camera_distance, batch_size=settings.batch_size, device=device,
-                     resolution=settings.size, callback=keep_first_step, progress=False,
+                     resolution=capture_size, callback=keep_first_step, progress=False,
                      photo_guidance=settings.photo_guidance, guidance_scale=settings.guidance_scale,
                      photo_guidance_iterations=settings.photo_guidance_iterations,
                      photo_guidance_warm_start=settings.photo_guidance_warm_start, fit_exposure=settings.fit_exposure)
@@ -351,7 +368,7 @@ def evaluate_material(
     def score_all(estimates: Tensor) -> list[dict[str, float]]:
         return score(reference, estimates, photos, settings.variant, camera_distance=settings.camera_distance, dome=dome)
 
-    rows = score_all(result.replicates)
+    rows = score_all(downsampled(result.replicates, settings.size))
     features = result.features  # capture computed them (matview.capture.selection)
     replicates = [{"seed": int(seed), "render_error": float(error), "rank": int(rank), **row,
                    "features": {name: values[index] for name, values in features.items()}}
@@ -374,7 +391,7 @@ def evaluate_material(
         elif name == "photo":
             maps = baselines.photo_as_diffuse(photos[0])
         elif name == "first_step":
-            maps = first_step["x0"]
+            maps = downsampled(first_step["x0"], settings.size)
         else:
             with torch.enable_grad():
                 fitted = baselines.optimise(photos, variant=settings.variant, camera_distance=settings.camera_distance,
@@ -408,6 +425,11 @@ def aggregate(materials: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]
     return out
 
 
+def _capture_size_note(settings: dict[str, Any]) -> str:
+    size = settings.get("capture_size")
+    return "" if not size or size == settings["size"] else f" (captured at {size}², area-averaged to {settings['size']}²)"
+
+
 def _guidance_note(settings: dict[str, Any]) -> str:
     notes = []
     if settings.get("photo_guidance"):
@@ -430,7 +452,7 @@ def markdown_table(report: dict[str, Any]) -> str:
     header = (f"Model: {report['model']}; variant {settings['variant']}; {report['aggregate_count']} materials "
               f"({report['inputs']['photo']} real photos, {report['inputs']['rendered']} rendered inputs); "
               f"{settings['num_seeds']} seeds × {settings['steps']} {settings['sampler']} steps at {settings['size']}²"
-              f"{_guidance_note(settings)}; "
+              f"{_capture_size_note(settings)}{_guidance_note(settings)}; "
               f"camera distance {settings['camera_distance']}; LPIPS on {'linear' if settings['lpips_gamma'] == 1.0 else 'gamma ' + str(settings['lpips_gamma'])} "
               f"clipped renders, {settings['dome_lights']} dome lights ({report.get('dome_renderer', 'torch')} renderer).")
     columns = ["method", "LPIPS dome", "LPIPS input", "RMSE diffuse", "RMSE specular", "RMSE roughness",
