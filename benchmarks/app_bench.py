@@ -97,6 +97,31 @@ JS_DRAG_ON = """async ({selector, seconds, rate}) => {
   return [loads, elapsed];
 }"""
 
+JS_DRAG_CANVAS = """async ({seconds, rate}) => {
+  const canvases = Array.from(document.querySelectorAll('.matview-relit-canvas'));
+  const frames = () => canvases.map((c) => Number(c.parentElement.dataset.frames || 0));
+  const target = canvases[0];
+  const tiles = Math.round(target.width / target.height);   // square cards side by side
+  const at = (u, v) => { const r = target.getBoundingClientRect();
+    return {bubbles: true, cancelable: true, button: 0, buttons: 1, clientX: r.left + u * r.width, clientY: r.top + v * r.height}; };
+  target.dispatchEvent(new MouseEvent('mousedown', at(0.5 / tiles, 0.5)));
+  const before = frames();
+  const t0 = performance.now(); let n = 0;
+  while (performance.now() - t0 < seconds * 1000) {
+    const phase = (n % 60) / 60;   // across the first card, as JS_DRAG does
+    target.dispatchEvent(new MouseEvent('mousemove', at((0.05 + 0.9 * phase) / tiles, 0.2 + 1.2 * Math.abs(0.5 - phase))));
+    n += 1;
+    await new Promise((resolve) => setTimeout(resolve, 1000 / rate));
+  }
+  const elapsed = performance.now() - t0;
+  const drawn = frames().map((f, i) => f - before[i]);
+  target.dispatchEvent(new MouseEvent('mouseup', at(0.1, 0.5)));
+  return [drawn, elapsed, n];
+}"""
+
+JS_CANVAS_FRAMES = """() => Array.from(document.querySelectorAll('.matview-relit-canvas'))
+  .map((c) => Number(c.parentElement.dataset.frames || 0))"""
+
 JS_KERNEL_EXEC = """(code) => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel
   .requestExecute({code, silent: true}).done.then(() => null)"""
 
@@ -133,7 +158,7 @@ def descendants_cpu_seconds() -> float:
 
 def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 64, steps: int = 8,
             drag_seconds: float = 3.0, pointer_rate: float = 60.0, photo: Path | None = None,
-            model: str | None = None, views: bool = False) -> dict:
+            model: str | None = None, views: bool = False, browser_relight: bool = False) -> dict:
     """Run the explorer in chromium and return the measured figures (see the module docstring).
     `model`: a model name or path instead of a fresh `preset` network ("default": capture's
     default, the embedded model); `views`: also the compare view's wipe and the live 3D view's
@@ -159,6 +184,8 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 6
             env["MATVIEW_MODEL"] = str(model)
         if resolution:
             env["MATVIEW_RESOLUTION"] = str(resolution)
+        if browser_relight:
+            env["MATVIEW_BROWSER_RELIGHT"] = "1"
         with lab_tools.jupyterlab(workdir, jupyter_root, photo=photo, env=env) as lab, \
                 lab_tools.chromium_page(viewport=(1600, 1400)) as page:
             lab_tools.open_and_run_all(page, lab)
@@ -172,6 +199,10 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 6
                 time.sleep(0.1)
             if "error" in lab_tools.status_text(page):
                 raise RuntimeError(f"sampling failed: {lab_tools.log_text(page)}")
+            if browser_relight:
+                return {"preset": preset if str(model).startswith(folder) else str(model), "seeds": seeds,
+                        "resolution": resolution, "steps": steps, "browser_relight": True,
+                        **measure_relit_canvases(page, lab_tools, drag_seconds, pointer_rate)}
             lab_tools.wait_for_cards(page, seeds)
             strips = page.locator(".matview-card-image").count()
             first = page.evaluate("() => window.__matview.firstPreview - window.__matview.click")
@@ -227,6 +258,34 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 6
     return figures
 
 
+def measure_relit_canvases(page, lab_tools, seconds: float, rate: float) -> dict:
+    """Frames drawn by the browser-relit rows (`matview.app.browser_relight`) while the light is
+    dragged across the first card, and while it orbits (the kernel moving it): the slowest row's
+    frames per second, and the CPU time of every process per frame of a row."""
+    page.wait_for_function("() => { const c = document.querySelectorAll('.matview-relit-canvas');"
+                           " return c.length > 0 && Array.from(c).every((x) => Number(x.parentElement.dataset.frames || 0) > 0); }",
+                           timeout=60_000)
+    page.locator(".matview-relit-canvas").first.scroll_into_view_if_needed()
+    time.sleep(0.5)
+    cpu_before = descendants_cpu_seconds()
+    drawn, elapsed_ms, moves = page.evaluate(JS_DRAG_CANVAS, {"seconds": seconds, "rate": rate})
+    cpu = descendants_cpu_seconds() - cpu_before
+    figures = {"rows": len(drawn), "drag_fps": round(min(drawn) / (elapsed_ms / 1000.0), 1),
+               "drag_fps_per_row": [round(d / (elapsed_ms / 1000.0), 1) for d in drawn],
+               "pointer_events_per_s": round(moves / (elapsed_ms / 1000.0), 1),
+               "cpu_ms_per_frame": round(1000 * cpu / max(min(drawn), 1), 1),
+               "cpu_cores_busy": round(cpu / (elapsed_ms / 1000.0), 2), "load_average_1min": os.getloadavg()[0]}
+    page.click(".matview-orbit")
+    time.sleep(0.5)
+    cpu_before, before, start = descendants_cpu_seconds(), page.evaluate(JS_CANVAS_FRAMES), time.perf_counter()
+    time.sleep(seconds)
+    after, elapsed, cpu = page.evaluate(JS_CANVAS_FRAMES), time.perf_counter() - start, descendants_cpu_seconds() - cpu_before
+    page.click(".matview-orbit")
+    orbit = min(a - b for a, b in zip(after, before))
+    figures.update(orbit_fps=round(orbit / elapsed, 1), orbit_cpu_ms_per_frame=round(1000 * cpu / max(orbit, 1), 1))
+    return figures
+
+
 def measure_views(page, seconds: float, rate: float) -> dict:
     """Frames per second of the compare view (wipe dragged across the large image) and of the
     live 3D view (camera turned by a drag), as image loads in the browser."""
@@ -264,10 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--drag-seconds", type=float, default=3.0, help="how long to drag the light (default 3)")
     parser.add_argument("--pointer-rate", type=float, default=60.0, help="mousemove events per second (default 60)")
     parser.add_argument("--photo", type=Path, help="input photo (default: a shared test photo)")
+    parser.add_argument("--browser-relight", action="store_true",
+                        help="the browser relights the cards (WebGL2): frames drawn per row instead of image loads")
     args = parser.parse_args(argv)
     print(json.dumps(measure(preset=args.preset, seeds=args.seeds, resolution=args.resolution, steps=args.steps,
                              drag_seconds=args.drag_seconds, pointer_rate=args.pointer_rate, photo=args.photo,
-                             model=args.model, views=args.views), indent=2))
+                             model=args.model, views=args.views, browser_relight=args.browser_relight), indent=2))
     return 0
 
 

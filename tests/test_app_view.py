@@ -429,3 +429,52 @@ def test_the_ranker_file_field_sets_the_learned_ranker(app):
     assert (app.state.ranking, app.state.ranker_file) == ("learned", "my-ranker.json")
     app.ranker_file.value = ""
     assert app.state.ranker_file is None
+
+
+def test_browser_relit_rows_get_maps_and_light_not_frames(tmp_path, photo):  # noqa: F811
+    from matview.app import Explorer, env_settings
+    from matview.render.gl.renderer import packed_texels
+
+    state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=3, steps=2)
+    app = Explorer(state, browser_relight=True, columns=2)
+    try:
+        state.start_sampling()
+        assert state.wait(20)
+        rows = app._rows
+        wait_for(lambda: all(row.relit_key is not None and all(row.relit.ready) for row in rows))
+        assert [row.relit.tiles for row in rows] == [2, 1] and all(row.image.value == b"" for row in rows)
+        assert [row.relit.layout.display for row in rows] == [None, None]
+        assert [row.image.layout.display for row in rows] == ["none", "none"]
+        first = rows[0]
+        expected = packed_texels(np.stack([state.card(seed).maps for seed in first.seeds]))
+        assert first.relit.packed == expected.tobytes() and first.relit.size == SIZE
+        state.light_azimuth = 10.0                                    # the kernel's light reaches the page
+        wait_for(lambda: np.allclose(first.relit.light, state.light, atol=1e-6))
+        state.pick(first.seeds[1])
+        wait_for(lambda: first.relit.picked == 1)
+        first.relit._message(first.relit, {"type": "pointer", "kind": "mousedown", "tile": 0, "u": 0.95, "v": 0.5}, [])
+        assert state.focus == first.seeds[0] and state.light_azimuth == pytest.approx(0.0, abs=1e-6)
+        state.display = "diffuse"                                      # other displays: the kernel's strip again
+        wait_for(lambda: first.image.value != b"" and first.relit.layout.display == "none")
+        first.relit._message(first.relit, {"type": "error", "message": "no WebGL2"}, [])
+        assert not app.browser_relight and any("relighting in the browser failed" in line for line in state.log)
+    finally:
+        app.close()
+    assert env_settings({"MATVIEW_BROWSER_RELIGHT": "yes"}) == {"browser_relight": True}
+    assert env_settings({"MATVIEW_BROWSER_RELIGHT": "0"}) == {"browser_relight": False}
+    with pytest.raises(ValueError, match="MATVIEW_BROWSER_RELIGHT='maybe': expected 1 or 0"):
+        env_settings({"MATVIEW_BROWSER_RELIGHT": "maybe"})
+
+
+def test_the_in_browser_box_switches_the_rows_to_canvases(app):
+    state = app.state
+    state.start_sampling()
+    assert state.wait(20)
+    wait_for(lambda: all(row.image.value != b"" for row in app._rows))
+    assert all(row.relit is None for row in app._rows) and not app.in_browser.value
+    app.in_browser.value = True
+    assert app.browser_relight and all(row.relit is not None for row in app._rows)
+    wait_for(lambda: all(row.relit_key is not None and row.relit.layout.display is None for row in app._rows))
+    assert [view.card.seed for row in app._rows for view in row.cards] == [card.seed for card in state.ordered_cards()]
+    app.in_browser.value = False
+    wait_for(lambda: all(row.relit.layout.display == "none" and row.image.layout.display is None for row in app._rows))

@@ -285,3 +285,69 @@ def test_an_hour_of_work(tmp_path, tiny_model):
     assert uploaded[0][1] != uploaded[1][1] and all(Path(path).name.endswith("00.png") for _, path, _ in uploaded)
     for (_, path, digest), content in zip(uploaded, contents):
         assert digest == hashlib.sha256(content).hexdigest() == hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+JS_CANVAS_PIXELS = """(canvas) => { const copy = document.createElement('canvas');
+  copy.width = canvas.width; copy.height = canvas.height;
+  const g = copy.getContext('2d'); g.drawImage(canvas, 0, 0);
+  return Array.from(g.getImageData(0, 0, copy.width, copy.height).data); }"""
+JS_KERNEL_EXEC = """(code) => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel
+  .requestExecute({code, silent: true}).done.then(() => null)"""
+
+
+def test_the_browser_relights_the_cards(tmp_path, tiny_model):
+    """MATVIEW_BROWSER_RELIGHT=1: WebGL2 canvases draw the relit cards with the renderer's own
+    shader (the same pixels as the kernel's GL renderer), a drag redraws every row in the page
+    and the kernel's light follows."""
+    import numpy as np
+
+    workdir, jupyter_root = browser_folders(tmp_path)
+    env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "7", "MATVIEW_STEPS": "3",
+           "MATVIEW_RESOLUTION": "32", "MATVIEW_BROWSER_RELIGHT": "1"}
+    with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
+        try:
+            lab_tools.open_and_run_all(page, lab)
+            page.click(".matview-sample")
+            wait_until(lambda: "done" in lab_tools.status_text(page) or "error" in lab_tools.status_text(page),
+                       180, "sampling to finish")
+            assert "done" in lab_tools.status_text(page), lab_tools.log_text(page)
+            canvases = page.locator(".matview-relit-canvas")
+            wait_until(lambda: canvases.count() == 2, 20, "two rows of browser-relit cards (5 + 2)")
+            assert not page.locator(".matview-card-image").first.is_visible()   # the kernel's strip stays hidden
+            frames = lambda: [int(canvases.nth(i).evaluate("c => c.parentElement.dataset.frames || '0'")) for i in range(2)]
+            wait_until(lambda: min(frames()) > 0, 20, "both canvases to draw")
+            assert "relighting in the browser failed" not in lab_tools.log_text(page)
+
+            time.sleep(1.0)  # the last step's maps are in the page
+            rendered = workdir / "kernel-render.npy"
+            page.evaluate(JS_KERNEL_EXEC, (
+                "import numpy as np\n"
+                "from matview.render.gl import GLRenderer\n"
+                "_row = app._rows[0]\n"
+                "_renderer = GLRenderer(32)\n"
+                "_renderer.upload(np.stack([app.state.card(s).maps for s in _row.seeds]))\n"
+                f"np.save({str(rendered)!r}, np.asarray(_renderer.render_uploaded(app.state.light, "
+                "camera_distance=app.state.camera_distance)))\n"
+                "_renderer.close()\n"))
+            wait_until(rendered.is_file, 20, "the kernel's render of the first row")
+            kernel = np.load(rendered)                                   # (5, 32, 32, 3), the cards in row order
+            browser = np.array(canvases.first.evaluate(JS_CANVAS_PIXELS), dtype=np.int16).reshape(32, 5 * 32, 4)[..., :3]
+            browser = browser.reshape(32, 5, 32, 3).transpose(1, 0, 2, 3)
+            difference = np.abs(browser - kernel.astype(np.int16))      # nothing is picked yet: no frame
+            assert difference.max() <= 3, difference.max()
+            assert browser.std() > 1.0                                   # not a flat placeholder
+
+            before = [frames(), canvases.nth(1).evaluate(JS_CANVAS_PIXELS)]
+            azimuth = float(page.locator(".matview-azimuth .widget-readout").inner_text())
+            lab_tools.drag(page, canvases.first, [(0.1, 0.5), (0.17, 0.3), (0.19, 0.1)])   # on the first card
+            after = frames()
+            assert after[0] > before[0][0] and after[1] > before[0][1]   # both rows redrew during the drag
+            assert canvases.nth(1).evaluate(JS_CANVAS_PIXELS) != before[1]
+            readout = page.locator(".matview-azimuth .widget-readout")
+            wait_until(lambda: 20 < float(readout.inner_text()) < 70 and float(readout.inner_text()) != azimuth, 10,
+                       "the kernel's light (the azimuth slider) to follow the drag to the upper right")
+        except Exception:
+            page.screenshot(path=str(tmp_path / "failure.png"))
+            print(f"screenshot: {tmp_path / 'failure.png'}\nexplorer log:\n{lab_tools.log_text(page)}")
+            print(lab_tools.server_log(jupyter_root))
+            raise

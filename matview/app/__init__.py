@@ -13,6 +13,19 @@ from __future__ import annotations
 import importlib
 import os
 
+
+def flag(text: str) -> bool:
+    """'1'/'true'/'yes'/'on' → True, '0'/'false'/'no'/'off' → False (any case)."""
+    value = text.strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(text)
+
+
+flag.expects = "1 or 0 (true/false, yes/no, on/off)"  # env_settings' error message
+
 ENVIRONMENT = {
     "MATVIEW_PHOTO": ("photo", str),
     "MATVIEW_MODEL": ("model", str),
@@ -25,6 +38,7 @@ ENVIRONMENT = {
     "MATVIEW_PHOTO_GUIDANCE": ("photo_guidance", float),
     "MATVIEW_SESSION": ("session_path", str),
     "MATVIEW_EXPORT_DIR": ("export_dir", str),
+    "MATVIEW_BROWSER_RELIGHT": ("browser_relight", flag),
 }
 
 
@@ -40,7 +54,7 @@ def env_settings(environ: dict | None = None, **defaults) -> dict:
             try:
                 settings[name] = kind(text)
             except ValueError:
-                raise ValueError(f"{variable}={text!r}: expected {kind.__name__}") from None
+                raise ValueError(f"{variable}={text!r}: expected {getattr(kind, 'expects', kind.__name__)}") from None
     return settings
 
 

@@ -151,7 +151,8 @@ class CardRow:
     keyboard then acts on that card), a double click calls `on_open(seed)`."""
 
     def __init__(self, cards: list[CardView], on_pointer: Callable[[dict, int, float, float], None],
-                 on_open: Callable[[int], None] | None = None, on_press: Callable[[int], None] | None = None):
+                 on_open: Callable[[int], None] | None = None, on_press: Callable[[int], None] | None = None,
+                 browser_relight: bool = False, on_error: Callable[[str], None] | None = None):
         self.cards = cards
         self._on_open = on_open
         self._on_press = on_press
@@ -160,7 +161,18 @@ class CardRow:
                                           layout=widgets.Layout(width=f"{width}px", height=f"{CARD_PIXELS}px", margin="0")),
                             "matview-card-image")
         self.controls = styled(widgets.HBox([c.box for c in cards], layout=widgets.Layout(margin="0")), "matview-card-row")
-        self.box = styled(widgets.VBox([self.image, self.controls], layout=widgets.Layout(margin="0", width=f"{width}px")),
+        # the browser relights this row itself in the "relit" display (matview.app.browser_relight)
+        self.relit = None
+        self.relit_key: Any = None
+        strips = [self.image]
+        if browser_relight:
+            from matview.app.browser_relight import RelitStrip
+
+            self.relit = styled(RelitStrip(len(cards), CARD_PIXELS, lambda event: self._relit_pointer(event, on_pointer),
+                                           on_error=on_error, throttle_ms=POINTER_THROTTLE_MS), "matview-relit")
+            self.relit.layout.display = "none"
+            strips.append(self.relit)
+        self.box = styled(widgets.VBox([*strips, self.controls], layout=widgets.Layout(margin="0", width=f"{width}px")),
                           "matview-row")
         self.drag = Event(source=self.image, watched_events=["mousemove", "wheel"], prevent_default_action=True,
                           throttle_or_debounce="throttle", wait=POINTER_THROTTLE_MS)
@@ -187,11 +199,37 @@ class CardRow:
             self._on_press(self.seeds[index])
         on_pointer(event, index, x - index, v)
 
+    def _relit_pointer(self, event: dict, on_pointer: Callable[[dict, int, float, float], None]) -> None:
+        index = min(max(int(event.get("tile", 0)), 0), len(self.cards) - 1)
+        u, v = float(np.clip(event.get("u", 0.0), 0.0, 1.0)), float(np.clip(event.get("v", 0.0), 0.0, 1.0))
+        kind = event.get("kind")
+        if kind == "dblclick":
+            if self._on_open is not None:
+                self._on_open(self.seeds[index])
+            return
+        if kind == "mousedown" and self._on_press is not None:
+            self._on_press(self.seeds[index])
+        on_pointer({"type": kind, "buttons": 1, "deltaY": event.get("deltaY", 0)}, index, u, v)
+
     def show(self, tiles: list[np.ndarray], key: Any) -> None:
         """Send the strip of `tiles` ((S, S, 3) uint8 each, in card order) as one image."""
         self.image.value = imaging.data_url(np.concatenate(tiles, axis=1))
         self.shown_key, self.shown_tiles = key, tiles
 
+    def show_relit(self, maps: list[np.ndarray | None], picked: int, key: Any) -> None:
+        """Send the cards' maps ((10, S, S) each, None before a card's first step) to the
+        browser-relit strip; `picked`: the index of the picked card in the row, or -1."""
+        self.relit.show(maps, picked)
+        self.relit_key = key
+
+    def use_relit(self, relit: bool) -> None:
+        """Show the browser-relit strip (True) or the kernel's strip image."""
+        if self.relit is None:
+            return
+        self.image.layout.display = "none" if relit else None
+        self.relit.layout.display = None if relit else "none"
+
     def close(self) -> None:
-        for widget in (self.drag, self.press, self.image, self.controls, self.box):
-            widget.close()
+        for widget in (self.drag, self.press, self.image, self.controls, self.box, self.relit):
+            if widget is not None:
+                widget.close()

@@ -47,14 +47,16 @@ class Explorer(widgets.VBox):
     `Explorer(photo="flash.png", model=..., num_seeds=4)` makes its own `ExplorerState` from the
     keyword settings; pass `state=` to bind to an existing one. `renderer_factory(size)` makes
     the GL renderer (default `matview.render.gl.GLRenderer`); `fps` caps the frames sent per second;
-    `columns` cards go in a row.
+    `columns` cards go in a row. `browser_relight`: the browser draws the relit display itself
+    (WebGL2, `matview.app.browser_relight`), so a drag redraws without a frame from the kernel.
     """
 
     def __init__(self, state: ExplorerState | None = None, *, fps: float = 30.0, columns: int = DEFAULT_COLUMNS,
-                 renderer_factory: Callable[[int], Any] | None = None, **settings):
+                 renderer_factory: Callable[[int], Any] | None = None, browser_relight: bool = False, **settings):
         if columns < 1:
             raise ValueError(f"columns must be at least 1, got {columns}")
         self.columns = int(columns)
+        self.browser_relight = bool(browser_relight)
         self.state = state if state is not None else ExplorerState(**settings)
         if state is not None and settings:
             raise ValueError(f"Explorer: pass either state= or settings, not both (got {sorted(settings)})")
@@ -210,7 +212,13 @@ class Explorer(widgets.VBox):
                                               description="HDR map", layout=widgets.Layout(width="320px"),
                                               tooltip="the environment of 'environment' (drag or Orbit turns it; "
                                                       "$MATVIEW_ENVMAPS adds folders)"), "matview-envmap")
-        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input, self.envmap])])
+        self.in_browser = styled(widgets.Checkbox(value=self.browser_relight, description="relight in the browser",
+                                                  tooltip="the browser draws the relit cards itself (WebGL2): a drag "
+                                                          "redraws at the display's rate, no frames from the kernel"),
+                                 "matview-in-browser")
+        self.in_browser.observe(self._in_browser_changed, names="value")
+        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input, self.in_browser,
+                                                                     self.envmap])])
         self.input_image = styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
                                    "matview-input")
         self.input_box = widgets.VBox([widgets.HTML("<b>input photo</b>"), self.input_image],
@@ -353,7 +361,7 @@ class Explorer(widgets.VBox):
                 return
             old = self._rows
             self._rows = [CardRow(ordered[i:i + self.columns], self._pointer, self._open_compare,
-                                  self._set_focus)
+                                  self._set_focus, browser_relight=self.browser_relight, on_error=self._relit_error)
                           for i in range(0, len(ordered), self.columns)]
             self.grid.children = [row.box for row in self._rows]
             self._close_later(old)
@@ -609,6 +617,11 @@ class Explorer(widgets.VBox):
             views = [self._card_views[c.seed] for c in self.state.cards if c.seed in self._card_views]
             rows = list(self._rows)
         mode = self.state.display
+        in_browser = mode == "relit" and self.browser_relight
+        for row in rows:
+            row.use_relit(in_browser)
+        if in_browser:
+            return self._draw_in_browser(views, rows, now)
         if mode == "relit":
             light_key = (mode, tuple(np.round(self.state.light, 5)), self.state.camera_distance)
         elif mode == "environment":
@@ -639,6 +652,24 @@ class Explorer(widgets.VBox):
         self.frames_sent += 1
         self.frame_stats["drawn_s"] += time.perf_counter() - now
         self._frame_pushed()
+        return self.state.orbit or sliders_behind
+
+    def _draw_in_browser(self, views: list, rows: list, now: float) -> bool:
+        """The relit display drawn by the browser: send a row's maps when its cards change and
+        the light when it moved (a drag has already moved it in the page)."""
+        by_seed = {view.card.seed: view.card for view in views}
+        light = [float(value) for value in self.state.light]
+        for row in rows:
+            cards = [by_seed.get(seed) for seed in row.seeds]
+            key = tuple((card.version, card.picked) if card is not None and card.maps is not None else None
+                        for card in cards)
+            if key != row.relit_key:
+                picked = next((i for i, card in enumerate(cards) if card is not None and card.picked), -1)
+                row.show_relit([card.maps if card is not None else None for card in cards], picked, key)
+            with row.relit.hold_sync():
+                row.relit.light = light
+                row.relit.camera_distance = float(self.state.camera_distance)
+        sliders_behind = self._sync_light_sliders(now)
         return self.state.orbit or sliders_behind
 
     # Flow control: ipywidgets has no back-pressure, and frames sent faster than the browser
@@ -743,6 +774,28 @@ class Explorer(widgets.VBox):
         self._frame_state.update(renderer=None, uploaded=None)
         if renderer is not None:
             renderer.close()
+
+    def _in_browser_changed(self, change) -> None:
+        self.browser_relight = bool(change.new)
+        with self._views_lock:
+            if self.browser_relight and any(row.relit is None for row in self._rows):
+                old, self._rows = self._rows, []  # rows made without a canvas: make them again
+                self._layout_rows(force=True)
+                self._close_later(old)
+            for row in self._rows:
+                row.shown_key = None
+        self._redraw()
+
+    def _relit_error(self, message: str) -> None:
+        """The browser cannot relight the cards (no WebGL2): the kernel draws them again."""
+        if self.browser_relight:
+            self.browser_relight = False
+            self.in_browser.value = False
+            self.state.log_message(f"relighting in the browser failed ({message}); the kernel draws the cards")
+            with self._views_lock:
+                for row in self._rows:
+                    row.shown_key = None
+            self._redraw()
 
     def _frame_error(self, error: BaseException) -> None:
         self.state.log_message(f"drawing the cards failed: {type(error).__name__}: {error}")

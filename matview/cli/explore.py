@@ -33,6 +33,8 @@ def register(subparsers) -> None:
     parser.add_argument("--app", action="store_true",
                         help="serve the explorer alone as a web page with Voilà instead of JupyterLab")
     parser.add_argument("--no-browser", action="store_true", help="do not open a web browser")
+    parser.add_argument("--browser-relight", action="store_true",
+                        help="the browser relights the cards itself (WebGL2; also the explorer's 'relight in the browser' box)")
     parser.add_argument("--print-command", action="store_true",
                         help="write the notebook, print the JupyterLab (or Voilà) command line and exit")
     parser.add_argument("--jupyter-arg", dest="jupyter_args", action="append", default=[], metavar="ARG",
@@ -49,6 +51,8 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
     env = dict(os.environ)
     if args.model:
         env["MATVIEW_MODEL"] = args.model
+    if args.browser_relight:
+        env["MATVIEW_BROWSER_RELIGHT"] = "1"
     command = [sys.executable, "-m", "jupyterlab", f"--ServerApp.root_dir={workdir}", f"--ServerApp.ip={args.ip}",
                f"--ServerApp.port={args.port}"]
     if args.no_browser:

@@ -88,6 +88,12 @@ def _packed_texels(maps: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(texels.reshape(-1, texels.shape[2], 4))
 
 
+def packed_texels(svbrdfs) -> np.ndarray:
+    """(N, 10, S, S) maps (numpy or torch) → (N·S, S, 4) uint32 texels of the live path's packing
+    (what `GLRenderer.upload` sends to the GPU; a browser canvas takes the same bytes)."""
+    return _packed_texels(torch.as_tensor(np.asarray(svbrdfs, dtype=np.float32)))
+
+
 def _camera(distance: float) -> tuple[float, float, float]:
     if not distance > 0:
         raise ValueError(f"camera distance must be positive, got {distance}")
