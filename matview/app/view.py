@@ -217,8 +217,8 @@ class Explorer(widgets.VBox):
                                                           "redraws at the display's rate, no frames from the kernel"),
                                  "matview-in-browser")
         self.in_browser.observe(self._in_browser_changed, names="value")
-        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input, self.in_browser,
-                                                                     self.envmap])])
+        self.display_box = widgets.VBox([self.display, widgets.HBox([self.sort, self.show_input, self.envmap]),
+                                         self.in_browser])
         self.input_image = styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{CARD_PIXELS}px")),
                                    "matview-input")
         self.input_box = widgets.VBox([widgets.HTML("<b>input photo</b>"), self.input_image],
