@@ -267,9 +267,13 @@ def measure_relit_canvases(page, lab_tools, seconds: float, rate: float) -> dict
                            timeout=60_000)
     page.locator(".matview-relit-canvas").first.scroll_into_view_if_needed()
     time.sleep(0.5)
-    cpu_before = descendants_cpu_seconds()
+    by_before = descendants_cpu_by_process()
     drawn, elapsed_ms, moves = page.evaluate(JS_DRAG_CANVAS, {"seconds": seconds, "rate": rate})
-    cpu = descendants_cpu_seconds() - cpu_before
+    by_after = descendants_cpu_by_process()
+    cpu = sum(by_after.values()) - sum(by_before.get(key, 0.0) for key in by_after)
+    if os.environ.get("MATVIEW_BENCH_DEBUG"):  # CPU seconds of each process during the drag
+        for key in by_after:
+            print(round(by_after[key] - by_before.get(key, 0.0), 2), key, file=sys.stderr)
     figures = {"rows": len(drawn), "drag_fps": round(min(drawn) / (elapsed_ms / 1000.0), 1),
                "drag_fps_per_row": [round(d / (elapsed_ms / 1000.0), 1) for d in drawn],
                "pointer_events_per_s": round(moves / (elapsed_ms / 1000.0), 1),

@@ -287,10 +287,7 @@ def test_an_hour_of_work(tmp_path, tiny_model):
         assert digest == hashlib.sha256(content).hexdigest() == hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-JS_CANVAS_PIXELS = """(canvas) => { const copy = document.createElement('canvas');
-  copy.width = canvas.width; copy.height = canvas.height;
-  const g = copy.getContext('2d'); g.drawImage(canvas, 0, 0);
-  return Array.from(g.getImageData(0, 0, copy.width, copy.height).data); }"""
+JS_CANVAS_PIXELS = "(canvas) => canvas.matviewPixels()"
 JS_KERNEL_EXEC = """(code) => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel
   .requestExecute({code, silent: true}).done.then(() => null)"""
 

@@ -103,7 +103,7 @@ function render({ model, el }) {
   const canvas = document.createElement("canvas");
   canvas.className = "matview-relit-canvas";
   el.appendChild(canvas);
-  const gl = canvas.getContext("webgl2", { antialias: false, preserveDrawingBuffer: true });
+  const gl = canvas.getContext("webgl2", { antialias: false, preserveDrawingBuffer: false });
   if (!gl) {
     el.dataset.error = "no WebGL2";
     model.send({ type: "error", message: "this browser offers no WebGL2" });
@@ -168,6 +168,16 @@ function render({ model, el }) {
     el.dataset.frames = String(frames);
   };
   const redraw = () => { if (!queued) { queued = true; requestAnimationFrame(draw); } };
+  // (height, width, 4) RGBA bytes of a fresh frame, top row first (the drawing buffer is not
+  // kept between frames, so tests read it here, in the task that draws)
+  canvas.matviewPixels = () => {
+    draw();
+    const pixels = new Uint8Array(canvas.width * canvas.height * 4);
+    gl.readPixels(0, 0, canvas.width, canvas.height, gl.RGBA, gl.UNSIGNED_BYTE, pixels);
+    const rows = [];
+    for (let y = canvas.height - 1; y >= 0; y--) rows.push(...pixels.subarray(y * canvas.width * 4, (y + 1) * canvas.width * 4));
+    return rows;
+  };
 
   const where = (event) => {
     const rect = canvas.getBoundingClientRect();
