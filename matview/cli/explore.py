@@ -51,7 +51,7 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
     env = dict(os.environ)
     if args.model:
         env["MATVIEW_MODEL"] = args.model
-    if args.browser_relight:
+    if getattr(args, "browser_relight", False):  # callers building their own Namespace may leave it out
         env["MATVIEW_BROWSER_RELIGHT"] = "1"
     command = [sys.executable, "-m", "jupyterlab", f"--ServerApp.root_dir={workdir}", f"--ServerApp.ip={args.ip}",
                f"--ServerApp.port={args.port}"]
