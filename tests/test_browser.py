@@ -229,7 +229,12 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             page.evaluate("document.querySelector('.jp-Notebook').focus()")  # JupyterLab may take the focus after a click
             page.keyboard.press("ArrowRight")
             wait_until(lambda: focused_seed() not in (None, first), 20, "ArrowRight to focus the next card")
+            time.sleep(0.5)                                             # one key, one step (never sent twice)
+            order = [c for names in page.locator(".matview-card").evaluate_all("cards => cards.map(c => c.className)")
+                     for c in names.split() if c.startswith("matview-seed-")]
             second = focused_seed()
+            assert second == order[(order.index(first) + 1) % len(order)], (first, second, order)
+            assert page.evaluate("window.__matviewShortcuts.size") == 1
             photo_field = page.locator(".matview-photo input")          # typing over the cards stays typing
             photo = photo_field.input_value()
             photo_field.click()

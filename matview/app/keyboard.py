@@ -20,6 +20,8 @@ _ESM = """
 // Elements whose keys are their own: text entry, menus, sliders (their arrows move them).
 const OWN_KEYS = "input, textarea, select, [contenteditable=''], [contenteditable='true'], [role='slider']";
 
+const registry = (window.__matviewShortcuts = window.__matviewShortcuts || new Map());
+
 function render({ model, el }) {
   let root = null;
   let tries = 0;
@@ -61,16 +63,23 @@ function render({ model, el }) {
       return;
     }
     if (!root.hasAttribute("tabindex")) root.setAttribute("tabindex", "-1");
+    // one set of listeners per explorer: a view rendered again (JupyterLab may re-create the
+    // views of an output) replaces the earlier one's, so no key is sent twice
+    const previous = registry.get(root);
+    if (previous) previous();
+    registry.set(root, detach);
     window.addEventListener("keydown", onKey, true);
     window.addEventListener("mousedown", onPress, true);
     window.addEventListener("focusin", onFocusIn, true);
   };
-  attach();
-  return () => {
+  const detach = () => {
     window.removeEventListener("keydown", onKey, true);
     window.removeEventListener("mousedown", onPress, true);
     window.removeEventListener("focusin", onFocusIn, true);
+    if (root !== null && registry.get(root) === detach) registry.delete(root);
   };
+  attach();
+  return detach;
 }
 export default { render };
 """
