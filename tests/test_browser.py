@@ -6,6 +6,7 @@ app without code or notebook chrome, and sampling and picking work the same."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import sqlite3
 import time
@@ -42,6 +43,20 @@ def wait_until(condition, timeout: float, what: str, poll: float = 0.1):
         time.sleep(poll)
 
 
+@contextlib.contextmanager
+def failure_report(page, tmp_path: Path, jupyter_root: Path, explorer_log: bool = True):
+    """On a failure inside: a screenshot, the explorer's log and the server's log, then re-raise."""
+    try:
+        yield
+    except Exception:
+        page.screenshot(path=str(tmp_path / "failure.png"))
+        print(f"screenshot: {tmp_path / 'failure.png'}")
+        if explorer_log:
+            print(f"explorer log:\n{lab_tools.log_text(page)}")
+        print(lab_tools.server_log(jupyter_root))
+        raise
+
+
 def browser_folders(tmp_path: Path) -> tuple[Path, Path]:
     """(working folder, Jupyter root) for a browser test; Debian's chromium must be there."""
     pytest.importorskip("playwright")
@@ -58,7 +73,7 @@ def test_open_run_sample_drag_pick(tmp_path, tiny_model):
     env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "2", "MATVIEW_STEPS": "4",
            "MATVIEW_RESOLUTION": "32"}
     with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
-        try:
+        with failure_report(page, tmp_path, jupyter_root):
             lab_tools.open_and_run_all(page, lab)
             page.click(".matview-sample")
             wait_until(lambda: "done" in lab_tools.status_text(page) or "error" in lab_tools.status_text(page),
@@ -83,11 +98,6 @@ def test_open_run_sample_drag_pick(tmp_path, tiny_model):
             card.locator(".matview-pick").click()
             database = workdir / "matview-session.sqlite"
             picks = wait_until(lambda: lab_tools.picks_in(database), 20, "the pick in the database")
-        except Exception:
-            page.screenshot(path=str(tmp_path / "failure.png"))
-            print(f"screenshot: {tmp_path / 'failure.png'}\nexplorer log:\n{lab_tools.log_text(page)}")
-            print(lab_tools.server_log(jupyter_root))
-            raise
     assert [pick[1] for pick in picks] == [seed]
     with sqlite3.connect(database) as db:
         replicates = db.execute("SELECT seed, rank FROM replicates WHERE capture_id = ?", (picks[0][0],)).fetchall()
@@ -104,7 +114,7 @@ def test_the_app_serves_the_explorer_alone_and_records_a_pick(tmp_path, tiny_mod
     workdir, jupyter_root = browser_folders(tmp_path)
     env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "2", "MATVIEW_STEPS": "3", "MATVIEW_RESOLUTION": "32"}
     with lab_tools.voila_app(workdir, jupyter_root, photo=PHOTO, env=env) as app, lab_tools.chromium_page() as page:
-        try:
+        with failure_report(page, tmp_path, jupyter_root, explorer_log=False):
             page.goto(app.url, timeout=120_000)
             page.wait_for_selector(".matview-sample", timeout=120_000)
             html = page.content()
@@ -122,11 +132,6 @@ def test_the_app_serves_the_explorer_alone_and_records_a_pick(tmp_path, tiny_mod
             seed = int(next(c for c in card.get_attribute("class").split() if c.startswith("matview-seed-"))[13:])
             card.locator(".matview-pick").click()
             picks = wait_until(lambda: lab_tools.picks_in(workdir / "matview-session.sqlite"), 20, "the pick in the database")
-        except Exception:
-            page.screenshot(path=str(tmp_path / "failure.png"))
-            print(f"screenshot: {tmp_path / 'failure.png'}")
-            print(lab_tools.server_log(jupyter_root))
-            raise
     assert [pick[1] for pick in picks] == [seed]
     assert (workdir / "explorer-app.ipynb").is_file() and not (workdir / "explorer.ipynb").exists()
     assert len([p for p in (workdir / "matview-exports").iterdir() if p.is_dir()]) == 1
@@ -183,7 +188,7 @@ def test_an_hour_of_work(tmp_path, tiny_model):
            "MATVIEW_RESOLUTION": "32"}
     database = workdir / "matview-session.sqlite"
     with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
-        try:
+        with failure_report(page, tmp_path, jupyter_root):
             lab_tools.open_and_run_all(page, lab)
             sample_and_wait(page, 3)
             page.locator(".matview-pick").first.click()
@@ -275,11 +280,6 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             assert "cannot read as an image" in page.locator(".matview-message").inner_text()
             assert page.locator(".matview-card").count() == 0
             time.sleep(6)                                               # replaced widgets close after 5 s
-        except Exception:
-            page.screenshot(path=str(tmp_path / "failure.png"))
-            print(f"screenshot: {tmp_path / 'failure.png'}\nexplorer log:\n{lab_tools.log_text(page)}")
-            print(lab_tools.server_log(jupyter_root))
-            raise
         server_log = lab_tools.server_log(jupyter_root, tail=1_000_000)
     assert "No such comm" not in server_log
     with sqlite3.connect(database) as db:
@@ -307,7 +307,7 @@ def test_the_browser_relights_the_cards(tmp_path, tiny_model):
     env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "7", "MATVIEW_STEPS": "3",
            "MATVIEW_RESOLUTION": "32", "MATVIEW_BROWSER_RELIGHT": "1"}
     with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
-        try:
+        with failure_report(page, tmp_path, jupyter_root):
             lab_tools.open_and_run_all(page, lab)
             page.click(".matview-sample")
             wait_until(lambda: "done" in lab_tools.status_text(page) or "error" in lab_tools.status_text(page),
@@ -348,8 +348,3 @@ def test_the_browser_relights_the_cards(tmp_path, tiny_model):
             readout = page.locator(".matview-azimuth .widget-readout")
             wait_until(lambda: 20 < float(readout.inner_text()) < 70 and float(readout.inner_text()) != azimuth, 10,
                        "the kernel's light (the azimuth slider) to follow the drag to the upper right")
-        except Exception:
-            page.screenshot(path=str(tmp_path / "failure.png"))
-            print(f"screenshot: {tmp_path / 'failure.png'}\nexplorer log:\n{lab_tools.log_text(page)}")
-            print(lab_tools.server_log(jupyter_root))
-            raise

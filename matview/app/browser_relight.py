@@ -17,10 +17,9 @@ import anywidget
 import numpy as np
 import traitlets
 
+from matview.app.imaging import PICKED_FRAME, PLACEHOLDER_LEVEL
 from matview.core.geometry import DISPLAY_GAMMA
 
-PLACEHOLDER_LEVEL = 64  # matview.app.imaging.placeholder
-PICKED_RGB = (26, 143, 79)  # matview.app.view.PICKED_FRAME
 
 _STRIP_FRAGMENT = """
 // Tiles side by side: canvas pixel (x, y) shows tile x / size; the packed texture holds the
@@ -37,10 +36,6 @@ uniform vec3 placeholder;
 uniform vec3 picked_rgb;
 out vec4 color;
 
-vec3 unpack_11_11_10(uint bits) {
-    return vec3(float(bits & 2047u) / 2047.0, float((bits >> 11) & 2047u) / 2047.0, float(bits >> 22) / 1023.0);
-}
-
 void main() {
     int x = int(gl_FragCoord.x);
     int row = size - 1 - int(gl_FragCoord.y);   // top row first
@@ -55,14 +50,10 @@ void main() {
         color = vec4(placeholder, 1.0);
         return;
     }
-    uvec4 packed_texel = texelFetch(packed_maps, ivec2(texel.x, tile * size + texel.y), 0);
-    vec3 diffuse = unpack_11_11_10(packed_texel.x);
-    vec3 specular = unpack_11_11_10(packed_texel.y);
-    vec2 normal_xy = vec2(float(packed_texel.z & 65535u), float(packed_texel.z >> 16)) / 65535.0 * 2.0 - 1.0;
-    vec3 normal = vec3(normal_xy, sqrt(max(0.0, 1.0 - dot(normal_xy, normal_xy))));
-    float roughness = uintBitsToFloat(packed_texel.w);
-    vec3 position = vec3(2.0 * (float(texel.x) + 0.5) / float(size) - 1.0,
-                         1.0 - 2.0 * (float(texel.y) + 0.5) / float(size), 0.0);
+    vec3 diffuse, specular, normal;
+    float roughness;
+    unpack_maps(texelFetch(packed_maps, ivec2(texel.x, tile * size + texel.y), 0), diffuse, specular, normal, roughness);
+    vec3 position = material_position(texel, size);
     vec3 wo = safe_normalize(camera_pos - position);
     vec3 shaded = shade_ggx(diffuse, specular, roughness, normal, safe_normalize(light_pos - position), wo);
     vec3 radiance = clamp(shaded * exposure, 0.0, 1.0);
@@ -279,7 +270,7 @@ class RelitStrip(anywidget.AnyWidget):
     _vertex = traitlets.Unicode("").tag(sync=True)
     _fragment = traitlets.Unicode("").tag(sync=True)
     _placeholder = traitlets.List(traitlets.Float(), default_value=[PLACEHOLDER_LEVEL / 255.0] * 3).tag(sync=True)
-    _picked_rgb = traitlets.List(traitlets.Float(), default_value=[c / 255.0 for c in PICKED_RGB]).tag(sync=True)
+    _picked_rgb = traitlets.List(traitlets.Float(), default_value=[float(c) / 255.0 for c in PICKED_FRAME]).tag(sync=True)
     packed = traitlets.Bytes(b"").tag(sync=True)
     size = traitlets.Int(1).tag(sync=True)
     tiles = traitlets.Int(1).tag(sync=True)
@@ -294,7 +285,7 @@ class RelitStrip(anywidget.AnyWidget):
     def __init__(self, tiles: int, display_pixels: int, on_pointer: Callable[[dict], None],
                  on_error: Callable[[str], None] | None = None, throttle_ms: int = 50):
         super().__init__(_esm=_ESM % {"throttle": throttle_ms}, _vertex=_HEADER + _shader_source("fullscreen.vert.glsl"),
-                         _fragment=_HEADER + _shader_source("ggx.glsl") + _STRIP_FRAGMENT, tiles=tiles,
+                         _fragment=_HEADER + _shader_source("ggx.glsl") + _shader_source("packed.glsl") + _STRIP_FRAGMENT, tiles=tiles,
                          display_pixels=display_pixels, ready=[False] * tiles)
         self._on_pointer, self._on_error = on_pointer, on_error
         self.on_msg(self._message)

@@ -31,7 +31,11 @@ def map_image(maps: np.ndarray, part: str) -> np.ndarray:
     raise ValueError(f"unknown map {part!r}; expected diffuse, specular, roughness or normals")
 
 
-def placeholder(size: int, level: int = 64) -> np.ndarray:
+PLACEHOLDER_LEVEL = 64  # the grey of a card before its first sampler step
+PICKED_FRAME = np.array([26, 143, 79], dtype=np.uint8)  # the frame around the picked card's image
+
+
+def placeholder(size: int, level: int = PLACEHOLDER_LEVEL) -> np.ndarray:
     """(size, size, 3) uint8 flat grey: a card before its first sampler step."""
     return np.full((size, size, 3), level, dtype=np.uint8)
 

@@ -233,10 +233,10 @@ class _ModelCache:
         """Load the model and run its network once at the size of the first preview's calls."""
         import torch
 
-        from matview.capture.pipeline import PREVIEW_CHUNK, default_resolution
+        from matview.capture.pipeline import PREVIEW_CHUNK, default_resolution, resolve_device
 
         network, _ = self.get(model, variant, warn)
-        device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        device = resolve_device(device or None)
         network = network.to(device)
         size = resolution or default_resolution(network)
         channels = getattr(network, "condition_channels", 0)
@@ -678,17 +678,12 @@ class ExplorerState(HasTraits):
         kwargs = {key: value for key, value in settings.items() if value is not None}
         kwargs["preview"] = on_preview
         chosen_label = None
-        if self._models is not None:
-            try:
-                kwargs["model"], chosen_label = self._models.get(settings["model"], settings["variant"], self.log_message)
-            except Exception as error:
-                detail = explorer_wording(traceback.format_exception_only(type(error), error)[-1].strip())
-                self._finish(run_id, "error", f"sampling failed: {detail}")
-                return
         photo_arg = photos[0] if len(photos) == 1 else photos
         try:
             if cancel.is_set():
                 raise SamplingCancelled()
+            if self._models is not None:
+                kwargs["model"], chosen_label = self._models.get(settings["model"], settings["variant"], self.log_message)
             result = self.sampler(photo_arg, callback=on_step, progress=False, on_warning=self.log_message, **kwargs)
         except SamplingCancelled:
             self._finish(run_id, "cancelled", "sampling cancelled")

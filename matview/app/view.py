@@ -38,7 +38,6 @@ PREVIEW_CAMERA = (-90.0, 40.0, 3.4)  # azimuth, elevation (degrees), distance: o
 SHORTCUT_KEYS = ("ArrowRight", "ArrowDown", "ArrowLeft", "ArrowUp", "p", "P", "Enter", "o", "O", "u", "U",
                  "Escape", "?", "h", "H")
 CLOSE_DELAY_S = 5.0  # replaced widgets close later: the browser may still send them events
-PICKED_FRAME = np.array([26, 143, 79], dtype=np.uint8)
 
 
 class Explorer(widgets.VBox):
@@ -344,25 +343,24 @@ class Explorer(widgets.VBox):
             self._frame_state["uploaded"] = None
             for row in self._rows:
                 row.shown_key = None
-            self._layout_rows(force=True)
+            self._layout_rows()
             self._close_later(spare)
         self._focus_changed()
         self._clear_preview()
         self._redraw()
 
-    def _layout_rows(self, change=None, force: bool = False) -> None:
-        """Rows of `columns` cards in the state's sort order (rebuilt when the order changes)."""
+    def _layout_rows(self, change=None) -> None:
+        """Rows of `columns` cards in the state's sort order (rebuilt when the order or the card
+        views change; a view rebound to another run's card stays in its row)."""
         with self._views_lock:
             ordered = [self._card_views[c.seed] for c in self.state.ordered_cards() if c.seed in self._card_views]
-            layout = [[v.card.seed for v in ordered[i:i + self.columns]] for i in range(0, len(ordered), self.columns)]
-            if [row.seeds for row in self._rows] == layout and (
-                    not force or [row.cards for row in self._rows] == [ordered[i:i + self.columns]
-                                                                        for i in range(0, len(ordered), self.columns)]):
+            chunks = [ordered[i:i + self.columns] for i in range(0, len(ordered), self.columns)]
+            if [row.cards for row in self._rows] == chunks:
                 return
             old = self._rows
-            self._rows = [CardRow(ordered[i:i + self.columns], self._pointer, self._open_compare,
-                                  self._set_focus, browser_relight=self.browser_relight, on_error=self._relit_error)
-                          for i in range(0, len(ordered), self.columns)]
+            self._rows = [CardRow(chunk, self._pointer, self._open_compare, self._set_focus,
+                                  browser_relight=self.browser_relight, on_error=self._relit_error)
+                          for chunk in chunks]
             self.grid.children = [row.box for row in self._rows]
             self._close_later(old)
         self._redraw()
@@ -780,7 +778,7 @@ class Explorer(widgets.VBox):
         with self._views_lock:
             if self.browser_relight and any(row.relit is None for row in self._rows):
                 old, self._rows = self._rows, []  # rows made without a canvas: make them again
-                self._layout_rows(force=True)
+                self._layout_rows()
                 self._close_later(old)
             for row in self._rows:
                 row.shown_key = None
@@ -944,7 +942,7 @@ def _framed(tile: np.ndarray, width: int | None = None) -> np.ndarray:
     """The picked card's tile with a green frame, so the pick shows on the image itself."""
     width = width or max(1, tile.shape[0] // 32)
     framed = np.array(tile, copy=True)
-    framed[:width], framed[-width:], framed[:, :width], framed[:, -width:] = (PICKED_FRAME,) * 4
+    framed[:width], framed[-width:], framed[:, :width], framed[:, -width:] = (imaging.PICKED_FRAME,) * 4
     return framed
 
 

@@ -149,6 +149,11 @@ def _load_photos(photos: list[PhotoInput], variant: Variant, resolution: int) ->
     return loaded
 
 
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """The device capture runs on: the given one, else cuda when available, else cpu."""
+    return torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+
+
 def resolve_model(model: Any, variant: Variant, warn: Callable[[str], None] | None = None) -> tuple[Any, str]:
     """(MatviewModel for `variant`, a label for it): the given one, one loaded by name/path,
     the embedded default, or (no embedded default yet) an untrained small preset with a warning
@@ -477,7 +482,7 @@ def capture(
     guidance_iterations = DEFAULT_ITERATIONS if photo_guidance_iterations is None else check_iterations(photo_guidance_iterations)
     if photo_guidance and not variant.conditional:
         raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")
-    device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = resolve_device(device)
     network_dtype = autocast_dtype(precision, device)
     network, model_label = resolve_model(model, variant, on_warning)
     network = network.to(device)

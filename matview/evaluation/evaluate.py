@@ -42,6 +42,7 @@ from torch import Tensor
 
 from matview.capture import DEFAULT_MODELS, baselines, capture
 from matview.capture import resolve_model as capture_resolve_model
+from matview.capture.pipeline import resolve_device
 from matview.capture.lpips import lpips_distance, model_on
 from matview.capture.photo_guidance import DEFAULT_ITERATIONS
 from matview.capture.ranking import capture_lighting_renders
@@ -49,7 +50,7 @@ from matview.capture.selection import cross_validate, pick
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure
 from matview.core.io import MaterialError, load_photo, write_text_atomic
-from matview.core.maps import from_model_space, normalize_normals, resize
+from matview.core.maps import SVBRDF, from_model_space
 from matview.core.materials import detect_layout, load_material
 from matview.core.variants import Variant
 from matview.evaluation import figures as figure_module
@@ -328,8 +329,7 @@ def downsampled(maps: Tensor, size: int) -> Tensor:
     """(..., 10, H, W) SVBRDF maps area-averaged to size² (normals renormalised); as is at H = size."""
     if maps.shape[-1] == size and maps.shape[-2] == size:
         return maps
-    small = resize(maps, size)
-    return torch.cat([small[..., :7, :, :], normalize_normals(small[..., 7:10, :, :])], dim=-3)
+    return SVBRDF(maps).resized(size).tensor
 
 
 def evaluate_material(
@@ -488,7 +488,7 @@ def evaluate(
     log = log or (lambda message: print(message, file=sys.stderr, flush=True))
     out = Path(out)
     folders = find_materials(dataset)[: settings.limit]
-    device = torch.device(settings.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = resolve_device(settings.device or None)
     network, label = resolve_model(model, settings.variant)
     renderer, renderer_name = open_dome_renderer(settings.dome_renderer, settings.size)
     figure_dir = out.with_name(out.stem + "-figures")

@@ -1,9 +1,7 @@
 // The live path (`GLRenderer.upload` / `render_uploaded`): the same shading as relight.frag.glsl
-// from maps packed into one RGBA32UI texel per pixel, so each fragment makes one texture fetch.
-// Replicates are stacked vertically in the packed texture and in the framebuffer (tile row r =
-// replicate r; framebuffer row y = material row y, top first). Packing (see renderer.py):
-//   x: diffuse r, g, b as 11, 11, 10-bit unorm      y: specular r, g, b, the same
-//   z: unit normal x, y as 16-bit unorm of n·0.5+0.5 (z ≥ 0 rebuilt)   w: roughness, float bits
+// from maps packed into one RGBA32UI texel per pixel (packed.glsl), so each fragment makes one
+// texture fetch. Replicates are stacked vertically in the packed texture and in the framebuffer
+// (tile row r = replicate r; framebuffer row y = material row y, top first).
 uniform usampler2D packed_maps;
 uniform int size;
 uniform vec3 light_pos;
@@ -19,22 +17,14 @@ uniform vec3 env_weights[MAX_ENV_LIGHTS];
 
 out vec4 color;
 
-vec3 unpack_11_11_10(uint bits) {
-    return vec3(float(bits & 2047u) / 2047.0, float((bits >> 11) & 2047u) / 2047.0, float(bits >> 22) / 1023.0);
-}
-
 void main() {
     ivec2 pixel = ivec2(gl_FragCoord.xy);
     uvec4 packed_texel = texelFetch(packed_maps, pixel, 0);
     ivec2 texel = ivec2(pixel.x, pixel.y % size);
-    vec3 diffuse = unpack_11_11_10(packed_texel.x);
-    vec3 specular = unpack_11_11_10(packed_texel.y);
-    vec2 normal_xy = vec2(float(packed_texel.z & 65535u), float(packed_texel.z >> 16)) / 65535.0 * 2.0 - 1.0;
-    vec3 normal = vec3(normal_xy, sqrt(max(0.0, 1.0 - dot(normal_xy, normal_xy))));
-    float roughness = uintBitsToFloat(packed_texel.w);
-
-    vec3 position = vec3(2.0 * (float(texel.x) + 0.5) / float(size) - 1.0,
-                         1.0 - 2.0 * (float(texel.y) + 0.5) / float(size), 0.0);
+    vec3 diffuse, specular, normal;
+    float roughness;
+    unpack_maps(packed_texel, diffuse, specular, normal, roughness);
+    vec3 position = material_position(texel, size);
     vec3 wo = safe_normalize(camera_pos - position);
     vec3 shaded = vec3(0.0);
     if (env_count > 0) {

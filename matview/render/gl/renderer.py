@@ -34,7 +34,7 @@ def _shader(name: str) -> str:
 
 def _program_sources(fragment: str) -> tuple[str, str]:
     header = "#version 330 core\n"
-    return header + _shader("fullscreen.vert.glsl"), header + _shader("ggx.glsl") + _shader(fragment)
+    return header + _shader("fullscreen.vert.glsl"), header + _shader("ggx.glsl") + _shader("packed.glsl") + _shader(fragment)
 
 
 def _resampled(svbrdfs, size: int) -> torch.Tensor:
