@@ -294,3 +294,25 @@ def test_downsampled_maps_average_and_keep_unit_normals():
     torch.testing.assert_close(small[:, :7], maps[:, :7].unflatten(-1, (4, 2)).unflatten(-3, (4, 2)).mean((-3, -1)))
     torch.testing.assert_close(small[:, 7:10].norm(dim=1), torch.ones(2, 4, 4))
     assert evaluate.downsampled(maps, 8) is maps
+
+
+def test_rerunning_an_eval_resumes_it_and_other_settings_start_afresh(dataset, tmp_path, capsys):
+    root, model = dataset
+    out = tmp_path / "resumed.json"
+    command = ["eval", str(root / "data"), "--variant", "colocated", "--num-seeds", "1", "--steps", "2",
+               "--model", str(model), "--size", str(SIZE), "--dome-lights", "2", "--baselines", "none",
+               "--no-figures", "-o", str(out)]
+    assert main(command + ["--limit", "1"]) == 0
+    first = json.loads(out.read_text())["materials"]
+    assert [m["name"] for m in first] == ["mat0"]
+    capsys.readouterr()
+    assert main(command) == 0  # the interrupted (shorter) run, extended: mat0 is not computed again
+    assert "1 of 2 materials already scored" in capsys.readouterr().err
+    report = json.loads(out.read_text())
+    assert report["complete"] and [m["name"] for m in report["materials"]] == ["mat0", "mat1"]
+    assert report["materials"][0] == first[0]  # its timing too: the very entry, not a recomputation
+    assert report["aggregate_count"] == 2
+    assert main(command[:7] + ["3"] + command[8:]) == 0  # 3 steps: a different eval, not a resumption
+    assert "already scored" not in capsys.readouterr().err
+    again = json.loads(out.read_text())
+    assert again["settings"]["steps"] == 3 and again["materials"][0]["seconds"] != first[0]["seconds"]

@@ -28,7 +28,8 @@ Baselines: flat (constant diffuse whose flash render has the photo's mean), phot
 as diffuse), first-step (the model's x0 estimate at the first sampler step), optimise
 (gradient descent on the maps through the differentiable renderer, TV prior).
 
-Writes the JSON report (rewritten after each material), a Markdown table next to it
+Writes the JSON report (rewritten after each material; rerunning the same command resumes an
+interrupted eval, and a larger --limit extends a smaller one), a Markdown table next to it
 (.md) and figures in <report>-figures/: bars.png and NAME-grid.png (columns: input,
 reference, replicates in rank order; rows: capture lighting and two novel lights).
 Real photos: the camera distance is a guess (2.414, about 45 degrees); their framing may

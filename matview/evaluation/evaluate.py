@@ -483,7 +483,8 @@ def evaluate(
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Evaluate every material of `dataset`; write `out` (JSON, rewritten after each material,
-    "complete": false until the end), the Markdown table beside it (`out` with .md) and, with
+    "complete": false until the end; rerunning with the same settings resumes it, see
+    `scored_before`), the Markdown table beside it (`out` with .md) and, with
     `figures`, `<out stem>-figures/` (bars.png, NAME-grid.png). Returns the report."""
     log = log or (lambda message: print(message, file=sys.stderr, flush=True))
     out = Path(out)
@@ -498,6 +499,9 @@ def evaluate(
                                                                   "baselines": list(settings.baselines)},
         "device": str(device), "torch": torch.__version__, "dome_renderer": renderer_name, "materials": [],
     }
+    report["materials"] = scored_before(out, report, folders)
+    if report["materials"]:
+        log(f"resuming {out}: {len(report['materials'])} of {len(folders)} materials already scored with these settings")
     try:
         _evaluate_all(report, folders, network, settings, envmap=envmap, device=device, renderer=renderer,
                       out=out, figure_dir=figure_dir if figures else None, log=log)
@@ -515,10 +519,15 @@ def evaluate(
 def _evaluate_all(report: dict[str, Any], folders: list[Path], network: Any, settings: EvalSettings, *, envmap: Any,
                   device: torch.device, renderer: Any, out: Path, figure_dir: Path | None,
                   log: Callable[[str], None]) -> None:
+    done = {entry["name"] for entry in report["materials"]}
+    order = {folder.name: index for index, folder in enumerate(folders)}
     for index, folder in enumerate(folders):
+        if folder.name in done:
+            continue
         entry, tensors = evaluate_material(folder, network, settings, envmap=envmap, device=device,
                                            dome_renderer=renderer)
         report["materials"].append(entry)
+        report["materials"].sort(key=lambda scored: order[scored["name"]])
         summary = ", ".join(f"{name} {entry['methods'][name]['lpips_dome']:.3f}" for name in ("fixed_seed", "render_error", "oracle"))
         log(f"[{index + 1}/{len(folders)}] {folder.name} ({entry['input']} input, {entry['seconds']:.0f} s): dome LPIPS {summary}")
         if figure_dir is not None:
@@ -531,6 +540,28 @@ def _evaluate_all(report: dict[str, Any], folders: list[Path], network: Any, set
     report["complete"] = True
     _finish(report)
     _write_json(out, report)
+
+
+RESUME_KEYS = ("format", "version", "dataset", "model", "device", "torch", "dome_renderer")
+
+
+def scored_before(out: Path, report: dict[str, Any], folders: list[Path]) -> list[dict[str, Any]]:
+    """The material entries of an earlier report at `out` that this run would compute again:
+    kept when that report was made of the same dataset, model, renderer and settings (`limit`
+    aside, so a longer run extends a shorter one), and only for materials among `folders`.
+    Rerunning an interrupted `matview eval` thus resumes it; anything else starts afresh."""
+    try:
+        earlier = json.loads(out.read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(earlier, dict) or any(earlier.get(key) != report[key] for key in RESUME_KEYS):
+        return []
+    unlimited = lambda settings: {key: value for key, value in settings.items() if key != "limit"}
+    if not isinstance(earlier.get("settings"), dict) or unlimited(earlier["settings"]) != unlimited(report["settings"]):
+        return []
+    wanted = {folder.name for folder in folders}
+    entries = earlier.get("materials")
+    return [entry for entry in entries if isinstance(entry, dict) and entry.get("name") in wanted] if isinstance(entries, list) else []
 
 
 def _finish(report: dict[str, Any]) -> None:
