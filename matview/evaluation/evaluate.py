@@ -33,7 +33,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -556,12 +556,18 @@ def scored_before(out: Path, report: dict[str, Any], folders: list[Path]) -> lis
         return []
     if not isinstance(earlier, dict) or any(earlier.get(key) != report[key] for key in RESUME_KEYS):
         return []
-    unlimited = lambda settings: {key: value for key, value in settings.items() if key != "limit"}
-    if not isinstance(earlier.get("settings"), dict) or unlimited(earlier["settings"]) != unlimited(report["settings"]):
+    if not isinstance(earlier.get("settings"), dict) or not _same_settings(earlier["settings"], report["settings"]):
         return []
     wanted = {folder.name for folder in folders}
     entries = earlier.get("materials")
     return [entry for entry in entries if isinstance(entry, dict) and entry.get("name") in wanted] if isinstance(entries, list) else []
+
+
+def _same_settings(earlier: dict[str, Any], current: dict[str, Any]) -> bool:
+    """Equal apart from `limit`; a setting the earlier report predates counts as its default."""
+    defaults = {field.name: field.default for field in fields(EvalSettings)}
+    return all(earlier.get(key, defaults.get(key)) == value for key, value in current.items() if key != "limit") \
+        and set(earlier) <= set(current)
 
 
 def _finish(report: dict[str, Any]) -> None:
