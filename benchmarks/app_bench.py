@@ -11,8 +11,9 @@ Two figures, both taken with page JavaScript in the browser:
 * drag_fps: card image `load` events per strip per second (each row of cards is one strip
   image, see matview.app.cards) while the light is dragged
   continuously over the cards for `--drag-seconds` (button-held mousemove events dispatched by
-  page JS at `--pointer-rate` per second, like a real mouse; Playwright's own mouse needs a
-  round trip per move); goal ≥ 15. The view forwards at most 20 pointer events a second
+  page JS at `--pointer-rate` per second on a fixed schedule, like a real mouse: a busy page
+  gets the late events in a burst, not a slower mouse; Playwright's own mouse needs a round
+  trip per move); goal ≥ 15. The view forwards at most 20 pointer events a second
   (matview.app.cards.POINTER_THROTTLE_MS) and paces frames at 30 fps: 20 is the ceiling.
   `orbit_fps` is the same with the light orbiting by itself (no pointer events).
 * cpu_ms_per_frame: CPU time of all processes involved (kernel, JupyterLab server, chromium)
@@ -68,7 +69,7 @@ JS_DRAG = """async ({seconds, rate}) => {
     const phase = (n % 60) / 60;
     img.dispatchEvent(new MouseEvent('mousemove', at(img, 0.05 + 0.9 * phase, 0.2 + 1.2 * Math.abs(0.5 - phase))));
     n += 1;
-    await new Promise((resolve) => setTimeout(resolve, 1000 / rate));
+    await new Promise((resolve) => setTimeout(resolve, Math.max(0, t0 + n * 1000 / rate - performance.now())));
   }
   const elapsed = performance.now() - t0;
   m.counting = false;
@@ -89,7 +90,7 @@ JS_DRAG_ON = """async ({selector, seconds, rate}) => {
     const phase = (n % 60) / 60;
     img.dispatchEvent(new MouseEvent('mousemove', at(0.05 + 0.9 * Math.abs(1 - 2 * phase), 0.3 + 0.4 * phase)));
     n += 1;
-    await new Promise((resolve) => setTimeout(resolve, 1000 / rate));
+    await new Promise((resolve) => setTimeout(resolve, Math.max(0, t0 + n * 1000 / rate - performance.now())));
   }
   const elapsed = performance.now() - t0;
   img.dispatchEvent(new MouseEvent('mouseup', at(0.5, 0.5)));
@@ -111,7 +112,7 @@ JS_DRAG_CANVAS = """async ({seconds, rate}) => {
     const phase = (n % 60) / 60;   // across the first card, as JS_DRAG does
     target.dispatchEvent(new MouseEvent('mousemove', at((0.05 + 0.9 * phase) / tiles, 0.2 + 1.2 * Math.abs(0.5 - phase))));
     n += 1;
-    await new Promise((resolve) => setTimeout(resolve, 1000 / rate));
+    await new Promise((resolve) => setTimeout(resolve, Math.max(0, t0 + n * 1000 / rate - performance.now())));
   }
   const elapsed = performance.now() - t0;
   const drawn = frames().map((f, i) => f - before[i]);
@@ -290,15 +291,60 @@ def measure_relit_canvases(page, lab_tools, seconds: float, rate: float) -> dict
     return figures
 
 
+JS_DRAG_WIPE = """async ({seconds, rate}) => {
+  const view = document.querySelector('.matview-wipe-view');
+  const box = view.querySelector('.matview-wipe-box');
+  const frames = () => Number(view.dataset.frames || 0);
+  const at = (u, v) => { const r = box.getBoundingClientRect();
+    return {bubbles: true, cancelable: true, button: 0, buttons: 1, clientX: r.left + u * r.width, clientY: r.top + v * r.height}; };
+  box.dispatchEvent(new MouseEvent('mousedown', at(0.5, 0.5)));
+  const before = frames();
+  const t0 = performance.now(); let n = 0;
+  while (performance.now() - t0 < seconds * 1000) {
+    const phase = (n % 60) / 60;
+    box.dispatchEvent(new MouseEvent('mousemove', at(0.05 + 0.9 * Math.abs(1 - 2 * phase), 0.3 + 0.4 * phase)));
+    n += 1;
+    await new Promise((resolve) => setTimeout(resolve, Math.max(0, t0 + n * 1000 / rate - performance.now())));
+  }
+  const elapsed = performance.now() - t0;
+  const drawn = frames() - before;
+  box.dispatchEvent(new MouseEvent('mouseup', at(0.5, 0.5)));
+  window.dispatchEvent(new MouseEvent('mouseup', at(0.5, 0.5)));
+  return [drawn, elapsed, n];
+}"""
+
+
 def measure_views(page, seconds: float, rate: float) -> dict:
-    """Frames per second of the compare view (wipe dragged across the large image) and of the
-    live 3D view (camera turned by a drag), as image loads in the browser."""
+    """Frames per second of the compare view (the wipe dragged across the large image: frames
+    the page draws, matview.app.wipe) and of the live 3D view (camera turned by a drag: image
+    loads in the browser)."""
     page.locator(".matview-card .matview-open").first.click()
     page.wait_for_selector(".matview-compare img.matview-compare-image", state="visible", timeout=60_000)
     page.locator(".matview-compare-mode button", has_text="wipe").click()
+    page.wait_for_function("""() => Array.from(document.querySelectorAll('.matview-wipe-box img'))
+                              .filter(i => i.complete && i.naturalWidth > 0).length === 2""", timeout=60_000)
     time.sleep(0.5)
-    loads, elapsed_ms = page.evaluate(JS_DRAG_ON, {"selector": ".matview-compare-image", "seconds": seconds, "rate": rate})
-    figures = {"compare_wipe_fps": round(loads / (elapsed_ms / 1000.0), 1)}
+    debug = os.environ.get("MATVIEW_BENCH_DEBUG")
+    if debug:  # the page's own accounting (Chrome DevTools Performance metrics) during the drag
+        cdp = page.context.new_cdp_session(page)
+        cdp.send("Performance.enable")
+        metrics = lambda: {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
+        metrics_before, by_before = metrics(), descendants_cpu_by_process()
+    trace = os.environ.get("MATVIEW_BENCH_TRACE")
+    if trace:  # a Chrome trace of the wipe drag (open it in chrome://tracing or Perfetto)
+        page.context.browser.start_tracing(page=page, path=trace, categories=["devtools.timeline", "disabled-by-default-devtools.timeline", "cc", "viz", "blink"])
+    drawn, elapsed_ms, moves = page.evaluate(JS_DRAG_WIPE, {"seconds": seconds, "rate": rate})
+    if trace:
+        page.context.browser.stop_tracing()
+    if debug:
+        metrics_after, by_after = metrics(), descendants_cpu_by_process()
+        for name in ("TaskDuration", "ScriptDuration", "LayoutDuration", "RecalcStyleDuration", "LayoutCount",
+                     "RecalcStyleCount", "Nodes"):
+            print("page", name, round(metrics_after[name] - metrics_before[name], 3), file=sys.stderr)
+        for key in by_after:
+            print(round(by_after[key] - by_before.get(key, 0.0), 2), key, file=sys.stderr)
+    figures = {"compare_wipe_fps": round(drawn / (elapsed_ms / 1000.0), 1),
+               "compare_pointer_events_per_s": round(moves / (elapsed_ms / 1000.0), 1)}
     page.locator(".matview-compare-close").click()
     page.locator(".matview-preview3d-button").click()
     page.wait_for_selector(".matview-preview3d", state="visible", timeout=60_000)

@@ -56,16 +56,25 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         assert bytes(app.compare.main_image.value) != before
         photo_shown, render_shown = png(app.compare.photo_image.value), png(app.compare.main_image.value)
         assert photo_shown.shape == render_shown.shape == (8, 8, 3)
-        state.compare_mode = "wipe"
+        state.compare_mode = "wipe"                       # drawn by the page: the two images and the line
         state.wipe = 0.5
-        wiped = png(app.compare.main_image.value)
-        np.testing.assert_array_equal(wiped[:, :4], photo_shown[:, :4])
-        np.testing.assert_array_equal(wiped[:, 5:], render_shown[:, 5:])
+        wipe_view = app.compare.wipe_view
+        assert wipe_view.layout.display == "" and app.compare.main_image.layout.display == "none"
+        np.testing.assert_array_equal(png(wipe_view.photo), photo_shown)
+        np.testing.assert_array_equal(png(wipe_view.render), render_shown)
+        assert wipe_view.position == 0.5 and wipe_view.display_width == 8 * app.compare.zoom.value
+        wipe_view._message(wipe_view, {"type": "wipe", "u": 0.25, "v": 0.1, "dragging": True}, [])  # as the page sends it
+        assert state.wipe == pytest.approx(0.25) and "roughness" in app.compare.readout.value
+        wipe_view._message(wipe_view, {"type": "wipe", "u": 0.75, "v": 0.1, "dragging": False}, [])  # hovering: readout only
+        assert state.wipe == pytest.approx(0.25) and app.compare.wipe_slider.value == pytest.approx(0.25)
+        state.wipe = 0.6                                                   # the slider moves the page's line
+        assert wipe_view.position == pytest.approx(0.6)
         app.compare._pointer({"type": "mousedown", "buttons": 1, "relativeX": 20, "relativeY": 10,
                               "boundingRectWidth": 80, "boundingRectHeight": 80})
-        assert state.wipe == pytest.approx(0.25) and "roughness" in app.compare.readout.value
+        assert state.wipe == pytest.approx(0.25)
         state.compare_mode = "difference"
         assert png(app.compare.main_image.value).shape == (8, 8, 3)
+        assert wipe_view.layout.display == "none" and app.compare.main_image.layout.display == ""
         app.shortcuts._handle_custom_msg({"type": "keydown", "key": "x"}, [])   # not a shortcut: ignored
         assert state.compare_seed == seed
         app.shortcuts._handle_custom_msg({"type": "keydown", "key": "ArrowRight"}, [])  # as the browser sends it

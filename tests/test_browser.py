@@ -206,11 +206,15 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             page.wait_for_function("""() => { const i = document.querySelector('.matview-compare-image');
                                               return i.complete && i.naturalWidth === 32; }""", timeout=30_000)
             page.locator(".matview-compare-mode button", has_text="wipe").click()
-            compared = page.locator("img.matview-compare-image")
+            wiped = page.locator(".matview-wipe-box")                 # drawn by the page: photo over re-render
             wait_until(lambda: page.locator(".matview-compare-wipe").is_visible(), 20, "the wipe slider")
-            before = compared.evaluate(lab_tools.JS_PIXELS)
-            lab_tools.drag(page, compared, [(0.9, 0.5), (0.2, 0.5), (0.1, 0.5)])
-            wait_until(lambda: compared.evaluate(lab_tools.JS_PIXELS) != before, 20, "the wipe to move")
+            page.wait_for_function("""() => Array.from(document.querySelectorAll('.matview-wipe-box img'))
+                                      .filter(i => i.complete && i.naturalWidth === 32).length === 2""", timeout=30_000)
+            before = wiped.screenshot()
+            lab_tools.drag(page, wiped, [(0.9, 0.5), (0.2, 0.5), (0.1, 0.5)])
+            wait_until(lambda: wiped.screenshot() != before, 20, "the wipe to move")
+            slider = page.locator(".matview-compare-wipe .widget-readout")
+            wait_until(lambda: float(slider.inner_text()) < 0.2, 20, "the kernel's wipe slider to follow the drag")
             assert "roughness" in page.locator(".matview-compare-readout").inner_text()
             page.screenshot(path=str(tmp_path / "compare.png"))
             page.locator(".matview-uncertainty-toggle").click()             # the uncertainty view

@@ -5,7 +5,8 @@ display's frame rate and no frame travels from the kernel. The kernel sends a ro
 pick changes them, and the light as three numbers when it moves for another reason (sliders,
 orbit). A drag computes the light in the page with the explorer's own pointer rule
 (`matview.app.state.light_angles_from_pointer`, ported below) and tells the kernel where the
-pointer is, at most every `POINTER_THROTTLE_MS`, as the server-drawn cards do.
+pointer when it rests for `rest_ms` or the button is released: each message to the kernel costs
+the page a JupyterLab busy/idle round (see matview.app.wipe), so a drag talks to it rarely.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def _shader_source(name: str) -> str:
 _HEADER = "#version 300 es\nprecision highp float;\nprecision highp int;\nprecision highp usampler2D;\n"
 
 _ESM = """
-const POINTER_THROTTLE_MS = %(throttle)d;
+const POINTER_REST_MS = %(rest)d;
 const QUIET_AFTER_DRAG_MS = 400;   // the kernel's echo of an older pointer position does not pull the light back
 
 // matview.app.state.light_angles_from_pointer and light_position
@@ -121,7 +122,7 @@ function render({ model, el }) {
   gl.uniform1i(uniform("packed_maps"), 0);
 
   let light = model.get("light");
-  let dragging = false, lastDrag = -Infinity, lastSent = -Infinity, pending = null, queued = false;
+  let dragging = false, lastDrag = -Infinity, pending = null, resting = null, queued = false;
   let frames = 0;
 
   const upload = () => {
@@ -179,7 +180,8 @@ function render({ model, el }) {
   };
   const distance = () => Math.hypot(light[0], light[1], light[2]) || 2.414;
   const send = (kind, at) => {
-    lastSent = performance.now();
+    if (resting !== null) clearTimeout(resting);
+    resting = null;
     pending = null;
     model.send({ type: "pointer", kind, tile: at.tile, u: at.u, v: at.v });
   };
@@ -218,8 +220,9 @@ function render({ model, el }) {
     if (!(event.buttons & 1)) { onUp(event); return; }
     const at = where(event);
     moveLight(at);
-    if (performance.now() - lastSent >= POINTER_THROTTLE_MS) send("mousemove", at);
-    else pending = at;
+    pending = at;   // told once the pointer rests
+    if (resting !== null) clearTimeout(resting);
+    resting = setTimeout(() => { if (pending !== null) send("mousemove", pending); }, POINTER_REST_MS);
   };
   const onUp = (event) => {
     if (!dragging) return;
@@ -283,8 +286,8 @@ class RelitStrip(anywidget.AnyWidget):
     display_pixels = traitlets.Int(192).tag(sync=True)
 
     def __init__(self, tiles: int, display_pixels: int, on_pointer: Callable[[dict], None],
-                 on_error: Callable[[str], None] | None = None, throttle_ms: int = 50):
-        super().__init__(_esm=_ESM % {"throttle": throttle_ms}, _vertex=_HEADER + _shader_source("fullscreen.vert.glsl"),
+                 on_error: Callable[[str], None] | None = None, rest_ms: int = 150):
+        super().__init__(_esm=_ESM % {"rest": rest_ms}, _vertex=_HEADER + _shader_source("fullscreen.vert.glsl"),
                          _fragment=_HEADER + _shader_source("ggx.glsl") + _shader_source("packed.glsl") + _STRIP_FRAGMENT, tiles=tiles,
                          display_pixels=display_pixels, ready=[False] * tiles)
         self._on_pointer, self._on_error = on_pointer, on_error

@@ -28,8 +28,9 @@ CARD_PIXELS = 192
 POINTER_THROTTLE_MS = 50
 # A row the browser relights moves the light in the page at once; the kernel only needs the
 # pointer for the sliders and the state, and each report costs the page two toolbar redraws
-# and an echo of the light to every row (measured: 17 fps at 50 ms over 10 cards of 128²).
-RELIT_POINTER_THROTTLE_MS = 150
+# and an echo of the light to every row (measured: 17 fps at 50 ms over 10 cards of 128²,
+# 20-21 reported every 150 ms), so a drag reports where the pointer rests or is released.
+RELIT_POINTER_REST_MS = 150
 CSS = f"""
 <style>
 .matview-explorer {{ max-width: 100%; box-sizing: border-box; }}
@@ -173,7 +174,7 @@ class CardRow:
             from matview.app.browser_relight import RelitStrip
 
             self.relit = styled(RelitStrip(len(cards), CARD_PIXELS, lambda event: self._relit_pointer(event, on_pointer),
-                                           on_error=on_error, throttle_ms=RELIT_POINTER_THROTTLE_MS), "matview-relit")
+                                           on_error=on_error, rest_ms=RELIT_POINTER_REST_MS), "matview-relit")
             self.relit.layout.display = "none"
             strips.append(self.relit)
         self.box = styled(widgets.VBox([*strips, self.controls], layout=widgets.Layout(margin="0", width=f"{width}px")),

@@ -3,7 +3,9 @@ capture lighting (the re-render the ranking compares with the photo), with an A/
 difference heat map, the four maps with their legends and a pixel readout.
 
 `compare_images` and `pixel_readout` are plain numpy; `CompareView` (ipywidgets) binds them to
-an `ExplorerState`'s `compare_seed`, `compare_mode` and `wipe`.
+an `ExplorerState`'s `compare_seed`, `compare_mode` and `wipe`. The wipe mode is drawn by the
+page (`matview.app.wipe.WipeView`: the two images stacked, the line a clip), so dragging it
+costs no kernel round trip; `wipe` composes the same picture in numpy.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from matview.app import imaging
+from matview.app.wipe import WipeView
 from matview.capture.uncertainty import heat_map
 
 COMPARE_MODES = ("side by side", "wipe", "difference")
@@ -107,6 +110,8 @@ class CompareView:
                                    "matview-compare-close")
         self.photo_image = styled(widgets.Image(format="png"), "matview-compare-photo")
         self.main_image = styled(widgets.Image(format="png"), "matview-compare-image")
+        self.wipe_view = styled(WipeView(self._wipe_pointer), "matview-compare-wipe-view")
+        self.wipe_view.layout.display = "none"
         self.photo_caption = widgets.HTML("<b>input photo</b> (the capture light)")
         self.main_caption = styled(widgets.HTML(), "matview-compare-caption")
         self.readout = styled(widgets.HTML("<i>move the pointer over an image for the values under it</i>"),
@@ -119,11 +124,12 @@ class CompareView:
         self.box = styled(widgets.VBox([
             widgets.HBox([self.title, self.close_button]),
             widgets.HBox([self.mode, self.wipe_slider, self.zoom]),
-            widgets.HBox([self.photo_panel, widgets.VBox([self.main_caption, self.main_image])]),
+            widgets.HBox([self.photo_panel, widgets.VBox([self.main_caption, self.main_image, self.wipe_view])]),
             self.readout, self.maps_box,
         ], layout=widgets.Layout(display="none")), "matview-compare")
         self._links = [widgets.link((state, "compare_mode"), (self.mode, "value")),
-                       widgets.link((state, "wipe"), (self.wipe_slider, "value"))]
+                       widgets.link((state, "wipe"), (self.wipe_slider, "value")),
+                       widgets.link((state, "wipe"), (self.wipe_view, "position"))]
         self.close_button.on_click(lambda _: setattr(state, "compare_seed", None))
         self.events = [Event(source=image, watched_events=["mousemove", "mousedown"], prevent_default_action=True,
                              throttle_or_debounce="throttle", wait=30) for image in (self.photo_image, self.main_image)]
@@ -149,9 +155,11 @@ class CompareView:
             photos = [load_photo(path, maps.shape[-1]) for path in state.photos]
             renders, photo = capture_lighting_renders(torch.from_numpy(maps[None]), photos, state.variant,
                                                       camera_distance=state.camera_distance)
-            self._cache = {"key": key, "maps": maps, "size": maps.shape[-1],
-                           "photo": imaging.to_display(photo.permute(1, 2, 0).numpy()),
-                           "render": imaging.to_display(renders[0].permute(1, 2, 0).numpy())}
+            photo_shown = imaging.to_display(photo.permute(1, 2, 0).numpy())
+            render_shown = imaging.to_display(renders[0].permute(1, 2, 0).numpy())
+            self._cache = {"key": key, "maps": maps, "size": maps.shape[-1], "photo": photo_shown, "render": render_shown,
+                           "photo_png": imaging.encode(photo_shown, "png")[0],
+                           "render_png": imaging.encode(render_shown, "png")[0]}
             for name, image in self.map_images.items():
                 image.value = imaging.encode(imaging.map_image(maps, name), "png")[0]
                 image.layout.width = "150px"
@@ -167,24 +175,30 @@ class CompareView:
             card = state.card(state.compare_seed)
             if card.maps is None:
                 return
+            wiping = state.compare_mode == "wipe"
             try:
                 maps, photo, render = self._images()
-                image = compare_images(photo, render, state.compare_mode, state.wipe)
+                image = None if wiping else compare_images(photo, render, state.compare_mode, state.wipe)
             except Exception as error:
                 state.log_message(f"the compare view failed: {type(error).__name__}: {error}")
                 return
             self.photo_panel.layout.display = "" if state.compare_mode == "side by side" else "none"
-            self.wipe_slider.layout.display = "" if state.compare_mode == "wipe" else "none"
+            self.wipe_slider.layout.display = self.wipe_view.layout.display = "" if wiping else "none"
+            self.main_image.layout.display = "none" if wiping else ""
             rank = f", rank {card.rank}" if card.rank is not None else ""
             self.title.value = f"<b>seed {card.seed}{rank}</b> at {maps.shape[-1]}² (the maps' full size)"
             self.main_caption.value = {
                 "side by side": "<b>re-render</b> under the capture light",
                 "wipe": "<b>photo</b> left of the line, <b>re-render</b> right",
                 "difference": f"<b>|photo − re-render|</b>: black 0 … pale yellow ≥ {DIFFERENCE_SCALE:g}"}[state.compare_mode]
-            with self.main_image.hold_sync():
-                self.main_image.value = imaging.encode(image, "png")[0]
+            if wiping:
+                with self.wipe_view.hold_sync():
+                    self.wipe_view.photo, self.wipe_view.render = self._cache["photo_png"], self._cache["render_png"]
+            else:
+                with self.main_image.hold_sync():
+                    self.main_image.value = imaging.encode(image, "png")[0]
             if state.compare_mode == "side by side":
-                self.photo_image.value = imaging.encode(photo, "png")[0]
+                self.photo_image.value = self._cache["photo_png"]
             self._zoomed()
             self.box.layout.display = ""
             self.frames_sent += 1
@@ -194,6 +208,7 @@ class CompareView:
         if maps is not None:
             width = f"{maps.shape[-1] * self.zoom.value}px"
             self.main_image.layout.width = self.photo_image.layout.width = width
+            self.wipe_view.display_width = maps.shape[-1] * self.zoom.value
 
     def _pointer(self, event: dict) -> None:
         width, height = event.get("boundingRectWidth") or 1, event.get("boundingRectHeight") or 1
@@ -201,6 +216,15 @@ class CompareView:
         v = float(np.clip(event.get("relativeY", 0) / height, 0.0, 1.0))
         if self.state.compare_mode == "wipe" and (event.get("type") == "mousedown" or event.get("buttons", 0) & 1):
             self.state.wipe = u
+        self._show_readout(u, v)
+
+    def _wipe_pointer(self, u: float, v: float, dragging: bool) -> None:
+        """The page's wipe view: the pointer at (u, v); a drag has moved the line to u."""
+        if dragging:
+            self.state.wipe = u
+        self._show_readout(u, v)
+
+    def _show_readout(self, u: float, v: float) -> None:
         cache = self._cache
         if "maps" in cache:
             self.readout.value = readout_html(pixel_readout(cache["maps"], cache["photo"], cache["render"], u, v))
@@ -211,3 +235,4 @@ class CompareView:
             link.unlink()
         for event in self.events:
             event.close()
+        self.wipe_view.close()
