@@ -37,7 +37,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 JS_WATCH = """() => {
-  window.__matview = {click: null, firstPreview: null, loads: 0, counting: false};
+  window.__matview = {click: null, firstPreview: null, firstRow: null, loads: 0, counting: false};
   const placeholder = (img) => {
     const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
     const g = c.getContext('2d'); g.drawImage(img, 0, 0);
@@ -54,6 +54,12 @@ JS_WATCH = """() => {
     if (m.counting) m.loads += 1;
     if (m.click !== null && m.firstPreview === null && !placeholder(e.target)) m.firstPreview = performance.now();
   }, true);
+  new MutationObserver((records) => {   // relit by the browser: the first frame with a card's maps
+    const m = window.__matview;
+    if (m.click === null || m.firstPreview !== null) return;
+    if (m.firstRow === null) m.firstRow = performance.now();   // a row drawn, placeholders or maps
+    if (records.some((r) => Number(r.target.dataset.ready || 0) > 0)) m.firstPreview = performance.now();
+  }).observe(document.body, {subtree: true, attributes: true, attributeFilter: ['data-ready']});
 }"""
 
 JS_DRAG = """async ({seconds, rate}) => {
@@ -159,7 +165,7 @@ def descendants_cpu_seconds() -> float:
 
 def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 64, steps: int = 8,
             drag_seconds: float = 3.0, pointer_rate: float = 60.0, photo: Path | None = None,
-            model: str | None = None, views: bool = False, browser_relight: bool = False) -> dict:
+            model: str | None = None, views: bool = False, browser_relight: bool = True) -> dict:
     """Run the explorer in chromium and return the measured figures (see the module docstring).
     `model`: a model name or path instead of a fresh `preset` network ("default": capture's
     default, the embedded model); `views`: also the compare view's wipe and the live 3D view's
@@ -185,8 +191,7 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 6
             env["MATVIEW_MODEL"] = str(model)
         if resolution:
             env["MATVIEW_RESOLUTION"] = str(resolution)
-        if browser_relight:
-            env["MATVIEW_BROWSER_RELIGHT"] = "1"
+        env["MATVIEW_BROWSER_RELIGHT"] = "1" if browser_relight else "0"
         with lab_tools.jupyterlab(workdir, jupyter_root, photo=photo, env=env) as lab, \
                 lab_tools.chromium_page(viewport=(1600, 1400)) as page:
             lab_tools.open_and_run_all(page, lab)
@@ -200,15 +205,18 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 6
                 time.sleep(0.1)
             if "error" in lab_tools.status_text(page):
                 raise RuntimeError(f"sampling failed: {lab_tools.log_text(page)}")
-            if browser_relight:
-                return {"preset": preset if str(model).startswith(folder) else str(model), "seeds": seeds,
-                        "resolution": resolution, "steps": steps, "browser_relight": True,
-                        **measure_relit_canvases(page, lab_tools, drag_seconds, pointer_rate)}
             lab_tools.wait_for_cards(page, seeds)
-            strips = page.locator(".matview-card-image").count()
             first = page.evaluate("() => window.__matview.firstPreview - window.__matview.click")
             log = lab_tools.log_text(page)
             kernel_first = float(log.split("first live estimate after ")[1].split()[0])
+            if browser_relight:
+                return {"preset": preset if str(model).startswith(folder) else str(model), "seeds": seeds,
+                        "resolution": resolution, "steps": steps, "browser_relight": True,
+                        "first_preview_s": round(first / 1000.0, 3), "kernel_first_preview_s": kernel_first,
+                        "first_row_drawn_s": round(page.evaluate("() => window.__matview.firstRow - window.__matview.click") / 1000.0, 3),
+                        **measure_relit_canvases(page, lab_tools, drag_seconds, pointer_rate),
+                        **(measure_views(page, drag_seconds, pointer_rate) if views else {})}
+            strips = page.locator(".matview-card-image").count()
             counter = workdir / "frames-pushed.json"
             kernel_code = (f"import json; open({str(counter)!r}, 'w').write(json.dumps([app.frames_sent, "
                            "app.frames_acked, app.frame_stats['waited_s'], app.frame_stats['drawn_s']]))")
@@ -373,8 +381,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--drag-seconds", type=float, default=3.0, help="how long to drag the light (default 3)")
     parser.add_argument("--pointer-rate", type=float, default=60.0, help="mousemove events per second (default 60)")
     parser.add_argument("--photo", type=Path, help="input photo (default: a shared test photo)")
-    parser.add_argument("--browser-relight", action="store_true",
-                        help="the browser relights the cards (WebGL2): frames drawn per row instead of image loads")
+    parser.add_argument("--browser-relight", action=argparse.BooleanOptionalAction, default=True,
+                        help="the browser relights the cards (WebGL2, the explorer's default): frames drawn per row; "
+                             "--no-browser-relight: the kernel draws them, image loads counted")
     args = parser.parse_args(argv)
     print(json.dumps(measure(preset=args.preset, seeds=args.seeds, resolution=args.resolution, steps=args.steps,
                              drag_seconds=args.drag_seconds, pointer_rate=args.pointer_rate, photo=args.photo,

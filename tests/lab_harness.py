@@ -186,12 +186,29 @@ def card_pixels(page, index: int = 0) -> list[int]:
     return page.locator(".matview-card-image").nth(index).evaluate(JS_PIXELS)
 
 
+def card_surface(page):
+    """The first row of cards as the user sees it: the browser-relit canvas (the default) or,
+    where the kernel draws, the strip image."""
+    canvas = page.locator(".matview-relit-canvas >> visible=true").first   # rows replaced by a sort linger hidden
+    return canvas if canvas.count() else page.locator(".matview-card-image >> visible=true").first
+
+
+def surface_pixels(surface) -> list[int]:
+    """RGBA bytes that `card_surface` shows now."""
+    return surface.evaluate("(e) => e.matviewPixels ? e.matviewPixels() : (%s)(e)" % JS_PIXELS)
+
+
 def wait_for_cards(page, count: int, timeout_ms: int = 120_000) -> None:
-    """Until there are `count` cards and every card image strip has loaded a frame."""
+    """Until there are `count` cards and every row has drawn: each card image strip has loaded a
+    frame, or each browser-relit canvas has drawn one."""
     page.wait_for_function(
-        """(n) => { const imgs = document.querySelectorAll('.matview-card-image');
-                    return document.querySelectorAll('.matview-card').length === n && imgs.length > 0
-                      && Array.from(imgs).every(i => i.complete && i.naturalWidth > 0); }""",
+        """(n) => { const imgs = Array.from(document.querySelectorAll('.matview-card-image'));
+                    const canvases = Array.from(document.querySelectorAll('.matview-relit-canvas'))
+                      .filter(c => c.offsetParent !== null);
+                    const drawn = canvases.length > 0
+                      ? canvases.every(c => Number(c.parentElement.dataset.frames || 0) > 0)
+                      : imgs.length > 0 && imgs.every(i => i.complete && i.naturalWidth > 0);
+                    return document.querySelectorAll('.matview-card').length === n && drawn; }""",
         arg=count, timeout=timeout_ms)
 
 

@@ -469,6 +469,26 @@ def test_one_record_of_the_photo_across_restarts_and_explore(tmp_path, photo):
     assert ExplorerState(sampler=FakeSampler(), workdir=tmp_path).photos == [str(photo.resolve())]
 
 
+def test_explore_relights_in_the_browser_unless_told_not_to(tmp_path, photo):
+    from matview.app import Explorer, env_settings
+    from matview.cli import build_parser
+    from matview.cli.explore import prepare
+
+    parser = build_parser()
+    relight = {}
+    for flags in ([], ["--browser-relight"], ["--no-browser-relight"]):
+        _, env, _ = prepare(parser.parse_args(["explore", str(photo), "--dir", str(tmp_path), *flags]))
+        relight[tuple(flags)] = env.get("MATVIEW_BROWSER_RELIGHT")
+    assert relight == {(): None, ("--browser-relight",): "1", ("--no-browser-relight",): "0"}
+    state = ExplorerState(sampler=FakeSampler(), workdir=tmp_path)
+    default, kernel = Explorer(state), Explorer(state, **env_settings({"MATVIEW_BROWSER_RELIGHT": "0"}))
+    try:
+        assert default.browser_relight and default.in_browser.value and not kernel.browser_relight
+    finally:
+        default.close()
+        kernel.close()
+
+
 def test_a_new_sample_or_photo_clears_the_pick(tmp_path, photo):
     """Defect 4: the previous capture's pick stayed on screen after a new Sample or photo."""
     state = make_state(tmp_path, photo, FakeSampler())

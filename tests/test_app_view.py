@@ -43,7 +43,7 @@ def app(tmp_path, photo):  # noqa: F811
     from matview.app import Explorer
 
     state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=3, steps=3)
-    explorer = Explorer(state)
+    explorer = Explorer(state, browser_relight=False)  # the kernel draws the cards: its frames are checked
     yield explorer
     explorer.close()
 
@@ -82,9 +82,13 @@ def test_sampling_fills_the_grid_and_sorting_reorders_it(tmp_path, photo):  # no
     from matview.app import Explorer
 
     state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=5, steps=3)
-    app = Explorer(state, columns=2)
+    app = Explorer(state, columns=2, browser_relight=False)
     try:
+        prebuilt = dict(app._card_views)                                # the first run's cards, built hidden
+        rows = list(app._rows)
+        assert sorted(prebuilt) == [0, 1, 2, 3, 4] and app.grid.layout.display == "none"
         app.sample_button.click()
+        assert app._card_views == prebuilt and app._rows == rows and app.grid.layout.display == ""
         assert [row.seeds for row in app._rows] == [[0, 1], [2, 3], [4]]      # cards at once, in rows of 2
         assert all("matview-card" in view.box._dom_classes for view in app._card_views.values())
         assert state.wait(10) and state.status == "done"
@@ -176,7 +180,7 @@ def test_drawing_errors_reach_the_log(tmp_path, photo):  # noqa: F811
         raise RuntimeError("no GL here")
 
     state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=1, steps=1)
-    app = Explorer(state, renderer_factory=broken_renderer)
+    app = Explorer(state, renderer_factory=broken_renderer, browser_relight=False)
     try:
         state.start_sampling()
         assert state.wait(10)

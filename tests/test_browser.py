@@ -71,7 +71,7 @@ def browser_folders(tmp_path: Path) -> tuple[Path, Path]:
 def test_open_run_sample_drag_pick(tmp_path, tiny_model):
     workdir, jupyter_root = browser_folders(tmp_path)
     env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "2", "MATVIEW_STEPS": "4",
-           "MATVIEW_RESOLUTION": "32"}
+           "MATVIEW_RESOLUTION": "32", "MATVIEW_BROWSER_RELIGHT": "0"}  # the kernel draws (no WebGL2's path)
     with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
         with failure_report(page, tmp_path, jupyter_root):
             lab_tools.open_and_run_all(page, lab)
@@ -149,12 +149,12 @@ def sample_and_wait(page, count: int) -> None:
 
 
 def drag_changes_the_cards(page) -> None:
-    image = page.locator(".matview-card-image").first
-    image.scroll_into_view_if_needed()
+    surface = lab_tools.card_surface(page)
+    surface.scroll_into_view_if_needed()
     time.sleep(0.3)
-    before = lab_tools.card_pixels(page)
-    lab_tools.drag(page, image, [(0.5, 0.5), (0.1, 0.9), (0.05, 0.95)])
-    wait_until(lambda: lab_tools.card_pixels(page) != before, 20, "the card image to change")
+    before = lab_tools.surface_pixels(surface)
+    lab_tools.drag(page, surface, [(0.1, 0.5), (0.02, 0.9), (0.01, 0.95)])   # on the first card
+    wait_until(lambda: lab_tools.surface_pixels(surface) != before, 20, "the cards to change")
 
 
 def upload(page, name: str, content: bytes) -> None:
@@ -232,7 +232,7 @@ def test_an_hour_of_work(tmp_path, tiny_model):
                 seeds = {c for names in classes for c in names.split() if c.startswith("matview-seed-")}
                 return seeds.pop() if len(seeds) == 1 else None
 
-            strip = page.locator(".matview-card-image").first           # keyboard: a click on a card, then keys
+            strip = lab_tools.card_surface(page)                        # keyboard: a click on a card, then keys
             strip.click(position={"x": 5, "y": 5})
             first = wait_until(focused_seed, 20, "the card's focus")
             page.evaluate("document.querySelector('.jp-Notebook').focus()")  # JupyterLab may take the focus after a click

@@ -132,14 +132,14 @@ def test_callback_streams_each_step_with_its_seeds(model_dirs, photo_path):
     torch.testing.assert_close(maps[:, 7:].norm(dim=1), torch.ones(3, SIZE, SIZE))
 
 
-def test_preview_shows_the_first_pass_two_replicates_at_a_time(model_dirs, photo_path):
+def test_preview_shows_the_first_pass_first_replicate_first(model_dirs, photo_path):
     previews, events = [], []
     result = capture(photo_path, variant="colocated", seeds=[2, 3, 8, 9, 11], batch_size=4, steps=2,
                      model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False,
                      callback=events.append, preview=previews.append)
     plain = capture(photo_path, variant="colocated", seeds=[2, 3, 8, 9, 11], batch_size=4, steps=2,
                     model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False)
-    assert [p["seeds"] for p in previews] == [[2, 3], [8, 9]]     # the first batch's first pass only
+    assert [p["seeds"] for p in previews] == [[2], [3, 8], [9]]   # the first batch's first pass only (PREVIEW_CHUNKS)
     first_step = events[0]["denoised"]
     # equal up to float rounding of batched convolutions (test_seed_reproducible_across_batch_sizes)
     torch.testing.assert_close(torch.cat([p["denoised"] for p in previews]), first_step, rtol=1e-4, atol=2e-4)

@@ -309,5 +309,11 @@ def test_preview_denoiser_splits_only_the_armed_call():
     calls.clear()
     previewed(x, 0.5, None)                                         # disarmed: one plain call
     assert calls == [(5, 0.5, None)] and len(chunks) == 3
-    with pytest.raises(ValueError, match="positive"):
-        previewed.preview_next(0, print)
+    chunks.clear()
+    previewed.preview_next((1, 3), lambda start, stop, x0: chunks.append((start, stop)))  # sizes in order, the last repeats
+    out = previewed(x, torch.full((5,), 0.5), cond)
+    assert chunks == [(0, 1), (1, 4), (4, 5)]
+    torch.testing.assert_close(out, torch.cat([x[a:b] * 2 + cond[a:b].mean() for a, b in chunks]))
+    for bad in (0, (), (1, 0)):
+        with pytest.raises(ValueError, match="positive"):
+            previewed.preview_next(bad, print)

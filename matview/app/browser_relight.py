@@ -158,6 +158,7 @@ function render({ model, el }) {
     gl.drawArrays(gl.TRIANGLES, 0, 3);
     frames += 1;
     el.dataset.frames = String(frames);
+    el.dataset.ready = String(mask);   // which tiles showed maps (tests and benchmarks read it)
   };
   const redraw = () => { if (!queued) { queued = true; requestAnimationFrame(draw); } };
   // (height, width, 4) RGBA bytes of a fresh frame, top row first (the drawing buffer is not

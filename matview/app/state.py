@@ -233,17 +233,17 @@ class _ModelCache:
         """Load the model and run its network once at the size of the first preview's calls."""
         import torch
 
-        from matview.capture.pipeline import PREVIEW_CHUNK, default_resolution, resolve_device
+        from matview.capture.pipeline import PREVIEW_CHUNKS, default_resolution, resolve_device
 
         network, _ = self.get(model, variant, warn)
         device = resolve_device(device or None)
         network = network.to(device)
         size = resolution or default_resolution(network)
         channels = getattr(network, "condition_channels", 0)
-        x = torch.zeros(PREVIEW_CHUNK, 10, size, size, device=device)
+        x = torch.zeros(PREVIEW_CHUNKS[0], 10, size, size, device=device)
         cond = torch.zeros(1, channels, size, size, device=device) if channels else None
         with torch.inference_mode():
-            network(x, torch.zeros(PREVIEW_CHUNK, device=device), cond)
+            network(x, torch.zeros(PREVIEW_CHUNKS[0], device=device), cond)
 
 
 class ExplorerState(HasTraits):

@@ -51,7 +51,7 @@ class Explorer(widgets.VBox):
     """
 
     def __init__(self, state: ExplorerState | None = None, *, fps: float = 30.0, columns: int = DEFAULT_COLUMNS,
-                 renderer_factory: Callable[[int], Any] | None = None, browser_relight: bool = False, **settings):
+                 renderer_factory: Callable[[int], Any] | None = None, browser_relight: bool = True, **settings):
         if columns < 1:
             raise ValueError(f"columns must be at least 1, got {columns}")
         self.columns = int(columns)
@@ -91,7 +91,10 @@ class Explorer(widgets.VBox):
         self._frames3d = FrameLoop(self._draw3d, fps=fps, on_error=self._frame_error, cleanup=self._release_preview,
                                    name="matview-frames-3d")
         self._bind()
-        self._rebuild_cards()
+        if self.state.cards:
+            self._rebuild_cards()
+        else:
+            self._prebuild_cards()
         self._refresh_stats()
 
     # ---- construction ---------------------------------------------------------------------
@@ -323,7 +326,24 @@ class Explorer(widgets.VBox):
 
     # ---- state -> widgets ----------------------------------------------------------------
 
+    def _prebuild_cards(self) -> None:
+        """Build the first run's card widgets (and browser-relit rows) before its Sample, hidden:
+        the page creates them now, not while the first estimates arrive (measured: the first row
+        drew 0.59-0.76 s after the click, the kernel's first estimate was ready at 0.31-0.67 s).
+        The run binds its cards to these views by seed (`_rebuild_cards`)."""
+        state = self.state
+        seeds = range(state.first_seed, state.first_seed + state.num_seeds)
+        with self._views_lock:
+            self._card_views = {seed: CardView(ReplicateCard(seed=seed, steps=state.steps), self._pick, self._error_label,
+                                               self._open_compare) for seed in seeds}
+            for view in self._card_views.values():
+                view.card.observe(self._card_changed, names=["version", "rank"])
+            self.grid.layout.display = "none"
+            self._layout_rows()
+
     def _rebuild_cards(self, change=None) -> None:
+        if self.state.cards:
+            self.grid.layout.display = ""
         with self._views_lock:
             old = dict(self._card_views)
             for view in old.values():
@@ -353,7 +373,8 @@ class Explorer(widgets.VBox):
         """Rows of `columns` cards in the state's sort order (rebuilt when the order or the card
         views change; a view rebound to another run's card stays in its row)."""
         with self._views_lock:
-            ordered = [self._card_views[c.seed] for c in self.state.ordered_cards() if c.seed in self._card_views]
+            cards = self.state.ordered_cards() or [view.card for view in self._card_views.values()]  # or prebuilt
+            ordered = [self._card_views[c.seed] for c in cards if c.seed in self._card_views]
             chunks = [ordered[i:i + self.columns] for i in range(0, len(ordered), self.columns)]
             if [row.cards for row in self._rows] == chunks:
                 return
@@ -807,8 +828,12 @@ class Explorer(widgets.VBox):
         raise ValueError(f"no image has been sent for seed {seed} yet")
 
     def images_ready(self) -> bool:
-        """True once every card's image shows its maps (not the placeholder of a card still waiting)."""
+        """True once every card's image shows its maps (not the placeholder of a card still waiting);
+        relit by the browser: once every card's maps went to the page."""
         with self._views_lock:
+            if self.browser_relight and self.state.display == "relit":
+                return bool(self._rows) and all(row.relit_key is not None and None not in row.relit_key
+                                                for row in self._rows)
             return bool(self._rows) and all(row.shown_key is not None and "placeholder" not in row.shown_key
                                             for row in self._rows)
 

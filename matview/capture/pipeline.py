@@ -283,7 +283,10 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return None
 
 
-PREVIEW_CHUNK = 2  # replicates per network call in the previewed first pass
+# replicates per network call in the previewed first pass: the first alone (measured, 10
+# replicates of 128²: first preview 0.18-0.24 s alone against 0.34-0.41 s in pairs), then
+# growing calls, which cost less per replicate
+PREVIEW_CHUNKS = (1, 2, 3, 4)
 
 
 class _AutocastModel:
@@ -538,7 +541,7 @@ def capture(
             if preview is not None and index == 0 and not window and guidance_scale == 1.0:
                 def on_chunk(start: int, stop: int, x0: Tensor, batch_seeds=batch_seeds) -> None:
                     preview({"seeds": list(batch_seeds[start:stop]), "denoised": x0})
-                previewed.preview_next(PREVIEW_CHUNK, on_chunk)
+                previewed.preview_next(PREVIEW_CHUNKS, on_chunk)
             noise = SeedNoise(batch_seeds, device=device)
             x = noise((10, resolution, resolution)) * sigmas[0].item()
             with torch.inference_mode(), contextlib.ExitStack() as padding:

@@ -33,8 +33,9 @@ def register(subparsers) -> None:
     parser.add_argument("--app", action="store_true",
                         help="serve the explorer alone as a web page with Voilà instead of JupyterLab")
     parser.add_argument("--no-browser", action="store_true", help="do not open a web browser")
-    parser.add_argument("--browser-relight", action="store_true",
-                        help="the browser relights the cards itself (WebGL2; also the explorer's 'relight in the browser' box)")
+    parser.add_argument("--browser-relight", action=argparse.BooleanOptionalAction, default=None,
+                        help="the browser relights the cards itself (WebGL2; the default, and the explorer's 'relight "
+                             "in the browser' box); --no-browser-relight: the kernel draws them")
     parser.add_argument("--print-command", action="store_true",
                         help="write the notebook, print the JupyterLab (or Voilà) command line and exit")
     parser.add_argument("--jupyter-arg", dest="jupyter_args", action="append", default=[], metavar="ARG",
@@ -51,8 +52,9 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
     env = dict(os.environ)
     if args.model:
         env["MATVIEW_MODEL"] = args.model
-    if getattr(args, "browser_relight", False):  # callers building their own Namespace may leave it out
-        env["MATVIEW_BROWSER_RELIGHT"] = "1"
+    browser_relight = getattr(args, "browser_relight", None)  # callers building their own Namespace may leave it out
+    if browser_relight is not None:
+        env["MATVIEW_BROWSER_RELIGHT"] = "1" if browser_relight else "0"
     command = [sys.executable, "-m", "jupyterlab", f"--ServerApp.root_dir={workdir}", f"--ServerApp.ip={args.ip}",
                f"--ServerApp.port={args.port}"]
     if args.no_browser:

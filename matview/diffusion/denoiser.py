@@ -13,7 +13,7 @@ released checkpoint wants t scaled (×1/1000) is the network's business, not thi
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -98,8 +98,10 @@ class VDenoiser:
 
 
 class PreviewDenoiser:
-    """`denoiser` whose next call, once `preview_next(chunk, on_chunk)` has armed it, runs on
-    `chunk` items of the batch at a time and hands each chunk's x0 estimate to
+    """`denoiser` whose next call, once `preview_next(chunks, on_chunk)` has armed it, runs on
+    the batch in chunks (`chunks`: a size, or sizes in order with the last one repeating, e.g.
+    (1, 2, 3, 4): the first item alone, as early as one item's pass allows, then larger calls
+    that cost less per item) and hands each chunk's x0 estimate to
     `on_chunk(start, stop, x0)` as soon as it is ready (x0: (stop - start, C, H, W)), so a
     live view shows the first replicates long before the whole batch's step ends. Each item's
     x0 does not depend on the others, so the result is the batch's; every other call is the
@@ -108,26 +110,28 @@ class PreviewDenoiser:
 
     def __init__(self, denoiser: Denoiser) -> None:
         self.denoiser = denoiser
-        self._armed: tuple[int, Callable[[int, int, Tensor], None]] | None = None
+        self._armed: tuple[tuple[int, ...], Callable[[int, int, Tensor], None]] | None = None
 
-    def preview_next(self, chunk: int, on_chunk: Callable[[int, int, Tensor], None]) -> None:
-        if chunk < 1:
-            raise ValueError(f"chunk must be a positive number of items, got {chunk}")
-        self._armed = (chunk, on_chunk)
+    def preview_next(self, chunks: int | Sequence[int], on_chunk: Callable[[int, int, Tensor], None]) -> None:
+        sizes = (chunks,) if isinstance(chunks, int) else tuple(chunks)
+        if not sizes or any(not isinstance(size, int) or size < 1 for size in sizes):
+            raise ValueError(f"chunks must be positive numbers of items, got {chunks!r}")
+        self._armed = (sizes, on_chunk)
 
     def __call__(self, x: Tensor, sigma: Tensor | float, cond: Tensor | None = None) -> Tensor:
         if self._armed is None:
             return self.denoiser(x, sigma, cond)
-        (chunk, on_chunk), self._armed = self._armed, None
+        (sizes, on_chunk), self._armed = self._armed, None
         batch = x.shape[0]
         sigma = _per_item(sigma, batch, x)
         per_item_cond = cond is not None and cond.shape[0] == batch and batch > 1
-        parts = []
-        for start in range(0, batch, chunk):
-            stop = min(start + chunk, batch)
+        parts, start = [], 0
+        while start < batch:
+            stop = min(start + sizes[min(len(parts), len(sizes) - 1)], batch)
             part = self.denoiser(x[start:stop], sigma[start:stop], cond[start:stop] if per_item_cond else cond)
             on_chunk(start, stop, part)
             parts.append(part)
+            start = stop
         return torch.cat(parts)
 
 
