@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from matview.diffusion import models
-from matview.capture.batch import RECORDS, SUMMARY, Shard, capture_batch, find_photos, read_records
+from matview.capture.batch import RECORDS, SUMMARY, Shard, capture_batch, capture_names, find_photos, read_records
 from matview.core.io import MaterialError, write_image
 from matview.render import render_colocated
 from synthetic_materials import smooth_material
@@ -45,10 +45,25 @@ def test_photos_come_from_a_folder_or_a_list(tmp_path, photos):
         find_photos(listing)
     (tmp_path / "other").mkdir()
     write_image(tmp_path / "other" / "p3.jpg", [[[0.5, 0.5, 0.5]]])
-    listing.write_text("photos/p3.png\nother/p3.jpg\n")
-    with pytest.raises(MaterialError, match="both be captured into p3/"):
+    listing.write_text("photos/p3.png\nother/p3.jpg\nphotos/p1.png\nphotos/p3.png\n")
+    with pytest.raises(MaterialError, match="p3.png is listed more than once"):
         find_photos(listing)
     assert [p.name for p in Shard(1, 2).take(find_photos(photos))] == ["p1.png", "p3.png"]
+
+
+def test_photos_of_one_name_get_folders_that_tell_them_apart(tmp_path):
+    """MaterialGAN-style folders each hold photos/00.png; a.jpg may sit beside a.png."""
+    paths = [tmp_path / "book2" / "photos" / "00.png", tmp_path / "tile" / "photos" / "00.png",
+             tmp_path / "tile" / "photos" / "01.png", tmp_path / "x" / "a.jpg", tmp_path / "x" / "a.png"]
+    for path in paths:
+        write_image(path, [[[0.5, 0.5, 0.5]]])
+    names = capture_names(paths)
+    assert list(names.values()) == ["book2-photos-00", "tile-photos-00", "01", "a-jpg", "a-png"]
+    assert capture_names(paths) == names                                    # the same list, the same folders
+    listing = tmp_path / "list.txt"
+    listing.write_text("\n".join(str(path.relative_to(tmp_path)) for path in paths))
+    assert capture_names(find_photos(listing)) == {tmp_path / path.relative_to(tmp_path): name
+                                                   for path, name in names.items()}
 
 
 def test_a_rerun_resumes_after_an_interruption(tmp_path, photos, model):

@@ -73,21 +73,35 @@ def find_photos(source: str | os.PathLike) -> list[Path]:
             raise MaterialError(f"{source}: lists no photos")
     else:
         raise MaterialError(f"{source}: no such folder or list file")
-    _check_distinct_names(photos)
+    capture_names(photos)  # refuses a list naming one photo twice
     return photos
 
 
-def capture_name(photo: Path) -> str:
-    """The output folder name of a photo: its file name without the extension."""
-    return photo.stem
-
-
-def _check_distinct_names(photos: Sequence[Path]) -> None:
-    seen: dict[str, Path] = {}
-    for photo in photos:
-        other = seen.setdefault(capture_name(photo), photo)
-        if other != photo:
-            raise MaterialError(f"{other} and {photo} would both be captured into {capture_name(photo)}/; rename one")
+def capture_names(photos: Sequence[Path]) -> dict[Path, str]:
+    """Each photo's output folder name: its file name without the extension (with it, as in
+    a-jpg, beside a photo of the same name in the same folder), or, where photos of different
+    folders share that (e.g. material folders each holding photos/00.png), led by as many of its
+    parent folders as tell them apart, joined by "-" (materialgan-book2-photos-00). Depends only on
+    the list, so rerunning the same command finds the same folders."""
+    resolved = [Path(os.path.abspath(photo)) for photo in photos]
+    duplicates = sorted({str(p) for p in resolved if resolved.count(p) > 1})
+    if duplicates:
+        raise MaterialError(f"{duplicates[0]} is listed more than once")
+    siblings = [(photo.parent, photo.stem) for photo in resolved]
+    base = {photo: photo.stem if siblings.count((photo.parent, photo.stem)) == 1  # a.jpg beside a.png: a-jpg, a-png
+            else f"{photo.stem}-{photo.suffix.lstrip('.').lower()}" for photo in resolved}
+    depth = {photo: 1 for photo in resolved}
+    while True:
+        names = {photo: "-".join([*photo.parent.parts[len(photo.parent.parts) - depth[photo] + 1:], base[photo]])
+                 for photo in resolved}
+        clashes = {name for name in names.values() if list(names.values()).count(name) > 1}
+        if not clashes:
+            return {original: names[photo] for original, photo in zip(photos, resolved)}
+        for photo in resolved:
+            if names[photo] in clashes:
+                if depth[photo] > len(photo.parent.parts):
+                    raise MaterialError(f"{photo}: no folder name tells it apart from another photo named {names[photo]}")
+                depth[photo] += 1
 
 
 def is_complete(out: Path, name: str) -> bool:
@@ -109,17 +123,18 @@ def capture_batch(
     capture = capture_photos if capture is None else capture
     out = Path(out)
     (out / RECORDS).mkdir(parents=True, exist_ok=True)
+    names = capture_names(photos)  # of the whole list, so every shard names a photo alike
     mine = shard.take(photos)
-    todo = [photo for photo in mine if not is_complete(out, capture_name(photo))]
+    todo = [photo for photo in mine if not is_complete(out, names[photo])]
     if on_photo is not None:
         for photo in mine:
             if photo not in todo:
-                on_photo(capture_name(photo), "skipped (complete)")
+                on_photo(names[photo], "skipped (complete)")
     records = []
     bar = tqdm(todo, desc=f"rank {shard.rank}/{shard.world_size}", unit="photo", position=shard.local_rank,
                disable=not progress)
     for photo in bar:
-        name = capture_name(photo)
+        name = names[photo]
         started = time.perf_counter()
         result = capture(photo, out=out / name, progress=False, **capture_kwargs)
         best = result.ranking()[0]

@@ -13,8 +13,9 @@ from matview.core import variants
 
 DESCRIPTION = """\
 Capture every photo of a folder (its .jpg/.png/.tif/.exr files) or of a list file (one path per
-line, relative to the list) into OUT/NAME/ (NAME: the photo's file name without extension),
-exactly as `matview capture PHOTO -o OUT/NAME` would, and write OUT/summary.tsv (photo, seeds,
+line, relative to the list) into OUT/NAME/ (NAME: the photo's file name without extension; photos
+of one name from different folders are told apart by their folders, e.g. materialgan-book2-
+photos-00 for materialgan-book2/photos/00.png), exactly as `matview capture PHOTO -o OUT/NAME` would, and write OUT/summary.tsv (photo, seeds,
 chosen seed, render error, seconds). Complete captures are skipped, so rerunning the same
 command after an interruption resumes where it stopped.
 
