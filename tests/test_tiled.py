@@ -81,21 +81,3 @@ def test_cli_tiles_a_large_capture(tmp_path):
                  "--num-seeds", "1", "--steps", "2", "--quiet", "--device", "cpu", "-o", str(tmp_path / "out")]) == 0
     assert read_image(tmp_path / "out" / "seed-0000" / "diffuse.png").shape[:2] == (64, 64)
     assert json.loads((tmp_path / "out" / "ranking.json").read_text())[0]["seed"] == 0
-
-
-def test_a_large_tiled_capture_batches_replicates_by_its_full_resolution_state(monkeypatch):
-    """10 replicates at 2048² sampled in one batch peaked at 17.9 GiB: the batch size counted
-    only one window's activations. Now the full-resolution state of each replicate counts too."""
-    import os
-
-    from matview.capture import pipeline
-
-    page = 4096
-    monkeypatch.setattr(os, "sysconf", lambda name: page if name == "SC_PAGE_SIZE" else (16 << 30) // page)
-    network = models.build("tiny", "colocated")
-    cpu = torch.device("cpu")
-    assert pipeline.auto_batch_size(network, 256, 10, cpu) == 10            # windows alone: all ten at once
-    state = pipeline.TILED_STATE_TENSORS * 10 * 2048**2 * 4
-    at_2048 = pipeline.auto_batch_size(network, 256, 10, cpu, full_resolution=2048)
-    assert 1 <= at_2048 < 10 and at_2048 * state <= (16 << 30) // 4       # a quarter of 16 GiB free
-    assert pipeline.auto_batch_size(network, 256, 10, cpu, full_resolution=512) == 10

@@ -253,24 +253,14 @@ def _check_seeds(seeds: Sequence[int] | None, num_seeds: int) -> list[int]:
     return seeds
 
 
-# Full-resolution (10, S, S) float32 tensors a tiled replicate keeps while it is sampled (state,
-# noise, estimates, blending sums, sampler history; measured: 10 replicates at 2048² peaked at
-# 17.9 GiB when they were sampled in one batch, about 10.5 such tensors each), with a margin.
-TILED_STATE_TENSORS = 12
-
-
-def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.device,
-                    full_resolution: int | None = None) -> int:
-    """Replicates per sampler batch: all of them unless they would not fit in about a quarter
-    of the free memory (a rough estimate per replicate: 40 live feature maps of the widest
-    level at the network's `resolution`, plus, for a tiled capture of `full_resolution`²,
-    TILED_STATE_TENSORS full-resolution map stacks)."""
+def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.device) -> int:
+    """Replicates per sampler batch: all of them unless the activations would not fit in
+    about a quarter of the free memory (a rough estimate: 40 live feature maps of the widest
+    full-resolution level per replicate)."""
     config = model.unet.config if hasattr(model, "unet") else None
     widths = config.widths if config else (128,)
     top = resolution // (config.patch_size if config else 1)
     per_item = 40 * max(widths[0] * top**2, widths[-1] * (top // 2 ** (len(widths) - 1)) ** 2) * 4
-    if full_resolution:
-        per_item += TILED_STATE_TENSORS * 10 * full_resolution**2 * 4
     if device.type == "cuda":
         free = torch.cuda.mem_get_info(device)[0]
     else:
@@ -514,8 +504,7 @@ def capture(
     if window:
         _check_resolution(network, window)
     if batch_size is None:
-        batch_size = auto_batch_size(network, window or resolution, len(seed_list), device,
-                                     full_resolution=resolution if window else None)
+        batch_size = auto_batch_size(network, window or resolution, len(seed_list), device)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule))
