@@ -163,6 +163,14 @@ def descendants_cpu_seconds() -> float:
     return sum(descendants_cpu_by_process().values())
 
 
+def debug_cpu(before: dict, after: dict) -> None:
+    """With MATVIEW_BENCH_DEBUG set: the CPU seconds each process spent between two
+    `descendants_cpu_by_process()` readings, on stderr."""
+    if os.environ.get("MATVIEW_BENCH_DEBUG"):
+        for key in after:
+            print(round(after[key] - before.get(key, 0.0), 2), key, file=sys.stderr)
+
+
 def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 64, steps: int = 8,
             drag_seconds: float = 3.0, pointer_rate: float = 60.0, photo: Path | None = None,
             model: str | None = None, views: bool = False, browser_relight: bool = True) -> dict:
@@ -231,9 +239,7 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 6
             pushed_after = kernel_frames()
             by_after = descendants_cpu_by_process()
             cpu = sum(by_after.values()) - sum(by_before.get(key, 0.0) for key in by_after)
-            if os.environ.get("MATVIEW_BENCH_DEBUG"):  # CPU seconds of each process during the drag
-                for key in by_after:
-                    print(round(by_after[key] - by_before.get(key, 0.0), 2), key, file=sys.stderr)
+            debug_cpu(by_before, by_after)
             pushed, _, waited, drawn = (after - before for after, before in zip(pushed_after, pushed_before))
             figures = {
                 "preset": preset if str(model).startswith(folder) else str(model), "seeds": seeds,
@@ -280,9 +286,7 @@ def measure_relit_canvases(page, lab_tools, seconds: float, rate: float) -> dict
     drawn, elapsed_ms, moves = page.evaluate(JS_DRAG_CANVAS, {"seconds": seconds, "rate": rate})
     by_after = descendants_cpu_by_process()
     cpu = sum(by_after.values()) - sum(by_before.get(key, 0.0) for key in by_after)
-    if os.environ.get("MATVIEW_BENCH_DEBUG"):  # CPU seconds of each process during the drag
-        for key in by_after:
-            print(round(by_after[key] - by_before.get(key, 0.0), 2), key, file=sys.stderr)
+    debug_cpu(by_before, by_after)
     figures = {"rows": len(drawn), "drag_fps": round(min(drawn) / (elapsed_ms / 1000.0), 1),
                "drag_fps_per_row": [round(d / (elapsed_ms / 1000.0), 1) for d in drawn],
                "pointer_events_per_s": round(moves / (elapsed_ms / 1000.0), 1),
@@ -349,8 +353,7 @@ def measure_views(page, seconds: float, rate: float) -> dict:
         for name in ("TaskDuration", "ScriptDuration", "LayoutDuration", "RecalcStyleDuration", "LayoutCount",
                      "RecalcStyleCount", "Nodes"):
             print("page", name, round(metrics_after[name] - metrics_before[name], 3), file=sys.stderr)
-        for key in by_after:
-            print(round(by_after[key] - by_before.get(key, 0.0), 2), key, file=sys.stderr)
+        debug_cpu(by_before, by_after)
     figures = {"compare_wipe_fps": round(drawn / (elapsed_ms / 1000.0), 1),
                "compare_pointer_events_per_s": round(moves / (elapsed_ms / 1000.0), 1)}
     page.locator(".matview-compare-close").click()

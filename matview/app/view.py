@@ -334,12 +334,13 @@ class Explorer(widgets.VBox):
         state = self.state
         seeds = range(state.first_seed, state.first_seed + state.num_seeds)
         with self._views_lock:
-            self._card_views = {seed: CardView(ReplicateCard(seed=seed, steps=state.steps), self._pick, self._error_label,
-                                               self._open_compare) for seed in seeds}
-            for view in self._card_views.values():
-                view.card.observe(self._card_changed, names=["version", "rank"])
+            self._card_views = {seed: self._new_card_view(ReplicateCard(seed=seed, steps=state.steps)) for seed in seeds}
             self.grid.layout.display = "none"
             self._layout_rows()
+
+    def _new_card_view(self, card: ReplicateCard) -> CardView:
+        card.observe(self._card_changed, names=["version", "rank"])
+        return CardView(card, self._pick, self._error_label, self._open_compare)
 
     def _rebuild_cards(self, change=None) -> None:
         if self.state.cards:
@@ -354,11 +355,11 @@ class Explorer(widgets.VBox):
             for card in self.state.cards:  # the widgets of the last run show the new one (same seed first)
                 view = old.pop(card.seed, None) or (spare.pop(0) if spare else None)
                 if view is None:
-                    view = CardView(card, self._pick, self._error_label, self._open_compare)
+                    view = self._new_card_view(card)
                 else:
                     view.bind(card)
+                    card.observe(self._card_changed, names=["version", "rank"])
                 views[card.seed] = view
-                card.observe(self._card_changed, names=["version", "rank"])
             self._card_views = views
             self._frame_state["uploaded"] = None
             for row in self._rows:
