@@ -15,6 +15,7 @@ import pytest
 import traitlets
 import torch
 
+from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, time_factor
 from matview.app.state import (
     ExplorerState,
     distance_from_fov,
@@ -220,7 +221,10 @@ def test_tileable_reaches_the_capture(tmp_path, photo):
 def test_photo_guidance_reaches_the_capture(tmp_path, photo):
     state = make_state(tmp_path, photo, FakeSampler(), num_seeds=1, steps=1)
     state.start_sampling()
-    assert state.wait(20) and state.sampler.calls[-1]["photo_guidance"] == 0.0
+    assert state.wait(20) and state.sampler.calls[-1]["photo_guidance"] == DEFAULT_PHOTO_GUIDANCE == 1.0
+    assert f"(the default): about {time_factor(1.0, 32):.1f}× the time of plain sampling" in state.photo_guidance_cost
+    state.photo_guidance = 0.0
+    assert "photo fit off" in state.photo_guidance_cost
     state.photo_guidance = 1.5
     state.start_sampling()
     assert state.wait(20) and state.sampler.calls[-1]["photo_guidance"] == 1.5
@@ -314,7 +318,7 @@ def test_pick_records_the_capture_and_exports_the_maps(tmp_path, photo):
     rows = read_rows(tmp_path / "matview-session.sqlite")      # written at once, readable by anyone
     assert len(rows["captures"]) == 1 and len(rows["picks"]) == 1
     _, _, _, variant, model_id, steps, distance, guidance = rows["captures"][0]
-    assert (variant, model_id, steps, distance, guidance) == ("colocated", "tiny-test", 2, pytest.approx(2.414), 0.0)
+    assert (variant, model_id, steps, distance, guidance) == ("colocated", "tiny-test", 2, pytest.approx(2.414), DEFAULT_PHOTO_GUIDANCE)
     (_, _, path, digest), = rows["capture_inputs"]
     assert Path(path) == photo.resolve() and digest == hashlib.sha256(photo.read_bytes()).hexdigest()
     assert rows["inputs"][0][1] == photo.read_bytes()           # the image copy
@@ -572,8 +576,7 @@ def test_defaults_come_from_the_one_photo_guidance_constant(tmp_path, photo):
     signature = inspect.signature(capture).parameters
     assert state.photo_guidance == signature["photo_guidance"].default == photo_guidance.DEFAULT_PHOTO_GUIDANCE
     assert state.photo_guidance_iterations == photo_guidance.DEFAULT_ITERATIONS
-    assert "plain sampling" in state.photo_guidance_cost
-    state.photo_guidance = 1.0
-    assert "3.0×" in state.photo_guidance_cost                  # 32 iterations: measured ~3x
+    assert state.photo_guidance == 1.0 and "(the default)" in state.photo_guidance_cost
+    assert "3.5×" in state.photo_guidance_cost                  # 32 iterations: measured 3.4-3.6x
     state.photo_guidance_iterations = 8
-    assert "1.7×" in state.photo_guidance_cost
+    assert "1.6×" in state.photo_guidance_cost and "(the default)" not in state.photo_guidance_cost

@@ -49,8 +49,11 @@ def run_cli(*argv):
 
 def test_cli_writes_ranked_replicates(model_dirs, photo_path, tmp_path, capsys):
     out = tmp_path / "out"
+    # photo guidance off: the CLI's threads round an untrained network differently from the
+    # test's one thread, and the guidance's fit of its wild maps magnifies that past 1e-5
     code = run_cli(photo_path, "--variant", "colocated", "--seeds", "4,0,17", "--steps", "4", "--model",
-                   model_dirs["colocated"], "--resolution", SIZE, "--device", "cpu", "--fov", "45", "-o", out)
+                   model_dirs["colocated"], "--resolution", SIZE, "--device", "cpu", "--fov", "45",
+                   "--photo-guidance", "0", "-o", out)
     assert code == 0
     table = capsys.readouterr().out
     assert "rank  seed  render error" in table and "seed-0017" in table
@@ -68,7 +71,7 @@ def test_cli_writes_ranked_replicates(model_dirs, photo_path, tmp_path, capsys):
 
     # the same capture through the API gives the same replicates, errors and ranks
     result = capture(photo_path, variant="colocated", seeds=[4, 0, 17], steps=4, model=str(model_dirs["colocated"]),
-                     resolution=SIZE, device="cpu", progress=False)
+                     resolution=SIZE, device="cpu", progress=False, photo_guidance=0.0)
     assert [(r["seed"], r["rank"]) for r in result.ranking()] == [(r["seed"], r["rank"]) for r in ranking]
     assert [r["render_error"] for r in result.ranking()] == pytest.approx(errors, rel=1e-5)
     torch.testing.assert_close(result.render_errors, render_errors(result.replicates, result.inputs, "colocated"))
@@ -87,8 +90,9 @@ def test_a_capture_over_an_earlier_one_replaces_its_seed_folders(model_dirs, pho
 
 
 def test_bf16_precision_on_cpu(model_dirs, photo_path):
+    # the network's arithmetic alone (photo guidance's fit of an untrained network's maps magnifies it)
     common = dict(variant="colocated", seeds=[3], steps=2, model=str(model_dirs["colocated"]), resolution=SIZE,
-                  device="cpu", progress=False)
+                  device="cpu", progress=False, photo_guidance=0.0)
     full = capture(photo_path, **common)
     half = capture(photo_path, precision="bf16", **common)
     assert full.settings["precision"] == "fp32" and half.settings["precision"] == "bf16"
@@ -103,7 +107,9 @@ def test_bf16_precision_on_cpu(model_dirs, photo_path):
 
 
 def test_seed_reproducible_across_batch_sizes(model_dirs, photo_path):
-    common = dict(variant="colocated", steps=3, model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False)
+    # plain sampling; with photo guidance: test_photo_guidance.test_guided_replicates_do_not_depend_on_the_batch
+    common = dict(variant="colocated", steps=3, model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu",
+                  progress=False, photo_guidance=0.0)
     together = capture(photo_path, seeds=[5, 1, 9], batch_size=3, **common)
     one_by_one = capture(photo_path, seeds=[5, 1, 9], batch_size=1, **common)
     alone = capture(photo_path, seeds=[9], **common)
@@ -134,11 +140,11 @@ def test_callback_streams_each_step_with_its_seeds(model_dirs, photo_path):
 
 def test_preview_shows_the_first_pass_first_replicate_first(model_dirs, photo_path):
     previews, events = [], []
-    result = capture(photo_path, variant="colocated", seeds=[2, 3, 8, 9, 11], batch_size=4, steps=2,
-                     model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False,
-                     callback=events.append, preview=previews.append)
-    plain = capture(photo_path, variant="colocated", seeds=[2, 3, 8, 9, 11], batch_size=4, steps=2,
-                    model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu", progress=False)
+    # the callback's x0 estimates come after photo guidance, the previews before it: compare plain
+    common = dict(variant="colocated", seeds=[2, 3, 8, 9, 11], batch_size=4, steps=2, model=str(model_dirs["colocated"]),
+                  resolution=SIZE, device="cpu", progress=False, photo_guidance=0.0)
+    result = capture(photo_path, callback=events.append, preview=previews.append, **common)
+    plain = capture(photo_path, **common)
     assert [p["seeds"] for p in previews] == [[2], [3, 8], [9]]   # the first batch's first pass only (PREVIEW_CHUNKS)
     first_step = events[0]["denoised"]
     # equal up to float rounding of batched convolutions (test_seed_reproducible_across_batch_sizes)

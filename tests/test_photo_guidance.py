@@ -1,14 +1,17 @@
 """Photo-consistency guidance: the corrected x0 re-renders closer to the photo, off means off,
 it works inside the sampler's inference mode, and capture/CLI pass it through."""
 
+from pathlib import Path
+
 import pytest
 import torch
 
 from matview.diffusion import models
 from matview.capture import capture
 from matview.cli import main
+from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE
 from matview.core.io import write_image
-from matview.core.maps import from_model_space, to_model_space
+from matview.core.maps import from_model_space, smooth_total_variation, to_model_space, total_variation
 from matview.capture.photo_guidance import PhotoConsistentDenoiser
 from matview.capture.ranking import capture_lighting_renders, display_mse
 from matview.render import render_colocated
@@ -80,8 +83,9 @@ def test_capture_and_cli_pass_photo_guidance(tmp_path):
     photo = render_colocated(smooth_material(5, SIZE), 2.414).clamp(0, 1)
     common = dict(variant="colocated", seeds=[0, 1], steps=3, model=str(model), resolution=SIZE, device="cpu",
                   progress=False)
-    plain = capture(photo, **common)
-    guided = capture(photo, photo_guidance=1.0, **common)
+    plain = capture(photo, photo_guidance=0.0, **common)
+    guided = capture(photo, **common)  # photo guidance is on by default (matview.core.defaults)
+    assert DEFAULT_PHOTO_GUIDANCE == 1.0
     assert guided.settings["photo_guidance"] == 1.0 and plain.settings["photo_guidance"] == 0.0
     assert guided.settings["photo_guidance_iterations"] == 32 and plain.settings["photo_guidance_iterations"] is None
     # an untrained network's replicates are noise; guided ones re-render close to the photo
@@ -116,6 +120,57 @@ def test_capture_and_cli_pass_photo_guidance(tmp_path):
     assert code == 0 and (tmp_path / "fitted" / "ranking.json").is_file()
 
 
+def test_guided_replicates_do_not_depend_on_the_batch():
+    """Batched convolutions round differently by ~1e-6; the guidance's Adam steps must not turn
+    that into visible differences (with the plain total variation and eps 1e-8 they did: 0.16
+    at 64²). The embedded model on a real photo at its own size (at 64², off its size, 0.3 % of
+    the values still differ by up to 0.03): an untrained network's wild maps sit on the clamps
+    of the renderer, where rounding decides more."""
+    photo = str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "photos" / "henzler-2001.jpg")
+    common = dict(variant="colocated", steps=3, resolution=128, device="cpu", progress=False, photo_guidance=1.0)
+    together = capture(photo, seeds=[5, 1, 9], batch_size=3, **common)
+    one_by_one = capture(photo, seeds=[5, 1, 9], batch_size=1, **common)
+    alone = capture(photo, seeds=[9], **common)
+    for a, b in ((together.replicates, one_by_one.replicates), (together.replicates[2:], alone.replicates)):
+        difference = (a - b).abs()
+        # measured: 3 of 491,520 values above 1e-3, the largest 0.003; before (eps 1e-8, plain TV): 66 %, 0.11
+        assert (difference > 1e-3).float().mean() < 1e-4 and difference.max() < 0.05, difference.max()
+    assert not torch.allclose(together.replicates[0], together.replicates[1], atol=1e-2)
+
+
+def test_smooth_total_variation_has_no_kink_where_neighbours_are_equal():
+    flat = torch.zeros(1, 1, 4, 4, requires_grad=True)
+    smooth_total_variation(flat, 0.01).sum().backward()
+    assert flat.grad.abs().max() == 0  # the plain total variation's gradient is ±1 there, by rounding
+    steps = torch.tensor([0.0, 0.0, 1.0, 1.0]).repeat(4, 1)[None, None]
+    assert torch.isclose(smooth_total_variation(steps, 1e-4), total_variation(steps), rtol=1e-3)  # 1/3
+    wrapped = smooth_total_variation(steps, 1e-4, wrap=True)  # the wrap step (1 → 0) counts too: 2/4
+    assert torch.isclose(wrapped, torch.tensor(0.5), rtol=1e-3)
+
+
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_fitting_replicates_in_chunks_changes_nothing(monkeypatch, warm_start):
+    """Large captures fit their replicates a few at a time (GUIDANCE_PIXELS bounds the autograd
+    graph); each replicate's fit is its own, so the chunks give the same maps and exposures."""
+    from matview.capture import photo_guidance
+
+    photo = render_colocated(smooth_material(3, SIZE), 2.414).clamp(0, 1)
+    x = torch.randn(3, 10, SIZE, SIZE)
+
+    def run(pixels):
+        monkeypatch.setattr(photo_guidance, "GUIDANCE_PIXELS", pixels)
+        guided = PhotoConsistentDenoiser(lambda x, sigma, cond: 0.5 * x, [photo], "colocated", iterations=4,
+                                         warm_start=warm_start, fit_exposure=True)
+        with torch.inference_mode():
+            out = [guided(x, torch.tensor(s), None) for s in (0.8, 0.3)][-1]
+        return out, guided.exposures
+
+    together, exposures = run(3 * SIZE * SIZE)
+    chunked, chunked_exposures = run(SIZE * SIZE)  # one replicate a chunk
+    torch.testing.assert_close(chunked, together, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(chunked_exposures, exposures, atol=1e-6, rtol=1e-5)
+
+
 def test_warm_start_continues_the_previous_steps_optimisation():
     """Two warm-started calls of N iterations at one σ are one optimisation of 2N; a rising σ
     (a new sampling run) starts cold again."""
@@ -145,8 +200,11 @@ def test_exposure_fit_recovers_a_known_photo_brightness(brightness):
     def exact_denoiser(x, sigma, cond):
         return exact.expand(x.shape[0], -1, -1, -1).clone()
 
-    fitted = PhotoConsistentDenoiser(exact_denoiser, [photo], "colocated", iterations=150, fit_exposure=True)
-    plain = PhotoConsistentDenoiser(exact_denoiser, [photo], "colocated", iterations=150)
+    # a light smoothness prior: the default's (1) smooths even these exact maps, and the fitted
+    # brightness makes up for it (0.56 for 0.6)
+    fitted = PhotoConsistentDenoiser(exact_denoiser, [photo], "colocated", iterations=150, fit_exposure=True,
+                                     smoothness=0.1)
+    plain = PhotoConsistentDenoiser(exact_denoiser, [photo], "colocated", iterations=150, smoothness=0.1)
     x, sigma = torch.zeros(1, 10, SIZE, SIZE), torch.tensor([0.05])
     with torch.inference_mode():
         kept, moved = fitted(x, sigma, None), plain(x, sigma, None)

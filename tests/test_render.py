@@ -107,6 +107,22 @@ def test_pixel_positions_follow_the_design_geometry():
     assert (points[2] == 0).all()
 
 
+def test_given_surface_points_move_the_shading():
+    torch.manual_seed(0)
+    material = flat_material(8, 0.5, 0.04, 0.3)
+    material[0:3] = torch.rand(3, 8, 8)
+    material[7:9] = 0.3 * torch.randn(2, 8, 8)
+    points = R.pixel_positions(8, 8)
+    torch.testing.assert_close(R.render_colocated(material, positions=points), R.render_colocated(material))
+    # each pixel's values shaded at the mirrored point: what the pixel shows when the map is flipped
+    mirrored = points * torch.tensor([-1.0, 1.0, 1.0]).view(3, 1, 1)
+    expected = R.render_colocated(material.flip(-1)).flip(-1)
+    torch.testing.assert_close(R.render_colocated(material, positions=mirrored), expected)
+    assert not torch.allclose(expected, R.render_colocated(material))
+    with pytest.raises(ValueError, match=r"positions must have shape \(3, 8, 8\)"):
+        R.render_colocated(material, positions=points[:, :4])
+
+
 def test_white_lambertian_plane_falls_off_as_the_cosine():
     size, distance = 32, 1.5
     lit = R.render_colocated(flat_material(size, 1.0, 0.0, 1.0), distance, clip=False)

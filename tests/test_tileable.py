@@ -72,10 +72,14 @@ def test_wrapped_windows_go_round_the_torus():
     assert any(torch.equal(window[:, :, -4:], x[0, :, :16, :4]) for window in windows)  # one ran past the edge
 
 
-def test_a_tileable_capture_has_no_seam_and_an_ordinary_one_has():
+@pytest.mark.parametrize("photo_guidance", [0.0, 1.0])
+def test_a_tileable_capture_has_no_seam_and_an_ordinary_one_has(photo_guidance):
+    """Also with photo guidance (the default): it fits the periodic photo under mirrored lighting
+    geometry with a smoothness prior across the wrap (without them: ratios 4–48 here)."""
     photo = str(PHOTO)
-    ordinary = capture(photo, num_seeds=1, steps=12, resolution=64, progress=False)
-    tileable = capture(photo, num_seeds=1, steps=12, resolution=64, tileable=True, progress=False)
+    common = dict(num_seeds=1, steps=12, resolution=64, progress=False, photo_guidance=photo_guidance)
+    ordinary = capture(photo, **common)
+    tileable = capture(photo, tileable=True, **common)
     seams_ordinary, seams_tileable = seam_ratios(ordinary.replicates[0]), seam_ratios(tileable.replicates[0])
     assert max(seams_ordinary.values()) > 2 * SEAMLESS_RATIO, seams_ordinary
     assert max(seams_tileable.values()) < SEAMLESS_RATIO, seams_tileable

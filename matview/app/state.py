@@ -433,8 +433,10 @@ class ExplorerState(HasTraits):
         if not self.photo_guidance:
             return "photo fit off: plain sampling (the paper's)"
         factor = time_factor(self.photo_guidance, self.photo_guidance_iterations)
-        return (f"photo fit {self.photo_guidance:g} with {self.photo_guidance_iterations} iterations a step: "
-                f"about {factor:.1f}× the time of plain sampling")
+        default = " (the default)" if (self.photo_guidance, self.photo_guidance_iterations) == (
+            DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS) else ""
+        return (f"photo fit {self.photo_guidance:g} with {self.photo_guidance_iterations} iterations a step{default}: "
+                f"about {factor:.1f}× the time of plain sampling (0: the paper's plain sampling)")
 
     # ---- settings -------------------------------------------------------------------------
 

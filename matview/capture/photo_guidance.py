@@ -6,7 +6,7 @@ the manner of plug-and-play samplers (DiffPIR, Zhu et al. 2023): after the netwo
 estimate at noise level σ, a few Adam iterations on the model-space maps z minimise, per
 replicate,
 
-    strength · render_loss(z) + proximity · w(σ) · mean((z − x0)²) + smoothness · TV(z[3:])
+    strength · render_loss(z) + proximity · w(σ) · mean((z − x0)²) + smoothness · TV_δ(z[3:])
 
 render_loss: `matview.capture.ranking.display_mse` of the render under the capture lighting
     (`capture_lighting_renders`, what the render-error ranking compares) and the photo, the
@@ -14,13 +14,23 @@ render_loss: `matview.capture.ranking.display_mse` of the render under the captu
 w(σ) = σ_d² / (σ² + σ_d²), σ_d = 0.5: near 0 at high noise, where the network's estimate is a
     blurry mean and the photo decides; near 1 in the last steps, where the sample should stay
     the network's own;
-TV(z[3:]): total variation of the specular, roughness and normal channels, which the photo
+TV_δ(z[3:]): total variation of the specular, roughness and normal channels, which the photo
     constrains only near the flash highlight (without it, the network's grain in those maps
-    shows as glitter under other lights).
+    shows as glitter under other lights), Charbonnier-smoothed (δ = 0.01, `smooth_total_variation`).
+
+Replicates must not depend on the batch they are sampled in (the explorer previews in chunks,
+`matview capture --batch-size` is free), yet batched convolutions round differently by ~1e-6.
+Adam normalises each value's gradient, so wherever that gradient is at rounding level, the
+rounding would pick the direction of a full lr-sized step (measured: 0.03–0.09 on [0, 1] maps
+between batch sizes). Two choices keep it at rounding level (< 1e-3): the plain total
+variation's gradient jumps between ±1 where neighbours are equal and the smoothed one does not,
+and Adam runs on the loss summed over pixels with eps = 0.1 (`ADAM_EPS`), so values whose
+gradient is far below a typical one take proportionally small steps.
 
 The sampler then steps with the corrected estimate. Defaults (strength 1, proximity 1,
-smoothness 0.1, 32 iterations at lr 0.05) are the best of the settings tried on held-out
-materials; the measurements behind them are in benchmarks/README.md. Two options aim at
+smoothness 1, 32 iterations at lr 0.05) are the best of the settings tried on held-out
+materials; the measurements behind them are in benchmarks/README.md (the damped Adam steps
+needed a 10× larger smoothness weight than the plain total variation's 0.1). Two options aim at
 cheaper, truer guidance and are off by default: `warm_start` carries each step's correction
 and Adam moments into the next step, and `fit_exposure` fits one brightness factor per
 replicate between photo and render (clipped photo pixels only bound the render from below).
@@ -36,15 +46,23 @@ import torch
 from torch import Tensor
 
 from matview.capture.ranking import SATURATED, capture_lighting_renders, display_mse
+from matview.capture.tileable import periodic_blend
+from matview.render.ggx import pixel_positions
 from matview.core import variants
 from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor  # noqa: F401
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
-from matview.core.maps import from_model_space, total_variation
+from matview.core.maps import from_model_space, smooth_total_variation
 from matview.core.variants import Variant
 
 Denoiser = Callable[[Tensor, Tensor, "Tensor | None"], Tensor]
 
 SIGMA_DATA = 0.5  # typical spread of model-space maps: where the proximity weight turns over
+TV_DELTA = 0.01  # model-space step below which the smoothness prior's gradient fades (module doc)
+ADAM_EPS = 0.1  # Adam's eps for the loss summed over pixels: gradients far below it step proportionally
+# Most pixels (replicates × H × W) fitted at once: the fit's autograd graph holds ~40 floats a
+# pixel (measured: 4 × 1024² guided in one chunk peaked 2.7 GiB above plain sampling, one at a
+# time 0.35 GiB), so a chunk of 1M pixels (10 replicates of 256², or one of 1024²) takes ~0.7 GB
+GUIDANCE_PIXELS = 1 << 20
 # One home for the defaults, shared with the CLI and the explorer (importable without torch).
 DEFAULT_ITERATIONS = DEFAULT_PHOTO_GUIDANCE_ITERATIONS
 
@@ -70,6 +88,12 @@ class PhotoConsistentDenoiser:
     fit_exposure: fit one brightness factor per replicate between the photo and the render
         (real flash photos are 0.5–3× brighter than the assumed light), so that the maps keep
         the network's brightness and the factor takes the photo's (`exposures` after a step).
+    periodic: the maps tile (a tileable capture, whose photos the caller makes periodic with
+        `tileable.periodic_blend`). The renders then see the pixels' surface points blended with
+        their mirror images the same way, the geometry the periodic condition describes (under
+        the true one a normal tilted towards the flash at one edge faces away at the other:
+        normal seam ratios up to 48), and the smoothness prior spans the wrap (else it smooths
+        the inside but not across the wrap: ratios 16–28 on real photos).
     """
 
     def __init__(
@@ -81,11 +105,12 @@ class PhotoConsistentDenoiser:
         camera_distance: float = DEFAULT_CAMERA_DISTANCE,
         strength: float = 1.0,
         proximity: float = 1.0,
-        smoothness: float = 0.1,
+        smoothness: float = 1.0,
         iterations: int = DEFAULT_ITERATIONS,
         lr: float = 0.05,
         warm_start: bool = False,
         fit_exposure: bool = False,
+        periodic: bool = False,
     ) -> None:
         variant = variants.conditional(variant, "photo guidance")
         variant.check_photo_count(len(photos))
@@ -104,6 +129,9 @@ class PhotoConsistentDenoiser:
         self.lr = float(lr)
         self.warm_start = bool(warm_start)
         self.fit_exposure = bool(fit_exposure)
+        self.periodic = bool(periodic)
+        height, width = self.photos[0].shape[-2:]
+        self.positions = periodic_blend(pixel_positions(height, width)) if self.periodic else None
         self._carried: _Carried | None = None
         self.exposures: Tensor | None = None  # (N,) photo brightness over the maps' render, last step
 
@@ -116,37 +144,48 @@ class PhotoConsistentDenoiser:
             return self.corrected(estimate.detach().clone().float(), sigma.clone()).to(estimate.dtype)
 
     def corrected(self, estimate: Tensor, sigma: Tensor) -> Tensor:
-        """The photo-consistent x0: estimate (N, 10, H, W) model space, sigma (N,) → (N, 10, H, W)."""
-        photos = [photo.to(estimate.device) for photo in self.photos]
-        closeness = self.proximity * SIGMA_DATA**2 / (sigma.float() ** 2 + SIGMA_DATA**2)
+        """The photo-consistent x0: estimate (N, 10, H, W) model space, sigma (N,) → (N, 10, H, W).
+
+        Replicates are fitted in chunks of at most GUIDANCE_PIXELS pixels (each replicate's fit
+        is its own, so chunks change nothing but the memory its autograd graph takes)."""
         carried = self._carried if self.warm_start else None
         if carried is not None and not carried.continues(estimate, sigma):
             carried = None
-        start = estimate if carried is None else estimate + carried.offset
+        per_chunk = max(1, GUIDANCE_PIXELS // (estimate.shape[-2] * estimate.shape[-1]))
+        chunks = [slice(start, start + per_chunk) for start in range(0, len(estimate), per_chunk)]
+        fits = [self._fit(estimate[chunk], sigma[chunk], None if carried is None else carried.part(chunk, index))
+                for index, chunk in enumerate(chunks)]
+        corrected = torch.cat([maps for maps, _, _ in fits])
+        log_exposure = torch.cat([exposure for _, exposure, _ in fits])
+        self.exposures = torch.exp(log_exposure)
+        if self.warm_start:
+            self._carried = _Carried(corrected - estimate, log_exposure, sigma.detach(), [state for _, _, state in fits])
+        return corrected
+
+    def _fit(self, estimate: Tensor, sigma: Tensor, carried: tuple[Tensor, Tensor, dict] | None) -> tuple[Tensor, Tensor, dict]:
+        """One chunk's optimisation: (corrected maps, log exposures, optimiser state)."""
+        photos = [photo.to(estimate.device) for photo in self.photos]
+        closeness = self.proximity * SIGMA_DATA**2 / (sigma.float() ** 2 + SIGMA_DATA**2)
+        start = estimate if carried is None else estimate + carried[0]
         maps = start.clone().requires_grad_(True)
         log_exposure = (torch.zeros(len(estimate), device=estimate.device) if carried is None
-                        else carried.log_exposure.clone()).requires_grad_(self.fit_exposure)
-        optimiser = torch.optim.Adam([maps, log_exposure] if self.fit_exposure else [maps], lr=self.lr)
+                        else carried[1].clone()).requires_grad_(self.fit_exposure)
+        optimiser = torch.optim.Adam([maps, log_exposure] if self.fit_exposure else [maps], lr=self.lr, eps=ADAM_EPS)
+        pixels = estimate.shape[-2] * estimate.shape[-1]
         if carried is not None:
-            optimiser.load_state_dict(carried.optimiser)
+            optimiser.load_state_dict(carried[2])
         for _ in range(self.iterations):
             renders, photo = capture_lighting_renders(from_model_space(maps), photos, self.variant,
-                                                      camera_distance=self.camera_distance)
+                                                      camera_distance=self.camera_distance, positions=self.positions)
             if self.fit_exposure:
                 photo = self._at_render_exposure(photo, renders, log_exposure)
             loss = (self.strength * display_mse(renders, photo)
                     + closeness * (maps - estimate).square().mean(dim=(1, 2, 3))
-                    + self.smoothness * total_variation(maps[:, 3:]))
+                    + self.smoothness * smooth_total_variation(maps[:, 3:], TV_DELTA, wrap=self.periodic))
             optimiser.zero_grad(set_to_none=True)
-            loss.sum().backward()
+            (loss.sum() * pixels).backward()
             optimiser.step()
-        corrected = maps.detach()
-        self.exposures = torch.exp(log_exposure.detach())
-        if self.warm_start:
-            self._carried = _Carried(corrected - estimate, log_exposure.detach(), sigma.detach(),
-                                     optimiser.state_dict())
-        return corrected
-
+        return maps.detach(), log_exposure.detach(), optimiser.state_dict()
 
     @staticmethod
     def _at_render_exposure(photo: Tensor, renders: Tensor, log_exposure: Tensor) -> Tensor:
@@ -163,8 +202,12 @@ class _Carried:
     step made (corrected − estimate), the exposures and the optimiser's moments. A sampler runs
     σ downwards; a batch of another shape or a σ that rises is a new run and starts cold."""
 
-    def __init__(self, offset: Tensor, log_exposure: Tensor, sigma: Tensor, optimiser: dict):
-        self.offset, self.log_exposure, self.sigma, self.optimiser = offset, log_exposure, sigma, optimiser
+    def __init__(self, offset: Tensor, log_exposure: Tensor, sigma: Tensor, optimisers: list[dict]):
+        self.offset, self.log_exposure, self.sigma, self.optimisers = offset, log_exposure, sigma, optimisers
 
     def continues(self, estimate: Tensor, sigma: Tensor) -> bool:
         return self.offset.shape == estimate.shape and bool((sigma <= self.sigma).all())
+
+    def part(self, chunk: slice, index: int) -> tuple[Tensor, Tensor, dict]:
+        """The offset, log exposures and optimiser state of the `index`-th chunk of replicates."""
+        return self.offset[chunk], self.log_exposure[chunk], self.optimisers[index]

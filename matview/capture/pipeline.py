@@ -521,12 +521,12 @@ def capture(
     model_denoiser = denoiser  # without photo guidance: the denoising-consistency feature
     if photo_guidance:
         targets = [photo.to(device) for photo in inputs]
-        if tileable:  # the photos as the periodic condition shows them
+        if tileable:  # the photos as the periodic condition shows them, the smoothness prior across the wrap
             targets = [periodic_blend(photo) for photo in targets]
         denoiser = PhotoConsistentDenoiser(denoiser, targets, variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
                                            iterations=guidance_iterations, warm_start=photo_guidance_warm_start,
-                                           fit_exposure=fit_exposure)
+                                           fit_exposure=fit_exposure, periodic=tileable)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)

@@ -40,6 +40,7 @@ def capture_lighting_renders(
     *,
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
     fit_exposure: bool = False,
+    positions: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """(renders (N, 3, H, W), photo (3, H, W)): the replicates re-rendered under the capture
     lighting and the photo they should match, both linear and clipped to [0, 1].
@@ -48,6 +49,7 @@ def capture_lighting_renders(
     (3, H, W) photos at the replicates' resolution. fit_exposure (colocated): scale each
     render by the least-squares brightness factor to the photo (`fitted_exposures`), for
     photos whose exposure is unknown; the other variants always fit their light's strength.
+    positions: (3, H, W) surface points for the flash renders (`matview.render.ggx.render`).
     """
     variant = variants.get(variant)
     if not variant.conditional:
@@ -60,13 +62,13 @@ def capture_lighting_renders(
         raise ValueError(f"photo is {tuple(photo.shape)}, replicates are {tuple(replicates.shape)}; they need the same H, W")
     replicates = replicates.to(torch.float32)
     if variant == variants.COLOCATED and fit_exposure:
-        renders = render_colocated(replicates, float(camera_distance), clip=False)
+        renders = render_colocated(replicates, float(camera_distance), clip=False, positions=positions)
         renders = (renders * fitted_exposures(renders, photo).view(-1, 1, 1, 1)).clamp(0.0, 1.0)
     elif variant == variants.COLOCATED:
-        renders = render_colocated(replicates, float(camera_distance)).clamp(0.0, 1.0)
+        renders = render_colocated(replicates, float(camera_distance), positions=positions).clamp(0.0, 1.0)
     elif variant == variants.FLASH_NO_FLASH:
         ambient = normalize_photo(photos[1]).to(replicates.device)
-        flash = render_colocated(replicates, float(camera_distance), clip=False)
+        flash = render_colocated(replicates, float(camera_distance), clip=False, positions=positions)
         flash_part = photo - ambient
         strength = (flash * flash_part).sum(dim=(1, 2, 3)) / flash.square().sum(dim=(1, 2, 3)).clamp_min(1e-12)
         renders = (ambient + strength.clamp_min(0.0).view(-1, 1, 1, 1) * flash).clamp(0.0, 1.0)

@@ -27,7 +27,7 @@ cuda:LOCAL_RANK when there are GPUs), e.g. on 4 machines with 8 GPUs each:
 
 examples:
   matview capture-batch photos/ -o captures/ --num-seeds 10
-  matview capture-batch list.txt -o captures/ --photo-guidance 1 --resolution 256"""
+  matview capture-batch list.txt -o captures/ --photo-guidance 0 --resolution 256   # plain sampling, 3x faster"""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 # Photo guidance (matview.capture.photo_guidance): the strength `capture`, `matview capture` and the
 # explorer use unless told otherwise (0: the paper's plain sampling), and the Adam iterations
 # of its photo-consistency step per sampler step.
-DEFAULT_PHOTO_GUIDANCE = 0.0
+DEFAULT_PHOTO_GUIDANCE = 1.0
 DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 32
 # Whether each sampler step's guidance starts where the previous one ended, and whether the
 # photo's brightness is fitted (guidance and ranking) rather than taken as the assumed flash's.
@@ -14,7 +14,7 @@ DEFAULT_PHOTO_GUIDANCE_WARM_START = False
 DEFAULT_FIT_EXPOSURE = False
 # Sampling time with photo guidance relative to plain sampling, by iterations per sampler step
 # (small models on this project's 2-core CPU; matview.capture.photo_guidance, benchmarks/README.md).
-MEASURED_TIME_FACTORS = {0: 1.0, 8: 1.7, 32: 3.0}
+MEASURED_TIME_FACTORS = {0: 1.0, 8: 1.6, 32: 3.5}
 
 
 def time_factor(strength: float, iterations: int = DEFAULT_PHOTO_GUIDANCE_ITERATIONS) -> float:

@@ -164,6 +164,19 @@ def total_variation(maps: torch.Tensor) -> torch.Tensor:
             + (maps[..., :, 1:] - maps[..., :, :-1]).abs().mean(dim=(-3, -2, -1)))
 
 
+def smooth_total_variation(maps: torch.Tensor, delta: float, *, wrap: bool = False) -> torch.Tensor:
+    """`total_variation` with each absolute difference |d| replaced by the Charbonnier
+    sqrt(d² + δ²) − δ: the same for steps well above δ, but a gradient that goes smoothly
+    through 0 where neighbours are (nearly) equal instead of jumping from −1 to +1 (so float
+    rounding cannot flip it). wrap: the last row and column neighbour the first (periodic
+    maps). (..., C, H, W) → (...)."""
+    def charbonnier(d: torch.Tensor) -> torch.Tensor:
+        return ((d.square() + delta**2).sqrt() - delta).mean(dim=(-3, -2, -1))
+    if wrap:
+        return charbonnier(maps.roll(-1, dims=-2) - maps) + charbonnier(maps.roll(-1, dims=-1) - maps)
+    return charbonnier(maps[..., 1:, :] - maps[..., :-1, :]) + charbonnier(maps[..., :, 1:] - maps[..., :, :-1])
+
+
 def metal_rough_to_diffuse_specular(
     base: torch.Tensor, metallic: torch.Tensor, f0: float = DEFAULT_F0
 ) -> tuple[torch.Tensor, torch.Tensor]:

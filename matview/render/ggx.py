@@ -125,6 +125,7 @@ def render(
     clip: bool = True,
     falloff: bool = False,
     light_power: float | Tensor = 1.0,
+    positions: Tensor | None = None,
 ) -> Tensor:
     """Render SVBRDFs under point lights with a pinhole camera at `camera_pos` (DESIGN §3).
 
@@ -134,6 +135,8 @@ def render(
     exposure, light_power: float or tensor broadcasting to the leading shape (...).
     clip: clamp to [0, 1] after exposure (the reference "tonemap"); the result stays linear.
     falloff: physically based mode, radiance·light_power/distance² (see the module docstring).
+    positions: (3, H, W) surface points of the pixels (default `pixel_positions`: the flat
+        material spanning [−1, 1]²; a tileable capture's photo guidance passes mirrored ones).
     Returns (..., 3, H, W) linear RGB, same dtype and device as `svbrdf`; differentiable in
     every input. Large batches are rendered in row bands so intermediates stay bounded.
     """
@@ -150,7 +153,12 @@ def render(
         ) from None
     exposure = _as_batch_scalar(exposure, svbrdf)
     light_power = _as_batch_scalar(light_power, svbrdf)
-    positions = pixel_positions(height, width, device=svbrdf.device, dtype=svbrdf.dtype)
+    if positions is None:
+        positions = pixel_positions(height, width, device=svbrdf.device, dtype=svbrdf.dtype)
+    elif positions.shape != (3, height, width):
+        raise ValueError(f"positions must have shape (3, {height}, {width}), got {tuple(positions.shape)}")
+    else:
+        positions = positions.to(dtype=svbrdf.dtype, device=svbrdf.device)
 
     rows_per_band = max(1, BAND_ELEMENTS // max(1, math.prod(batch) * 3 * width))
     tracked = torch.is_grad_enabled() and any(
