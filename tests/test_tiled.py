@@ -78,6 +78,44 @@ def test_cli_tiles_a_large_capture(tmp_path):
     photo = render_colocated(smooth_material(5, 64), 2.414).clamp(0, 1)
     write_image(tmp_path / "flash.png", photo.pow(1 / 2.2).permute(1, 2, 0))
     assert main(["capture", str(tmp_path / "flash.png"), "--model", str(model), "--resolution", "64", "--tile", "32",
-                 "--num-seeds", "1", "--steps", "2", "--quiet", "--device", "cpu", "-o", str(tmp_path / "out")]) == 0
+                 "--num-seeds", "2", "--steps", "2", "--quiet", "--device", "cpu", "--max-memory", "0.05",
+                 "-o", str(tmp_path / "out")]) == 0
     assert read_image(tmp_path / "out" / "seed-0000" / "diffuse.png").shape[:2] == (64, 64)
-    assert json.loads((tmp_path / "out" / "ranking.json").read_text())[0]["seed"] == 0
+    assert json.loads((tmp_path / "out" / "ranking.json").read_text())[0]["seed"] in (0, 1)
+    with pytest.raises(SystemExit):   # argparse: a bad limit is refused before any work
+        main(["capture", str(tmp_path / "flash.png"), "--max-memory", "0", "-o", str(tmp_path / "bad")])
+
+
+def test_tiled_batches_fit_the_memory_budget(monkeypatch):
+    from matview.capture import pipeline
+
+    model, cpu = models.build("tiny", "colocated"), torch.device("cpu")
+    per_window = pipeline.activation_bytes(model, 256)
+    per_replicate = pipeline.TILED_STATE_STACKS * 10 * 2048**2 * 4
+    budget = 4 * (per_replicate + per_window) + per_window          # room for 4 replicates
+    batch, windows = pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=budget)
+    assert batch == 4 and batch * (per_replicate + windows * per_window) <= budget
+    batch, windows = pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=100 * budget)
+    assert batch == 10 and windows == pipeline.MAX_WINDOWS_PER_CALL // 10
+    guided, _ = pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=budget, guided=True)
+    assert guided < 4                                                # guidance holds more per replicate
+    assert pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=budget, batch_size=7)[0] == 7
+    assert pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=1)[0] == 1   # at least one
+    monkeypatch.setattr(pipeline, "available_memory", lambda device: 2 * budget)      # default: half of it
+    assert pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu)[0] == 4
+
+
+def test_a_tiled_capture_over_its_memory_budget_samples_in_batches(tmp_path):
+    model = models.save(models.build("tiny", "colocated"), tmp_path / "model")
+    photo = render_colocated(smooth_material(5, 64), 2.414).clamp(0, 1)
+    common = dict(variant="colocated", seeds=[0, 1, 2], steps=2, model=str(model), resolution=64, device="cpu",
+                  progress=False, tile=32, photo_guidance=0.0)
+    together = capture(photo, **common)
+    batched = capture(photo, max_memory=1, **common)
+    assert together.settings["batch_size"] == 3 and batched.settings["batch_size"] == 1
+    # equal up to the rounding of batched convolutions (normals renormalise: the untrained
+    # network's near-zero raw normals turn more)
+    torch.testing.assert_close(batched.replicates[:, :7], together.replicates[:, :7], atol=2e-4, rtol=1e-4)
+    torch.testing.assert_close(batched.replicates[:, 7:], together.replicates[:, 7:], atol=2e-3, rtol=1e-3)
+    with pytest.raises(ValueError, match="max_memory must be a positive number of bytes"):
+        capture(photo, max_memory=0, **common)

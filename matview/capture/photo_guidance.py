@@ -63,6 +63,7 @@ ADAM_EPS = 0.1  # Adam's eps for the loss summed over pixels: gradients far belo
 # pixel (measured: 4 × 1024² guided in one chunk peaked 2.7 GiB above plain sampling, one at a
 # time 0.35 GiB), so a chunk of 1M pixels (10 replicates of 256², or one of 1024²) takes ~0.7 GB
 GUIDANCE_PIXELS = 1 << 20
+GUIDANCE_BYTES_PER_PIXEL = 40 * 4
 # One home for the defaults, shared with the CLI and the explorer (importable without torch).
 DEFAULT_ITERATIONS = DEFAULT_PHOTO_GUIDANCE_ITERATIONS
 

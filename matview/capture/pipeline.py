@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import numbers
 import os
 import re
 import shutil
@@ -29,6 +30,8 @@ from matview.capture.conditions import build_condition
 from matview.capture.photo_guidance import (
     DEFAULT_ITERATIONS,
     DEFAULT_PHOTO_GUIDANCE,
+    GUIDANCE_BYTES_PER_PIXEL,
+    GUIDANCE_PIXELS,
     PhotoConsistentDenoiser,
     check_iterations,
 )
@@ -253,22 +256,55 @@ def _check_seeds(seeds: Sequence[int] | None, num_seeds: int) -> list[int]:
     return seeds
 
 
-def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.device) -> int:
-    """Replicates per sampler batch: all of them unless the activations would not fit in
-    about a quarter of the free memory (a rough estimate: 40 live feature maps of the widest
-    full-resolution level per replicate)."""
+def activation_bytes(model: Any, size: int) -> int:
+    """Rough bytes of network activations for one size² input: 40 live feature maps of the
+    widest full-resolution level."""
     config = model.unet.config if hasattr(model, "unet") else None
     widths = config.widths if config else (128,)
-    top = resolution // (config.patch_size if config else 1)
-    per_item = 40 * max(widths[0] * top**2, widths[-1] * (top // 2 ** (len(widths) - 1)) ** 2) * 4
+    top = size // (config.patch_size if config else 1)
+    return 40 * max(widths[0] * top**2, widths[-1] * (top // 2 ** (len(widths) - 1)) ** 2) * 4
+
+
+def available_memory(device: torch.device) -> int:
+    """Bytes free on `device` (CUDA: the allocator's view; CPU: available physical pages)."""
     if device.type == "cuda":
-        free = torch.cuda.mem_get_info(device)[0]
-    else:
-        try:
-            free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-        except (ValueError, OSError, AttributeError):
-            free = 8 << 30
-    return max(1, min(num_seeds, int(free // 4 // per_item)))
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.device) -> int:
+    """Replicates per sampler batch: all of them unless the activations would not fit in
+    about a quarter of the free memory (`activation_bytes` per replicate)."""
+    return max(1, min(num_seeds, int(available_memory(device) // 4 // activation_bytes(model, resolution))))
+
+
+# Full-resolution stacks of 10 maps a tiled capture holds per replicate while it samples (the
+# state, the x0 estimate, the sampler's step and noise, the windows' blend sum and result, the
+# condition's crops; measured, benchmarks/README.md), and what photo guidance adds
+TILED_STATE_STACKS = 8
+GUIDED_STATE_STACKS = 3
+
+
+def plan_tiled_batches(model: Any, resolution: int, window: int, num_seeds: int, device: torch.device, *,
+                       batch_size: int | None = None, guided: bool = False, memory: int | None = None) -> tuple[int, int]:
+    """(replicates per sampler batch, windows per replicate per network call) of a tiled capture
+    whose batch fits in `memory` bytes (default: half the available memory): its full-resolution
+    maps (TILED_STATE_STACKS, + GUIDED_STATE_STACKS and one guidance chunk when guided) and the
+    network's windows (`activation_bytes`), at least one replicate and one window a replicate
+    per call. A given batch_size is kept and only the windows per call fit to it."""
+    per_window = activation_bytes(model, window)
+    stacks = TILED_STATE_STACKS + (GUIDED_STATE_STACKS if guided else 0)
+    per_replicate = stacks * 10 * resolution**2 * 4
+    budget = available_memory(device) // 2 if memory is None else int(memory)
+    if guided:
+        budget -= GUIDANCE_PIXELS * GUIDANCE_BYTES_PER_PIXEL
+    if batch_size is None:
+        batch_size = max(1, min(num_seeds, budget // (per_replicate + per_window)))
+    windows = (budget - batch_size * per_replicate) // (batch_size * per_window)
+    return int(batch_size), int(max(1, min(windows, MAX_WINDOWS_PER_CALL // batch_size)))
 
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -417,6 +453,7 @@ def capture(
     tileable: bool = False,
     ranking: str = "render_error",
     ranker: Any = None,
+    max_memory: float | None = None,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
@@ -430,6 +467,8 @@ def capture(
         A given model is moved to `device`.
     camera_distance: camera/flash distance, material spanning [−1, 1]² (2.414 ≈ 45° fov).
     batch_size: replicates per sampler batch (default: all that fit); results do not depend on it.
+    max_memory: bytes a tiled capture's sampler batch may take (default: half the available
+        memory; `plan_tiled_batches`): more replicates than fit are sampled in several batches.
     device: torch device (default cuda if available, else cpu). On CPU the process keeps freed
         large blocks for reuse (`keep_large_allocations`).
     precision: the network's arithmetic: "auto" (bf16 autocast on CUDA, float32 on CPU), "fp32",
@@ -503,10 +542,16 @@ def capture(
     window = _tile_window(network, resolution, tile)
     if window:
         _check_resolution(network, window)
-    if batch_size is None:
-        batch_size = auto_batch_size(network, window or resolution, len(seed_list), device)
-    if not isinstance(batch_size, int) or batch_size < 1:
+    if batch_size is not None and (isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1):
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    if max_memory is not None and not (isinstance(max_memory, numbers.Real) and 0 < max_memory < math.inf):
+        raise ValueError(f"max_memory must be a positive number of bytes, got {max_memory!r}")
+    if window:
+        batch_size, windows_per_call = plan_tiled_batches(network, resolution, window, len(seed_list), device,
+                                                          batch_size=batch_size, guided=bool(photo_guidance),
+                                                          memory=max_memory)
+    elif batch_size is None:
+        batch_size = auto_batch_size(network, resolution, len(seed_list), device)
     previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule))
     denoiser = previewed
     circular_networks = [network]
@@ -516,7 +561,6 @@ def capture(
         null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
     if window:
-        windows_per_call = max(1, auto_batch_size(network, window, MAX_WINDOWS_PER_CALL, device) // batch_size)
         denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call, wrap=tileable)
     model_denoiser = denoiser  # without photo guidance: the denoising-consistency feature
     if photo_guidance:

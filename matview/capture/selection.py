@@ -38,6 +38,9 @@ FEATURES = ("render_error", "render_mse", "consensus_distance", "highlight_leak"
             "diffuse_mean", "diffuse_std", "specular_mean", "roughness_mean", "roughness_std", "normal_tilt")
 RANKER_FORMAT = "matview-ranker"
 DENOISE_SIGMA = 0.5  # the middle noise level of the denoising-consistency feature (model units)
+# Most pixels (replicates × H × W) denoised per call for it: one 1024² replicate, or all of a
+# 10-replicate 256² capture, at a time (a whole batch at once held ~2 GiB more at 10 × 1024²)
+DENOISE_PIXELS = 1 << 20
 
 
 def _luminance(rgb: Tensor) -> Tensor:
@@ -71,6 +74,7 @@ def replicate_features(
     denoiser: Callable[..., Tensor] | None = None,
     condition: Tensor | None = None,
     seed: int = 0,
+    denoise_pixels: int | None = None,
 ) -> dict[str, list[float]]:
     """Per replicate, each of FEATURES (lower is not always better; rankers decide):
 
@@ -79,6 +83,8 @@ def replicate_features(
     change when the replicate is re-noised to DENOISE_SIGMA and denoised by the capture's
     model: the model's own consistency) needs `denoiser(x, sigma, cond)` and the capture's
     model-space `condition` (k, H, W); without them it is 0. Deterministic for a `seed`.
+    denoise_pixels: denoise at most this many pixels (replicates × H × W) per call, to bound
+    memory at large sizes (default DENOISE_PIXELS; the features do not depend on it).
     """
     variant = variants.get(variant)
     n = replicates.shape[0]
@@ -102,9 +108,15 @@ def replicate_features(
         generator = torch.Generator().manual_seed(seed)
         noise = torch.randn(model_space.shape, generator=generator).to(model_space.device)
         cond = None if condition is None else condition[None].to(model_space.device).expand(n, -1, -1, -1)
-        sigma = torch.full((n,), DENOISE_SIGMA, device=model_space.device)
-        denoised = denoiser(model_space + DENOISE_SIGMA * noise, sigma, cond).float()
-        out["denoise_change"] = (denoised - model_space).abs().mean(dim=(1, 2, 3)).cpu()
+        per_call = max(1, (denoise_pixels or DENOISE_PIXELS) // (maps.shape[-2] * maps.shape[-1]))
+        changes = []
+        for start in range(0, n, per_call):
+            part = slice(start, start + per_call)
+            sigma = torch.full((len(model_space[part]),), DENOISE_SIGMA, device=model_space.device)
+            denoised = denoiser(model_space[part] + DENOISE_SIGMA * noise[part], sigma,
+                                None if cond is None else cond[part]).float()
+            changes.append((denoised - model_space[part]).abs().mean(dim=(1, 2, 3)).cpu())
+        out["denoise_change"] = torch.cat(changes)
     else:
         out["denoise_change"] = torch.zeros(n)
     diffuse, specular = _luminance(maps[:, 0:3]), _luminance(maps[:, 3:6])

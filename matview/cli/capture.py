@@ -123,6 +123,9 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
                         "the seam metric (matview.capture.tileable.seam_ratios) goes into ranking.json")
     parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
+    parser.add_argument("--max-memory", type=number(0.05, 1 << 20), default=None, metavar="GIB",
+                        help="GiB a tiled capture's sampler batch may take (default: half the available memory); "
+                        "replicates that do not fit are sampled in further batches")
     parser.add_argument("--device", type=device, default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
     parser.add_argument("--precision", default="auto", choices=list(PRECISIONS),
                         help="network arithmetic: auto = bf16 autocast on CUDA, float32 on CPU; bf16 on a CPU "
@@ -198,6 +201,7 @@ def capture_arguments(args: argparse.Namespace, distance: float) -> dict:
         photo_guidance_iterations=args.photo_guidance_iterations,
         photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure, tile=args.tile,
         tile_overlap=args.tile_overlap, tileable=args.tileable, ranking=args.ranking, ranker=args.ranker,
+        max_memory=None if args.max_memory is None else args.max_memory * 2**30,
     )
 
 
