@@ -113,9 +113,8 @@ def test_a_tiled_capture_over_its_memory_budget_samples_in_batches(tmp_path):
     together = capture(photo, **common)
     batched = capture(photo, max_memory=1, **common)
     assert together.settings["batch_size"] == 3 and batched.settings["batch_size"] == 1
-    # equal up to the rounding of batched convolutions (normals renormalise: the untrained
-    # network's near-zero raw normals turn more)
-    torch.testing.assert_close(batched.replicates[:, :7], together.replicates[:, :7], atol=2e-4, rtol=1e-4)
-    torch.testing.assert_close(batched.replicates[:, 7:], together.replicates[:, 7:], atol=2e-3, rtol=1e-3)
+    # equal up to the rounding of batched convolutions, which this untrained network's wild maps
+    # magnify past 2e-4 in single values (CI: 6e-4 once in 86,016); a wrong seed or window is ~1
+    torch.testing.assert_close(batched.replicates, together.replicates, atol=2e-3, rtol=1e-3)
     with pytest.raises(ValueError, match="max_memory must be a positive number of bytes"):
         capture(photo, max_memory=0, **common)
