@@ -89,9 +89,9 @@ class PhotoConsistentDenoiser:
     fit_exposure: fit one brightness factor per replicate between the photo and the render
         (real flash photos are 0.5–3× brighter than the assumed light), so that the maps keep
         the network's brightness and the factor takes the photo's (`exposures` after a step).
-    periodic: the maps tile (a tileable capture, whose photos the caller makes periodic with
-        `tileable.periodic_blend`). The renders then see the pixels' surface points blended with
-        their mirror images the same way, the geometry the periodic condition describes (under
+    periodic: the maps tile (a tileable capture): the photos are fitted as its periodic
+        condition shows them (`tileable.periodic_blend`), the renders see the pixels' surface
+        points blended with their mirror images the same way, the geometry that condition describes (under
         the true one a normal tilted towards the flash at one edge faces away at the other:
         normal seam ratios up to 48), and the smoothness prior spans the wrap (else it smooths
         the inside but not across the wrap: ratios 16–28 on real photos).
@@ -121,6 +121,8 @@ class PhotoConsistentDenoiser:
         check_iterations(iterations)
         self.denoiser = denoiser
         self.photos = [photo.detach().to(torch.float32) for photo in photos]
+        if periodic:
+            self.photos = [periodic_blend(photo) for photo in self.photos]
         self.variant = variant
         self.camera_distance = float(camera_distance)
         self.strength = float(strength)

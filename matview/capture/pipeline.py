@@ -38,7 +38,7 @@ from matview.capture.photo_guidance import (
 from matview.capture.ranking import ranks as rank_errors
 from matview.capture.ranking import render_errors
 from matview.capture.selection import PairwiseRanker, ranking_keys, replicate_features, resolve_ranker
-from matview.capture.tileable import periodic_blend, seam_ratios, tileable_condition
+from matview.capture.tileable import seam_ratios, tileable_condition
 from matview.core import variants
 from matview.core.defaults import DEFAULT_FIT_EXPOSURE, DEFAULT_PHOTO_GUIDANCE_WARM_START
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
@@ -565,8 +565,6 @@ def capture(
     model_denoiser = denoiser  # without photo guidance: the denoising-consistency feature
     if photo_guidance:
         targets = [photo.to(device) for photo in inputs]
-        if tileable:  # the photos as the periodic condition shows them, the smoothness prior across the wrap
-            targets = [periodic_blend(photo) for photo in targets]
         denoiser = PhotoConsistentDenoiser(denoiser, targets, variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
                                            iterations=guidance_iterations, warm_start=photo_guidance_warm_start,

@@ -112,10 +112,10 @@ def replicate_features(
         changes = []
         for start in range(0, n, per_call):
             part = slice(start, start + per_call)
-            sigma = torch.full((len(model_space[part]),), DENOISE_SIGMA, device=model_space.device)
-            denoised = denoiser(model_space[part] + DENOISE_SIGMA * noise[part], sigma,
-                                None if cond is None else cond[part]).float()
-            changes.append((denoised - model_space[part]).abs().mean(dim=(1, 2, 3)).cpu())
+            clean = model_space[part]
+            sigma = torch.full((len(clean),), DENOISE_SIGMA, device=clean.device)
+            denoised = denoiser(clean + DENOISE_SIGMA * noise[part], sigma, None if cond is None else cond[part]).float()
+            changes.append((denoised - clean).abs().mean(dim=(1, 2, 3)).cpu())
         out["denoise_change"] = torch.cat(changes)
     else:
         out["denoise_change"] = torch.zeros(n)
