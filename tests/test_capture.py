@@ -233,6 +233,13 @@ def test_render_error_ranks_the_true_material_first():
     torch.testing.assert_close(renders[0], flash_photo, atol=1e-4, rtol=0)
     fnf = render_errors(torch.stack([worst, truth, worse]), [flash_photo, ambient], "flash-no-flash")
     assert fnf[1].item() == pytest.approx(0.0, abs=1e-3) and fnf[0] > fnf[1] and fnf[2] > fnf[1]
+    # a replicate a call (large captures): the same errors; a stack without its replicate axis is refused
+    for variant, photos in (("colocated", [photo]), ("flash-no-flash", [flash_photo, ambient])):
+        replicates = torch.stack([worst, truth, worse])
+        torch.testing.assert_close(render_errors(replicates, photos, variant, max_pixels=1, fit_exposure=True),
+                                   render_errors(replicates, photos, variant, fit_exposure=True), atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"\(N, 10, H, W\), got \(10, "):
+        render_errors(truth, [photo], "colocated")
 
 
 def test_natural_render_uses_albedo_under_uniform_light():

@@ -34,10 +34,12 @@ def test_features_are_deterministic_per_seed_and_name_every_feature():
 
     first = features(0)
     assert first == features(0) and first["denoise_change"] != features(1)["denoise_change"]
-    # denoised a replicate at a time (large captures): the same features, up to rounding
+    # a replicate (or a band of rows) at a time, as large captures do: the same features, up to rounding
     one_at_a_time = replicate_features(replicates, [photo], "colocated", render_errors=torch.tensor([0.1, 0.2, 0.3]),
-                                       denoiser=denoiser, condition=condition, seed=0, denoise_pixels=32 * 32)
-    assert one_at_a_time["denoise_change"] == pytest.approx(first["denoise_change"], rel=1e-5)
+                                       denoiser=denoiser, condition=condition, seed=0, max_pixels=32 * 32)
+    assert one_at_a_time.keys() == first.keys()
+    for name in first:
+        assert one_at_a_time[name] == pytest.approx(first[name], rel=1e-5, abs=1e-7), name
     assert set(first) == set(FEATURES) and all(len(values) == 3 for values in first.values())
     assert first["render_mse"][0] < min(first["render_mse"][1:])     # replicate 0 made the photo
 

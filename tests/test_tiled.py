@@ -91,10 +91,13 @@ def test_tiled_batches_fit_the_memory_budget(monkeypatch):
 
     model, cpu = models.build("tiny", "colocated"), torch.device("cpu")
     per_window = pipeline.activation_bytes(model, 256)
-    per_replicate = pipeline.TILED_STATE_STACKS * 10 * 2048**2 * 4
-    budget = 4 * (per_replicate + per_window) + per_window          # room for 4 replicates
+    stack = 10 * 2048**2 * 4
+    per_replicate = pipeline.TILED_STATE_STACKS * stack
+    results = 10 * stack                                            # the finished replicates, kept
+    budget = results + 4 * (per_replicate + per_window) + per_window    # room for a batch of 4
     batch, windows = pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=budget)
-    assert batch == 4 and batch * (per_replicate + windows * per_window) <= budget
+    assert batch == 4 and results + batch * (per_replicate + windows * per_window) <= budget
+    assert pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=budget - results)[0] < 4
     batch, windows = pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=100 * budget)
     assert batch == 10 and windows == pipeline.MAX_WINDOWS_PER_CALL // 10
     guided, _ = pipeline.plan_tiled_batches(model, 2048, 256, 10, cpu, memory=budget, guided=True)

@@ -291,14 +291,15 @@ GUIDED_STATE_STACKS = 3
 def plan_tiled_batches(model: Any, resolution: int, window: int, num_seeds: int, device: torch.device, *,
                        batch_size: int | None = None, guided: bool = False, memory: int | None = None) -> tuple[int, int]:
     """(replicates per sampler batch, windows per replicate per network call) of a tiled capture
-    whose batch fits in `memory` bytes (default: half the available memory): its full-resolution
-    maps (TILED_STATE_STACKS, + GUIDED_STATE_STACKS and one guidance chunk when guided) and the
+    that fits in `memory` bytes (default: half the available memory): the finished replicates
+    (one full-resolution map stack each, kept for the ranking), a batch's full-resolution maps
+    (TILED_STATE_STACKS, + GUIDED_STATE_STACKS and one guidance chunk when guided) and the
     network's windows (`activation_bytes`), at least one replicate and one window a replicate
     per call. A given batch_size is kept and only the windows per call fit to it."""
     per_window = activation_bytes(model, window)
-    stacks = TILED_STATE_STACKS + (GUIDED_STATE_STACKS if guided else 0)
-    per_replicate = stacks * 10 * resolution**2 * 4
-    budget = available_memory(device) // 2 if memory is None else int(memory)
+    stack = 10 * resolution**2 * 4
+    per_replicate = (TILED_STATE_STACKS + (GUIDED_STATE_STACKS if guided else 0)) * stack
+    budget = (available_memory(device) // 2 if memory is None else int(memory)) - num_seeds * stack
     if guided:
         budget -= GUIDANCE_PIXELS * GUIDANCE_BYTES_PER_PIXEL
     if batch_size is None:
@@ -589,10 +590,11 @@ def capture(
             with torch.inference_mode(), contextlib.ExitStack() as padding:
                 for net in (circular_networks if tileable and not window else []):
                     padding.enter_context(circular_padding(net))
-                samples.append(sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu())
+                samples.append(from_model_space(sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu()))
     finally:
         bar.close()
-    replicates = from_model_space(torch.cat(samples))
+    replicates = torch.cat(samples)
+    del samples
     if not variant.conditional:
         errors = torch.full((len(seed_list),), float("nan"))
     else:

@@ -97,6 +97,12 @@ def display_mse(renders: Tensor, photo: Tensor) -> Tensor:
     return difference.square().mean(dim=(-3, -2, -1))
 
 
+# Most pixels (replicates × H × W) rendered and compared per LPIPS call: all 16 replicates
+# of a 256² capture at once, one replicate at a time from 1024² up (a call of 16 at full size
+# held ~9 GiB at 10 × 2048²)
+LPIPS_PIXELS = 1 << 20
+
+
 @torch.no_grad()
 def render_errors(
     replicates: Tensor,
@@ -106,17 +112,25 @@ def render_errors(
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
     batch_size: int = 16,
     fit_exposure: bool = False,
+    max_pixels: int = LPIPS_PIXELS,
 ) -> Tensor:
     """LPIPS between the photo and each replicate under the capture lighting: (N,) float32.
 
     replicates: (N, 10, H, W) SVBRDF maps; photos: the capture's linear (3, H, W) photos
     (H, W ≥ 31 for LPIPS); camera_distance: of the capture (its flash, where the variant has one);
     fit_exposure: compare each render at its fitted brightness (`capture_lighting_renders`).
+    Renders at most batch_size replicates and max_pixels pixels (≥ one replicate) at a time;
+    the errors do not depend on either.
     """
-    renders, photo = capture_lighting_renders(replicates, photos, variant, camera_distance=camera_distance,
-                                              fit_exposure=fit_exposure)
-    target = to_display(photo)
-    errors = [lpips_distance(to_display(chunk), target.expand_as(chunk)) for chunk in renders.split(batch_size)]
+    if replicates.ndim != 4 or replicates.shape[1] != 10:
+        raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
+    per_call = max(1, min(batch_size, max_pixels // (replicates.shape[-2] * replicates.shape[-1])))
+    errors = []
+    for chunk in replicates.split(per_call):
+        renders, photo = capture_lighting_renders(chunk, photos, variant, camera_distance=camera_distance,
+                                                  fit_exposure=fit_exposure)
+        target = to_display(photo)
+        errors.append(lpips_distance(to_display(renders), target.expand_as(renders)))
     return torch.cat(errors).to(torch.float32).cpu()
 
 

@@ -38,10 +38,10 @@ FEATURES = ("render_error", "render_mse", "consensus_distance", "highlight_leak"
             "diffuse_mean", "diffuse_std", "specular_mean", "roughness_mean", "roughness_std", "normal_tilt")
 RANKER_FORMAT = "matview-ranker"
 DENOISE_SIGMA = 0.5  # the middle noise level of the denoising-consistency feature (model units)
-# Most pixels (replicates × H × W) denoised per call for it: one 1024² replicate, or all of a
-# 10-replicate 256² capture, at a time (a whole batch at once held ~2 GiB more at 10 × 1024²)
-DENOISE_PIXELS = 1 << 20
-
+# Most pixels (replicates × H × W) of full-resolution intermediates (renders, model-space maps,
+# noise, the re-denoised maps) held at once: one 1024² replicate, or all of a 10-replicate 256²
+# capture (whole-capture intermediates held ~2 GiB more at 10 × 1024², ~6 GiB at 10 × 2048²)
+FEATURE_PIXELS = 1 << 20
 
 def _luminance(rgb: Tensor) -> Tensor:
     """(..., 3, H, W) -> (..., H, W), Rec. 709 weights."""
@@ -74,7 +74,7 @@ def replicate_features(
     denoiser: Callable[..., Tensor] | None = None,
     condition: Tensor | None = None,
     seed: int = 0,
-    denoise_pixels: int | None = None,
+    max_pixels: int = FEATURE_PIXELS,
 ) -> dict[str, list[float]]:
     """Per replicate, each of FEATURES (lower is not always better; rankers decide):
 
@@ -83,49 +83,68 @@ def replicate_features(
     change when the replicate is re-noised to DENOISE_SIGMA and denoised by the capture's
     model: the model's own consistency) needs `denoiser(x, sigma, cond)` and the capture's
     model-space `condition` (k, H, W); without them it is 0. Deterministic for a `seed`.
-    denoise_pixels: denoise at most this many pixels (replicates × H × W) per call, to bound
-    memory at large sizes (default DENOISE_PIXELS; the features do not depend on it).
+    max_pixels: work on at most this many pixels (replicates × H × W, at least one replicate
+    or one row of all of them) at a time, to bound memory at large sizes; the features do not
+    depend on it beyond rounding.
     """
     variant = variants.get(variant)
-    n = replicates.shape[0]
-    maps = replicates.float()
-    out: dict[str, Tensor] = {"render_error": torch.as_tensor(render_errors, dtype=torch.float32).cpu()}
-    if not variant.conditional:
-        out["render_mse"] = torch.zeros(n)
-    else:
+    if replicates.ndim != 4 or replicates.shape[1] != 10:
+        raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
+    n, (height, width) = replicates.shape[0], replicates.shape[-2:]
+    pattern = flash_pattern(height, width, camera_distance).to(replicates.device) if variant.has_flash else None
+    per_call = max(1, max_pixels // (height * width))
+    parts = [_replicate_features(replicates[start : start + per_call].float(), start, photos, variant,
+                                 camera_distance=camera_distance, pattern=pattern, denoiser=denoiser,
+                                 condition=condition, seed=seed)
+             for start in range(0, n, per_call)]
+    out = {name: torch.cat([part[name] for part in parts]) for name in parts[0]}
+    out["render_error"] = torch.as_tensor(render_errors, dtype=torch.float32).cpu()
+    out["consensus_distance"] = _mean_distance_to_the_others(replicates, max_pixels)
+    return {name: [float(v) for v in out[name]] for name in FEATURES}
+
+
+def _replicate_features(maps: Tensor, first: int, photos: Sequence[Tensor], variant: Variant, *,
+                        camera_distance: float, pattern: Tensor | None, denoiser: Callable[..., Tensor] | None,
+                        condition: Tensor | None, seed: int) -> dict[str, Tensor]:
+    """The features of replicates first, first + 1, ... ((k, 10, H, W) float32 maps) that need
+    no other replicate: {name: (k,) tensor}. pattern: `flash_pattern` (H, W) for flash variants."""
+    k = maps.shape[0]
+    out: dict[str, Tensor] = {}
+    if variant.conditional:
         renders, photo = capture_lighting_renders(maps, photos, variant, camera_distance=camera_distance)
         out["render_mse"] = display_mse(renders, photo).cpu()
-    model_space = to_model_space(maps)
-    flat = model_space.flatten(1)
-    distances = torch.cdist(flat, flat, p=1) / flat.shape[1]
-    out["consensus_distance"] = (distances.sum(1) / max(1, n - 1)).cpu()
-    if variant.has_flash:
-        pattern = flash_pattern(*maps.shape[-2:], camera_distance).to(maps.device)
-        out["highlight_leak"] = _correlation(_luminance(maps[:, 0:3]), pattern).cpu()
+        del renders
     else:
-        out["highlight_leak"] = torch.zeros(n)
+        out["render_mse"] = torch.zeros(k)
+    out["highlight_leak"] = torch.zeros(k) if pattern is None else _correlation(_luminance(maps[:, 0:3]), pattern).cpu()
     if denoiser is not None:
-        generator = torch.Generator().manual_seed(seed)
-        noise = torch.randn(model_space.shape, generator=generator).to(model_space.device)
-        cond = None if condition is None else condition[None].to(model_space.device).expand(n, -1, -1, -1)
-        per_call = max(1, (denoise_pixels or DENOISE_PIXELS) // (maps.shape[-2] * maps.shape[-1]))
-        changes = []
-        for start in range(0, n, per_call):
-            part = slice(start, start + per_call)
-            clean = model_space[part]
-            sigma = torch.full((len(clean),), DENOISE_SIGMA, device=clean.device)
-            denoised = denoiser(clean + DENOISE_SIGMA * noise[part], sigma, None if cond is None else cond[part]).float()
-            changes.append((denoised - clean).abs().mean(dim=(1, 2, 3)).cpu())
-        out["denoise_change"] = torch.cat(changes)
+        clean = to_model_space(maps)
+        noise = torch.stack([torch.randn(clean.shape[1:], generator=torch.Generator().manual_seed(seed * 1_000_003 + index))
+                             for index in range(first, first + k)]).to(clean.device)
+        cond = None if condition is None else condition[None].to(clean.device).expand(k, -1, -1, -1)
+        sigma = torch.full((k,), DENOISE_SIGMA, device=clean.device)
+        denoised = denoiser(clean + DENOISE_SIGMA * noise, sigma, cond).float()
+        out["denoise_change"] = (denoised - clean).abs().mean(dim=(1, 2, 3)).cpu()
     else:
-        out["denoise_change"] = torch.zeros(n)
+        out["denoise_change"] = torch.zeros(k)
     diffuse, specular = _luminance(maps[:, 0:3]), _luminance(maps[:, 3:6])
     out["diffuse_mean"], out["diffuse_std"] = diffuse.mean((1, 2)).cpu(), diffuse.std((1, 2)).cpu()
     out["specular_mean"] = specular.mean((1, 2)).cpu()
     out["roughness_mean"], out["roughness_std"] = maps[:, 6].mean((1, 2)).cpu(), maps[:, 6].std((1, 2)).cpu()
     out["normal_tilt"] = (1 - maps[:, 9].clamp(-1, 1)).mean((1, 2)).cpu()
-    return {name: [float(v) for v in out[name]] for name in FEATURES}
+    return out
 
+
+def _mean_distance_to_the_others(replicates: Tensor, max_pixels: int) -> Tensor:
+    """(N,): each replicate's mean per-value L1 distance in model space to the other N − 1
+    ((N, 10, H, W) SVBRDF maps), summed over bands of rows of about max_pixels pixels in all."""
+    n, _, height, width = replicates.shape
+    rows = max(1, max_pixels // (n * width))
+    distances = torch.zeros(n, n, dtype=torch.float64)
+    for top in range(0, height, rows):
+        band = to_model_space(replicates[:, :, top : top + rows].float()).flatten(1)
+        distances += torch.cdist(band, band, p=1).double().cpu()
+    return (distances.sum(1) / replicates[0].numel() / max(1, n - 1)).float()
 
 def _matrix(features: Mapping[str, Sequence[float]], names: Sequence[str]) -> Tensor:
     """(N, F) float64 from {name: N values}; a missing feature is an error naming it."""
