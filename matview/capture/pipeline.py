@@ -573,7 +573,7 @@ def capture(
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)
-    samples = []
+    replicates = torch.empty(len(seed_list), 10, resolution, resolution)  # filled batch by batch, never copied
     try:
         for index, batch_seeds in enumerate(batches):
             def on_step(event: dict[str, Any], batch_seeds=batch_seeds, index=index) -> None:
@@ -590,11 +590,11 @@ def capture(
             with torch.inference_mode(), contextlib.ExitStack() as padding:
                 for net in (circular_networks if tileable and not window else []):
                     padding.enter_context(circular_padding(net))
-                samples.append(from_model_space(sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu()))
+                first = index * batch_size
+                replicates[first : first + len(batch_seeds)] = from_model_space(
+                    sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu())
     finally:
         bar.close()
-    replicates = torch.cat(samples)
-    del samples
     if not variant.conditional:
         errors = torch.full((len(seed_list),), float("nan"))
     else:
