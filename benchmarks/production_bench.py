@@ -26,14 +26,16 @@ import json, resource, sys, time
 import torch
 from matview.capture import capture
 photo, resolution, seeds, steps, model, tile = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], int(sys.argv[6])
+max_memory, photo_guidance = float(sys.argv[7]), float(sys.argv[8])
 times = []
 start = time.perf_counter()
 result = capture(photo, num_seeds=seeds, steps=steps, resolution=resolution, model=model, progress=False,
-                 tile=tile or None, callback=lambda event: times.append(time.perf_counter()))
+                 tile=tile or None, callback=lambda event: times.append(time.perf_counter()),
+                 max_memory=max_memory * 2**30 if max_memory else None, photo_guidance=photo_guidance)
 total = time.perf_counter() - start
 per_step = (times[-1] - times[0]) / max(1, len(times) - 1) if len(times) > 1 else None
 print(json.dumps({"seconds": total, "seconds_per_step": per_step, "first_step_seconds": times[0] - start,
-                  "tile": result.settings["tile"], "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "tile": result.settings["tile"], "batch_size": result.settings["batch_size"], "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
 
@@ -44,18 +46,22 @@ def _photo(folder: Path) -> Path:
 
 
 def large_capture(resolution: int, *, num_seeds: int = 10, steps: int = 2, model: str = "small-colocated",
-                  tile: int = 0, photo: Path | None = None) -> dict:
+                  tile: int = 0, photo: Path | None = None, max_memory_gib: float = 0.0,
+                  photo_guidance: float = 0.0) -> dict:
     """One tiled capture of `num_seeds` replicates at `resolution`² in a subprocess: seconds,
-    seconds per sampler step (between step callbacks), peak RSS of that process."""
+    seconds per sampler step (between step callbacks), replicates per sampler batch, peak RSS
+    of that process. max_memory_gib: the capture's budget (0: its default, half the available
+    memory); photo_guidance 0: plain sampling, the cost that scales with the size."""
     with tempfile.TemporaryDirectory() as folder:
         photo = photo or _photo(Path(folder))
         done = subprocess.run([sys.executable, "-c", _CHILD, str(photo), str(resolution), str(num_seeds), str(steps),
-                               model, str(tile)], capture_output=True, text=True, cwd=REPO)
+                               model, str(tile), str(max_memory_gib), str(photo_guidance)], capture_output=True, text=True, cwd=REPO)
     if done.returncode != 0:
         raise RuntimeError(f"capture at {resolution}² failed: {done.stderr.strip()[-2000:]}")
     figures = json.loads(done.stdout.strip().splitlines()[-1])
     return {"name": f"tiled capture {resolution}²", "resolution": resolution, "replicates": num_seeds,
-            "steps": steps, "model": model, **figures}
+            "steps": steps, "model": model, "max_memory_gib": max_memory_gib or None,
+            "photo_guidance": photo_guidance, **figures}
 
 
 def seam_figures(*, num_seeds: int = 4, steps: int = 20, resolution: int | None = None,
@@ -91,9 +97,8 @@ def run_all(quick: bool = False, sizes: tuple[int, ...] = (512, 1024, 2048)) -> 
             tiny = str(models.save(models.build("tiny", "colocated"), Path(folder) / "tiny-colocated"))
             return [large_capture(64, num_seeds=2, steps=2, model=tiny, tile=32),
                     seam_figures(num_seeds=1, steps=2, resolution=32, model=tiny)]
-    # 2048²: one replicate (ten take ~10x the time; the memory of tiled sampling is bounded by
-    # the windows per network call, not by the replicates)
-    figures = [large_capture(size, num_seeds=10 if size <= 1024 else 1, steps=2) for size in sizes]
+    # one sampler step (a capture costs `steps` times it, plus the ranking) under a stated budget
+    figures = [large_capture(size, num_seeds=10, steps=1, max_memory_gib=4.5) for size in sizes]
     photo = REPO.parent / "shared" / "data" / "photos" / "henzler-2001.jpg"
     figures.append(seam_figures(photo=photo if photo.is_file() else None))
     return figures
