@@ -9,6 +9,7 @@ the spatially averaged, linearly weighted squared difference of channel-normalis
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from importlib import resources
 
 import torch
@@ -52,13 +53,15 @@ class LPIPS(nn.Module):
 
     def features(self, x: torch.Tensor) -> list[torch.Tensor]:
         """The five AlexNet ReLU activations of (N, 3, H, W) network input."""
-        outputs = []
+        return list(self._layers(x))
+
+    def _layers(self, x: torch.Tensor) -> Iterator[torch.Tensor]:
+        """The activations one layer at a time (each can be freed before the next is made)."""
         for i, conv in enumerate(self.convs):
             if i in (1, 2):
                 x = F.max_pool2d(x, kernel_size=3, stride=2)
-            x = F.relu(conv(x))
-            outputs.append(x)
-        return outputs
+            x = conv(x).relu_()
+            yield x
 
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         check_images(a, "a")
@@ -67,12 +70,33 @@ class LPIPS(nn.Module):
             raise ValueError(f"LPIPS needs images of the same shape, got {tuple(a.shape)} and {tuple(b.shape)}")
         x = (torch.cat([a, b]) * 2 - 1 - self.shift) / self.scale
         total = 0
-        for lin, feature in zip(self.lins, self.features(x)):
-            unit = feature / (feature.square().sum(dim=1, keepdim=True).sqrt() + 1e-10)
-            unit_a, unit_b = unit.chunk(2)
-            total = total + lin((unit_a - unit_b).square()).mean(dim=(1, 2, 3))
+        for lin, feature in zip(self.lins, self._layers(x)):
+            total = total + _layer_distance(lin, feature)
+            del feature
         return total
 
+
+# Most feature values (channels × rows × width, per image) normalised and compared at once: a
+# band of rows, so that a 2048² pair holds one layer's activations, not four copies of them
+BAND_VALUES = 1 << 22
+
+
+def _layer_distance(lin: nn.Conv2d, feature: torch.Tensor) -> torch.Tensor:
+    """One layer's term of the distance: (2N, C, h, w) activations of [a; b] -> (N,), the
+    spatial mean of the weighted squared difference of channel-normalised features."""
+    first, second = feature.chunk(2)
+    channels, height, width = feature.shape[1:]
+    rows = max(1, BAND_VALUES // (channels * width))
+    total = 0
+    for top in range(0, height, rows):
+        band_a, band_b = (unit_channels(part[:, :, top : top + rows]) for part in (first, second))
+        total = total + lin((band_a - band_b).square()).sum(dim=(1, 2, 3))
+    return total / (height * width)
+
+
+def unit_channels(feature: torch.Tensor) -> torch.Tensor:
+    """(N, C, h, w) activations scaled to unit length over channels (LPIPS' normalisation)."""
+    return feature / (feature.square().sum(dim=1, keepdim=True).sqrt() + 1e-10)
 
 def load_bundled_weights() -> dict[str, torch.Tensor]:
     data = resources.files("matview.weights").joinpath(WEIGHTS_FILE).read_bytes()

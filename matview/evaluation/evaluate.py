@@ -43,7 +43,7 @@ from torch import Tensor
 from matview.capture import DEFAULT_MODELS, baselines, capture
 from matview.capture import resolve_model as capture_resolve_model
 from matview.capture.pipeline import resolve_device
-from matview.capture.lpips import lpips_distance, model_on
+from matview.capture.lpips import lpips_distance, model_on, unit_channels
 from matview.capture.photo_guidance import DEFAULT_ITERATIONS
 from matview.capture.ranking import capture_lighting_renders
 from matview.capture.selection import cross_validate, pick
@@ -96,7 +96,7 @@ def _lpips_units(images: Tensor) -> list[Tensor]:
     """Channel-normalised AlexNet features of (N, 3, H, W) images in [0, 1] (LPIPS internals)."""
     model = model_on(images.device)
     x = (images * 2 - 1 - model.shift) / model.scale
-    return [feature / (feature.square().sum(dim=1, keepdim=True).sqrt() + 1e-10) for feature in model.features(x)]
+    return [unit_channels(feature) for feature in model.features(x)]
 
 
 def _lpips_from_units(units_a: list[Tensor], units_b: list[Tensor]) -> Tensor:
