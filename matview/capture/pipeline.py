@@ -49,7 +49,7 @@ from matview.core.variants import Variant
 from matview.diffusion import models
 from matview.diffusion.denoiser import GuidedDenoiser, PreviewDenoiser, VDenoiser
 from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_resolution
-from matview.diffusion.network import circular_padding, keep_large_allocations
+from matview.diffusion.network import circular_padding, keep_large_allocations, release_free_memory
 from matview.diffusion.samplers import SeedNoise, get_sampler
 from matview.diffusion.schedule import sampler_sigmas
 from matview.diffusion.tiled import TiledDenoiser
@@ -595,6 +595,8 @@ def capture(
                     sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu())
     finally:
         bar.close()
+    if device.type == "cpu":
+        release_free_memory()
     if not variant.conditional:
         errors = torch.full((len(seed_list),), float("nan"))
     else:

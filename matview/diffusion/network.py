@@ -635,5 +635,16 @@ def keep_large_allocations() -> bool:
     return bool(mallopt(m_mmap_threshold, 1 << 30)) and bool(mallopt(m_trim_threshold, (1 << 31) - 1))
 
 
+def release_free_memory() -> bool:
+    """Hand the heap's free pages back to the OS (glibc's `malloc_trim(0)`), e.g. between a
+    capture's sampling and its ranking, whose allocations differ in size: under
+    `keep_large_allocations` the sampler's freed blocks would otherwise stay resident beside
+    the ranking's. Returns False where the C library has no `malloc_trim`."""
+    try:
+        return bool(ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0))
+    except (OSError, AttributeError, TypeError):
+        return False
+
+
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
