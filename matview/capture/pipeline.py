@@ -468,8 +468,10 @@ def capture(
         A given model is moved to `device`.
     camera_distance: camera/flash distance, material spanning [−1, 1]² (2.414 ≈ 45° fov).
     batch_size: replicates per sampler batch (default: all that fit); results do not depend on it.
-    max_memory: bytes a tiled capture's sampler batch may take (default: half the available
-        memory; `plan_tiled_batches`): more replicates than fit are sampled in several batches.
+    max_memory: bytes a tiled capture's tensors may take (the finished replicates and a sampler
+        batch; default: half the available memory; `plan_tiled_batches`): more replicates than
+        fit are sampled in several batches. The ranking after sampling works a replicate at a
+        time at large sizes and stays below the sampling's peak.
     device: torch device (default cuda if available, else cpu). On CPU the process keeps freed
         large blocks for reuse (`keep_large_allocations`).
     precision: the network's arithmetic: "auto" (bf16 autocast on CUDA, float32 on CPU), "fp32",

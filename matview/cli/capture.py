@@ -124,7 +124,7 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, metavar="B",
                         help="replicates sampled together (default: all that fit; results do not depend on it)")
     parser.add_argument("--max-memory", type=number(0.05, 1 << 20), default=None, metavar="GIB",
-                        help="GiB a tiled capture's sampler batch may take (default: half the available memory); "
+                        help="GiB a tiled capture's maps and network may take (default: half the available memory); "
                         "replicates that do not fit are sampled in further batches")
     parser.add_argument("--device", type=device, default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
     parser.add_argument("--precision", default="auto", choices=list(PRECISIONS),
