@@ -98,6 +98,7 @@ def unit_channels(feature: torch.Tensor) -> torch.Tensor:
     """(N, C, h, w) activations scaled to unit length over channels (LPIPS' normalisation)."""
     return feature / (feature.square().sum(dim=1, keepdim=True).sqrt() + 1e-10)
 
+
 def load_bundled_weights() -> dict[str, torch.Tensor]:
     data = resources.files("matview.weights").joinpath(WEIGHTS_FILE).read_bytes()
     return load(data)

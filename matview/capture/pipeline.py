@@ -471,7 +471,8 @@ def capture(
     max_memory: bytes a tiled capture's tensors may take (the finished replicates and a sampler
         batch; default: half the available memory; `plan_tiled_batches`): more replicates than
         fit are sampled in several batches. The ranking after sampling works a replicate at a
-        time at large sizes and stays below the sampling's peak.
+        time at large sizes; measured, the whole run stays within the budget plus ~0.5 GiB for
+        the process itself (benchmarks/README.md).
     device: torch device (default cuda if available, else cpu). On CPU the process keeps freed
         large blocks for reuse (`keep_large_allocations`).
     precision: the network's arithmetic: "auto" (bf16 autocast on CUDA, float32 on CPU), "fp32",

@@ -55,8 +55,7 @@ def capture_lighting_renders(
     if not variant.conditional:
         raise ValueError("unconditional replicates have no photo to rank against; render errors need a conditional variant")
     variant.check_photo_count(len(photos))
-    if replicates.ndim != 4 or replicates.shape[1] != 10:
-        raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
+    check_replicates(replicates)
     photo = normalize_photo(photos[0]).to(replicates.device)
     if photo.shape != (3, *replicates.shape[2:]):
         raise ValueError(f"photo is {tuple(photo.shape)}, replicates are {tuple(replicates.shape)}; they need the same H, W")
@@ -77,6 +76,12 @@ def capture_lighting_renders(
         exposure = photo.mean() / albedo.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
         renders = (albedo * exposure).clamp(0.0, 1.0)
     return renders, photo
+
+
+def check_replicates(replicates: Tensor) -> None:
+    """Refuse anything but a stack of SVBRDF maps (N, 10, H, W), naming the shape it got."""
+    if replicates.ndim != 4 or replicates.shape[1] != 10:
+        raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
 
 
 def fitted_exposures(renders: Tensor, photo: Tensor) -> Tensor:
@@ -122,8 +127,7 @@ def render_errors(
     Renders at most batch_size replicates and max_pixels pixels (≥ one replicate) at a time;
     the errors do not depend on either.
     """
-    if replicates.ndim != 4 or replicates.shape[1] != 10:
-        raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
+    check_replicates(replicates)
     per_call = max(1, min(batch_size, max_pixels // (replicates.shape[-2] * replicates.shape[-1])))
     errors = []
     for chunk in replicates.split(per_call):

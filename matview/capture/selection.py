@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from matview.capture.ranking import capture_lighting_renders, display_mse
+from matview.capture.ranking import capture_lighting_renders, check_replicates, display_mse
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.io import write_text_atomic
@@ -88,8 +88,7 @@ def replicate_features(
     depend on it beyond rounding.
     """
     variant = variants.get(variant)
-    if replicates.ndim != 4 or replicates.shape[1] != 10:
-        raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
+    check_replicates(replicates)
     n, (height, width) = replicates.shape[0], replicates.shape[-2:]
     pattern = flash_pattern(height, width, camera_distance).to(replicates.device) if variant.has_flash else None
     per_call = max(1, max_pixels // (height * width))
