@@ -141,3 +141,42 @@ def test_bad_settings_raise(tmp_path):
         ConditionRenderer("natural", ConditionSettings(envmap_dir=str(tmp_path / "missing")))
     with pytest.raises(ValueError, match="no environment maps"):
         ConditionRenderer("natural", ConditionSettings(envmap_dir=str(tmp_path)))
+
+
+class _RecordsCondition:
+    """Wraps a model: keeps the condition of its first call (what capture feeds the network)."""
+
+    def __init__(self, model):
+        self.model, self.seen = model, []
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def to(self, *args, **kwargs):
+        self.model = self.model.to(*args, **kwargs)
+        return self
+
+    def eval(self):
+        self.model.eval()
+        return self
+
+    def __call__(self, y, t, cond):
+        self.seen.append(cond.detach().clone())
+        return self.model(y, t, cond)
+
+
+def test_training_and_capture_feed_the_network_the_same_condition_bit_for_bit(materials):
+    """Item 1 of issue 25: the colocated condition training renders at unit light, the capture's
+    distance and no sensor noise equals the one `matview.capture` builds from that render."""
+    from matview.capture import capture
+    from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+    from matview.diffusion.models import build
+
+    distance = (DEFAULT_CAMERA_DISTANCE, DEFAULT_CAMERA_DISTANCE)
+    settings = ConditionSettings(distance_range=distance, normalise_probability=0.0, exposure_range=(1.0, 1.0), noise=False)
+    trained = ConditionRenderer("colocated", settings)(materials[:1], torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    recorder = _RecordsCondition(build("tiny", "colocated").eval())
+    capture([trained.photos[0, 0]], variant="colocated", model=recorder, num_seeds=1, steps=1, resolution=SIZE,
+            photo_guidance=0, progress=False, device="cpu")
+    assert torch.equal(recorder.seen[0][0], trained.cond[0])

@@ -38,10 +38,12 @@ from matview.diffusion.network import keep_large_allocations
 from training import checkpoint, distributed
 from training.configs import TrainingConfig
 from training.ema import EMA
+from training.losses import TrainingLoss
 from training.lr import learning_rate
 
 RUN_FILE = "run.json"
 LOG_FILE = "log.jsonl"
+VALIDATION_FILE = "validation.jsonl"
 PRECISIONS = ("fp32", "bf16")
 
 #: data(batch_size=, seed=, rank=, world_size=) -> an iterator of {"x0": (B,10,H,W), "cond": (B,k,H,W)|None}
@@ -161,9 +163,14 @@ def _train(processes: distributed.Processes, config: TrainingConfig, variant: Va
 
     trained = DistributedDataParallel(network, device_ids=[device.index] if device.type == "cuda" else None) \
         if processes.distributed else network
-    loss_fn = _loss_function()
+    loss_fn = TrainingLoss(config.loss)
+    validator = _Validator(config, variant, run_dir, data_size=_data_size(config.data)) \
+        if config.validate_every and processes.is_main else None
+    if validator is not None and resume_from is not None:
+        _truncate_log(run_dir / VALIDATION_FILE, step)
     bar = _progress_bar(processes.is_main and progress, step, max_steps)
     log_loss = torch.zeros((), device=device)
+    log_parts: dict[str, torch.Tensor] = {}
     log_steps, log_start = 0, time.perf_counter()
     grad_norm = torch.zeros((), device=device)
     stop = _StopRequest()
@@ -176,7 +183,8 @@ def _train(processes: distributed.Processes, config: TrainingConfig, variant: Va
             cond = None if cond is None else cond.to(device, non_blocking=True)
             t, noise = _timesteps_and_noise(seed, step, processes.rank, x0, len(alphas_cumprod))
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
-                loss = loss_fn(trained, x0, cond, t.to(device), noise.to(device), alphas_cumprod=alphas_cumprod)
+                loss, parts = loss_fn(trained, x0, cond, t.to(device), noise.to(device), alphas_cumprod=alphas_cumprod,
+                                      generator=_loss_generator(seed, step, processes.rank))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(network.parameters(), config.grad_clip or math.inf)
@@ -187,6 +195,9 @@ def _train(processes: distributed.Processes, config: TrainingConfig, variant: Va
             ema.update(network, batch_size=batch_size)
             step += 1
             log_loss += loss.detach().float()
+            if not loss_fn.is_plain:
+                for key, value in parts.items():
+                    log_parts[key] = log_parts.get(key, torch.zeros((), device=device)) + value.float()
             log_steps += 1
             if bar is not None:
                 bar.update(1)
@@ -205,6 +216,9 @@ def _train(processes: distributed.Processes, config: TrainingConfig, variant: Va
                     "samples_per_s": log_steps * batch_size / max(elapsed, 1e-9),
                     "time": time.time(),
                 }
+                for key, total in sorted(log_parts.items()):
+                    entry[key] = float(distributed.mean_over_ranks(processes, total / log_steps))
+                log_parts = {}
                 if processes.is_main:
                     _append_log(run_dir / LOG_FILE, entry)
                     if bar is not None:
@@ -215,6 +229,8 @@ def _train(processes: distributed.Processes, config: TrainingConfig, variant: Va
             stopping = stop.agreed(processes)
             if step % config.checkpoint_every == 0 or step == max_steps or stopping:
                 _save(processes, run_dir, step, network, ema, optimizer, batches, config.keep_checkpoints)
+            if validator is not None and step % config.validate_every == 0:
+                validator(step, ema, network)
             if stopping:
                 break
     finally:
@@ -358,11 +374,46 @@ def _initial_model(preset: str, overrides: dict | None, variant: Variant, init_f
     return start
 
 
-def _loss_function() -> Callable:
-    """loss(model, x0, cond, t, noise, *, alphas_cumprod) -> scalar mean v-prediction error."""
-    from matview.diffusion.denoiser import v_loss
+def _loss_generator(seed: int, step: int, rank: int) -> torch.Generator:
+    """The CPU generator of the objective's own randomness (the rendering loss's lights) at
+    (seed, step, rank); separate from the timesteps and noise, so adding it changes neither."""
+    digest = hashlib.sha256(f"matview-train-loss:{seed}:{step}:{rank}".encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
 
-    return v_loss
+
+def _data_size(data: DataSpec) -> int | None:
+    if isinstance(data, dict):
+        return data.get("resolution", data.get("size"))
+    return None
+
+
+class _Validator:
+    """Validates the EMA weights on fixed sets (`training.validation`) and appends
+    {"step", "samples", "size", "results"} to the run's validation.jsonl (main process)."""
+
+    def __init__(self, config: TrainingConfig, variant: Variant, run_dir: Path, *, data_size: int | None):
+        settings = dict(config.validation)
+        unknown = sorted(set(settings) - {"size", "count", "sets"})
+        if unknown:
+            raise ValueError(f"unknown validation settings {unknown}; known: size, count, sets")
+        self.size = int(settings.get("size") or data_size or 128)
+        self.count = int(settings.get("count", 16))
+        self.names = settings.get("sets")
+        self.variant, self.path = variant, run_dir / VALIDATION_FILE
+        self._sets = None
+
+    def __call__(self, step: int, ema: EMA, network: nn.Module) -> None:
+        import copy
+
+        from training import validation
+
+        if self._sets is None:
+            names = self.names if self.names is not None else validation.SET_NAMES
+            self._sets = validation.build_sets(self.variant, size=self.size, count=self.count, names=names)
+        averaged = copy.deepcopy(network).to("cpu")
+        ema.copy_to(averaged)
+        results = validation.validate(averaged, self._sets)
+        _append_log(self.path, {"step": step, "samples": ema.samples_seen, "size": self.size, "results": results})
 
 
 def _training_alphas_cumprod(network: nn.Module) -> torch.Tensor:

@@ -21,7 +21,7 @@ import typing
 from training.configs import CONFIGS, TrainingConfig, resolve_config
 
 #: fields set through dedicated options, not generated ones
-_SPECIAL = {"name", "description", "data", "adam_betas", "unet_overrides"}
+_SPECIAL = {"name", "description", "data", "adam_betas", "unet_overrides", "loss", "validation"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,6 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dry-run", action="store_true", help="print the resolved config as JSON and exit")
     parser.add_argument("--data", action="append", default=[], metavar="KEY=VALUE",
                         help="override one data-pipeline setting (VALUE is parsed as JSON when it can be)")
+    parser.add_argument("--loss", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one objective setting (training.losses.LossSettings: map_weights, "
+                        "render_weight, render_lights, render_alpha_power; VALUE parsed as JSON when it can be)")
+    parser.add_argument("--validation", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one validation setting (size, count, sets; with --validate-every N)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     parser.add_argument("--export", metavar="DEST", default=None,
                         help="do not train: write the run's EMA weights as a matview checkpoint folder DEST "
@@ -74,6 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     try:
         config = resolve_config(args.config, overrides=overrides, data_overrides=_parse_pairs(args.data))
+        if args.loss or args.validation:
+            config = dataclasses.replace(config, loss={**config.loss, **_parse_pairs(args.loss)},
+                                         validation={**config.validation, **_parse_pairs(args.validation)})
     except ValueError as error:
         parser.error(str(error))
     if args.dry_run:
@@ -126,7 +134,7 @@ def _parse_pairs(pairs: list[str]) -> dict:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise SystemExit(f"--data expects KEY=VALUE, got {pair!r}")
+            raise SystemExit(f"--data, --loss and --validation expect KEY=VALUE, got {pair!r}")
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError:

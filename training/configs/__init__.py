@@ -80,6 +80,12 @@ class TrainingConfig:
     device: str = _help("auto | cpu | cuda (under torchrun each process takes its local GPU)", "auto")
     precision: str = _help("fp32 | bf16 (autocast of the forward pass, for GPUs)", "fp32")
     num_threads: int | None = _help("torch CPU threads per process (none: torch default)", None)
+    loss: dict = _help("the objective: training.losses.LossSettings fields (map_weights, render_weight, "
+                       "render_lights, render_alpha_power); empty: the paper's plain v-loss", None, compare=False)
+    validate_every: int = _help("steps between validations of the EMA weights (training.validation, written to "
+                                "validation.jsonl; 0: off)", 0)
+    validation: dict = _help("validation settings: size (default the training resolution), count, sets "
+                             "(training.validation.build_sets)", None, compare=False)
 
     def __post_init__(self):
         variants.get(self.variant)  # ValueError naming the choices; kept as the name (JSON, the command line)
@@ -88,6 +94,10 @@ class TrainingConfig:
         if not callable(self.data):
             object.__setattr__(self, "data", dict(self.data or {}))
         object.__setattr__(self, "unet_overrides", dict(self.unet_overrides or {}))
+        object.__setattr__(self, "loss", dict(self.loss or {}))
+        object.__setattr__(self, "validation", dict(self.validation or {}))
+        if self.validate_every < 0:
+            raise ValueError(f"validate_every must be >= 0, got {self.validate_every}")
         object.__setattr__(self, "adam_betas", tuple(self.adam_betas))
 
     def to_dict(self) -> dict:
