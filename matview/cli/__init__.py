@@ -13,6 +13,7 @@ SUBCOMMANDS = [
     "export",
     "lpips",
     "eval",
+    "compare_evals",
     "import_weights",
     "explore",
     "session",
