@@ -144,6 +144,18 @@ def _v2_data(variant: Variant) -> dict:
     return data
 
 
+def _continue_data(variant: Variant) -> dict:
+    """128² crops (the capture's size) of procedural materials (3), the pypbr sets (1 each) and the
+    37 CC0 sets (2), folders cached at 256²: the embedded model's own sources plus real texture
+    sets; no synthetic photo albedos. materialgan-* stays out (the eval set)."""
+    data = {"resolution": 128, "folder_size": 256, "sources": ["procedural"],
+            "material_dirs": [str(Path(DEFAULT_MATERIALS) / name) for name in HELD_IN_MATERIALS] + [DEFAULT_CC0_MATERIALS],
+            "weights": [3, 1, 1, 2], "num_workers": 1}
+    if variant.needs_envmap:
+        data.update(envmap_dir=DEFAULT_ENVMAPS, conditions={"env_samples": 8})
+    return data
+
+
 def _paper_data(variant: Variant) -> dict:
     """The user's INRIA set and CC0 crops at 256² (folders relative to the current folder)."""
     data = {"resolution": 256, "sources": [], "material_dirs": ["data/inria", "data/cc0"], "num_workers": 8}
@@ -192,6 +204,15 @@ def _configs() -> list[TrainingConfig]:
             max_steps=200_000, description=f"the embedded small-{variant} continued at 128² (the capture "
             f"size) on the v2 data: procedural + pypbr + CC0 + photo albedos; embedded as small-{variant}",
             **dict(_SMALL, lr=1e-4, warmup_steps=50)))
+    for variant in variants.CONDITIONAL:
+        out.append(TrainingConfig(
+            name=f"{variant}-small-continue", variant=variant.name, init_from=f"small-{variant}",
+            data=_continue_data(variant), max_steps=1_000_000, validate_every=250,
+            description=f"the embedded small-{variant} continued at 128², the size captures sample at (a "
+            "network trained at 64² over-predicts roughness at 128²: training/README.md), on procedural + "
+            "pypbr + CC0 data; its EMA keeps the embedded weights as its start (no ramp-up), validated every "
+            f"250 steps; embedded as small-{variant}",
+            **dict(_SMALL, lr=1e-4, warmup_steps=50, ema_rampup=None)))
     for variant in variants.CONDITIONAL:
         out.append(TrainingConfig(
             name=f"{variant}-v2", variant=variant.name, data=_v2_data(variant), max_steps=200_000,
