@@ -28,5 +28,5 @@ def test_the_gpu_script_runs_every_step_on_the_cpu(tmp_path):
     provenance = json.loads((out / "model" / "config.json").read_text())["provenance"]
     assert provenance["steps"] == 2 and provenance["resolution"] == 128
     curve = [json.loads(line) for line in (out / "run" / "validation.jsonl").read_text().splitlines()]
-    assert [entry["step"] for entry in curve] == [1, 2]
+    assert [entry["step"] for entry in curve] == [0, 1, 2]
     assert "candidate − baseline" in (out / "compare.md").read_text()

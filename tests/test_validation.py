@@ -88,8 +88,15 @@ def test_a_resumed_run_continues_the_validation_curve_exactly(tmp_path):
     run(tmp_path / "resumed", 4)
     lines = [[json.loads(line) for line in (tmp_path / name / loop.VALIDATION_FILE).read_text().splitlines()]
              for name in ("straight", "resumed")]
-    assert [entry["step"] for entry in lines[1]] == [2, 4]
+    assert [entry["step"] for entry in lines[1]] == [0, 2, 4]
     assert lines[0] == lines[1]
-    assert lines[0][0]["results"] != lines[0][1]["results"]  # training moved the EMA
+    assert lines[0][0]["results"] != lines[0][2]["results"]  # training moved the EMA
     entries = loop.read_log(tmp_path / "straight")
     assert {"v_loss", "render_loss"} <= set(entries[0])
+    # the curve tools read it: a table row per validation, the first without a paired difference
+    from training import curves
+
+    table = curves.validation_table([tmp_path / "straight"], set_name="procedural")
+    assert table.count("| straight |") == 3 and "± 0.0000 |" in table.splitlines()[2]
+    png = curves.plot_validation([tmp_path / "straight"], tmp_path / "curve.png", sets=("procedural",))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -168,6 +168,8 @@ def _train(processes: distributed.Processes, config: TrainingConfig, variant: Va
         if config.validate_every and processes.is_main else None
     if validator is not None and resume_from is not None:
         _truncate_log(run_dir / VALIDATION_FILE, step)
+    elif validator is not None:
+        validator(0, ema, network)  # the curve's origin: the weights the run starts from
     bar = _progress_bar(processes.is_main and progress, step, max_steps)
     log_loss = torch.zeros((), device=device)
     log_parts: dict[str, torch.Tensor] = {}

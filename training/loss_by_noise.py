@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from matview.core import variants
+from training.validation import load_model  # noqa: F401  (the CLI's model loader)
 
 TIMESTEPS = (50, 100, 250, 500, 750, 950)
 HELD_OUT_SEED = 12345
@@ -41,22 +42,6 @@ def fixed_batches(config_name: str, *, batches: int = 4, batch_size: int = 8, si
         data["resolution"] = size
     stream = iter(_make_batches(data, variant=variants.get(config.variant)))
     return [next(stream) for _ in range(batches)]
-
-
-def load_model(source: str):
-    """An embedded model name, a model folder, or a training run folder (its EMA)."""
-    from matview.diffusion import models
-    from training import checkpoint
-    from training.loop import _ema_model
-
-    path = Path(source)
-    if path.is_dir() and checkpoint.latest_checkpoint(path) is not None:
-        model, _, state, checkpoint_path = _ema_model(path)
-        model.description = f"{source} (EMA, {checkpoint_path.name})"
-        return model
-    model = models.load(source)
-    model.description = source
-    return model
 
 
 @torch.no_grad()

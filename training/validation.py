@@ -234,18 +234,37 @@ def format_table(label: str, summary: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from training.loss_by_noise import load_model
+def load_model(source: str, *, weights: str = "ema"):
+    """An embedded model name, a model folder, or a training run folder: its newest checkpoint's
+    EMA (`weights="ema"`) or raw network weights (`"raw"`). Sets `model.description`."""
+    from matview.diffusion import models
+    from training import checkpoint
+    from training.loop import _ema_model
 
+    path = Path(source)
+    if path.is_dir() and checkpoint.latest_checkpoint(path) is not None:
+        model, _, state, checkpoint_path = _ema_model(path)
+        if weights == "raw":
+            model.load_state_dict(state["network"])
+        model.description = f"{source} ({'EMA' if weights == 'ema' else 'raw weights'}, {checkpoint_path.name})"
+        return model
+    model = models.load(source)
+    model.description = source
+    return model
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.validation", description=__doc__.split("\n\n")[0])
     parser.add_argument("models", nargs="+", help="embedded model names, model folders or training run folders (EMA)")
     parser.add_argument("--size", type=int, default=128, help="validation size (default 128, the capture's)")
     parser.add_argument("--count", type=int, default=16, help="materials per training-family set (default 16)")
     parser.add_argument("--sets", default=",".join(SET_NAMES), help=f"comma-separated subset of {','.join(SET_NAMES)}")
+    parser.add_argument("--weights", choices=("ema", "raw"), default="ema",
+                        help="for run folders: the EMA (default) or the raw network weights of the newest checkpoint")
     parser.add_argument("--json", type=Path, default=None, help="write the per-material results here")
     args = parser.parse_args(argv)
     try:
-        loaded = [load_model(source) for source in args.models]
+        loaded = [load_model(source, weights=args.weights) for source in args.models]
         sets = build_sets(loaded[0].variant, size=args.size, count=args.count,
                           names=[s.strip() for s in args.sets.split(",") if s.strip()])
         results = {model.description: validate(model, sets) for model in loaded}
