@@ -22,11 +22,12 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from matview.capture.pipeline import capture as capture_photos
-from matview.core.io import MaterialError, write_text_atomic
+from matview.core.io import MaterialError, check_plain_name, plain_file_name, write_text_atomic
 
 PHOTO_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr")
 RECORDS = ".records"
 SUMMARY = "summary.tsv"
+RESERVED_NAMES = (RECORDS, SUMMARY)
 SUMMARY_COLUMNS = ("name", "photo", "seeds", "chosen_seed", "render_error", "seconds")
 
 
@@ -81,8 +82,9 @@ def capture_names(photos: Sequence[Path]) -> dict[Path, str]:
     """Each photo's output folder name: its file name without the extension (with it, as in
     a-jpg, beside a photo of the same name in the same folder), or, where photos of different
     folders share that (e.g. material folders each holding photos/00.png), led by as many of its
-    parent folders as tell them apart, joined by "-" (materialgan-book2-photos-00). Depends only on
-    the list, so rerunning the same command finds the same folders."""
+    parent folders as tell them apart, joined by "-" (materialgan-book2-photos-00), made safe by
+    `capture_name` (never ".", "..", hidden or the batch's own files). Depends only on the list, so
+    rerunning the same command finds the same folders."""
     resolved = [Path(os.path.abspath(photo)) for photo in photos]
     duplicates = sorted({str(p) for p in resolved if resolved.count(p) > 1})
     if duplicates:
@@ -92,7 +94,8 @@ def capture_names(photos: Sequence[Path]) -> dict[Path, str]:
             else f"{photo.stem}-{photo.suffix.lstrip('.').lower()}" for photo in resolved}
     depth = {photo: 1 for photo in resolved}
     while True:
-        names = {photo: "-".join([*photo.parent.parts[len(photo.parent.parts) - depth[photo] + 1:], base[photo]])
+        names = {photo: capture_name("-".join([*photo.parent.parts[len(photo.parent.parts) - depth[photo] + 1:],
+                                               base[photo]]))
                  for photo in resolved}
         clashes = {name for name in names.values() if list(names.values()).count(name) > 1}
         if not clashes:
@@ -102,6 +105,14 @@ def capture_names(photos: Sequence[Path]) -> dict[Path, str]:
                 if depth[photo] > len(photo.parent.parts):
                     raise MaterialError(f"{photo}: no folder name tells it apart from another photo named {names[photo]}")
                 depth[photo] += 1
+
+
+def capture_name(name: str) -> str:
+    """A capture folder name that stays a child of OUT and is none of the batch's own files:
+    `plain_file_name` (a photo named `...png` or `..png` would make `..` or `.`, one named
+    `.records.png` or `summary.tsv.png` the batch's bookkeeping), so "..", ".records" and
+    "summary.tsv" become "__", "_records" and "_summary.tsv"; other names are kept as they are."""
+    return plain_file_name(name, reserved=RESERVED_NAMES)
 
 
 def is_complete(out: Path, name: str) -> bool:
@@ -134,7 +145,7 @@ def capture_batch(
     bar = tqdm(todo, desc=f"rank {shard.rank}/{shard.world_size}", unit="photo", position=shard.local_rank,
                disable=not progress)
     for photo in bar:
-        name = names[photo]
+        name = check_plain_name(names[photo], "capture name", reserved=RESERVED_NAMES)  # never outside OUT
         started = time.perf_counter()
         result = capture(photo, out=out / name, progress=False, **capture_kwargs)
         best = result.ranking()[0]
@@ -157,11 +168,22 @@ def read_records(out: str | os.PathLike) -> list[dict]:
     for path in sorted((out / RECORDS).glob("*.json")):
         try:
             record = json.loads(path.read_text())
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             continue  # a record being replaced by another rank: its next summary has it
-        if is_complete(out, record.get("name", "")):
+        if _is_record(record, path) and is_complete(out, record["name"]):
             records.append(record)
     return records
+
+
+def _is_record(record, path: Path) -> bool:
+    """Whether `record` (parsed from `path`) is a batch record: a dict with the summary's fields,
+    named like its file with a capture name (anything else in .records is not ours)."""
+    return (isinstance(record, dict) and all(key in record for key in SUMMARY_COLUMNS)
+            and isinstance(record["name"], str) and record["name"] == path.stem
+            and capture_name(record["name"]) == record["name"]
+            and isinstance(record["seeds"], list) and all(isinstance(seed, int) for seed in record["seeds"])
+            and (record["render_error"] is None or isinstance(record["render_error"], (int, float)))
+            and isinstance(record["seconds"], (int, float)))
 
 
 def write_summary(out: str | os.PathLike) -> Path:

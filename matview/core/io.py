@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import hashlib
 import io
 import os
+import re
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -412,6 +414,39 @@ def check_writable(path: str | os.PathLike, *, folder: bool = False) -> Path:
     if not os.access(existing, os.W_OK | os.X_OK):
         raise MaterialError(f"{path}: cannot write in {existing} (read-only or no permission); choose another output path (-o)")
     return path
+
+
+MAX_NAME_BYTES = 200  # leaves room for a temporary's `.NAME.tmp-PID-XXXXXXXX.ext` within 255 bytes
+_NAME_HASH_CHARACTERS = 12
+
+
+def plain_file_name(name: str, *, reserved: Collection[str] = ()) -> str:
+    """`name` made one plain file name that stays in the folder it is joined to: separators and
+    NUL become "_", leading dots "_" (so never "", ".", "..", a hidden file or one of matview's
+    `.NAME.tmp-*` temporaries), a name in `reserved` (compared case-insensitively) gets a leading
+    "_", and a name longer than MAX_NAME_BYTES (UTF-8) is cut and ended with a hash of the whole.
+    A name that is already plain comes back unchanged; the same name always gives the same result."""
+    text = re.sub(r"[/\\\0]", "_", name)
+    dots = len(text) - len(text.lstrip("."))
+    text = "_" * dots + text[dots:] or "_"
+    if text.casefold() in {word.casefold() for word in reserved}:
+        text = "_" + text
+    encoded = text.encode("utf-8", "surrogateescape")
+    if len(encoded) > MAX_NAME_BYTES:
+        digest = hashlib.sha256(encoded).hexdigest()[:_NAME_HASH_CHARACTERS]
+        head = encoded[:MAX_NAME_BYTES - _NAME_HASH_CHARACTERS - 1].decode("utf-8", "ignore")
+        text = f"{head}-{digest}"
+    return text
+
+
+def check_plain_name(name: str, what: str, *, reserved: Collection[str] = ()) -> str:
+    """Refuse a `name` that is not a plain file name (`plain_file_name` would change it): a
+    MaterialError naming `what`, the value and what is expected. Returns `name`."""
+    if plain_file_name(name, reserved=reserved) != name:
+        raise MaterialError(
+            f"{what} {name!r}: expected a plain file name (no '/' or '\\', not empty, '.' or '..', not starting "
+            f"with '.', at most {MAX_NAME_BYTES} bytes" + (f", not {', '.join(sorted(reserved))}" if reserved else "") + ")")
+    return name
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
