@@ -91,3 +91,129 @@ def test_records_that_are_not_matview_records_are_skipped(tmp_path):
     (out / RECORDS / "ranking.json").write_text("[1, 2]")
     (out / RECORDS / "x.json").write_text('{"name": "../x"}')
     assert read_records(out) == []
+
+
+# --- defect 2: replacing a capture folder must not empty a disk mounted inside it -----------------
+
+def fake_capture(seeds, value):
+    """A CaptureResult of constant maps (no sampling)."""
+    from matview.capture import CaptureResult
+
+    maps = torch.full((len(seeds), 10, 16, 16), value)
+    maps[:, 7:9], maps[:, 9] = 0, 1
+    return CaptureResult(replicates=maps, seeds=list(seeds), render_errors=torch.arange(len(seeds), dtype=torch.float32),
+                         ranks=torch.arange(1, len(seeds) + 1), inputs=[], variant="colocated")
+
+
+@pytest.fixture
+def mounted(tmp_path):
+    """mount(folder): a small tmpfs mounted at `folder` (unmounted afterwards)."""
+    mounts = []
+
+    def mount(folder: Path) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        if os.geteuid() != 0:
+            pytest.skip("the mount tests mount a tmpfs, which needs root (the st_dev test covers the logic)")
+        result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(folder)], capture_output=True,
+                                text=True)
+        if result.returncode:
+            pytest.skip(f"cannot mount a tmpfs here: {result.stderr.strip()}")
+        mounts.append(folder)
+        return folder
+
+    yield mount
+    if mounts:  # wherever a defect moved them: every mount under this test's folder is ours
+        from matview.core.io import mount_points_under
+
+        for point in reversed(mount_points_under(tmp_path)):
+            subprocess.run(["umount", "-l", str(point)], check=True)
+
+
+def hidden(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def test_a_capture_over_a_folder_with_a_disk_mounted_inside_is_refused(tmp_path, mounted):
+    from matview.capture import write_capture
+
+    out = tmp_path / "OUT"
+    write_capture(fake_capture([0], 0.25), out)
+    usb = mounted(out / "usb")
+    (usb / "holiday.jpg").write_bytes(b"only copy")
+    before = tree(out)
+    with pytest.raises(MaterialError, match=rf"{out}: holds the mount point {usb}"):
+        write_capture(fake_capture([0], 0.75), out)
+    assert (usb / "holiday.jpg").read_bytes() == b"only copy" and os.path.ismount(usb)
+    assert tree(out) == before and hidden(tmp_path) == []
+
+
+def test_a_mount_inside_a_stale_temporary_is_never_deleted(tmp_path, mounted):
+    """What the earlier defect left: a mount stranded in a dead process's `.OUT.old-*`."""
+    from matview.capture import write_capture
+    from matview.core.io import remove_stale_temporaries
+
+    out = tmp_path / "OUT"
+    write_capture(fake_capture([0], 0.25), out)
+    stale = tmp_path / ".OUT.old-999999999-x"
+    usb = mounted(stale / "usb")
+    (usb / "holiday.jpg").write_bytes(b"only copy")
+    assert stale not in remove_stale_temporaries(out)
+    assert (usb / "holiday.jpg").read_bytes() == b"only copy"
+
+
+def test_another_device_under_out_is_found_by_its_device_id(tmp_path, monkeypatch):
+    """The same refusal without mounting: a folder whose st_dev differs from OUT's."""
+    from matview.capture import write_capture
+    from matview.core import io
+
+    out = tmp_path / "OUT"
+    write_capture(fake_capture([0], 0.25), out)
+    (out / "usb").mkdir()
+    (out / "usb" / "holiday.jpg").write_bytes(b"only copy")
+    real = io._device
+
+    monkeypatch.setattr(io, "_device", lambda path: real(path) + (1 if Path(path).name == "usb" else 0))
+    with pytest.raises(MaterialError, match=rf"{out}: holds the mount point {out / 'usb'}"):
+        write_capture(fake_capture([0], 0.75), out)
+    assert (out / "usb" / "holiday.jpg").read_bytes() == b"only copy"
+    assert io.remove_tree(out) == [out / "usb"] and (out / "usb" / "holiday.jpg").is_file()
+
+
+def test_mount_points_are_read_from_mountinfo(tmp_path, monkeypatch):
+    """A bind mount keeps the device id; /proc/self/mountinfo still lists it (escaped names too)."""
+    from matview.core import io
+
+    (tmp_path / "OUT" / "my disk").mkdir(parents=True)
+    info = tmp_path / "mountinfo"
+    info.write_text(f"22 28 0:21 / /proc rw - proc proc rw\n"
+                    f"90 28 8:1 /data {str(tmp_path / 'OUT' / 'my disk').replace(' ', chr(92) + '040')} rw - ext4 /dev/sda1 rw\n")
+    monkeypatch.setattr(io, "MOUNTINFO", info)
+    assert io.mount_points_under(tmp_path / "OUT") == [tmp_path / "OUT" / "my disk"]
+    assert io.mount_points_under(tmp_path / "OUT" / "my") == []
+
+
+def test_a_capture_over_the_working_folder_or_an_ancestor_is_refused(tmp_path, monkeypatch):
+    from matview.capture import write_capture
+
+    out = tmp_path / "OUT"
+    write_capture(fake_capture([0], 0.25), out)
+    (out / "sub").mkdir()
+    for working in (out, out / "sub"):
+        monkeypatch.chdir(working)
+        with pytest.raises(MaterialError, match=rf"{out}: is the working folder or holds it"):
+            write_capture(fake_capture([0], 0.75), out)
+        with pytest.raises(MaterialError, match="is the working folder or holds it"):
+            write_capture(fake_capture([0], 0.75), ".")
+        assert Path.cwd() == working.resolve() and os.path.samefile(os.getcwd(), working)
+    monkeypatch.chdir(tmp_path)
+    write_capture(fake_capture([0], 0.75), out)                     # from elsewhere: replaced
+
+
+def test_an_empty_output_path_is_refused_before_any_work(tmp_path, capsys):
+    photo(tmp_path / "p.png")
+    for command in (["capture", str(tmp_path / "p.png")], ["capture-batch", str(tmp_path)],
+                    ["render", str(tmp_path)], ["export", str(tmp_path), "--preset", "gltf"],
+                    ["import-weights", str(tmp_path)], ["session", "fit-ranker", str(tmp_path / "db")], ["bench"]):
+        with pytest.raises(SystemExit) as exit:
+            main([*command, "-o", ""])
+        assert exit.value.code == 2 and "empty path" in capsys.readouterr().err

@@ -42,7 +42,7 @@ from matview.capture.tileable import seam_ratios, tileable_condition
 from matview.core import variants
 from matview.core.defaults import DEFAULT_FIT_EXPOSURE, DEFAULT_PHOTO_GUIDANCE_WARM_START
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
-from matview.core.io import MaterialError, atomic_path, check_writable, load_photo, remove_stale_temporaries, write_text_atomic
+from matview.core.io import MaterialError, atomic_path, check_replaceable_folder, check_writable, load_photo, remove_stale_temporaries, write_text_atomic
 from matview.core.maps import center_crop_square, from_model_space, resize
 from matview.core.materials import check_replaceable, foreign_files, save_material
 from matview.core.variants import Variant
@@ -370,10 +370,10 @@ _CAPTURE_TEMPORARY = re.compile(r"^\.(seed-\d+|ranking)\.(.*\.)?(tmp|old)")
 def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
     """The folder a capture of `seeds` will replace, checked before any work. MaterialError
     naming the problem if OUT is a file or lies under one, its parent cannot be written (a
-    read-only disk, no permission), it holds a ranking.json that is not matview's, or one of
+    read-only disk, no permission), it is the working folder or holds it or a mount point, it holds a ranking.json that is not matview's, or one of
     this capture's seed folders holds other files. Clears what killed captures left behind.
     Returns OUT with symlinks resolved."""
-    out = check_writable(os.path.realpath(out), folder=True)
+    out = check_replaceable_folder(check_writable(os.path.realpath(out), folder=True))
     if out.is_dir():
         remove_stale_temporaries(out)
         _earlier_seed_folders(out)

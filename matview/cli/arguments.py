@@ -70,10 +70,22 @@ def device(text: str) -> str:
     return text
 
 
+def _not_empty(text: str) -> None:
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"expected a path, got an empty path ({text!r}); an empty -o is not taken as '.'")
+
+
+def output_path(text: str) -> Path:
+    """An argparse type: a path to write, not empty (Path("") would be the working folder)."""
+    _not_empty(text)
+    return Path(text)
+
+
 def output_file(text: str) -> Path:
     """An argparse type: a file path `matview.core.io.atomic_path` can write (checked, not created)."""
     from matview.core.io import MaterialError, check_writable
 
+    _not_empty(text)
     try:
         return check_writable(text)
     except MaterialError as error:
@@ -84,6 +96,7 @@ def output_folder(text: str) -> Path:
     """An argparse type: a folder path that can be created or replaced (checked, not created)."""
     from matview.core.io import MaterialError, check_writable
 
+    _not_empty(text)
     try:
         return check_writable(text, folder=True)
     except MaterialError as error:

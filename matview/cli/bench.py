@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from matview.cli.arguments import output_path
+
 DESCRIPTION = """\
 Measure the project's performance figures and print them as JSON, with the machine they were
 measured on (CPU model, cores, torch version, device):
@@ -37,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--only", default=None, metavar="NAME,...",
                         help="comma-separated subset of network,render,capture,data,train,app (default: all)")
     parser.add_argument("--quick", action="store_true", help="small sizes, seconds in total (for tests)")
-    parser.add_argument("-o", "--output", type=Path, default=None, metavar="BENCH.json",
+    parser.add_argument("-o", "--output", type=output_path, default=None, metavar="BENCH.json",
                         help="also write the JSON to this file")
     parser.set_defaults(run=run)
 

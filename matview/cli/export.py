@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from matview.cli.arguments import number
+from matview.cli.arguments import number, output_path
 
 DESCRIPTION = """\
 Write a material (a capture's seed folder, a MatFusion-layout folder, a metal-rough set, or an
@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("material", type=Path, help="material folder or image")
     parser.add_argument("--preset", required=True, choices=list(PRESETS), help="naming and packing of the target")
-    parser.add_argument("-o", "--output", type=Path, default=None, metavar="DIR",
+    parser.add_argument("-o", "--output", type=output_path, default=None, metavar="DIR",
                         help="folder to write (default: NAME-PRESET beside the current folder)")
     parser.add_argument("--name", default=None, help="material name in the file names (default: the material's folder name)")
     parser.add_argument("--format", default="png", choices=list(FORMATS), help="png (8-bit, default), png16 or exr (half float)")

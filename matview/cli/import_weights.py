@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from matview.cli.arguments import output_path
 from matview.core import variants
 
 DESCRIPTION = """\
@@ -32,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("src", type=Path, metavar="SRC",
                         help="official checkpoint folder (config.json + diffusion_pytorch_model.safetensors)")
-    parser.add_argument("-o", "--output", type=Path, required=True, metavar="DEST",
+    parser.add_argument("-o", "--output", type=output_path, required=True, metavar="DEST",
                         help="matview checkpoint folder to write (replaced if it is a matview checkpoint)")
     compat = parser.add_mutually_exclusive_group()
     compat.add_argument("--compat", dest="compat", action="store_true", default=None,

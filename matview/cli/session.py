@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from matview.app.session import DEFAULT_FILENAME, AgreementStats, SessionDB
+from matview.cli.arguments import output_path
 
 STATS_DESCRIPTION = f"""\
 Print how often the replicate you picked by hand was the one the render-error ranking put
@@ -43,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "before replicate features were kept (session schema 4) are skipped.",
     )
     fit.add_argument("dbs", nargs="+", type=Path, metavar="DB", help="session database file(s)")
-    fit.add_argument("-o", "--out", type=Path, required=True, metavar="RANKER.json", help="where to write the ranker")
+    fit.add_argument("-o", "--out", type=output_path, required=True, metavar="RANKER.json", help="where to write the ranker")
     fit.add_argument("--l2", type=float, default=0.01, help="ridge penalty on the (standardised) weights (default 0.01)")
     fit.set_defaults(run=run_fit_ranker)
 

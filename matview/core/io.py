@@ -287,13 +287,15 @@ def atomic_path(path: str | os.PathLike, *, folder: bool = False) -> Iterator[Pa
     A file is flushed to disk and renamed over `path` (with a new file's permissions, 0666
     less the umask). With `folder=True` the temporary is an empty folder, swapped with an
     existing `path` in one atomic exchange (`replace_folder`; the earlier folder's mode is
-    kept) and the earlier folder is then deleted. Temporaries are named `.NAME.tmp-PID-*`
+    kept) and the earlier folder is then deleted; a folder that is the working folder, holds it
+    or holds a mount point is refused first (`check_replaceable_folder`). Temporaries are named `.NAME.tmp-PID-*`
     (earlier folders on their way out `.NAME.old-PID-*`); `remove_stale_temporaries` clears
     those of dead processes and is called before a folder is written.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if folder:
+        check_replaceable_folder(path)
         remove_stale_temporaries(path)
         temp = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temporary_prefix(path)))
     else:
@@ -311,7 +313,7 @@ def atomic_path(path: str | os.PathLike, *, folder: bool = False) -> Iterator[Pa
             os.replace(temp, path)
     except BaseException:
         if temp.is_dir() and not temp.is_symlink():
-            shutil.rmtree(temp, ignore_errors=True)
+            remove_tree(temp)
         else:
             temp.unlink(missing_ok=True)
         raise
@@ -335,6 +337,89 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(code, os.strerror(code), str(b))
 
 
+MOUNTINFO = Path("/proc/self/mountinfo")
+
+
+def _device(path: str | os.PathLike) -> int:
+    """The device id of `path` itself (a symlink is not followed)."""
+    return os.lstat(path).st_dev
+
+
+def _listed_mount_points() -> list[Path]:
+    """Every mount point of this process's mount namespace (field 5 of /proc/self/mountinfo,
+    octal escapes such as \\040 decoded); none where the file is missing (not Linux)."""
+    try:
+        lines = MOUNTINFO.read_text(encoding="utf-8", errors="surrogateescape").splitlines()
+    except OSError:
+        return []
+    points = []
+    for line in lines:
+        fields = line.split(" ")
+        if len(fields) > 4:
+            points.append(Path(re.sub(r"\\([0-7]{3})", lambda match: chr(int(match.group(1), 8)), fields[4])))
+    return points
+
+
+def mount_points_under(folder: str | os.PathLike) -> list[Path]:
+    """The mount points at or under `folder` (as paths under `folder`, sorted): folders on another
+    device than `folder` (st_dev) and those /proc/self/mountinfo lists (a bind mount keeps the
+    device id). Symlinks are not followed; [] if `folder` is not a folder."""
+    folder = Path(folder)
+    if not folder.is_dir() or folder.is_symlink():
+        return []
+    found = set()
+    top = _device(folder)
+    for root, folders, _ in os.walk(folder):
+        for name in list(folders):
+            child = Path(root) / name
+            try:
+                elsewhere = _device(child) != top
+            except OSError:
+                continue
+            if elsewhere:
+                found.add(child)
+                folders.remove(name)
+    real = Path(os.path.realpath(folder))
+    for point in _listed_mount_points():
+        if point == real or real in point.parents:
+            found.add(folder / point.relative_to(real))
+    return sorted(found)
+
+
+def remove_tree(path: str | os.PathLike) -> list[Path]:
+    """Delete the folder `path` with everything in it (symlinks removed, not followed), unless it
+    is or holds a mount point: then nothing is deleted, so a disk mounted there is never emptied,
+    and those mount points are returned ([] once deleted)."""
+    mounts = mount_points_under(path)
+    if not mounts:
+        shutil.rmtree(path, ignore_errors=True)
+    return mounts
+
+
+def check_replaceable_folder(path: str | os.PathLike) -> Path:
+    """Refuse (MaterialError naming `path`) to replace the folder `path` as a whole where that
+    would strand or delete what is not matview's: `path` is the working folder or holds it (the
+    shell would be left in a deleted folder), or it is or holds a mount point (the disk mounted
+    there would be emptied). Returns `path`."""
+    path = Path(path)
+    real = Path(os.path.realpath(path))
+    try:
+        working = Path(os.path.realpath(os.getcwd()))
+    except FileNotFoundError:  # the working folder was deleted: it is nowhere under `path`
+        working = None
+    if working is not None and (real == working or real in working.parents):
+        raise MaterialError(f"{path}: is the working folder or holds it ({working}); matview replaces this folder as a "
+                            "whole, which would leave the shell in a deleted folder: run it from another folder or "
+                            "choose another output folder (-o)")
+    mounts = mount_points_under(path)
+    if mounts:
+        what = "is a mount point" if mounts[0] == path else f"holds the mount point {mounts[0]}"
+        more = f" (and {len(mounts) - 1} more)" if len(mounts) > 1 else ""
+        raise MaterialError(f"{path}: {what}{more}; matview replaces this folder as a whole and never deletes across "
+                            "file systems: unmount it, move it out, or choose another output folder (-o)")
+    return path
+
+
 def replace_folder(new: Path, path: Path) -> None:
     """Put the folder `new` at `path` (a sibling), replacing the folder there, and delete the
     earlier one. Where the file system cannot exchange two names in one step, `path` is
@@ -344,7 +429,7 @@ def replace_folder(new: Path, path: Path) -> None:
         os.rename(new, path)
         return
     if _exchange(new, path):
-        shutil.rmtree(new, ignore_errors=True)
+        remove_tree(new)
         return
     retired = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temporary_prefix(path, "old")))
     os.rmdir(retired)
@@ -354,7 +439,7 @@ def replace_folder(new: Path, path: Path) -> None:
     except BaseException:
         os.rename(retired, path)
         raise
-    shutil.rmtree(retired, ignore_errors=True)
+    remove_tree(retired)
 
 
 def _process_alive(pid: int) -> bool:
@@ -387,12 +472,14 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
         earlier = max(stale["old"], key=lambda entry: entry.stat().st_mtime)
         os.rename(earlier, path)
         stale["old"].remove(earlier)
-    removed = stale["tmp"] + stale["old"]
-    for entry in removed:
+    removed = []
+    for entry in stale["tmp"] + stale["old"]:
         if entry.is_dir() and not entry.is_symlink():
-            shutil.rmtree(entry, ignore_errors=True)
+            if remove_tree(entry):
+                continue  # a disk is mounted in it: left for its user, never emptied
         else:
             entry.unlink(missing_ok=True)
+        removed.append(entry)
     return removed
 
 
