@@ -217,3 +217,73 @@ def test_an_empty_output_path_is_refused_before_any_work(tmp_path, capsys):
         with pytest.raises(SystemExit) as exit:
             main([*command, "-o", ""])
         assert exit.value.code == 2 and "empty path" in capsys.readouterr().err
+
+
+# --- defect 3: export --name must not escape -o --------------------------------------------------
+
+def small_material(folder: Path) -> Path:
+    from matview.core.materials import save_material
+
+    save_material(fake_capture([0], 0.4).replicates[0], folder)
+    return folder
+
+
+@pytest.mark.parametrize("name", ["../../escaped", "{tmp}/elsewhere/escaped", "a/b", "..", ".", "", ".hidden", "x" * 300])
+def test_export_refuses_a_name_that_is_not_a_plain_file_name(tmp_path, capsys, name):
+    name = name.format(tmp=tmp_path)                                # an absolute name, inside this test's folder
+    (tmp_path / "elsewhere").mkdir()
+    material = small_material(tmp_path / "in" / "seed-0000")
+    out = tmp_path / "deep" / "er" / "out"
+    before = tree(tmp_path)
+    with pytest.raises(SystemExit) as exit:
+        main(["export", str(material), "--preset", "gltf", "--name", name, "-o", str(out)])
+    assert exit.value.code == 2 and f"--name {name!r}: expected a plain file name" in capsys.readouterr().err
+    assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("name", ["../escaped", "{tmp}/escaped", "..", ".x"])
+def test_the_export_functions_refuse_such_names_too(tmp_path, name):
+    name = name.format(tmp=tmp_path)
+    from matview.core.export import export_material
+    from matview.core.export_presets import export_preset
+
+    svbrdf = fake_capture([0], 0.4).replicates[0]
+    for write in (lambda: export_preset(svbrdf, tmp_path / "out", name, "blender"),
+                  lambda: export_material(svbrdf, tmp_path / "out", name)):
+        with pytest.raises(ValueError, match=rf"name {name!r}: expected a plain file name"):
+            write()
+    assert tree(tmp_path) == []
+
+
+# --- defect 4: export over a user's files ----------------------------------------------------------
+
+def test_export_into_a_folder_of_other_files_is_refused_untouched(tmp_path, capsys):
+    material = small_material(tmp_path / "in" / "seed-0000")
+    out = tmp_path / "textures"
+    out.mkdir()
+    (out / "seed-0000_baseColor.png").write_bytes(b"the user's own")
+    (out / "notes.txt").write_text("mine")
+    assert main(["export", str(material), "--preset", "gltf", "-o", str(out)]) == 1
+    error = capsys.readouterr().err
+    assert f"{out}: holds files that are not an earlier matview export (notes.txt, seed-0000_baseColor.png)" in error
+    assert (out / "seed-0000_baseColor.png").read_bytes() == b"the user's own" and tree(out) == [
+        "notes.txt", "seed-0000_baseColor.png"]
+
+
+def test_an_export_over_an_earlier_one_replaces_it_whole(tmp_path):
+    from matview.core.export_presets import MANIFEST, export_preset
+    from matview.core.materials import load_material
+
+    svbrdf = fake_capture([0], 0.4).replicates[0]
+    out = tmp_path / "oak"
+    export_preset(svbrdf, out, "oak", "blender")
+    inode = out.stat().st_ino
+    paths = export_preset(svbrdf, out, "oak", "unreal")
+    listed = json.loads((out / MANIFEST).read_text())["files"]
+    assert sorted(p.name for p in out.iterdir()) == sorted([MANIFEST, *listed.values()])   # no blender files left
+    assert all(path.parent == out and path.is_file() for path in paths.values())
+    assert out.stat().st_ino != inode and hidden(tmp_path) == [] and load_material(out).tensor.shape == svbrdf.shape
+    (out / "oak.blend").write_text("my scene")                      # a file of the user's beside an export
+    with pytest.raises(MaterialError, match=r"not an earlier matview export \(oak.blend\)"):
+        export_preset(svbrdf, out, "oak", "gltf")
+    assert (out / "oak.blend").read_text() == "my scene"

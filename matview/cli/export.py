@@ -37,7 +37,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--preset", required=True, choices=list(PRESETS), help="naming and packing of the target")
     parser.add_argument("-o", "--output", type=output_path, default=None, metavar="DIR",
                         help="folder to write (default: NAME-PRESET beside the current folder)")
-    parser.add_argument("--name", default=None, help="material name in the file names (default: the material's folder name)")
+    parser.add_argument("--name", type=_export_name, default=None,
+                        help="material name in the file names: letters, digits, '_', '-', '.', no separators "
+                        "(default: the material's folder name)")
     parser.add_argument("--format", default="png", choices=list(FORMATS), help="png (8-bit, default), png16 or exr (half float)")
     parser.add_argument("--physical-size", type=number(1e-6, 1e6), default=None, metavar="METRES",
                         help="the material's width in metres, recorded in the manifest and the glTF quad")
@@ -45,12 +47,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=run)
 
 
+def _export_name(text: str) -> str:
+    """An argparse type: a name for the exported files that keeps them in -o (`check_export_name`)."""
+    from matview.core.export import check_export_name
+    from matview.core.io import MaterialError
+
+    try:
+        return check_export_name(text, "--name")
+    except MaterialError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def default_name(material: Path) -> str:
     """A file-name-safe material name from its path (letters, digits, '_', '-')."""
     import re
 
     stem = material.name if material.is_dir() else material.stem
-    return re.sub(r"[^A-Za-z0-9_-]+", "_", stem).strip("_") or "material"
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", stem).strip("_")[:100] or "material"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from matview import __version__
-from matview.core.io import write_image, write_text_atomic
+from matview.core.io import MaterialError, check_plain_name, write_image, write_text_atomic
 from matview.core.maps import SVBRDF, diffuse_specular_to_metal_rough, normalize_normals
 
 TEXTURES = ("baseColor", "metallicRoughness", "normal")
@@ -97,7 +97,7 @@ def export_material(svbrdf: torch.Tensor | SVBRDF, folder: str | os.PathLike, na
     """Both formats sharing one set of textures: `folder/NAME.gltf`, `folder/NAME.mtlx`.
     Returns {"gltf", "mtlx", "baseColor", "metallicRoughness", "normal"} paths."""
     maps = _check_svbrdf(svbrdf)
-    gltf = _check_target(Path(folder) / f"{name}.gltf", ".gltf")
+    gltf = _check_target(Path(folder) / f"{check_export_name(name)}.gltf", ".gltf")
     textures = write_textures(maps, gltf.parent, name)
     names = {kind: p.name for kind, p in textures.items()}
     write_text_atomic(gltf, json.dumps(gltf_document(name, names, maps.size), indent=2) + "\n")
@@ -219,6 +219,16 @@ def _check_svbrdf(svbrdf: torch.Tensor | SVBRDF) -> SVBRDF:
     if not torch.isfinite(maps.tensor).all():
         raise ValueError("export: the SVBRDF has NaN/Inf values")
     return maps
+
+
+def check_export_name(name: str, what: str = "export name") -> str:
+    """Refuse (MaterialError naming `what` and the value) a material name that is not a plain
+    file name of letters, digits, '_', '-' and '.' (`matview.core.io.check_plain_name`): no
+    separators, '..' or leading '.', so the files it names stay in the export's folder."""
+    check_plain_name(name, what)
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise MaterialError(f"{what} {name!r}: use letters, digits, '_', '-' and '.' (it names the exported files)")
+    return name
 
 
 def _check_target(path: str | os.PathLike, suffix: str) -> Path:

@@ -30,13 +30,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from matview.core.export import _check_svbrdf, _check_target, gltf_document, linear_to_srgb
-from matview.core.io import write_image, write_text_atomic
+from matview.core.export import _check_svbrdf, check_export_name, gltf_document, linear_to_srgb
+from matview.core.io import MaterialError, atomic_path, write_image, write_text_atomic
 from matview.core.maps import SVBRDF, diffuse_specular_to_metal_rough, flip_normal_convention, height_from_normals, normalize_normals
 from matview.core.materials import EXPORT_MANIFEST as MANIFEST  # the manifest load_material looks for
 
@@ -135,23 +136,31 @@ def export_preset(
         raise ValueError(f"physical size must be a positive number of metres, got {physical_size}")
     spec = PRESETS[preset]
     maps = _check_svbrdf(svbrdf)
+    check_export_name(name)
     folder = Path(folder)
-    _check_target(folder / f"{name}.json", ".json")  # the name's characters; creates the folder
-    _check_manifest_owner(folder, name)
+    check_export_folder(folder, name)
     suffix, bits = FORMATS[format]
     fill = dict(name=name, res=resolution_label(maps.size), RES=resolution_label(maps.size, upper=True),
                 FORMAT="EXR" if format == "exr" else "PNG")
     textures = _textures(maps, spec, linear_base=format == "exr", tileable=tileable)
     height_range = textures.pop("_height_range")
-    paths = {}
-    for role, stem in spec.stems.items():
-        paths[role] = folder / (stem.format(**fill) + suffix)
-        write_image(paths[role], textures[role].permute(1, 2, 0).detach().cpu().numpy(), bits=bits)
+    files = {role: stem.format(**fill) + suffix for role, stem in spec.stems.items()}
+    if preset == "gltf":
+        files["gltf"] = f"{name}.gltf"
+    files["manifest"] = MANIFEST
+    with atomic_path(folder, folder=True) as staging:  # the folder, earlier export and all, replaced in one step
+        _write_export(staging, files, textures, bits, _manifest(preset, name, files, spec, format, maps, height_range,
+                                                                  physical_size))
+    return {role: folder / file for role, file in files.items()}
+
+
+def _manifest(preset: str, name: str, files: dict[str, str], spec: Preset, format: str, maps: SVBRDF,
+              height_range: float, physical_size: float | None) -> dict:
     manifest = {
         "generator": "matview",
         "preset": preset,
         "name": name,
-        "files": {role: path.name for role, path in paths.items()},
+        "files": {role: file for role, file in files.items() if role in spec.stems},
         "normal_convention": spec.normal_convention,
         "base_color_encoding": "linear" if format == "exr" else "srgb",
         "size": list(maps.size),
@@ -162,15 +171,23 @@ def export_preset(
         manifest["physical_size_m"] = float(physical_size)
         manifest["displacement_range_m"] = height_range * float(physical_size) / 2.0
     if preset == "gltf":
-        document = gltf_document(name, {"baseColor": paths["base"].name, "metallicRoughness": paths["orm"].name,
-                                        "normal": paths["normal"].name}, maps.size)
+        document = gltf_document(name, {"baseColor": files["base"], "metallicRoughness": files["orm"],
+                                        "normal": files["normal"]}, maps.size)
         if physical_size is not None:
             document["nodes"][0]["scale"] = [physical_size / 2.0] * 3  # the quad is 2 units on its longer side
-        paths["gltf"] = folder / f"{name}.gltf"
-        write_text_atomic(paths["gltf"], json.dumps(document, indent=2) + "\n")
-    paths["manifest"] = folder / MANIFEST
-    write_text_atomic(paths["manifest"], json.dumps(manifest, indent=2) + "\n")
-    return paths
+        manifest["_gltf"] = document
+    return manifest
+
+
+def _write_export(folder: Path, files: dict[str, str], textures: dict, bits, manifest: dict) -> None:
+    """The textures, the glTF document (if any) and the manifest, last, into `folder`."""
+    for role, file in files.items():
+        if role in textures:
+            write_image(folder / file, textures[role].permute(1, 2, 0).detach().cpu().numpy(), bits=bits)
+    document = manifest.pop("_gltf", None)
+    if document is not None:
+        write_text_atomic(folder / files["gltf"], json.dumps(document, indent=2) + "\n")
+    write_text_atomic(folder / files["manifest"], json.dumps(manifest, indent=2) + "\n")
 
 
 def _textures(maps: SVBRDF, spec: Preset, *, linear_base: bool, tileable: bool) -> dict:
@@ -194,13 +211,37 @@ def _textures(maps: SVBRDF, spec: Preset, *, linear_base: bool, tileable: bool) 
     return {role: textures[role] for role in [*spec.stems, "_height_range"]}
 
 
-def _check_manifest_owner(folder: Path, name: str) -> None:
-    """Refuse a folder whose manifest belongs to another material (one material per folder)."""
+def check_export_folder(folder: Path, name: str) -> None:
+    """Refuse, before anything is written, a folder that an export of `name` would take files of
+    the user's with: a file, a folder holding anything but an earlier matview export (its manifest,
+    the files that lists and matview's temporaries), or an earlier export of another material (one
+    material per folder). An earlier export of `name` is replaced whole."""
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise MaterialError(f"{folder}: exists and is not a folder; choose another output folder (-o)")
+    entries = {entry.name for entry in folder.iterdir() if not _TEMPORARY.match(entry.name)}
     manifest = folder / MANIFEST
-    if manifest.exists():
+    owner, listed = None, set()
+    if MANIFEST in entries:
         try:
-            owner = json.loads(manifest.read_text()).get("name")
-        except (OSError, ValueError, AttributeError) as error:
-            raise ValueError(f"{manifest}: exists and is not a matview manifest ({error}); choose another folder") from error
+            record = json.loads(manifest.read_text(encoding="utf-8"))
+            owner, listed = record["name"], set(record["files"].values())
+            if not (record.get("generator") == "matview" and isinstance(owner, str)
+                    and all(isinstance(file, str) for file in listed)):
+                raise ValueError("not written by matview")
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
+            raise MaterialError(f"{manifest}: exists and is not a matview manifest ({error}); refusing to replace "
+                                "the folder: choose another output folder (-o)") from None
         if owner != name:
-            raise ValueError(f"{folder} holds the exported material {owner!r}; export {name!r} to another folder")
+            raise MaterialError(f"{folder} holds the exported material {owner!r}; export {name!r} to another folder")
+        if owner:
+            listed |= {f"{owner}.gltf"}
+    foreign = sorted(entries - listed - {MANIFEST})
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise MaterialError(f"{folder}: holds files that are not an earlier matview export ({shown}); an export "
+                            "replaces its folder as a whole: choose an empty or new folder (-o)")
+
+
+_TEMPORARY = re.compile(r"^\..+\.(tmp|old)-\d+-")
