@@ -118,12 +118,13 @@ class App:
 @contextlib.contextmanager
 def voila_app(workdir: Path, jupyter_root: Path, *, photo: Path | None = None, env: dict[str, str] | None = None,
               timeout: float = 90.0):
-    """`matview explore --app [photo] --no-browser` on a free port of 127.0.0.1 in `workdir`;
-    yields an `App` once the port accepts connections (asking for the page would start a
-    kernel), and stops the server (its whole process group) on exit."""
-    port = free_port()
+    """`matview explore --app [photo] --no-browser` on a free port of 127.0.0.1 in `workdir`, with a
+    token of ours; yields an `App` (its url carries the token) once the port accepts connections
+    (asking for the page would start a kernel), and stops the server (its whole process group) on exit."""
+    port, token = free_port(), secrets.token_hex(16)
     command = [sys.executable, "-m", "matview.cli", "explore", "--app", *([str(photo)] if photo else []),
-               "--dir", str(workdir), "--port", str(port), "--no-browser", "--jupyter-arg=--Voila.port_retries=0"]
+               "--dir", str(workdir), "--port", str(port), "--no-browser", "--jupyter-arg=--Voila.port_retries=0",
+               f"--jupyter-arg=--Voila.token={token}"]
     log = open(jupyter_root / "server.log", "wb")
     process = subprocess.Popen(command, cwd=workdir, env=hermetic_env(jupyter_root, env), stdout=log,
                                stderr=subprocess.STDOUT, start_new_session=True)
@@ -137,7 +138,7 @@ def voila_app(workdir: Path, jupyter_root: Path, *, photo: Path | None = None, e
             if time.monotonic() > deadline:
                 raise RuntimeError(f"Voilà did not listen within {timeout} s:\n{server_log(jupyter_root)}")
             time.sleep(0.25)
-        yield App(f"http://127.0.0.1:{port}/", workdir, process)
+        yield App(f"http://127.0.0.1:{port}/?token={token}", workdir, process)
     finally:
         stop(process)
         log.close()

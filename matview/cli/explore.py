@@ -19,7 +19,10 @@ matview-explorer.json there, which the explorer reads and updates. Picks go to
 matview-session.sqlite and exports to matview-exports/ in that folder. Stop with Ctrl-C.
 
 With --app the explorer is served alone as a web page by Voilà (no notebook, no code cells)
-from explorer-app.ipynb, which is regenerated in the working folder on every start."""
+from explorer-app.ipynb, which is regenerated in the working folder on every start. It wants a
+token, printed in the URL it opens (as JupyterLab does), answers only requests addressed to
+localhost unless --ip names another address (which then needs a token), shows no tracebacks
+and shuts down kernels no page has used for 10 minutes."""
 
 
 def register(subparsers) -> None:

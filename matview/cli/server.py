@@ -3,9 +3,23 @@ and one runner for the server process (JupyterLab or Voilà)."""
 
 from __future__ import annotations
 
+import ipaddress
 import signal
 import subprocess
 from pathlib import Path
+
+
+LOOPBACK_NAMES = ("localhost",)
+
+
+def is_loopback(ip: str) -> bool:
+    """Whether the address `ip` (as given to --ip) serves this machine only."""
+    if ip in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(ip.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 def prepare_workdir(args) -> Path:
