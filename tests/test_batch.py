@@ -86,7 +86,7 @@ def test_a_rerun_resumes_after_an_interruption(tmp_path, photos, model):
                          on_photo=lambda name, what: seen.append((name, what.split()[0])), **SETTINGS)
     assert [r["name"] for r in done] == ["p1", "p2", "p3", "p4"] and ("p0", "skipped") in seen
     rows = (out / SUMMARY).read_text().splitlines()
-    assert rows[0].split("\t") == ["name", "photo", "seeds", "chosen_seed", "render_error", "seconds"]
+    assert rows[0].split("\t") == ["name", "photo", "seeds", "chosen_seed", "render_error", "seconds", "error"]
     assert [row.split("\t")[0] for row in rows[1:]] == ["p0", "p1", "p2", "p3", "p4"]
     assert (out / "p4" / "seed-0000" / "diffuse.png").is_file()
 

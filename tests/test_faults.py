@@ -287,3 +287,69 @@ def test_an_export_over_an_earlier_one_replaces_it_whole(tmp_path):
     with pytest.raises(MaterialError, match=r"not an earlier matview export \(oak.blend\)"):
         export_preset(svbrdf, out, "oak", "gltf")
     assert (out / "oak.blend").read_text() == "my scene"
+
+
+# --- defect 6: one unreadable photo stopped the whole batch; other settings were taken as complete ----
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_an_unreadable_photo_is_recorded_and_the_batch_goes_on(tmp_path, model, capsys):
+    source = tmp_path / "photos"
+    photo(source / "a.png", 0)
+    (source / "b.png").write_bytes(b"")                                     # 0 bytes
+    (source / "c.jpg").write_text("not a photo at all")                     # text named .jpg
+    photo(source / "d.png", 1)
+    out = tmp_path / "out"
+    command = ["capture-batch", str(source), "-o", str(out), "--model", model, "--num-seeds", "1", "--steps", "2",
+               "--resolution", "32", "--device", "cpu", "--quiet"]
+    for _ in range(2):                                                      # a rerun stops at the same place no more
+        assert main(command) == 1
+        error = capsys.readouterr().err
+        assert f"2 of 4 photo(s) failed" in error and f"{source / 'b.png'}" in error and f"{source / 'c.jpg'}" in error
+        assert [r["name"] for r in read_records(out)] == ["a", "d"]
+        rows = [row.split("\t") for row in (out / SUMMARY).read_text().splitlines()]
+        assert rows[0][-1] == "error" and [row[0] for row in rows[1:]] == ["a", "b", "c", "d"]
+        failed = {row[0]: row[-1] for row in rows[1:]}
+        assert failed["a"] == failed["d"] == "" and str(source / "b.png") in failed["b"] and "c.jpg" in failed["c"]
+    photo(source / "b.png", 2)                                              # fixed: the next run captures it
+    (source / "c.jpg").unlink()
+    assert main(command) == 0
+    assert [r["name"] for r in read_records(out)] == ["a", "b", "d"]
+    assert [row.split("\t")[0] for row in (out / SUMMARY).read_text().splitlines()[1:]] == ["a", "b", "d"]
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_a_rerun_with_other_settings_captures_again(tmp_path, model):
+    source = tmp_path / "photos"
+    photo(source / "a.png", 0)
+    photo(source / "b.png", 1)
+    out, settings = tmp_path / "out", {**SETTINGS, "model": model}
+    assert len(capture_batch(find_photos(source), out, progress=False, **settings)) == 2
+    assert capture_batch(find_photos(source), out, progress=False, **settings) == []          # the same: complete
+    seen = []
+    redone = capture_batch(find_photos(source), out, progress=False, on_photo=lambda *event: seen.append(event),
+                           **{**settings, "seeds": [3, 5]})
+    assert [r["seeds"] for r in redone] == [[3, 5], [3, 5]]
+    assert {name for name, what in seen if what == "other settings than its capture (seeds): capturing again"} == {"a", "b"}
+    assert sorted(p.name for p in (out / "a").iterdir()) == ["ranking.json", "seed-0003", "seed-0005"]
+    assert len(capture_batch(find_photos(source), out, progress=False, **{**settings, "seeds": [3, 5],
+                                                                          "resolution": 64})) == 2
+    assert capture_batch(find_photos(source), out, progress=False, **{**settings, "seeds": [3, 5], "resolution": 64,
+                                                                       "device": "cpu", "batch_size": 1}) == []
+
+
+def test_a_photo_listed_twice_through_a_link_is_refused(tmp_path):
+    source = tmp_path / "photos"
+    photo(source / "p.png")
+    (source / "alias.png").symlink_to("p.png")
+    with pytest.raises(MaterialError, match=r"is listed more than once \(the same file as .*\)"):
+        find_photos(source)
+    (source / "alias.png").unlink()
+    os.link(source / "p.png", source / "hard.png")
+    with pytest.raises(MaterialError, match="is listed more than once"):
+        find_photos(source)
+    (source / "hard.png").unlink()
+    (tmp_path / "via").symlink_to(source)
+    listing = tmp_path / "list.txt"
+    listing.write_text("photos/p.png\nvia/p.png\n")
+    with pytest.raises(MaterialError, match="p.png is listed more than once"):
+        find_photos(listing)

@@ -10,14 +10,19 @@ from pathlib import Path
 from matview.cli.arguments import output_folder
 from matview.cli.capture import add_capture_options, camera_distance_of, capture_arguments
 from matview.core import variants
+from matview.core.io import MaterialError
 
 DESCRIPTION = """\
 Capture every photo of a folder (its .jpg/.png/.tif/.exr files) or of a list file (one path per
 line, relative to the list) into OUT/NAME/ (NAME: the photo's file name without extension; photos
 of one name from different folders are told apart by their folders, e.g. materialgan-book2-
 photos-00 for materialgan-book2/photos/00.png), exactly as `matview capture PHOTO -o OUT/NAME` would, and write OUT/summary.tsv (photo, seeds,
-chosen seed, render error, seconds). Complete captures are skipped, so rerunning the same
-command after an interruption resumes where it stopped.
+chosen seed, render error, seconds, error). Complete captures are skipped, so rerunning the same
+command after an interruption resumes where it stopped; a photo captured with other settings
+(seeds, resolution, steps, ...) is captured again. A photo that cannot be captured (unreadable,
+not an image) is recorded in the summary and the batch goes on; the command then exits with
+status 1, and the next run tries it again. Photo names that would not make a plain folder name
+(..., .records, summary.tsv) are escaped with "_".
 
 Across processes and machines: under torchrun each rank takes every WORLD_SIZE-th photo (on
 cuda:LOCAL_RANK when there are GPUs), e.g. on 4 machines with 8 GPUs each:
@@ -64,7 +69,12 @@ def run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("once")
         done = capture_batch(photos, args.out, shard=shard, progress=not args.quiet, on_photo=report, **kwargs)
+    failed = [record for record in done if record.get("error") is not None]
     complete = len(read_records(args.out))
-    print(f"{prefix}captured {len(done)} photo(s) now; {complete} of {len(photos)} complete in {args.out} "
-          f"(summary: {Path(args.out) / 'summary.tsv'})")
+    summary = Path(args.out) / "summary.tsv"
+    print(f"{prefix}captured {len(done) - len(failed)} photo(s) now; {complete} of {len(photos)} complete in {args.out} "
+          f"(summary: {summary})")
+    if failed:
+        raise MaterialError(f"{prefix}{len(failed)} of {len(shard.take(photos))} photo(s) failed (recorded in {summary}; "
+                            "rerunning the command tries them again):\n" + "\n".join(f"  {r['error']}" for r in failed))
     return 0
