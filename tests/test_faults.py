@@ -353,3 +353,63 @@ def test_a_photo_listed_twice_through_a_link_is_refused(tmp_path):
     listing.write_text("photos/p.png\nvia/p.png\n")
     with pytest.raises(MaterialError, match="p.png is listed more than once"):
         find_photos(listing)
+
+
+# --- defect 8: hand-made session databases gave tracebacks; extreme features a ranker of NaN -----------
+
+def session_with_features(path: Path, photo_path: Path) -> None:
+    from matview.app.session import SessionDB
+
+    with SessionDB(path) as db:
+        replicates = [{"seed": seed, "render_error": 0.1 * (seed + 1), "rank": seed + 1,
+                       "features": {"render_error": 0.1 * (seed + 1), "consensus": 0.3 - 0.1 * seed}} for seed in range(3)]
+        for _ in range(2):
+            capture = db.add_capture(db.start_session("s"), inputs=[photo_path], variant="colocated", model_id="m",
+                                     steps=4, camera_distance=2.4, replicates=replicates)
+            db.record_pick(capture, 1)
+
+
+HOSTILE_DATABASES = {
+    "null feature": ("UPDATE replicates SET features = '{\"render_error\": null, \"consensus\": 0.1}' WHERE seed = 1 "
+                     "AND capture_id = 1", r"table replicates, row \d+ \(capture 1, seed 1\): feature 'render_error' is None"),
+    "huge integer": ("UPDATE replicates SET features = '{\"render_error\": 1" + "0" * 400 + ", \"consensus\": 0.1}' "
+                     "WHERE seed = 2 AND capture_id = 2", r"table replicates, row \d+ \(capture 2, seed 2\): feature "
+                     r"'render_error' is 1000"),
+    "extreme float": ("UPDATE replicates SET features = json_set(features, '$.consensus', -1e308) WHERE seed = 0",
+                      r"table replicates, row \d+ \(capture 1, seed 0\): feature 'consensus' is -1e\+308"),
+    "not an object": ("UPDATE replicates SET features = '[1, 2]' WHERE seed = 0 AND capture_id = 2",
+                      r"table replicates, row \d+ \(capture 2, seed 0\): features are \[1, 2\]"),
+    "picks without capture_id": ("DROP INDEX picks_by_capture; CREATE TABLE p2 (id INTEGER PRIMARY KEY, seed INTEGER, "
+                                 "picked_at TEXT); INSERT INTO p2 SELECT id, seed, picked_at FROM picks; DROP TABLE picks; "
+                                 "ALTER TABLE p2 RENAME TO picks",
+                                 r"table picks has no column capture_id"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_DATABASES))
+def test_a_hostile_session_database_is_refused_with_its_table_and_row(tmp_path, capsys, case):
+    import sqlite3
+
+    statements, message = HOSTILE_DATABASES[case]
+    db = tmp_path / "s.sqlite"
+    session_with_features(db, photo(tmp_path / "p.png"))
+    with sqlite3.connect(db) as connection:
+        connection.executescript("PRAGMA foreign_keys = OFF; " + statements)
+    connection.close()
+    before = db.read_bytes()
+    ranker = tmp_path / "ranker.json"
+    for command in (["session", "stats", str(db)], ["session", "stats", "--json", str(db)],
+                    ["session", "fit-ranker", str(db), "-o", str(ranker)]):
+        assert main(command) == 1, command
+        error = capsys.readouterr().err
+        assert error.startswith(f"matview session: error: {db}: ") and len(error.splitlines()) == 1, error
+        assert __import__("re").search(message, error), error
+    assert not ranker.exists() and db.read_bytes() == before
+
+
+def test_a_ranker_fit_that_is_not_finite_is_not_written(tmp_path):
+    from matview.capture.selection import PairwiseRanker
+
+    groups = [({"a": [1e308, -1e308, 0.0]}, 0), ({"a": [-1e308, 1e308, 1.0]}, 1)]
+    with pytest.raises(ValueError, match="not finite"):
+        PairwiseRanker.fit(groups, features=["a"])

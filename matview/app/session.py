@@ -109,6 +109,7 @@ ALTER TABLE replicates ADD COLUMN features TEXT CHECK (features IS NULL OR json_
 MIGRATIONS = (SCHEMA_V1, SCHEMA_V2, SCHEMA_V3, SCHEMA_V4)  # MIGRATIONS[v] takes a database from version v to v + 1
 MATVIEW_TABLES = {"inputs", "sessions", "captures", "capture_inputs", "replicates", "picks"}  # since version 1
 SCHEMA_VERSION = len(MIGRATIONS)
+MAX_FEATURE = 1e12  # a replicate feature's largest magnitude (render errors, distances: far below it)
 
 
 @dataclass(frozen=True)
@@ -267,6 +268,13 @@ class SessionDB:
             )
         if version == 0 and self.readonly:
             raise SessionError(f"{self.path}: not a usable matview session database: it is empty")
+        for table, columns in _expected_columns(version).items():
+            present = {row[1] for row in self._db.execute(f"SELECT * FROM pragma_table_info('{table}')")}
+            missing = sorted(columns - present)
+            if missing:
+                raise SessionError(f"{self.path}: not a usable matview session database: table {table} has no column "
+                                   f"{', '.join(missing)} (schema version {version} has {', '.join(sorted(columns))}); "
+                                   "refusing to use it")
         return version
 
     def close(self) -> None:
@@ -380,7 +388,10 @@ class SessionDB:
 
     def _read(self, sql: str, parameters: Sequence = ()) -> list[tuple]:
         with self._lock:
-            return self._db.execute(sql, parameters).fetchall()
+            try:
+                return self._db.execute(sql, parameters).fetchall()
+            except sqlite3.Error as error:
+                raise _session_error(self.path, error) from error
 
     def sessions(self) -> list[tuple[int, str | None, str]]:
         """(id, name, started_at) of every session, oldest first."""
@@ -398,14 +409,35 @@ class SessionDB:
         for row in rows:
             inputs = self._read("SELECT path, sha256 FROM capture_inputs WHERE capture_id = ? ORDER BY position", (row[0],))
             features = "features" if self._version >= 4 else "NULL"
-            replicates = [
-                (seed, error, rank, None if stored is None else json.loads(stored)) for seed, error, rank, stored in self._read(
-                    f"SELECT seed, render_error, rank, {features} FROM replicates WHERE capture_id = ? ORDER BY rank", (row[0],))
-            ]
+            replicates = [self._replicate(row[0], *stored) for stored in self._read(
+                f"SELECT rowid, seed, render_error, rank, {features} FROM replicates WHERE capture_id = ? ORDER BY rank",
+                (row[0],))]
             records.append(
                 CaptureRecord(*row, inputs=tuple(InputRecord(*i) for i in inputs), replicates=tuple(Replicate(*r) for r in replicates))
             )
         return records
+
+    def _replicate(self, capture_id: int, rowid: int, seed, error, rank, stored) -> tuple:
+        """A replicates row checked as `add_capture` checks what it records: SessionError naming
+        the file, the table and the row for anything else (a hand-made or damaged file)."""
+        where = f"{self.path}: table replicates, row {rowid} (capture {capture_id}, seed {seed!r})"
+        if not (isinstance(seed, int) and isinstance(rank, int) and rank >= 1):
+            raise SessionError(f"{where}: seed {seed!r} and rank {rank!r} must be integers, the rank at least 1")
+        if _number_problem(error, math.inf) is not None:
+            raise SessionError(f"{where}: render_error is {_shown(error)}; expected a finite number")
+        if stored is None:
+            return seed, error, rank, None
+        try:
+            features = json.loads(stored) if isinstance(stored, str) else stored
+        except (ValueError, RecursionError) as problem:
+            raise SessionError(f"{where}: features are not JSON ({problem})") from None
+        if not isinstance(features, dict):
+            raise SessionError(f"{where}: features are {_shown(features)}; expected a JSON object of names and numbers")
+        for name, value in features.items():
+            problem = _number_problem(value, MAX_FEATURE)
+            if problem is not None:
+                raise SessionError(f"{where}: feature {name!r} is {_shown(value)}; expected {problem}")
+        return seed, error, rank, {name: float(value) for name, value in features.items()}
 
     def picks(self, capture_id: int | None = None) -> list[PickRecord]:
         where, parameters = ("WHERE p.capture_id = ?", (capture_id,)) if capture_id is not None else ("", ())
@@ -537,6 +569,41 @@ def _check_settings(variant: Variant | str, model_id: str, steps: int, camera_di
     return name
 
 
+def _number_problem(value, bound: float) -> str | None:
+    """None for a real number (not a bool) that is finite and within ±bound; else what is expected."""
+    expected = "a finite number" + (f" within ±{bound:g}" if bound < math.inf else "")
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        return expected
+    try:
+        number = float(value)
+    except OverflowError:
+        return expected
+    return None if math.isfinite(number) and abs(number) <= bound else expected
+
+
+def _shown(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:32]}… ({len(text)} characters)"
+
+
+_COLUMNS: dict[int, dict[str, set[str]]] = {}
+
+
+def _expected_columns(version: int) -> dict[str, set[str]]:
+    """{table: column names} of a matview database of schema `version` (from MIGRATIONS)."""
+    if version not in _COLUMNS:
+        db = sqlite3.connect(":memory:")
+        try:
+            for step in MIGRATIONS[:version]:
+                db.executescript(step)
+            tables = [row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
+            _COLUMNS[version] = {table: {row[1] for row in db.execute(f"SELECT * FROM pragma_table_info('{table}')")}
+                                 for table in tables}
+        finally:
+            db.close()
+    return _COLUMNS[version]
+
+
 def _check_replicates(replicates: Iterable[Replicate | Mapping]) -> list[Replicate]:
     checked = []
     for entry in replicates:
@@ -547,14 +614,14 @@ def _check_replicates(replicates: Iterable[Replicate | Mapping]) -> list[Replica
             entry = Replicate(entry["seed"], entry["render_error"], entry["rank"], entry.get("features"))
         if not all(isinstance(v, numbers.Integral) for v in (entry.seed, entry.rank)) or not -(2**63) <= entry.seed < 2**63:
             raise ValueError(f"replicate seed and rank must be integers (seed within 64 bits), got {entry!r}")
-        if not isinstance(entry.render_error, numbers.Real) or not math.isfinite(entry.render_error):
+        if _number_problem(entry.render_error, math.inf) is not None:
             raise ValueError(f"replicate render_error must be a finite number, got {entry!r}")
         features = entry.features
         if features is not None:
             if not isinstance(features, Mapping) or not all(
-                    isinstance(k, str) and isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
-                    for k, v in features.items()):
-                raise ValueError(f"replicate features must map names to finite numbers, got {features!r}")
+                    isinstance(k, str) and _number_problem(v, MAX_FEATURE) is None for k, v in features.items()):
+                raise ValueError(f"replicate features must map names to finite numbers within ±{MAX_FEATURE:g}, "
+                                 f"got {_shown(features)}")
             features = {k: float(v) for k, v in features.items()}
         checked.append(Replicate(int(entry.seed), float(entry.render_error), int(entry.rank), features))
     if not checked:

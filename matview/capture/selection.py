@@ -192,6 +192,9 @@ class PairwiseRanker:
 
         with torch.enable_grad():
             optimiser.step(loss)
+        if not all(torch.isfinite(t).all() for t in (mean, std, weights.detach())):
+            raise ValueError("fitting the ranker gave values that are not finite (features of extreme magnitude?); "
+                             "nothing was written")
         return cls(features=names, mean=mean.tolist(), std=std.tolist(), weights=weights.detach().tolist(),
                    provenance=dict(provenance or {}, captures=len(usable), pairs=int(differences.shape[0]), l2=l2))
 
