@@ -413,3 +413,41 @@ def test_a_ranker_fit_that_is_not_finite_is_not_written(tmp_path):
     groups = [({"a": [1e308, -1e308, 0.0]}, 0), ({"a": [-1e308, 1e308, 1.0]}, 1)]
     with pytest.raises(ValueError, match="not finite"):
         PairwiseRanker.fit(groups, features=["a"])
+
+
+# --- defect 9: import-weights shares capture's config checks ------------------------------------------
+
+TINY_OFFICIAL = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "unet_tiny"
+
+
+def official_copy(tmp_path: Path, **changes) -> Path:
+    import shutil
+
+    source = tmp_path / "official"
+    shutil.copytree(TINY_OFFICIAL, source)
+    config = json.loads((source / "config.json").read_text())
+    config.update(changes)
+    (source / "config.json").write_text(json.dumps(config))
+    return source
+
+
+def test_a_deeply_nested_config_is_refused_by_import_weights(tmp_path, capsys):
+    source = official_copy(tmp_path)
+    (source / "config.json").write_text("[" * 100_000 + "]" * 100_000)
+    assert main(["import-weights", str(source), "-o", str(tmp_path / "out")]) == 1
+    error = capsys.readouterr().err
+    assert f"{source / 'config.json'}: not a checkpoint config (JSON nested too deeply)" in error
+    assert len(error.splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("key, value", [("wrong_heads", "false"), ("wrong_heads", 0), ("add_attention", "true"),
+                                        ("convnext_time_embedding_activation", 1), ("in_channels", "16"),
+                                        ("layers_per_block", "2"), ("block_out_channels", "abcd"),
+                                        ("down_block_types", [["ConvnextDownBlock2D"]] * 4), ("norm_eps", "1e-5"),
+                                        ("block_out_channels", 5)])
+def test_config_values_of_the_wrong_type_are_refused_not_coerced(tmp_path, capsys, key, value):
+    source = official_copy(tmp_path, **{key: value})
+    assert main(["import-weights", str(source), "-o", str(tmp_path / "out")]) == 1
+    error = capsys.readouterr().err
+    assert error.startswith(f"matview import-weights: error: {source / 'config.json'}: ") and len(error.splitlines()) == 1
+    assert not (tmp_path / "out").exists()

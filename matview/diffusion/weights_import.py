@@ -9,7 +9,6 @@ quirks: swapped attention heads/tokens (`wrong_heads` in the config) and timeste
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 from typing import Any
@@ -74,6 +73,23 @@ def unet_config_from_diffusers(config: dict[str, Any], *, compat: bool | None = 
         if key not in config:
             raise fail(f"missing key {key!r}")
 
+    # Types are checked, never coerced (bool("false") is True): the values go to UNetConfig as they
+    # are, which checks them as it checks a matview config.json (capture's checks).
+    for key in ("block_out_channels", "down_block_types", "up_block_types"):
+        if not isinstance(config[key], list):
+            raise fail(f"{key}={config[key]!r} must be a list")
+    for key in ("down_block_types", "up_block_types"):
+        if not all(isinstance(name, str) for name in config[key]):
+            raise fail(f"{key}={config[key]!r} must be a list of block type names")
+    for key in ("in_channels", "out_channels", "layers_per_block"):
+        if isinstance(config[key], bool) or not isinstance(config[key], int):
+            raise fail(f"{key}={config[key]!r} must be an integer")
+    if not config["block_out_channels"] or not all(
+            isinstance(width, int) and not isinstance(width, bool) for width in config["block_out_channels"]):
+        raise fail(f"block_out_channels={config['block_out_channels']!r} must be a list of integers")
+    for key in ("wrong_heads", "add_attention", "convnext_time_embedding_activation"):
+        if key in config and not isinstance(config[key], bool):
+            raise fail(f"{key}={config[key]!r} must be true or false")
     widths = list(config["block_out_channels"])
     down_types = list(config["down_block_types"])
     up_types = list(config["up_block_types"])
@@ -95,35 +111,35 @@ def unet_config_from_diffusers(config: dict[str, Any], *, compat: bool | None = 
             f"attention in down levels {attention_down} but up levels {attention_up}; "
             "matview's U-Net uses the same attention levels on both paths"
         )
-    wrong_heads = bool(config.get("wrong_heads", False))
-    layers = int(config["layers_per_block"])
+    wrong_heads = config.get("wrong_heads", False)
+    layers = config["layers_per_block"]
     try:
         return UNetConfig(
-            in_channels=int(config["in_channels"]),
-            out_channels=int(config["out_channels"]),
+            in_channels=config["in_channels"],
+            out_channels=config["out_channels"],
             widths=tuple(widths),
             blocks_down=layers,
             blocks_up=layers + 1,
             attention_levels=tuple(attention_down),
             attention_heads=None,
-            attention_head_dim=int(config.get("attention_head_dim", 8)),
-            mid_attention=bool(config.get("add_attention", True)),
+            attention_head_dim=config.get("attention_head_dim", 8),
+            mid_attention=config.get("add_attention", True),
             block="convnext",
-            norm_groups=int(config.get("norm_num_groups", 32)),
-            norm_eps=float(config.get("norm_eps", 1e-5)),
+            norm_groups=config.get("norm_num_groups", 32),
+            norm_eps=config.get("norm_eps", 1e-5),
             # UNet2DModel's positional embedding: block_out_channels[0] sinusoid channels,
             # a 4× wider MLP.
             time_channels=widths[0],
             time_embed_dim=4 * widths[0],
-            block_time_activation=bool(config.get("convnext_time_embedding_activation", False)),
-            convnext_mult=int(config.get("convnext_channels_mult", 4)),
+            block_time_activation=config.get("convnext_time_embedding_activation", False),
+            convnext_mult=config.get("convnext_channels_mult", 4),
             activation=config.get("act_fn", "silu"),
             mid_activation=config.get("mid_act_fn"),
-            downsample_padding=int(config.get("downsample_padding", 1)),
+            downsample_padding=config.get("downsample_padding", 1),
             compat_swapped_heads=wrong_heads if compat is None else bool(compat),
-            timestep_scale=float(config.get("timestep_mult", COMPAT_TIMESTEP_SCALE)),
+            timestep_scale=config.get("timestep_mult", COMPAT_TIMESTEP_SCALE),
         )
-    except ValueError as error:
+    except (ValueError, TypeError) as error:
         raise fail(str(error)) from None
 
 
@@ -210,17 +226,14 @@ def convert_state_dict(official: dict[str, torch.Tensor], expected: dict[str, to
 def read_official(src: str | Path, *, compat: bool | None = None) -> tuple[UNetConfig, dict[str, Any], dict[str, torch.Tensor]]:
     """(our config, the fork's config dict, our state dict) of an official checkpoint folder."""
     from matview.diffusion.network import UNet
-    from matview.diffusion.models import read_safetensors
+    from matview.diffusion.models import read_config_json, read_safetensors
 
     src = Path(src)
     config_path, weights_path = src / CONFIG_FILE, src / WEIGHTS_FILE
     for path in (config_path, weights_path):
         if not path.is_file():
             raise FileNotFoundError(f"{path}: not found (an official checkpoint folder holds {CONFIG_FILE} and {WEIGHTS_FILE})")
-    try:
-        official_config = json.loads(config_path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{config_path}: not valid JSON ({error})") from None
+    official_config = read_config_json(config_path)  # capture's reading: named errors, nesting refused
     if not isinstance(official_config, dict):
         raise ValueError(f"{config_path}: expected a JSON object")
     config = unet_config_from_diffusers(official_config, compat=compat, source=str(config_path))

@@ -178,13 +178,18 @@ def read_config(path_or_name: str | Path) -> CheckpointConfig:
     config_path = folder / CONFIG_FILE
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path}: not found (a matview checkpoint folder holds {CONFIG_FILE} and {WEIGHTS_FILE})")
+    return CheckpointConfig.from_dict(read_config_json(config_path), source=str(config_path))
+
+
+def read_config_json(config_path: Path):
+    """The parsed JSON of a config file (matview's or an official checkpoint's): CheckpointError
+    naming the file for bytes that are not UTF-8 JSON or JSON nested too deeply to parse."""
     try:
-        data = json.loads(config_path.read_text(encoding="utf-8"))
+        return json.loads(config_path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CheckpointError(f"{config_path}: not valid JSON ({error})") from None
     except RecursionError:
         raise CheckpointError(f"{config_path}: not a checkpoint config (JSON nested too deeply)") from None
-    return CheckpointConfig.from_dict(data, source=str(config_path))
 
 
 def load(path_or_name: str | Path, device: str | torch.device | None = None) -> MatviewModel:
