@@ -451,3 +451,52 @@ def test_config_values_of_the_wrong_type_are_refused_not_coerced(tmp_path, capsy
     error = capsys.readouterr().err
     assert error.startswith(f"matview import-weights: error: {source / 'config.json'}: ") and len(error.splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+# --- defect 7: the pixel limit did not bound the memory of render, export and material loading ----------
+
+def forbid_decoding(monkeypatch) -> None:
+    """Make decoding a material's pixels fail the test (a refusal must come before it)."""
+    from matview.core import materials
+
+    def decoded(path):
+        raise AssertionError(f"{path} was decoded")
+
+    monkeypatch.setattr(materials, "read_image_and_depth", decoded)
+
+
+def test_a_strip_past_the_memory_budget_is_refused_before_decoding(tmp_path, monkeypatch, capsys):
+    strip = tmp_path / "strip.png"
+    write_image(strip, np.full((64, 256, 3), 0.5, np.float32))             # 4:1, a strip of four 64² panels
+    estimate = 4 * 64 * 256 * 3 * 4 + 64 * 64 * 10 * 4                     # 4x its float pixels + the SVBRDF
+    monkeypatch.setenv("MATVIEW_MAX_DECODE_MEMORY", str(estimate))
+    assert main(["render", str(strip), "--size", "16", "-o", str(tmp_path / "r.png")]) == 0   # within: rendered
+    monkeypatch.setenv("MATVIEW_MAX_DECODE_MEMORY", str(estimate - 1))
+    forbid_decoding(monkeypatch)
+    assert main(["render", str(strip), "--size", "16", "-o", str(tmp_path / "r2.png")]) == 1
+    error = capsys.readouterr().err
+    assert f"{strip}: loading this material takes about" in error and "MATVIEW_MAX_DECODE_MEMORY" in error
+    assert "strip.png 256x64x3" in error and not (tmp_path / "r2.png").exists()
+    assert main(["export", str(strip), "--preset", "gltf", "-o", str(tmp_path / "e")]) == 1
+    assert "past the budget" in capsys.readouterr().err and not (tmp_path / "e").exists()
+
+
+def test_a_map_folder_past_the_memory_budget_is_refused_before_decoding(tmp_path, monkeypatch):
+    from matview.core.materials import load_material, save_material
+
+    save_material(fake_capture([0], 0.4).replicates[0], tmp_path / "m")      # four 16² maps
+    monkeypatch.setenv("MATVIEW_MAX_DECODE_MEMORY", "10000")
+    forbid_decoding(monkeypatch)
+    with pytest.raises(MaterialError, match=rf"{tmp_path / 'm'}: loading this material takes about .* past the budget"):
+        load_material(tmp_path / "m", 8)
+    monkeypatch.setenv("MATVIEW_MAX_DECODE_MEMORY", "nonsense")
+    with pytest.raises(ValueError, match="MATVIEW_MAX_DECODE_MEMORY='nonsense': expected a positive integer"):
+        load_material(tmp_path / "m")
+
+
+def test_the_default_budget_is_half_the_available_memory_at_most_8_gib(monkeypatch):
+    from matview.core.io import decode_budget
+
+    monkeypatch.delenv("MATVIEW_MAX_DECODE_MEMORY", raising=False)
+    available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    assert decode_budget() == min(8 << 30, available // 2)

@@ -153,6 +153,34 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
     return spec.width, spec.height
 
 
+def image_shape(path: str | os.PathLike) -> tuple[int, int, int]:
+    """(width, height, channels) of an image file from its header, checked against the decoding
+    limits (`max_image_pixels`, MAX_CHANNELS) as reading it would be; MaterialError if it is not one."""
+    image_input, spec, _ = _open_image(Path(path))
+    image_input.close()
+    return spec.width, spec.height, spec.nchannels
+
+
+DECODE_MEMORY_VARIABLE = "MATVIEW_MAX_DECODE_MEMORY"
+DEFAULT_MAX_DECODE_MEMORY = 8 << 30
+
+
+def decode_budget() -> int:
+    """Bytes loading a material may take: $MATVIEW_MAX_DECODE_MEMORY, else half the available
+    memory, at most 8 GiB."""
+    text = os.environ.get(DECODE_MEMORY_VARIABLE)
+    if text is not None:
+        value = int(text) if text.strip().isdigit() else 0
+        if value < 1:
+            raise ValueError(f"{DECODE_MEMORY_VARIABLE}={text!r}: expected a positive integer (bytes)")
+        return value
+    try:
+        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        available = 2 * DEFAULT_MAX_DECODE_MEMORY
+    return min(DEFAULT_MAX_DECODE_MEMORY, available // 2)
+
+
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """(H, W, C) float32 pixels of `path`; see `read_image_and_depth`."""
     return read_image_and_depth(path)[0]

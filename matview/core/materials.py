@@ -43,7 +43,17 @@ from typing import Literal
 import numpy as np
 import torch
 
-from matview.core.io import MaterialError, atomic_path, image_size, is_float_depth, read_image_and_depth, write_image
+from matview.core.io import (
+    DECODE_MEMORY_VARIABLE,
+    MaterialError,
+    atomic_path,
+    decode_budget,
+    image_shape,
+    image_size,
+    is_float_depth,
+    read_image_and_depth,
+    write_image,
+)
 from matview.core.maps import (
     SVBRDF,
     flip_normal_convention,
@@ -357,6 +367,7 @@ def load_material(
     if normal_convention not in ("auto", "gl", "dx"):
         raise ValueError(f"normal_convention must be 'auto', 'gl' or 'dx', got {normal_convention!r}")
     layout = detect_layout(path, normal_convention)
+    check_decode_memory(path, layout)
     convention = layout.normal_convention if normal_convention == "auto" else normal_convention
     if layout.kind == "matfusion":
         svbrdf = _load_matfusion(layout, convention)
@@ -375,6 +386,32 @@ def load_material(
             )
         svbrdf = svbrdf.resized(size)
     return svbrdf
+
+
+# Peak bytes of loading, per byte of the files' float32 pixels: measured 3.5x (a 32768x8192 strip)
+# and 3.8x (four 4096² maps), so 4x, plus the SVBRDF itself (10 float32 channels).
+DECODE_OVERHEAD = 4
+
+
+def decode_memory(layout: MaterialLayout) -> int:
+    """The bytes loading `layout` takes at its peak (estimated from the files' headers)."""
+    shapes = {path: image_shape(path) for path in set(layout.files.values())}
+    decoded = sum(width * height * channels * 4 for width, height, channels in shapes.values())
+    width, height, _ = next(iter(shapes.values()))
+    if layout.kind in ("inria", "strip"):
+        width //= 5 if layout.kind == "inria" else 4
+    return DECODE_OVERHEAD * decoded + width * height * 10 * 4
+
+
+def check_decode_memory(path: str | os.PathLike, layout: MaterialLayout) -> None:
+    """Refuse, before decoding, a material whose loading would take more than `decode_budget()`
+    (the pixel limit bounds each image, not the memory a material's maps take together)."""
+    need, budget = decode_memory(layout), decode_budget()
+    if need > budget:
+        sizes = ", ".join(f"{p.name} {w}x{h}x{c}" for p, (w, h, c) in ((p, image_shape(p)) for p in layout.files.values()))
+        raise MaterialError(f"{path}: loading this material takes about {need / 2**30:.2f} GiB ({sizes}), past the "
+                            f"budget of {budget / 2**30:.2f} GiB (half the available memory, at most 8 GiB; set "
+                            f"{DECODE_MEMORY_VARIABLE}=BYTES to allow more); nothing was decoded")
 
 
 # --- saving --------------------------------------------------------------------------
