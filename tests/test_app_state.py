@@ -580,3 +580,24 @@ def test_defaults_come_from_the_one_photo_guidance_constant(tmp_path, photo):
     assert "3.5×" in state.photo_guidance_cost                  # 32 iterations: measured 3.4-3.6x
     state.photo_guidance_iterations = 8
     assert "1.6×" in state.photo_guidance_cost and "(the default)" not in state.photo_guidance_cost
+
+
+def test_an_upload_that_is_no_image_too_big_or_long_named_is_handled(tmp_path, photo, monkeypatch):
+    """Issue 27, defect 10: a 300 MB non-image was stored and made the current photo; names over
+    ~230 bytes failed with ENAMETOOLONG."""
+    import matview.app.state as state_module
+    from matview.core.io import MAX_NAME_BYTES
+
+    state = make_state(tmp_path, photo, FakeSampler(), num_seeds=2, steps=2)
+    before = list(state.photos)
+    with pytest.raises(ValueError, match="upload 'notes.png': not an image"):
+        state.use_uploads([("notes.png", b"not an image at all")])
+    monkeypatch.setattr(state_module, "MAX_UPLOAD_BYTES", 100)
+    with pytest.raises(ValueError, match=r"upload 'big.png': [\d,]+ bytes, past the limit of 100 bytes"):
+        state.use_uploads([("big.png", write_png(tmp_path / "big.png", 3).read_bytes())])
+    monkeypatch.undo()
+    assert state.photos == before
+    uploads = tmp_path / state_module.UPLOAD_FOLDER
+    assert not uploads.exists() or list(uploads.iterdir()) == []
+    (path,) = state.use_uploads([("é" * 200 + ".png", write_png(tmp_path / "long.png", 4).read_bytes())])
+    assert len(path.name.encode()) <= MAX_NAME_BYTES and path.suffix == ".png" and state.photos == [str(path)]

@@ -500,3 +500,31 @@ def test_the_default_budget_is_half_the_available_memory_at_most_8_gib(monkeypat
     monkeypatch.delenv("MATVIEW_MAX_DECODE_MEMORY", raising=False)
     available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     assert decode_budget() == min(8 << 30, available // 2)
+
+
+# --- defect 10, the smaller ones ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["../outside.png", "{tmp}/outside.png", "sub/base.png"])
+def test_a_manifest_pointing_outside_its_folder_is_refused(tmp_path, name):
+    from matview.core.export_presets import MANIFEST, export_preset
+    from matview.core.materials import load_material
+
+    svbrdf = fake_capture([0], 0.4).replicates[0]
+    export_preset(svbrdf, tmp_path / "oak", "oak", "blender")
+    (tmp_path / "outside.png").write_bytes((tmp_path / "oak" / "oak_BaseColor.png").read_bytes())
+    manifest = json.loads((tmp_path / "oak" / MANIFEST).read_text())
+    manifest["files"]["base"] = name.format(tmp=tmp_path)
+    (tmp_path / "oak" / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(MaterialError, match=r"the base file .* is not a file name in the manifest's folder"):
+        load_material(tmp_path / "oak")
+
+
+def test_a_killed_single_file_write_leaves_no_temporary_for_ever(tmp_path):
+    target = tmp_path / "r.exr"
+    write_image(target, np.full((4, 4, 3), 0.5, np.float32))
+    stale = tmp_path / ".r.exr.tmp-999999999-abcdefgh.exr"                 # a dead process's
+    stale.write_bytes(b"half")
+    alive = tmp_path / f".r.exr.tmp-{os.getppid()}-abcdefgh.exr"          # a running one's: kept
+    alive.write_bytes(b"busy")
+    write_image(target, np.full((4, 4, 3), 0.25, np.float32))
+    assert not stale.exists() and alive.exists()

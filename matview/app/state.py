@@ -41,6 +41,7 @@ EXPORT_FORMATS = ("gltf", "materialx", "polyhaven", "ambientcg", "unreal", "unit
 MAX_LOG_LINES = 200
 SETTINGS_FILE = "matview-explorer.json"
 UPLOAD_FOLDER = "matview-uploads"
+MAX_UPLOAD_BYTES = 256 << 20  # an uploaded photo's largest size
 # What the working folder's SETTINGS_FILE keeps across kernel restarts: the one record of the
 # current photo and settings (`matview explore PHOTO` writes the photo there too).
 SAVED_SETTINGS = ("photos", "variant", "camera_distance", "num_seeds", "first_seed", "steps", "resolution",
@@ -403,18 +404,26 @@ class ExplorerState(HasTraits):
         """Keep an uploaded photo in `UPLOAD_FOLDER` beside the session database under a name
         made from its sha256, so uploads of the same file name never replace each other (nor a
         photo a recorded capture points at); the same content is stored once."""
-        from matview.core.io import atomic_path
+        from matview.core.io import MaterialError, atomic_path, image_size, plain_file_name
 
         content = bytes(content)
+        if len(content) > MAX_UPLOAD_BYTES:
+            raise MaterialError(f"upload {name!r}: {len(content):,} bytes, past the limit of {MAX_UPLOAD_BYTES:,} bytes "
+                                "for a photo; nothing was stored")
         digest = hashlib.sha256(content).hexdigest()
         safe = re.sub(r"[^\w.-]", "_", Path(name).name) or "photo"
-        target = Path(self.session_path).parent / UPLOAD_FOLDER / f"{digest[:16]}-{safe}"
+        target = Path(self.session_path).parent / UPLOAD_FOLDER / plain_file_name(f"{digest[:16]}-{safe}")  # cut if long
         if target.is_file():
             if hashlib.sha256(target.read_bytes()).hexdigest() == digest:
                 return target
             raise FileExistsError(f"{target}: exists with other content; not replacing it")
         with atomic_path(target) as temporary:
             temporary.write_bytes(content)
+            try:
+                image_size(temporary)  # a photo, by its header: anything else is not stored
+            except MaterialError:
+                raise MaterialError(f"upload {name!r}: not an image OpenImageIO can read (by its content and its "
+                                    "extension); nothing was stored") from None
         return target
 
     def use_uploads(self, files: list[tuple[str, bytes]]) -> list[Path]:

@@ -318,7 +318,7 @@ def atomic_path(path: str | os.PathLike, *, folder: bool = False) -> Iterator[Pa
     kept) and the earlier folder is then deleted; a folder that is the working folder, holds it
     or holds a mount point is refused first (`check_replaceable_folder`). Temporaries are named `.NAME.tmp-PID-*`
     (earlier folders on their way out `.NAME.old-PID-*`); `remove_stale_temporaries` clears
-    those of dead processes and is called before a folder is written.
+    those of dead processes and is called before a file or folder is written.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -327,6 +327,7 @@ def atomic_path(path: str | os.PathLike, *, folder: bool = False) -> Iterator[Pa
         remove_stale_temporaries(path)
         temp = Path(tempfile.mkdtemp(dir=path.parent, prefix=_temporary_prefix(path)))
     else:
+        remove_stale_temporaries(path)  # what a killed write of this file left
         descriptor, temp_name = tempfile.mkstemp(dir=path.parent, prefix=_temporary_prefix(path), suffix=path.suffix)
         os.close(descriptor)
         temp = Path(temp_name)
@@ -549,8 +550,11 @@ def plain_file_name(name: str, *, reserved: Collection[str] = ()) -> str:
     encoded = text.encode("utf-8", "surrogateescape")
     if len(encoded) > MAX_NAME_BYTES:
         digest = hashlib.sha256(encoded).hexdigest()[:_NAME_HASH_CHARACTERS]
-        head = encoded[:MAX_NAME_BYTES - _NAME_HASH_CHARACTERS - 1].decode("utf-8", "ignore")
-        text = f"{head}-{digest}"
+        stem, suffix = os.path.splitext(text)
+        suffix = suffix if 0 < len(suffix.encode("utf-8", "surrogateescape")) <= 16 else ""  # keep an extension
+        room = MAX_NAME_BYTES - _NAME_HASH_CHARACTERS - 1 - len(suffix.encode("utf-8", "surrogateescape"))
+        head = (stem if suffix else text).encode("utf-8", "surrogateescape")[:room].decode("utf-8", "ignore")
+        text = f"{head}-{digest}{suffix}"
     return text
 
 

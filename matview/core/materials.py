@@ -51,6 +51,7 @@ from matview.core.io import (
     image_shape,
     image_size,
     is_float_depth,
+    plain_file_name,
     read_image_and_depth,
     write_image,
 )
@@ -208,9 +209,15 @@ def _manifest_layout(manifest: Path) -> MaterialLayout:
 
     try:
         record = json.loads(manifest.read_text())
+        for role, name in record["files"].items():  # files in the manifest's folder only: no '/', '..' or absolute paths
+            if not isinstance(name, str) or plain_file_name(name) != name:
+                raise MaterialError(f"{manifest}: the {role} file {name!r} is not a file name in the manifest's folder "
+                                    "(no '/', '..' or absolute paths); refusing to read it")
         files = {role: manifest.parent / name for role, name in record["files"].items() if role in MANIFEST_ROLES}
         convention, encoding = record["normal_convention"], record["base_color_encoding"]
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+    except MaterialError:
+        raise
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
         raise MaterialError(f"{manifest}: not a readable matview export manifest ({type(error).__name__}: {error})") from error
     if convention not in ("gl", "dx") or encoding not in ("srgb", "linear", "gamma"):
         raise MaterialError(f"{manifest}: normal_convention {convention!r} / base_color_encoding {encoding!r} "
