@@ -247,4 +247,4 @@ def test_missing_files_are_named(tmp_path):
 
 def test_cli_reports_errors_without_a_traceback(tmp_path, capsys):
     assert main(["import-weights", str(tmp_path / "nowhere"), "-o", str(tmp_path / "out")]) == 1
-    assert "nowhere/config.json: not found" in capsys.readouterr().err
+    assert "nowhere: not found (pass a release archive" in capsys.readouterr().err

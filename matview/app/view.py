@@ -144,8 +144,10 @@ class Explorer(widgets.VBox):
         self.tileable = styled(widgets.Checkbox(description="tileable", indent=False, layout=widgets.Layout(width="90px"),
                                                 tooltip="maps that tile without a seam (see them with 3D preview, tile 3×3)"),
                                "matview-tileable")
-        self.model = styled(widgets.Text(description="model", placeholder="default", layout=wide,
-                                         tooltip="a model name or checkpoint folder; empty: the default model"),
+        self.model = styled(widgets.Combobox(description="model", placeholder="default", layout=wide,
+                                             options=_model_choices(), ensure_option=False,
+                                             tooltip="a model name (the embedded ones and those `matview import-weights` "
+                                                     "installed are offered) or checkpoint folder; empty: the default model"),
                             "matview-model")
         self.resolution = styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
                                                          tooltip="replicate size; 0: the model's own", layout=narrow),
@@ -995,3 +997,14 @@ def _stats_html(stats: dict) -> str:
     return ("<table class='matview-stats-table'><tr><th></th><th>picks</th><th>picked rank 1</th>"
             "<th>by chance</th><th>mean rank picked</th></tr>" + "".join(rows) + "</table>"
             + (f"<div class='matview-ranker-agreement'>first choice = your pick: {rankers}</div>" if rankers else ""))
+
+
+def _model_choices() -> list[str]:
+    """The names the model field offers: the embedded models, then the installed ones; [] if
+    the models folder cannot be read (the field still takes any name or path)."""
+    from matview.diffusion.models import model_names
+
+    try:
+        return model_names()
+    except OSError:
+        return []

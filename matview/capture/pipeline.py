@@ -182,9 +182,14 @@ def resolve_model(model: Any, variant: Variant, warn: Callable[[str], None] | No
         model = models.load(model)
     model_variant = getattr(model, "variant", None)
     if model_variant != variant:
+        takes = ""
+        if isinstance(model_variant, variants.Variant):
+            wanted = " and ".join(variant.photo_roles) or "no photo"
+            given = " and ".join(model_variant.photo_roles) or "no photo"
+            takes = f" ({label} takes {given}; this capture gives {wanted})"
         model_variant = getattr(model_variant, "name", model_variant)
         raise ValueError(
-            f"the model is a {model_variant!r} model but the capture asks for variant {variant.name!r}; "
+            f"the model is a {model_variant!r} model but the capture asks for variant {variant.name!r}{takes}; "
             f"pass --variant {model_variant} or a {variant} model"
         )
     return model.eval(), label

@@ -14,6 +14,7 @@ SUBCOMMANDS = [
     "lpips",
     "eval",
     "import_weights",
+    "models",
     "explore",
     "session",
     "bench",

@@ -94,7 +94,8 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sampler", default="euler_a", choices=list(SAMPLERS),
                         help="sampler (default: euler_a, the paper's Euler-ancestral)")
     parser.add_argument("--model", default=None, metavar="NAME|PATH",
-                        help="embedded model name or checkpoint folder (default: the embedded model for the variant)")
+                        help="embedded or installed model name (`matview models list`; `matview import-weights ARCHIVE` "
+                        "installs a released one) or checkpoint folder (default: the embedded model for the variant)")
     geometry = parser.add_mutually_exclusive_group()
     geometry.add_argument("--camera-distance", type=positive_distance, default=None, metavar="D",
                           help="camera (and flash) distance in units of half the photographed width "

@@ -51,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--num-seeds", type=integer(1, MAX_SEEDS), default=10, help="replicates per material, seeds 0..N-1 (default 10)")
     parser.add_argument("--steps", type=integer(1, 1000), default=20, help="sampler steps (default 20)")
     parser.add_argument("--model", default=None,
-                        help="model name or checkpoint folder (default: the embedded model of the variant; "
+                        help="embedded or installed model name (`matview models list`) or checkpoint folder (default: the embedded model of the variant; "
                              "an untrained small network, said so in the report, while none is embedded)")
     parser.add_argument("--sampler", default="euler_a", help="sampler name (default euler_a)")
     parser.add_argument("--size", type=integer(MIN_RESOLUTION, MAX_RESOLUTION), default=256, help="evaluation resolution, maps and photos (default 256)")

@@ -29,7 +29,8 @@ def register(subparsers) -> None:
     parser.add_argument("--dir", type=Path, default=Path("."), help="working folder (default: the current one)")
     parser.add_argument("--port", type=int, default=8888, help="JupyterLab (or Voilà) port (default 8888; the next free one if busy)")
     parser.add_argument("--ip", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    parser.add_argument("--model", help="model name or checkpoint folder (default: the default model)")
+    parser.add_argument("--model", help="embedded or installed model name (`matview models list`) or checkpoint folder "
+                        "(default: the default model)")
     parser.add_argument("--app", action="store_true",
                         help="serve the explorer alone as a web page with Voilà instead of JupyterLab")
     parser.add_argument("--no-browser", action="store_true", help="do not open a web browser")

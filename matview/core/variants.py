@@ -12,6 +12,11 @@ instead of comparing names. This is the only module that spells the variant name
 | colocated      | flash photo              | photo·2−1 (3), halfway map (3, raw unit vector)  |
 | natural        | photo                    | photo·2−1 (3)                                    |
 | flash-no-flash | flash photo, no-flash    | flash·2−1 (3), no-flash·2−1 (3)                  |
+
+The authors' released checkpoints carry the same facts in their own words: the file names of
+the MatFusion release (`unconditional_v1_*`, `flash_v1_*`, `env_v1_*`, `fnf_v1_*`: each
+variant's `release_name`) and the `inputs` list of the JAX release's mode.json
+(`reference_inputs`). `from_release_name` and `from_reference_inputs` read them back.
 """
 
 from __future__ import annotations
@@ -30,7 +35,10 @@ class Variant:
     needs --envmap to render the input). normalizes_exposure: its models train on
     white-point-normalised photos, so capture normalises its photos the same way
     (`matview.core.geometry.white_point`; the colocated model trains on raw unit-light renders
-    as well as normalised ones, so its photos are used as they are).
+    as well as normalised ones, so its photos are used as they are). release_name: the prefix
+    of the authors' released checkpoint files for this variant (`flash_v1_jax.tar.lz4`, …).
+    reference_inputs: the reference's names of the condition images, in channel order (the
+    `inputs` of its mode.json).
     """
 
     name: str
@@ -39,6 +47,8 @@ class Variant:
     has_flash: bool
     needs_envmap: bool
     normalizes_exposure: bool
+    release_name: str = ""
+    reference_inputs: tuple[str, ...] = ()
 
     def __str__(self) -> str:
         return self.name
@@ -71,13 +81,17 @@ class Variant:
         raise ValueError(f"the {self.name} variant takes {wanted} {plural} ({roles}), got {count}{hint}")
 
 
-UNCONDITIONAL = Variant("unconditional", 0, (), has_flash=False, needs_envmap=False, normalizes_exposure=False)
+UNCONDITIONAL = Variant("unconditional", 0, (), has_flash=False, needs_envmap=False, normalizes_exposure=False,
+                        release_name="unconditional", reference_inputs=())
 COLOCATED = Variant("colocated", 6, ("a flash photo (flash next to the lens)",),
-                    has_flash=True, needs_envmap=False, normalizes_exposure=False)
+                    has_flash=True, needs_envmap=False, normalizes_exposure=False,
+                    release_name="flash", reference_inputs=("rast_flash", "rast_halfway"))
 NATURAL = Variant("natural", 3, ("a photo under the ambient light",),
-                  has_flash=False, needs_envmap=True, normalizes_exposure=True)
+                  has_flash=False, needs_envmap=True, normalizes_exposure=True,
+                  release_name="env", reference_inputs=("render",))
 FLASH_NO_FLASH = Variant("flash-no-flash", 6, ("the flash photo", "the no-flash photo of the same view"),
-                         has_flash=True, needs_envmap=True, normalizes_exposure=True)
+                         has_flash=True, needs_envmap=True, normalizes_exposure=True,
+                         release_name="fnf", reference_inputs=("render", "other_render"))
 
 #: every variant by name, unconditional first
 VARIANTS: dict[str, Variant] = {v.name: v for v in (UNCONDITIONAL, COLOCATED, NATURAL, FLASH_NO_FLASH)}
@@ -110,3 +124,28 @@ def conditional(variant: Variant | str, what: str) -> Variant:
     if not variant.conditional:
         raise ValueError(f"{what} needs a conditional variant ({_alternatives(CONDITIONAL)})")
     return variant
+
+
+# The release's own spelling of the backbone's file (`unconditonal_v1_jax.tar.lz4` in the authors' table).
+_RELEASE_ALIASES = {"unconditonal": UNCONDITIONAL, "backbone": UNCONDITIONAL}
+
+
+def from_release_name(name: str) -> Variant | None:
+    """The variant a release file or folder name announces (`flash_v1_jax.tar.lz4` → colocated,
+    `env_v1_diffusers` → natural, `fnf_…` → flash-no-flash, `unconditional_…` → unconditional),
+    None when its first word is none of those."""
+    word = name.strip().lower().replace("-", "_").split("_", 1)[0]
+    for variant in VARIANTS.values():
+        if word == variant.release_name:
+            return variant
+    return _RELEASE_ALIASES.get(word)
+
+
+def from_reference_inputs(inputs: list[str] | tuple[str, ...]) -> Variant | None:
+    """The variant whose condition is the reference mode's `inputs` list, None for a mode with
+    no matview variant (e.g. a rendered image with a halfway map)."""
+    wanted = tuple(inputs)
+    for variant in VARIANTS.values():
+        if variant.reference_inputs == wanted:
+            return variant
+    return None

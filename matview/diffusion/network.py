@@ -37,7 +37,8 @@ from torch import nn
 from torch.nn import functional as F
 
 BLOCK_TYPES = ("convnext", "resnet")
-ACTIVATIONS = ("silu", "gelu", "relu")
+# "gelu_tanh": GELU's tanh approximation, which flax's nn.gelu computes (the JAX release's mid blocks).
+ACTIVATIONS = ("silu", "gelu", "relu", "gelu_tanh")
 # The released checkpoints feed the network t/1000 (DESIGN §5).
 COMPAT_TIMESTEP_SCALE = 1.0 / 1000.0
 
@@ -212,7 +213,13 @@ PRESETS: dict[str, UNetConfig] = {
 
 
 def _activation(name: str):
+    if name == "gelu_tanh":
+        return _gelu_tanh
     return {"silu": F.silu, "gelu": F.gelu, "relu": F.relu}[name]
+
+
+def _gelu_tanh(x: torch.Tensor) -> torch.Tensor:
+    return F.gelu(x, approximate="tanh")
 
 
 def _activate_(x: torch.Tensor, name: str) -> torch.Tensor:
@@ -223,7 +230,7 @@ def _activate_(x: torch.Tensor, name: str) -> torch.Tensor:
         return F.silu(x, inplace=True)
     if name == "relu":
         return F.relu(x, inplace=True)
-    return F.gelu(x)
+    return _activation(name)(x)
 
 
 def _channels_last(x: torch.Tensor) -> torch.Tensor:

@@ -1,10 +1,17 @@
-"""Official MatFusion checkpoints in the diffusers-fork format -> matview checkpoints.
+"""Official MatFusion checkpoints -> matview checkpoints.
 
-The authors released their PyTorch weights as a `UNet2DModel` folder of their diffusers fork
-(`config.json` + `diffusion_pytorch_model.safetensors`, `Convnext*Block2D` blocks). This module
-reads that config into a `UNetConfig`, renames every tensor onto our modules (one to one, same
-shapes), and writes a matview checkpoint. In compat mode the network reproduces the released
-quirks: swapped attention heads/tokens (`wrong_heads` in the config) and timesteps fed ×1/1000.
+The authors released each model twice: as a `UNet2DModel` folder of their diffusers fork
+(`config.json` + `diffusion_pytorch_model.safetensors`, `Convnext*Block2D` blocks) and as the
+JAX/Flax checkpoint their own notebooks load (`mode.json` + `checkpoint.msgpack`,
+`flax_import`), each packed as a `.tar.lz4` (`release`). This module reads the fork's config
+into a `UNetConfig`, renames every tensor onto our modules (one to one, same shapes; the flax
+parameters are first renamed to the fork's keys), infers the variant and writes a matview
+checkpoint. In compat mode the network reproduces the released quirks: swapped attention
+heads/tokens (`wrong_heads`) and timesteps fed ×1/1000.
+
+The two formats describe the same network up to two details of the JAX code that the fork
+does not copy, and each import reproduces its own: flax's GroupNorm epsilon (1e-6, the fork
+1e-5) and flax's GELU (the tanh approximation, the fork's exact). Both give the same tensors.
 """
 
 from __future__ import annotations
@@ -231,38 +238,158 @@ def read_official(src: str | Path, *, compat: bool | None = None) -> tuple[UNetC
     return config, official_config, state
 
 
-# The released models by condition width; 6 channels is the flash model (colocated, not flash/no-flash).
-VARIANT_BY_CONDITION = {v.condition_channels: v for v in (variants.UNCONDITIONAL, variants.NATURAL, variants.COLOCATED)}
+def _release_resolution(value: Any, config: UNetConfig) -> int | None:
+    """The replicate size to record: an integer the checkpoint format accepts for `config`."""
+    from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION
+
+    multiple = 2 ** (len(config.widths) - 1) * config.patch_size
+    if isinstance(value, int) and not isinstance(value, bool) and MIN_RESOLUTION <= value <= MAX_RESOLUTION \
+            and value % multiple == 0:
+        return value
+    return None
+
+
+# The resolution the reference's JAX model is built and evaluated at (`Model(256, mode)`,
+# `Model.from_checkpoint(..., resolution=256)`, the datasets' `resolution: 256`); mode.json has none.
+JAX_RESOLUTION = 256
+
+
+def read_release_checkpoint(found, *, compat: bool | None = None) -> tuple[UNetConfig, dict[str, torch.Tensor], dict[str, Any]]:
+    """(our config, our state dict, facts) of a checkpoint `release.opened` found.
+
+    facts: "format", "declared" (the Variant the checkpoint's own config states, JAX only),
+    "resolution" and format details for the provenance."""
+    from matview.diffusion import flax_import
+    from matview.diffusion.network import UNet
+
+    if found.format == "diffusers":
+        config, official_config, state = read_official(found.folder, compat=compat)
+        return config, state, {
+            "format": "diffusers", "declared": None,
+            "resolution": _release_resolution(official_config.get("sample_size"), config),
+            "diffusers_version": official_config.get("_diffusers_version"),
+            "wrong_heads": bool(official_config.get("wrong_heads", False)),
+        }
+    if found.format != "jax":
+        raise ValueError(f"{found.folder}: not an official checkpoint ({found.format})")
+    mode_path = found.folder / flax_import.MODE_FILE
+    checkpoint_path = found.folder / flax_import.CHECKPOINT_FILE
+    mode = flax_import.read_mode(mode_path)
+    config = flax_import.unet_config_from_mode(mode, compat=compat, source=str(mode_path))
+    declared = flax_import.variant_from_mode(mode, source=str(mode_path))
+    flat, facts = flax_import.read_flax_params(checkpoint_path)
+    official = flax_import.official_state_dict(flat, source=str(checkpoint_path))
+    with torch.device("meta"):
+        shapes = {k: v.shape for k, v in UNet(config).state_dict().items()}
+    state = convert_state_dict(official, shapes, len(config.widths), source=str(checkpoint_path))
+    return config, state, {
+        "format": "jax", "declared": declared, "resolution": _release_resolution(JAX_RESOLUTION, config),
+        "mode": mode.get("name"), "inputs": list(mode.get("inputs", [])), "params_tree": facts["tree"],
+        "step": facts.get("step"), "wrong_heads": bool(mode["noise_model"].get("wrong_heads", False)),
+    }
+
+
+def resolve_variant(config: UNetConfig, *, declared: Variant | None, named: Variant | None,
+                    requested: Variant | None, source: str) -> tuple[Variant, str]:
+    """(the variant, what said so) of an official checkpoint.
+
+    declared: what the checkpoint's own config says (the JAX mode's inputs); named: what the
+    release's file name says (`flash_v1_…`); requested: --variant. The checkpoint's config
+    decides where it speaks; a request or a name that contradicts it, or the network's input
+    width, is an error (a wrong-variant checkpoint). Otherwise the request, then the name, then
+    the input width (16 channels: colocated, the released flash model)."""
+    condition = config.in_channels - config.out_channels
+    fitting = [v for v in variants.VARIANTS.values() if v.condition_channels == condition]
+    if not fitting:
+        widths = sorted({config.out_channels + v.condition_channels for v in variants.VARIANTS.values()})
+        raise ValueError(f"{source}: in_channels={config.in_channels} matches no matview variant "
+                         f"({', '.join(map(str, widths))} input channels)")
+
+    def describe(variant: Variant) -> str:
+        return f"a {variant.name} model ({variant.condition_channels} condition channels)"
+
+    if declared is not None:
+        if declared.condition_channels != condition:
+            raise ValueError(f"{source}: its inputs make it {describe(declared)} but the network takes "
+                             f"{condition} condition channels")
+        inputs = list(declared.reference_inputs)
+        if requested is not None and requested != declared:
+            raise ValueError(f"{source}: wrong variant: the checkpoint is {describe(declared)} (its mode's inputs "
+                             f"{inputs}), not a {requested.name} model as --variant says; drop --variant or "
+                             f"import a {requested.name} release")
+        if named is not None and named != declared and requested is None:
+            raise ValueError(f"{source}: wrong variant: the release's file name says {named.name} but its mode.json "
+                             f"makes it {describe(declared)} (inputs {inputs}); pass --variant {declared.name} to "
+                             "import it as its mode says")
+        return declared, "the checkpoint's mode.json"
+    if requested is not None and named is not None and requested != named:
+        raise ValueError(f"{source}: wrong variant: the release's file name says {named.name} but --variant says "
+                         f"{requested.name}; rename the file or drop --variant")
+    for candidate, who in ((requested, "--variant"), (named, "the release's file name")):
+        if candidate is None:
+            continue
+        if candidate.condition_channels != condition:
+            raise ValueError(
+                f"{source}: wrong variant: {who} says {candidate.name}, but the network takes {condition} condition "
+                f"channels (in_channels={config.in_channels}), so it is not {describe(candidate)}; "
+                f"it fits {' or '.join(v.name for v in fitting)}"
+            )
+        return candidate, who
+    return fitting[0], f"the input width ({config.in_channels} channels)"
 
 
 def import_weights(src: str | Path, dest: str | Path, *, compat: bool | None = None,
-                   variant: Variant | str | None = None) -> Path:
-    """Convert the official checkpoint folder `src` into the matview checkpoint `dest`.
+                   variant: Variant | str | None = None, staging: str | Path | None = None) -> Path:
+    """Convert the official checkpoint `src` into the matview checkpoint folder `dest`.
 
-    variant: None infers it from the input width (10 unconditional, 13 natural, 16 colocated,
-    which is the released flash model; pass "flash-no-flash" for a flash/no-flash model).
+    src: a release file as downloaded (`flash_v1_jax.tar.lz4`, `…_diffusers.tar.lz4`,
+    `.tar.gz`, `.tar`) or the folder it unpacks to (either format, found inside), or a matview
+    checkpoint folder (copied). An archive is streamed into a temporary folder under `staging`
+    (default: beside `dest`). variant: None infers it (`resolve_variant`: the JAX mode's inputs,
+    else the release's name, else the input width). The provenance records the format, the
+    archive's name and sha256, the variant's source and the resolution (the diffusers config's
+    sample_size; 256 for the JAX release, the reference's).
     """
+    from matview.diffusion import release
+    from matview.diffusion.models import MatviewModel, compat_schedule, load, save
     from matview.diffusion.network import UNet
-    from matview.diffusion.models import MatviewModel, compat_schedule, save
 
-    config, official_config, state = read_official(src, compat=compat)
-    condition = config.in_channels - config.out_channels
-    if variant is None:
-        if condition not in VARIANT_BY_CONDITION:
-            raise ValueError(
-                f"{Path(src) / CONFIG_FILE}: in_channels={config.in_channels} matches no matview "
-                "variant (10, 13 or 16 input channels)"
-            )
-        variant = VARIANT_BY_CONDITION[condition]
-    unet = UNet(config)
-    unet.load_state_dict(state)
-    model = MatviewModel(unet, variant, schedule=compat_schedule())
-    provenance = {
-        "source": "official MatFusion checkpoint (diffusers-fork UNet2DModel)",
-        "source_path": str(Path(src).resolve()),
-        "diffusers_version": official_config.get("_diffusers_version"),
-        "wrong_heads": bool(official_config.get("wrong_heads", False)),
-        "compat_swapped_heads": config.compat_swapped_heads,
-        "timestep_scale": config.timestep_scale,
-    }
-    return save(model, dest, provenance=provenance)
+    dest = Path(dest)
+    requested = None if variant is None else variants.get(variant)
+    named = variants.from_release_name(Path(src).name)
+    with release.opened(src, staging=dest.parent if staging is None else staging) as found:
+        if found.format == "matview":
+            model = load(found.folder)
+            if requested is not None and requested != model.variant:
+                raise ValueError(f"{found.folder}: wrong variant: the checkpoint is a {model.variant.name} model, "
+                                 f"not {requested.name}")
+            return save(model, dest, provenance={"installed_from": str(found.source.resolve())})
+        source = f"{found.source}" + ("" if found.member == "." else f" ({found.member})")
+        config, state, facts = read_release_checkpoint(found, compat=compat)
+        chosen, said_by = resolve_variant(config, declared=facts["declared"], named=named, requested=requested,
+                                          source=source)
+        with torch.device("meta"):
+            unet = UNet(config)
+        unet.load_state_dict(state, assign=True)
+        model = MatviewModel(unet, chosen, schedule=compat_schedule())
+        provenance = {
+            "source": ("official MatFusion checkpoint (diffusers-fork UNet2DModel)" if facts["format"] == "diffusers"
+                       else "official MatFusion checkpoint (JAX/Flax mode.json + checkpoint.msgpack)"),
+            "format": facts["format"],
+            "source_path": str(found.source.resolve()),
+            "archive": found.source.name if found.sha256 else None,
+            "archive_sha256": found.sha256,
+            "weights_sha256": None if found.sha256 else release.file_sha256(found.folder / (
+                release.DIFFUSERS_WEIGHTS if facts["format"] == "diffusers" else release.JAX_CHECKPOINT)),
+            "member": found.member,
+            "variant_from": said_by,
+            "wrong_heads": facts["wrong_heads"],
+            "compat_swapped_heads": config.compat_swapped_heads,
+            "timestep_scale": config.timestep_scale,
+        }
+        for key in ("diffusers_version", "mode", "inputs", "params_tree", "step"):
+            if key in facts:
+                provenance[key] = facts[key]
+        if facts["resolution"] is not None:
+            provenance["resolution"] = facts["resolution"]
+        return save(model, dest, provenance=provenance)

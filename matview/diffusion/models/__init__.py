@@ -11,7 +11,8 @@ A checkpoint is a folder `NAME/` holding `config.json` and `model.safetensors` (
 The format itself (config.json's fields and checks, reading safetensors) lives in
 `checkpoint_format.py`; this module builds, saves, loads and widens models, and keeps the
 registry of the models embedded in the package (`embedded/<name>/`, listed by `available()`,
-found by `load(name)`). A variant with k condition channels has a U-Net of 10 + k inputs,
+found by `load(name)`); `installed.py` keeps the models a user imported, by name, in a per-user
+folder (`load(name)` finds those too; `model_names()` lists both). A variant with k condition channels has a U-Net of 10 + k inputs,
 fed `[x (10), cond (k)]` along channels like the reference.
 """
 
@@ -162,14 +163,31 @@ def available() -> list[str]:
 
 
 def resolve(path_or_name: str | Path) -> Path:
-    """The checkpoint folder for a path or an embedded model name."""
+    """The checkpoint folder for a path, an embedded model name or an installed model name
+    (`installed.py`: `matview import-weights` / `matview models add`), in that order."""
+    from matview.diffusion.models import installed
+
     path = Path(path_or_name)
     if path.is_dir():
         return path
     if isinstance(path_or_name, str) and path_or_name in available():
         return EMBEDDED_DIR / path_or_name
+    if isinstance(path_or_name, str):
+        found = installed.path_of(path_or_name)
+        if found is not None:
+            return found
     names = ", ".join(available()) or "none"
-    raise FileNotFoundError(f"{path}: no checkpoint folder there and no embedded model of that name (embedded: {names})")
+    mine = ", ".join(installed.installed()) or "none"
+    raise FileNotFoundError(f"{path}: no checkpoint folder there and no embedded model of that name (embedded: {names}) "
+                            f"nor an installed one (installed: {mine}, in {installed.models_dir()}; "
+                            "`matview import-weights ARCHIVE` installs a released model)")
+
+
+def model_names() -> list[str]:
+    """Every model a name finds: the embedded ones, then the installed ones."""
+    from matview.diffusion.models import installed
+
+    return available() + [name for name in installed.installed() if name not in available()]
 
 
 def read_config(path_or_name: str | Path) -> CheckpointConfig:
