@@ -294,9 +294,12 @@ def official_tensor(official: str, flax_path: str, tensor: torch.Tensor) -> torc
 
 def official_state_dict(flat: dict[str, torch.Tensor], source: str = CHECKPOINT_FILE) -> dict[str, torch.Tensor]:
     """The flax parameters under the diffusers fork's keys and layouts (`official_key`,
-    `official_tensor`); ValueError naming `source` and the parameter on a misfit."""
+    `official_tensor`); ValueError naming `source` and the parameter on a misfit. `flat` is
+    emptied on the way (each array is dropped once converted, so the ~1 GB paper checkpoints
+    are not held twice)."""
     out: dict[str, torch.Tensor] = {}
-    for flax_path, tensor in flat.items():
+    for flax_path in list(flat):
+        tensor = flat.pop(flax_path)
         try:
             key = official_key(flax_path)
             out[key] = official_tensor(key, flax_path, tensor)
