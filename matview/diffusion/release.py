@@ -186,11 +186,8 @@ def unpack(archive: str | os.PathLike, dest: str | os.PathLike) -> str:
                     if member.isdir() or not parts or parts[-1] not in WANTED_FILES:
                         continue
                     target = dest.joinpath(*parts)
-                    target.parent.mkdir(parents=True, exist_ok=True)
                     source = tar.extractfile(member)
-                    with open(target, "wb") as out:
-                        while chunk := source.read(CHUNK):
-                            out.write(chunk)
+                    _copy(source, target)
                     if target.stat().st_size != member.size:
                         raise EOFError(f"member {member.name!r} ends early")
             if stream is not hashed:
@@ -213,6 +210,23 @@ def file_sha256(path: str | os.PathLike) -> str:
         while chunk := handle.read(CHUNK):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+def _copy(source: BinaryIO, target: Path) -> None:
+    """Copy a member's stream to `target` in chunks; a failure to write (a full disk) is a
+    ReleaseError of its own, not taken for a corrupt archive."""
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        out = open(target, "wb")
+    except OSError as error:
+        raise ReleaseError(f"{target}: cannot unpack there ({error})") from None
+    with out:
+        while chunk := source.read(CHUNK):
+            try:
+                out.write(chunk)
+            except OSError as error:
+                raise ReleaseError(f"{target}: cannot unpack there ({error}; the paper checkpoints need ~1 GB "
+                                   "free beside the destination)") from None
 
 
 def _kind_of_folder(folder: Path) -> str | None:
