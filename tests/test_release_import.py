@@ -116,6 +116,24 @@ def test_archives_as_downloaded(folders, imported, tmp_path, kind, compression):
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([archive.name, "out"])
 
 
+def test_archives_are_streamed_in_chunks(folders, tmp_path, monkeypatch):
+    """The archive is read in bounded pieces (never whole), every byte once, for the hash."""
+    archive = fr.pack(folders["jax"], tmp_path / "flash_v1_jax.tar.lz4", "lz4")
+    sizes = []
+    read = release._HashingReader.read
+
+    def recording(self, size=-1):
+        sizes.append(size)
+        return read(self, size)
+
+    monkeypatch.setattr(release._HashingReader, "read", recording)
+    digest = release.unpack(archive, tmp_path / "unpacked")
+    assert digest == hashlib.sha256(archive.read_bytes()).hexdigest()
+    assert sizes and all(0 < size <= release.CHUNK for size in sizes), sorted(set(sizes))
+    assert archive.stat().st_size > 4 * release.CHUNK  # so a whole-file read would have shown
+    assert sorted(p.name for p in (tmp_path / "unpacked" / "flash_v1_jax").iterdir()) == ["checkpoint.msgpack", "mode.json"]
+
+
 def test_the_official_tiny_fixture_as_a_lz4_release(tmp_path):
     folder = tmp_path / "flash_v1_diffusers"
     shutil.copytree(TINY, folder)

@@ -158,7 +158,8 @@ def _check_member(member: tarfile.TarInfo, archive: str) -> tuple[str, ...]:
     if member.issym() or member.islnk():
         kind = "symbolic" if member.issym() else "hard"
         raise ReleaseError(f"{archive}: member {member.name!r} is a {kind} link (to {member.linkname!r}); "
-                           "matview unpacks no links, so a release cannot point outside its folder; refusing the archive")
+                           "matview unpacks no links, so a release cannot point outside its folder; refusing the archive "
+                           "(if you trust it, unpack it yourself and pass the folder)")
     if not (member.isfile() or member.isdir()):
         raise ReleaseError(f"{archive}: member {member.name!r} is not a file or folder (a device or fifo); "
                            "refusing the archive")
