@@ -15,6 +15,7 @@ SUBCOMMANDS = [
     "eval",
     "compare_evals",
     "import_weights",
+    "models",
     "explore",
     "session",
     "bench",
