@@ -313,10 +313,9 @@ def read_mode(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found (a JAX release folder holds {MODE_FILE} and {CHECKPOINT_FILE})")
-    try:
-        mode = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise CheckpointError(f"{path}: not valid JSON ({error})") from None
+    from matview.diffusion.models import read_config_json
+
+    mode = read_config_json(path)
     if not isinstance(mode, dict):
         raise CheckpointError(f"{path}: expected a JSON object")
     return mode

@@ -248,7 +248,7 @@ def _is_matview_config(path: Path) -> bool:
 
     try:
         return json.loads(path.read_text(encoding="utf-8")).get("format") == FORMAT
-    except (OSError, ValueError, AttributeError):
+    except (OSError, ValueError, AttributeError, RecursionError):
         return False
 
 

@@ -151,7 +151,7 @@ def _replaceable(path: Path) -> bool:
         return True
     try:
         return json.loads((path / CONFIG_FILE).read_text()).get("format") == FORMAT
-    except (OSError, ValueError, AttributeError):
+    except (OSError, ValueError, AttributeError, RecursionError):
         return False
 
 
