@@ -31,7 +31,6 @@ releases of a model give the same tensors.
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 from typing import Any
