@@ -100,3 +100,24 @@ def test_a_resumed_run_continues_the_validation_curve_exactly(tmp_path):
     assert table.count("| straight |") == 3 and "± 0.0000 |" in table.splitlines()[2]
     png = curves.plot_validation([tmp_path / "straight"], tmp_path / "curve.png", sets=("procedural",))
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_fresh_clone_continues_the_curve_from_the_shipped_weights(tmp_path):
+    """What a new machine has is the exported model (the embedded weights in git), not the run
+    folder: a run started from it (`init_from`, the EMA kept as the start, no ramp-up) begins
+    its curve where the exported run's ended, and then moves on."""
+    run(tmp_path / "first", 4)
+    loop.export_ema(tmp_path / "first", tmp_path / "shipped", command=["test"])
+    continued = tmp_path / "fresh-clone-run"
+    loop.training_loop(
+        run_dir=continued, model_preset="tiny", variant="colocated", batch_size=2, max_steps=2, lr=1e-3,
+        warmup_steps=1, checkpoint_every=2, log_every=1, seed=6, device="cpu", progress=False, command=["test"],
+        data={"resolution": 16, "sources": ["procedural"], "num_workers": 0}, validate_every=2,
+        validation={"size": 16, "count": 2, "sets": ["procedural"]}, init_from=str(tmp_path / "shipped"),
+        ema_rampup=None,
+    )
+    before = [json.loads(line) for line in (tmp_path / "first" / loop.VALIDATION_FILE).read_text().splitlines()]
+    after = [json.loads(line) for line in (continued / loop.VALIDATION_FILE).read_text().splitlines()]
+    assert [entry["step"] for entry in after] == [0, 2]
+    assert after[0]["results"] == before[-1]["results"]
+    assert after[1]["results"] != after[0]["results"]
