@@ -115,7 +115,7 @@ def test_the_app_wants_its_token_and_a_local_host_and_culls_idle_kernels(served)
     url, token, log_path = served
     for page in (f"{url}/", f"{url}/?token=wrong"):
         status, body = fetch(page)
-        assert status in (302, 403) and "kernel" not in body.lower(), (page, status)      # no page, no kernel id
+        assert status == 403 and "kernel" not in body.lower(), (page, status)      # refused: no page, no kernel id
     assert fetch(f"{url}/?token={token}", host="evil.example")[0] == 403                # DNS rebinding
     assert fetch(f"{url}/?token={token}", host=f"evil.example:{url.rsplit(':', 1)[1]}")[0] == 403
     assert "Kernel started" not in log_path.read_text()                                 # none of these started one

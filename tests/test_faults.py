@@ -1,6 +1,8 @@
 """Fault tests, second pass (issue 27): hostile names through capture-batch and export, mounts and
 the working folder under a capture's output, exports over a user's files, unreadable photos in a
-batch. Each test reproduces a defect the fault probe found; see docs/reliability.md.
+batch, and the smaller ones (session databases and image writes on a full disk, list files that are
+not lists, integers of thousands of digits). Each test reproduces a defect the fault probe found; see
+docs/reliability.md.
 
 The mount tests mount a small tmpfs (the machines and CI run as root); without the right to mount
 they are reported as skipped, and the same refusal is also tested with a faked device id."""
@@ -528,3 +530,111 @@ def test_a_killed_single_file_write_leaves_no_temporary_for_ever(tmp_path):
     alive.write_bytes(b"busy")
     write_image(target, np.full((4, 4, 3), 0.25, np.float32))
     assert not stale.exists() and alive.exists()
+
+
+def fill(folder: Path) -> None:
+    """Fill the file system holding `folder` to the last byte."""
+    with open(folder / "filler", "wb", buffering=0) as handle:
+        for block in (4096, 1):
+            try:
+                while True:
+                    handle.write(b"\0" * block)
+            except OSError:
+                pass
+
+
+def test_a_valid_session_database_on_a_full_disk_is_read_and_not_called_unusable(tmp_path, mounted, capsys):
+    from matview.app.session import SessionDB, SessionError
+
+    disk = mounted(tmp_path / "disk")
+    path = disk / "s.sqlite"
+    session_with_features(path, photo(tmp_path / "p.png"))
+    before = path.read_bytes()
+    fill(disk)
+    with pytest.raises(SessionError) as raised:                   # SQLite has no room for its s.sqlite-shm
+        SessionDB(path)
+    assert str(raised.value).startswith(f"{path}: the disk is full; nothing was recorded") and "usable" not in str(raised.value)
+    assert sorted(os.listdir(disk)) == ["filler", "s.sqlite"]     # no -shm or -wal left behind
+    assert main(["session", "stats", "--json", str(path)]) == 0   # reading needs no room
+    assert json.loads(capsys.readouterr().out)["overall"]["count"] == 2
+    assert sorted(os.listdir(disk)) == ["filler", "s.sqlite"] and path.read_bytes() == before
+    (disk / "filler").unlink()
+    with SessionDB(path) as db:                                   # and it is usable once there is room
+        db.record_pick(db.captures()[0].id, 0)
+
+
+def test_a_new_session_database_on_a_full_disk_leaves_no_empty_file(tmp_path, mounted):
+    from matview.app.session import SessionDB, SessionError
+
+    disk = mounted(tmp_path / "disk")
+    fill(disk)
+    path = disk / "new.sqlite"
+    with pytest.raises(SessionError, match=rf"{path}: the disk is full; nothing was recorded"):
+        SessionDB(path)
+    assert sorted(os.listdir(disk)) == ["filler"]
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"photo.png\n\xff\xfe\x00binary\n", r"{list}: not a text list of photo paths \(line 2 is not UTF-8 text\)"),
+    (b"ok.png\n" + b"a" * 5000 + b".png\n", r"{list}: line 2 is 5004 bytes long; expected a photo path of at most 4096"),
+    (b"ok.png\n" + b"b" * 300 + b".png\n", r"{list}: line 2: not a photo path \(File name too long\)"),
+])
+def test_a_list_file_that_is_not_a_list_of_paths_is_refused_naming_it(tmp_path, capsys, content, message):
+    photo(tmp_path / "ok.png")
+    listing = tmp_path / "list.txt"
+    listing.write_bytes(content)
+    with pytest.raises(MaterialError, match=message.format(list=listing)):
+        find_photos(listing)
+    assert main(["capture-batch", str(listing), "-o", str(tmp_path / "out")]) == 1
+    error = capsys.readouterr().err
+    assert error.startswith(f"matview capture-batch: error: {listing}: ") and len(error.splitlines()) == 1
+    assert len(error) < 300 and not (tmp_path / "out").exists()
+
+
+def test_a_config_integer_of_thousands_of_digits_is_refused_naming_the_file(tmp_path, capsys):
+    folder = models.save(models.build("tiny", "colocated"), tmp_path / "model")
+    config = folder / "config.json"
+    config.write_text(config.read_text().replace('"blocks_down": 2', '"blocks_down": 1' + "0" * 5000))
+    with pytest.raises(models.CheckpointError, match=rf"{config}: not a checkpoint config \(an integer of more than "):
+        models.load(folder)
+    assert main(["capture", str(photo(tmp_path / "p.png")), "--model", str(folder), "-o", str(tmp_path / "out"),
+                 "--num-seeds", "1", "--steps", "1", "--resolution", "32"]) == 1
+    error = capsys.readouterr().err
+    assert error.startswith(f"matview capture: error: {config}: ") and len(error) < 300 and not (tmp_path / "out").exists()
+    official = official_copy(tmp_path)                                     # import-weights reads it as capture does
+    text = (official / "config.json").read_text()
+    (official / "config.json").write_text(text.replace('"in_channels": 16', '"in_channels": 1' + "6" * 5000))
+    assert main(["import-weights", str(official), "-o", str(tmp_path / "imported")]) == 1
+    error = capsys.readouterr().err
+    assert error.startswith(f"matview import-weights: error: {official / 'config.json'}: not a checkpoint config (an integer")
+    assert len(error) < 300 and not (tmp_path / "imported").exists()
+
+
+def test_other_json_files_with_a_huge_integer_are_refused_naming_the_file(tmp_path):
+    from matview.capture.selection import PairwiseRanker
+    from matview.evaluation.compare import load_report
+
+    huge = tmp_path / "huge.json"
+    huge.write_text('{"format": 1' + "0" * 5000 + "}")
+    with pytest.raises(ValueError, match=rf"^{huge}: cannot read a ranker JSON \(ValueError: Exceeds the limit"):
+        PairwiseRanker.load(huge)
+    with pytest.raises(MaterialError, match=rf"^{huge}: cannot read an eval report \(ValueError: Exceeds the limit"):
+        load_report(huge)
+
+
+@pytest.mark.parametrize("room", [0, 24 * 1024])                                  # none, or room for part of the file
+@pytest.mark.parametrize("extension", [".png", ".exr", ".tif"])
+def test_a_write_that_fills_the_disk_names_the_output_and_prints_no_library_line(tmp_path, mounted, capfd, extension,
+                                                                                  room):
+    disk = mounted(tmp_path / "disk")
+    path = disk / f"r{extension}"
+    fill(disk)
+    os.truncate(disk / "filler", os.path.getsize(disk / "filler") - room)
+    noise = np.random.default_rng(0).random((96, 96, 3), dtype=np.float32)
+    with pytest.raises(MaterialError) as raised:
+        write_image(path, noise)
+    message = str(raised.value)
+    assert message.startswith(f"{path}: writing failed") and ".tmp-" not in message, message
+    printed = capfd.readouterr()
+    assert printed.out == "" and printed.err == "", printed                     # no raw "libpng error:" line
+    assert sorted(os.listdir(disk)) == ["filler"]

@@ -220,31 +220,43 @@ class SessionDB:
             raise SessionError(f"{self.path}: read-only (the file, its folder or its disk cannot be written); "
                                "picks cannot be recorded there (reading works: SessionDB(path, readonly=True))")
         self._lock = threading.Lock()
+        existing = {file for file in _files_of(self.path) if os.path.lexists(file)}
         try:
-            self._db = self._connect()
+            self._open()
         except sqlite3.Error as error:
-            raise _session_error(self.path, error) from error
+            if not _is_full_disk(error):
+                raise _session_error(self.path, error) from error
+            _remove_what_a_full_disk_left(self.path, existing)
+            if not (readonly and self.path.is_file() and not os.path.lexists(f"{self.path}-wal")):
+                raise _session_error(self.path, error) from error
+            try:  # reading needs no room: with no -wal file, every commit is in the database file itself
+                self._open(immutable=True)
+            except sqlite3.Error:
+                _remove_what_a_full_disk_left(self.path, existing)
+                raise _session_error(self.path, error) from error
+
+    def _open(self, immutable: bool = False) -> None:
+        """Connect and check the file (and, to write, set up WAL and migrate); closed again on failure."""
+        self._db = self._connect(immutable)
         try:
             self._version = self._check_ours()
-            if not readonly:
+            if not self.readonly:
                 _retry_while_locked(lambda: self._db.execute("PRAGMA journal_mode = WAL"))
                 self._db.execute("PRAGMA synchronous = FULL")
                 self._migrate()
-        except BaseException as error:
+        except BaseException:
             self._db.close()
-            if isinstance(error, sqlite3.Error):
-                raise _session_error(self.path, error) from error
             raise
 
-    def _connect(self) -> sqlite3.Connection:
+    def _connect(self, immutable: bool = False) -> sqlite3.Connection:
         options = dict(timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False)
         if not self.readonly:
             db = sqlite3.connect(self.path, **options)
             db.execute("PRAGMA foreign_keys = ON")
             return db
         uri = f"file:{quote(str(self.path.resolve()))}?mode=ro"
-        if not os.access(self.path.parent, os.W_OK):
-            uri += "&immutable=1"  # a read-only folder or disk: nothing can change the file
+        if immutable or not os.access(self.path.parent, os.W_OK):
+            uri += "&immutable=1"  # a read-only folder or disk (nothing can change the file), or a full one
         return sqlite3.connect(uri, uri=True, **options)
 
     def _check_ours(self) -> int:
@@ -499,10 +511,38 @@ def _retry_while_locked(statement, timeout: float = BUSY_TIMEOUT_S):
             time.sleep(random.uniform(0.005, 0.05))
 
 
+def _files_of(path: Path) -> list[Path]:
+    """A database file and the files SQLite keeps beside it."""
+    return [path, *(Path(f"{path}{suffix}") for suffix in ("-wal", "-shm", "-journal"))]
+
+
+def _is_full_disk(error: sqlite3.Error) -> bool:
+    """SQLITE_FULL, or no room to make the shared-memory file a WAL database needs to be opened
+    at all (SQLITE_IOERR_SHMSIZE: a full disk, though the database is fine)."""
+    return getattr(error, "sqlite_errorname", "").startswith(("SQLITE_FULL", "SQLITE_IOERR_SHMSIZE"))
+
+
+def _remove_what_a_full_disk_left(path: Path, existing: set[Path]) -> None:
+    """Remove the files a failed open on a full disk made and nobody can use: a new, empty database
+    file, an empty -wal or -journal, a -shm smaller than SQLite's first 32 KiB region. Files that
+    were there before the open are never touched."""
+    for file in _files_of(path):
+        if file in existing:
+            continue
+        try:
+            size = file.lstat().st_size
+        except OSError:
+            continue
+        if size < (32768 if file.name.endswith("-shm") else 1):
+            file.unlink(missing_ok=True)
+
+
 def _session_error(path: Path, error: sqlite3.Error) -> SessionError:
     name = getattr(error, "sqlite_errorname", "")
-    if name.startswith("SQLITE_FULL"):
+    if _is_full_disk(error):
         problem = "the disk is full; nothing was recorded (free some space and try again)"
+        if name.startswith("SQLITE_IOERR_SHMSIZE"):
+            problem += f"; SQLite has no room for {path.name}-shm, the file it needs to open the database, which is unchanged"
     elif name.startswith("SQLITE_READONLY"):
         problem = "read-only (the file, its folder or its disk cannot be written); nothing was recorded"
     elif name.startswith(("SQLITE_BUSY", "SQLITE_LOCKED")):

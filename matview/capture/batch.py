@@ -34,6 +34,8 @@ PHOTO_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr")
 RECORDS = ".records"
 SUMMARY = "summary.tsv"
 RESERVED_NAMES = (RECORDS, SUMMARY)
+MAX_LIST_LINE = 4096               # bytes: PATH_MAX, the longest path Linux opens
+MAX_LIST_BYTES = 16 << 20          # a list file of more is not a list of photos
 SUMMARY_COLUMNS = ("name", "photo", "seeds", "chosen_seed", "render_error", "seconds", "error")
 # capture arguments that do not change the captures (or cannot be compared): not part of a request
 _NOT_REQUESTED = frozenset({"device", "batch_size", "max_memory", "progress", "callback", "preview", "on_warning", "out",
@@ -73,8 +75,7 @@ def find_photos(source: str | os.PathLike) -> list[Path]:
         if not photos:
             raise MaterialError(f"{source}: no photos (looked for {', '.join(PHOTO_EXTENSIONS)})")
     elif source.is_file():
-        lines = [line.strip() for line in source.read_text().splitlines()]
-        photos = [(source.parent / line) for line in lines if line and not line.startswith("#")]
+        photos = _read_list(source)
         missing = [str(p) for p in photos if not p.is_file()]
         if missing:
             raise MaterialError(f"{source}: lists photos that do not exist: {', '.join(missing[:5])}"
@@ -84,6 +85,35 @@ def find_photos(source: str | os.PathLike) -> list[Path]:
     else:
         raise MaterialError(f"{source}: no such folder or list file")
     capture_names(photos)  # refuses a list naming one photo twice
+    return photos
+
+
+def _read_list(source: Path) -> list[Path]:
+    """The paths a list file names (relative to its folder), each line checked: MaterialError
+    naming the file and the line for a file that is not UTF-8 text, a line longer than a path can
+    be (`MAX_LIST_LINE` bytes) or one the system refuses as a path (a name past 255 bytes)."""
+    size = source.stat().st_size
+    if size > MAX_LIST_BYTES:
+        raise MaterialError(f"{source}: {size:,} bytes; expected a text list of photo paths of at most {MAX_LIST_BYTES:,} bytes")
+    photos = []
+    for number, raw in enumerate(source.read_bytes().splitlines(), 1):
+        if len(raw) > MAX_LIST_LINE:
+            raise MaterialError(f"{source}: line {number} is {len(raw)} bytes long; expected a photo path of at most "
+                                f"{MAX_LIST_LINE} bytes")
+        try:
+            line = raw.decode("utf-8").strip()
+        except UnicodeDecodeError:
+            line = None
+        if line is None or "\0" in line:
+            raise MaterialError(f"{source}: not a text list of photo paths (line {number} is not UTF-8 text)")
+        if not line or line.startswith("#"):
+            continue
+        photo = source.parent / line
+        try:
+            photo.is_file()
+        except OSError as error:
+            raise MaterialError(f"{source}: line {number}: not a photo path ({error.strerror or error})") from None
+        photos.append(photo)
     return photos
 
 

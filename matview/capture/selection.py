@@ -216,9 +216,9 @@ class PairwiseRanker:
     def load(cls, path: str | Path) -> PairwiseRanker:
         path = Path(path)
         try:
-            data = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise ValueError(f"{path}: cannot read a ranker JSON ({error})") from error
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError, RecursionError) as error:  # ValueError: also an integer of more than 4300 digits
+            raise ValueError(f"{path}: cannot read a ranker JSON ({type(error).__name__}: {str(error)[:200]})") from None
         if not isinstance(data, dict) or data.get("format") != RANKER_FORMAT:
             raise ValueError(f"{path}: not a matview ranker (expected \"format\": \"{RANKER_FORMAT}\")")
         names = data.get("features")

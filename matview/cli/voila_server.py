@@ -5,6 +5,7 @@ Voilà's own, with what a standalone Voilà leaves open closed.
   page load starts a kernel). `matview explore --app` asks for a generated token (`--token`); the
   URL Voilà prints carries it, and the browser opened here is sent to that URL (through a
   temporary file only the user can read, as JupyterLab does, so the token is not on a command line).
+  A request with neither the token nor the cookie it sets is refused (403), not sent to a login page.
 - The Host check: standalone Voilà sets `allow_remote_access=True`, which accepts any `Host:` header,
   so a web page could reach the server by DNS rebinding. Here a server on a loopback address
   answers only requests addressed to localhost or a loopback IP (403 otherwise); a server bound to
@@ -15,6 +16,7 @@ Voilà's own, with what a standalone Voilà leaves open closed.
 
 from __future__ import annotations
 
+import inspect
 import os
 import tempfile
 import threading
@@ -24,14 +26,36 @@ from pathlib import Path
 from urllib.parse import quote
 from urllib.request import pathname2url
 
+from jupyter_server.auth.identity import IdentityProvider, PasswordIdentityProvider, User
+from tornado import web
+from traitlets import Type
 from voila.app import Voila
 
 from matview.cli.server import LOOPBACK_NAMES, is_loopback
 
 
+class TokenIdentityProvider(PasswordIdentityProvider):
+    """Voilà's identity provider, but a request that brings neither the token nor the cookie a
+    request with the token sets is answered 403 rather than redirected to a login page (the URL
+    with the token is the only way in). Handlers open to everyone (`allow_unauthenticated`) stay
+    open; with no token configured, nothing changes."""
+
+    async def get_user(self, handler: web.RequestHandler) -> User | None:
+        user = super().get_user(handler)
+        if inspect.isawaitable(user):
+            user = await user
+        method = getattr(handler, (handler.request.method or "").lower(), None)
+        if user is None and self.auth_enabled and not getattr(method, "__allow_unauthenticated", False):
+            raise web.HTTPError(403, "this explorer needs the token of the URL it printed")
+        return user
+
+
 class ExplorerVoila(Voila):
-    """Voilà with a Host check on loopback, no token-less non-local bind, and the token in the
-    URL the browser opens."""
+    """Voilà with a Host check on loopback, no token-less non-local bind, 403 without the token,
+    and the token in the URL the browser opens."""
+
+    identity_provider_class = Type(default_value=TokenIdentityProvider, klass=IdentityProvider, config=True,
+                                   help="The identity provider class to use (default: 403 without the token).")
 
     def init_settings(self) -> dict:
         settings = super().init_settings()

@@ -250,22 +250,55 @@ def _write_oiio(path: Path, temp_name: Path, pixels: np.ndarray, spec) -> None:
     image_output = oiio.ImageOutput.create(str(path))
     if image_output is None:
         raise MaterialError(f"{path}: cannot create a writer ({_oiio_message(None)})")
+    def named(message: str) -> str:  # the user's file, not the temporary one it was written to
+        return message.replace(str(temp_name), str(path))
+
     ok = image_output.open(str(temp_name), spec) and image_output.write_image(pixels)
     ok = image_output.close() and ok
     if not ok:
-        raise _write_error(path, _oiio_message(image_output))
+        raise _write_error(path, named(_oiio_message(image_output)))
+    if path.suffix.lower() == ".png":  # before libpng reads it: a truncated file makes it print to stderr
+        problem = _png_problem(Path(temp_name))
+        if problem:
+            raise _write_error(path, f"the written file is {problem}")
     check = oiio.ImageInput.open(str(temp_name))
     if check is None:
-        raise _write_error(path, f"the written file does not read back: {_oiio_message(None)}")
+        raise _write_error(path, f"the written file does not read back: {named(_oiio_message(None))}")
     try:
         written = check.spec()
         same_shape = (written.width, written.height, written.nchannels) == (spec.width, spec.height, spec.nchannels)
         complete = same_shape and check.read_image(0, 0, 0, written.nchannels, "float") is not None and not check.has_error
-        message = "" if complete else (_oiio_message(check) if same_shape else "wrong size")
+        message = "" if complete else (named(_oiio_message(check)) if same_shape else "wrong size")
     finally:
         check.close()
     if not complete:
         raise _write_error(path, f"the written file is truncated or damaged: {message}")
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_problem(path: Path) -> str | None:
+    """What is wrong with the chunks of a PNG file (truncated, a bad CRC, no IEND), or None: the
+    check of a file OpenImageIO just wrote, without decoding it."""
+    import zlib
+
+    data = path.read_bytes()
+    if not data.startswith(_PNG_SIGNATURE):
+        return f"not a PNG file ({len(data):,} bytes)"
+    offset = len(_PNG_SIGNATURE)
+    while offset + 12 <= len(data):
+        length = int.from_bytes(data[offset:offset + 4], "big")
+        end = offset + 12 + length
+        if end > len(data):
+            break
+        kind = data[offset + 4:offset + 8]
+        if zlib.crc32(data[offset + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
+            return f"damaged (a bad CRC in its {kind.decode('latin-1')!r} chunk at byte {offset:,})"
+        if kind == b"IEND":
+            return None
+        offset = end
+    return f"truncated ({len(data):,} bytes, no IEND chunk)"
 
 
 def _write_jpeg(temp_name: Path, pixels: np.ndarray) -> None:

@@ -56,9 +56,9 @@ def load_report(path: str | Path) -> dict:
     """An eval report's JSON; MaterialError naming the file when it is not one."""
     path = Path(path)
     try:
-        report = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise MaterialError(f"{path}: cannot read an eval report ({error})") from error
+        report = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError) as error:  # ValueError: also an integer of more than 4300 digits
+        raise MaterialError(f"{path}: cannot read an eval report ({type(error).__name__}: {str(error)[:200]})") from None
     if not isinstance(report, dict) or not isinstance(report.get("materials"), list):
         raise MaterialError(f"{path}: not a matview eval report (no 'materials' list)")
     return report

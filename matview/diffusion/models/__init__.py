@@ -181,11 +181,28 @@ def read_config(path_or_name: str | Path) -> CheckpointConfig:
     return CheckpointConfig.from_dict(read_config_json(config_path), source=str(config_path))
 
 
+MAX_CONFIG_DIGITS = 100  # no config field takes an integer of more digits
+
+
+class _TooManyDigits(ValueError):
+    pass
+
+
+def _config_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_CONFIG_DIGITS:
+        raise _TooManyDigits(len(text.lstrip("-")))
+    return int(text)
+
+
 def read_config_json(config_path: Path):
     """The parsed JSON of a config file (matview's or an official checkpoint's): CheckpointError
-    naming the file for bytes that are not UTF-8 JSON or JSON nested too deeply to parse."""
+    naming the file for bytes that are not UTF-8 JSON, JSON nested too deeply to parse or an
+    integer of more than `MAX_CONFIG_DIGITS` digits (Python refuses to read past 4300)."""
     try:
-        return json.loads(config_path.read_text(encoding="utf-8"))
+        return json.loads(config_path.read_text(encoding="utf-8"), parse_int=_config_int)
+    except _TooManyDigits as error:
+        raise CheckpointError(f"{config_path}: not a checkpoint config (an integer of more than {MAX_CONFIG_DIGITS} "
+                              f"digits: {error.args[0]})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CheckpointError(f"{config_path}: not valid JSON ({error})") from None
     except RecursionError:
