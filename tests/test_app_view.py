@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -248,13 +249,23 @@ def test_frames_wait_for_the_browser_to_acknowledge(app, monkeypatch):
     assert app._frame_link.source == (app._frame_out, "value") and app._frame_link.target == (app._frame_in, "value")
 
 
-def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
-    import datetime
+def send_upload(upload, files, chunk=1 << 20) -> list[dict]:
+    """What the page of `ChunkedUpload` sends for `files` [(name, bytes)]; the kernel's answers."""
+    answers = []
+    upload.send = lambda content, buffers=None: answers.append(content)
+    upload._message(None, {"kind": "begin", "id": "u1", "files": [{"name": n, "size": len(d)} for n, d in files]}, [])
+    for index, (_, data) in enumerate(files):
+        for offset in range(0, len(data), chunk):
+            upload._message(None, {"kind": "chunk", "id": "u1", "index": index, "offset": offset},
+                            [memoryview(data[offset:offset + chunk])])
+    upload._message(None, {"kind": "end", "id": "u1"}, [])
+    return answers
 
+
+def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
     state = app.state
     data = (tmp_path / "flash.png").read_bytes()
-    app.upload.value = ({"name": "phone shot.png", "type": "image/png", "size": len(data), "content": memoryview(data),
-                         "last_modified": datetime.datetime.now(datetime.timezone.utc)},)
+    assert send_upload(app.upload, [("phone shot.png", data)], chunk=100) == [{"kind": "ack"}] * (2 + -(-len(data) // 100))
     (uploaded,) = (tmp_path / "matview-uploads").iterdir()
     assert uploaded.name.endswith("-phone_shot.png") and uploaded.read_bytes() == data
     assert state.photos == [str(uploaded)]
@@ -287,10 +298,12 @@ def test_pick_is_unmistakable_and_can_be_undone(app):
     view = app._card_views[seed]
     view.pick_button.click()
     assert state.selection == seed and view.pick_button.description == "Un-pick" and "✓ picked" in view.label.value
-    assert state.last_pick["folder"] in app.pick_info.value and "download" in app.pick_info.value
+    assert state.last_pick["folder"] in app.pick_summary.value and app.pick_info.layout.display == ""
+    assert app.download.path == state.last_pick["archive"] and app.download.label.startswith("download ")
     wait_for(lambda: (app.shown_tile(seed)[0, 0] == [26, 143, 79]).all())   # framed in green
     view.pick_button.click()                                               # un-pick
-    assert state.selection is None and view.pick_button.description == "Pick" and app.pick_info.value == ""
+    assert state.selection is None and view.pick_button.description == "Pick" and app.pick_summary.value == ""
+    assert app.pick_info.layout.display == "none" and app.download.path == ""
     wait_for(lambda: not (app.shown_tile(seed)[0, 0] == [26, 143, 79]).all())
 
 
@@ -482,3 +495,39 @@ def test_the_in_browser_box_switches_the_rows_to_canvases(app):
     assert [view.card.seed for row in app._rows for view in row.cards] == [card.seed for card in state.ordered_cards()]
     app.in_browser.value = False
     wait_for(lambda: all(row.relit.layout.display == "none" and row.image.layout.display is None for row in app._rows))
+
+
+def test_uploads_arrive_in_chunks_and_errors_are_answered(app, tmp_path):
+    """Issue 26: a photo over the websocket's 10 MiB never arrived through FileUpload's one message."""
+    from matview.app.upload import CHUNK_BYTES
+
+    assert CHUNK_BYTES < 10 << 20 and app.upload.max_bytes == 256 << 20 and "256 MiB" in app.upload.tooltip
+    data = (tmp_path / "flash.png").read_bytes()
+    answers = send_upload(app.upload, [("a.png", data), ("b.png", data)], chunk=64)
+    assert answers[-1] == {"kind": "ack"} and len(app.state.photos) == 2
+    answers = send_upload(app.upload, [("notes.png", b"not an image")])            # the state's refusal, answered
+    assert "not an image" in answers[-1]["error"] and "upload failed" in app.state.log[-1]
+    answers = []
+    app.upload.send = lambda content, buffers=None: answers.append(content)
+    app.upload._message(None, {"kind": "chunk", "id": "other", "index": 0, "offset": 0}, [memoryview(b"x")])
+    assert "choose the file again" in answers[-1]["error"]
+    app.upload._message(None, {"kind": "begin", "id": "big", "files": [{"name": "huge.png", "size": 300 << 20}]}, [])
+    assert "past the limit" in answers[-1]["error"]
+    app.upload._message(None, {"kind": "refused", "message": "huge.png: 300 MiB, more than the 256 MiB"}, [])
+    assert app.state.log[-1].endswith(" huge.png: 300 MiB, more than the 256 MiB")
+
+
+def test_the_download_link_sends_the_export_through_the_widget(app):
+    """Issue 26: Voilà answered the export's /files/ link with 403; the widget sends the zip itself."""
+    state = app.state
+    state.start_sampling()
+    assert state.wait(10)
+    state.pick(state.ordered_cards()[0].seed)
+    sent = []
+    app.download.send = lambda content, buffers=None: sent.append((content, buffers))
+    app.download._message(None, {"kind": "download", "filename": app.download.filename}, [])
+    (content, buffers), = sent
+    archive = Path(state.last_pick["archive"])
+    assert content["name"] == archive.name and buffers == [archive.read_bytes()]
+    app.download._message(None, {"kind": "download", "filename": "../../etc/passwd"}, [])
+    assert "no longer the one shown" in sent[-1][0]["error"] and sent[-1][1] is None

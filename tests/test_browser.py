@@ -352,3 +352,185 @@ def test_the_browser_relights_the_cards(tmp_path, tiny_model):
             readout = page.locator(".matview-azimuth .widget-readout")
             wait_until(lambda: 20 < float(readout.inner_text()) < 70 and float(readout.inner_text()) != azimuth, 10,
                        "the kernel's light (the azimuth slider) to follow the drag to the upper right")
+
+
+# --- issue 26, item 4: the explorer's defects seen in a day of standalone use ------------------------
+
+JS_LAYOUT = """() => {
+  const root = document.querySelector('.matview-explorer');
+  const cut = (e) => e.offsetParent !== null && e.scrollWidth > e.clientWidth + 1;
+  const canvas = document.createElement('canvas').getContext('2d');
+  const placeholderCut = (input) => {
+    const style = getComputedStyle(input);
+    canvas.font = style.font;
+    const room = input.clientWidth - parseFloat(style.paddingLeft) - parseFloat(style.paddingRight);
+    return input.offsetParent !== null && canvas.measureText(input.placeholder).width > room + 1;
+  };
+  const text = (e) => (e.innerText || e.placeholder || '').trim();
+  return {
+    labels: Array.from(root.querySelectorAll('.widget-label, .widget-label-basic')).filter(cut).map(text),
+    placeholders: Array.from(root.querySelectorAll('input[placeholder]')).filter(placeholderCut).map(text),
+    buttons: Array.from(root.querySelectorAll('.matview-runbar button, .matview-card button')).filter(cut).map(text),
+  };
+}"""
+JS_CARDS = """() => {
+  const root = document.querySelector('.matview-explorer').getBoundingClientRect();
+  return Array.from(document.querySelectorAll('.matview-card')).filter(c => c.offsetParent !== null).map(card => {
+    const box = card.getBoundingClientRect(), pick = card.querySelector('.matview-pick').getBoundingClientRect();
+    return {top: box.top - root.top, height: box.height, pick_top: pick.top - box.top, pick_left: pick.left - box.left,
+            pick_width: pick.width, picked: card.classList.contains('matview-picked')};
+  });
+}"""
+JS_HEADER_GAPS = """() => Array.from(document.querySelectorAll('.matview-stats-table th')).map(th => {
+  const range = document.createRange(); range.selectNodeContents(th);
+  const box = range.getBoundingClientRect(); return [box.left, box.right];
+}).filter(([l, r]) => r > l).map(([l, r], i, all) => i ? l - all[i - 1][1] : null).slice(1)"""
+
+
+def wait_for_steps(page, count: int, timeout: float = 120) -> None:
+    """Until `count` cards show a step past 0: a run's estimates are on screen."""
+    import re
+
+    def stepped() -> bool:
+        labels = page.locator(".matview-card-label").all_inner_texts()
+        steps = [int(m[1]) for text in labels if (m := re.search(r"step (\d+)/", text))]
+        return len(labels) == count and (len(steps) < count or min(steps) > 0)   # ranked cards say no step
+
+    wait_until(stepped, timeout, f"{count} cards with estimates")
+
+
+@pytest.fixture(scope="module")
+def large_photo(tmp_path_factory) -> bytes:
+    """A 27 MB PNG (noise does not compress), as a phone writes one: past the websocket's 10 MiB."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (3000, 3000, 3), dtype=np.uint8)).save(
+        buffer, format="PNG", compress_level=1)
+    assert buffer.tell() > 26_000_000
+    return buffer.getvalue()
+
+
+def test_the_printed_url_opens_the_explorer_notebook(tmp_path):
+    """`matview explore PHOTO` printed .../lab?token=…, which opens JupyterLab's launcher."""
+    import re
+
+    workdir, jupyter_root = browser_folders(tmp_path)
+    with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO) as lab, lab_tools.chromium_page() as page:
+        with failure_report(page, tmp_path, jupyter_root, explorer_log=False):
+            printed = wait_until(lambda: re.search(r"(http://127\.0\.0\.1:\d+/\S*)\?token=", lab_tools.server_log(jupyter_root)),
+                                 30, "the URL JupyterLab prints")[1]
+            assert printed == f"{lab.url}/lab/tree/explorer.ipynb"
+            page.goto(f"{printed}?token={lab.token}", timeout=90_000)
+            page.wait_for_function(lab_tools.JS_KERNEL_IDLE, timeout=90_000)
+            assert page.evaluate("window.jupyterapp.shell.currentWidget.context.path") == "explorer.ipynb"
+            page.goto(f"{lab.url}/?token={lab.token}", timeout=90_000)            # so does the server's root
+            page.wait_for_function(lab_tools.JS_KERNEL_IDLE, timeout=90_000)
+            assert page.evaluate("window.jupyterapp.shell.currentWidget.context.path") == "explorer.ipynb"
+
+
+def test_the_layout_holds_and_a_reload_keeps_the_run(tmp_path, tiny_model, large_photo):
+    """Sample/Cancel cut to "Sa…"/"Ca…" beside an error, labels cut ("camera d", "ranker.json (for
+    learned"), the stats headers run together, the pick bar and the compare view pushing the cards
+    down, the picked card's content out of line with the others; a reload (F5) lost the cards; a
+    27 MB upload never arrived."""
+    workdir, jupyter_root = browser_folders(tmp_path)
+    env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "3", "MATVIEW_STEPS": "3", "MATVIEW_RESOLUTION": "32"}
+    database = workdir / "matview-session.sqlite"
+    with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
+        with failure_report(page, tmp_path, jupyter_root):
+            lab_tools.open_and_run_all(page, lab)
+            sample_and_wait(page, 3)
+            before = page.evaluate(JS_CARDS)
+            page.locator(".matview-pick").first.click()
+            wait_until(lambda: len(lab_tools.picks_in(database)) == 1, 20, "the pick")
+            page.wait_for_selector(".matview-pick-info .matview-picked-badge", state="visible", timeout=20_000)
+            wait_until(lambda: sum(card["picked"] for card in page.evaluate(JS_CARDS)) == 1, 20, "the picked card")
+            picked = page.evaluate(JS_CARDS)
+            assert abs(picked[0]["top"] - before[0]["top"]) <= 1, (before, picked)      # the pick bar is below
+            for key in ("top", "height", "pick_top", "pick_left", "pick_width"):     # the picked card in line
+                assert max(c[key] for c in picked) - min(c[key] for c in picked) <= 1, (key, picked)
+            page.locator(".matview-card .matview-open").first.click()
+            page.wait_for_selector(".matview-compare img.matview-compare-image", state="visible", timeout=30_000)
+            assert abs(page.evaluate(JS_CARDS)[0]["top"] - before[0]["top"]) <= 1     # so is the compare view
+            page.screenshot(path=str(tmp_path / "picked-and-compare.png"), full_page=True)
+            page.locator(".matview-compare-close").click()
+            gaps = wait_until(lambda: page.evaluate(JS_HEADER_GAPS), 20, "the stats table")
+            page.locator(".matview-stats").screenshot(path=str(tmp_path / "stats.png"))
+            page.locator(".matview-grid").screenshot(path=str(tmp_path / "cards-picked.png"))
+            assert len(gaps) == 3 and min(gaps) >= 8, gaps                          # the headers stand apart
+            assert page.evaluate(JS_LAYOUT) == {"labels": [], "placeholders": [], "buttons": []}
+            assert page.locator(".matview-camera-distance .widget-label").inner_text() == "camera distance"  # not "camera d"
+
+            page.reload()                                                           # F5: the same kernel, a new page
+            lab_tools.open_and_run_all(page, lab)
+            lab_tools.wait_for_cards(page, 3)
+            page.wait_for_selector(".matview-card.matview-picked", timeout=30_000)
+            assert "✓ picked" in page.locator(".matview-pick-info").inner_text()
+            assert page.locator(".matview-pick:not([disabled])").count() == 3       # every replicate, still pickable
+            assert "done" in lab_tools.status_text(page)
+
+            photo_field = page.locator(".matview-photo input")                      # an error banner
+            photo_field.fill(str(REPO / "README.md"))
+            photo_field.press("Enter")
+            wait_until(lambda: "error" in lab_tools.status_text(page), 20, "the error in the status")
+            page.locator(".matview-runbar").screenshot(path=str(tmp_path / "runbar-error.png"))
+            assert page.evaluate(JS_LAYOUT) == {"labels": [], "placeholders": [], "buttons": []}
+            for button in (".matview-sample", ".matview-cancel"):
+                assert page.locator(button).bounding_box()["width"] >= 80
+
+            upload(page, "phone.png", large_photo)                                  # 27 MB
+            wait_until(lambda: "phone.png" in page.locator(".matview-photo input").input_value(), 120, "the upload")
+            wait_until(lambda: "error" not in lab_tools.status_text(page), 60, "the error to clear")
+    (stored,) = (workdir / "matview-uploads").iterdir()
+    assert stored.read_bytes() == large_photo
+
+
+def test_the_standalone_app_finds_its_run_again_and_gives_the_export(tmp_path, tiny_model, large_photo):
+    """In Voilà: a 27 MB upload; a tab closed mid-run left the run in a kernel nobody could reach
+    and the next page started empty; a reload lost the cards; the export's download link answered
+    403 "File not allowlisted" (it pointed at /voila/files/files/…)."""
+    workdir, jupyter_root = browser_folders(tmp_path)
+    env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "2", "MATVIEW_STEPS": "1000",
+           "MATVIEW_RESOLUTION": "32"}
+    database = workdir / "matview-session.sqlite"
+    with lab_tools.voila_app(workdir, jupyter_root, photo=PHOTO, env=env) as app, lab_tools.chromium_page() as page:
+        with failure_report(page, tmp_path, jupyter_root, explorer_log=False):
+            page.goto(app.url, timeout=120_000)
+            page.wait_for_selector(".matview-sample", timeout=120_000)
+            upload(page, "phone.png", large_photo)
+            wait_until(lambda: "phone.png" in page.locator(".matview-photo input").input_value(), 120, "the upload")
+            page.click(".matview-sample")
+            wait_for_steps(page, 2)                                                   # estimates, mid-run
+            assert "sampling" in lab_tools.status_text(page)
+            page.goto("about:blank")                                                  # the tab closed mid-run
+
+            page.goto(app.url, timeout=120_000)                                       # and opened again: a new kernel
+            page.wait_for_selector(".matview-sample", timeout=120_000)
+            assert "phone.png" in page.locator(".matview-photo input").input_value()
+            wait_until(lambda: "following the run" in lab_tools.status_text(page), 60, "the page to find the run")
+            wait_for_steps(page, 2)
+            lab_tools.wait_for_cards(page, 2)
+            page.click(".matview-cancel")                                             # reaches the other kernel
+            wait_until(lambda: "cancelled" in lab_tools.status_text(page), 60, "the run to stop")
+            wait_until(lambda: page.locator(".matview-pick:not([disabled])").count() == 2, 60, "pickable cards")
+            page.locator(".matview-pick").first.click()
+            picks = wait_until(lambda: lab_tools.picks_in(database), 20, "the pick in the database")
+            link = page.locator(".matview-pick-info a.matview-download")
+            link.wait_for(state="visible", timeout=20_000)
+            with page.expect_download(timeout=60_000) as download:
+                link.click()
+            (archive,) = (workdir / "matview-exports").glob("*.zip")
+            assert download.value.suggested_filename == archive.name
+            assert Path(download.value.path()).read_bytes() == archive.read_bytes()
+            page.screenshot(path=str(tmp_path / "app-picked.png"), full_page=True)
+
+            page.reload()                                                             # F5: another new kernel
+            page.wait_for_selector(".matview-card.matview-picked", timeout=120_000)
+            lab_tools.wait_for_cards(page, 2)
+            assert "✓ picked" in page.locator(".matview-pick-info").inner_text()
+            assert page.locator(".matview-pick:not([disabled])").count() == 2
+    assert len(picks) == 1

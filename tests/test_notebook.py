@@ -109,6 +109,7 @@ def test_explore_writes_the_notebook_copy_and_saves_the_photo(tmp_path, capsys):
     command = capsys.readouterr().out.split()
     assert command[:3] == [sys.executable, "-m", "jupyterlab"]
     assert "--ServerApp.port=8899" in command and "--no-browser" in command
+    assert "--LabApp.default_url=/lab/tree/explorer.ipynb" in command                  # the printed URL opens it (issue 26)
     assert "--LabApp.expose_app_in_browser=True" in command and command[-1] == str(tmp_path / "explorer.ipynb")
     copy = json.loads((tmp_path / "explorer.ipynb").read_text())
     assert "Explorer(**env_settings())" in "".join(copy["cells"][1]["source"])

@@ -41,7 +41,10 @@ CSS = f"""
 .matview-card > * {{ max-width: 100%; box-sizing: border-box; }}
 .matview-card .widget-button, .matview-card .widget-hprogress, .matview-card .widget-html {{ width: 100%;
   margin-left: 0; margin-right: 0; }}
-.matview-card.matview-picked {{ border: 3px solid #1a8f4f; border-top: none; background: #e6f6ec; }}
+/* the picked card: a frame drawn inside its box (box-shadow), so its content stays where the other cards' is */
+.matview-card.matview-picked {{ border-color: #1a8f4f; background: #e6f6ec;
+  box-shadow: inset 2px 0 #1a8f4f, inset -2px 0 #1a8f4f, inset 0 -2px #1a8f4f; }}
+.matview-card-title {{ white-space: nowrap; overflow: hidden; text-overflow: ellipsis; }}
 .matview-card.matview-focused {{ outline: 3px solid #2a6fdb; outline-offset: -3px; }}
 .matview-compare, .matview-uncertainty {{ border: 1px solid #bbb; padding: 6px; margin: 4px 0; }}
 .matview-compare img, .matview-uncertainty img {{ image-rendering: pixelated; }}
@@ -51,6 +54,19 @@ img.matview-card-image {{ image-rendering: pixelated; cursor: crosshair; user-se
 .matview-error-bar {{ height: 4px; background: #c77; }}
 .matview-rows {{ gap: 8px; }}
 .matview-message {{ color: #b00; font-weight: bold; }}
+/* Sample and Cancel keep their size whatever the status says; a long status is cut (the message by the controls has it whole) */
+.matview-runbar {{ align-items: center; }}
+.matview-runbar > .widget-button {{ flex: 0 0 auto; }}
+.matview-runbar > .widget-hprogress {{ flex: 0 0 auto; }}
+.matview-runbar > .matview-status {{ flex: 1 1 0; min-width: 0; }}
+.matview-runbar > .matview-status .widget-html-content {{ min-width: 0; overflow: hidden; }}
+.matview-runbar > .matview-status .widget-html-content > span {{ display: block; white-space: nowrap; overflow: hidden;
+  text-overflow: ellipsis; }}
+.matview-pick-info {{ align-items: baseline; flex-wrap: wrap; gap: 4px; }}
+.matview-pick-info .matview-pick-summary {{ flex: 0 1 auto; min-width: 0; overflow-wrap: anywhere; }}
+.matview-stats-table {{ border-collapse: collapse; }}
+.matview-stats-table th, .matview-stats-table td {{ padding: 2px 10px; text-align: right; white-space: nowrap; }}
+.matview-stats-table th:first-child, .matview-stats-table td:first-child {{ text-align: left; padding-left: 0; }}
 .matview-log textarea {{ font-family: monospace; font-size: 11px; }}
 </style>
 """
@@ -112,7 +128,7 @@ class CardView:
         badge = " <span class='matview-picked-badge'>✓ picked</span>" if card.picked else ""
         features = "; ".join(f"{name.replace('_', ' ')} {value:.4g}" for name, value in card.features.items())
         rank = f" · <span title='{html.escape(features, quote=True)}'>rank {card.rank}</span>" if card.rank is not None else ""
-        title = f"<b>seed {card.seed}</b>{rank}{badge}"
+        title = f"<div class='matview-card-title'><b>seed {card.seed}</b>{rank}{badge}</div>"
         text, relative = self._error_label(card)
         detail = f"<span title='render error: LPIPS between the photo and this replicate re-rendered under the capture light (lower is closer)'>{text}</span>"
         if relative is not None:
@@ -122,7 +138,7 @@ class CardView:
         with self.progress.hold_sync():
             self.progress.value = card.progress
             self.progress.bar_style = "success" if card.done else ""
-        self.label.value = f"{title}<br>{detail}"
+        self.label.value = f"{title}{detail}"
         with self.pick_button.hold_sync():
             self.pick_button.disabled = not card.pickable
             self.pick_button.description = "Un-pick" if card.picked else "Pick"

@@ -26,6 +26,7 @@ import traitlets
 from traitlets import Any as AnyTrait
 from traitlets import Bool, Dict, Enum, Float, HasTraits, Instance, Int, List, Unicode
 
+from matview.app import runs
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, distance_to_fov, fov_to_distance
 from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor
@@ -42,6 +43,7 @@ MAX_LOG_LINES = 200
 SETTINGS_FILE = "matview-explorer.json"
 UPLOAD_FOLDER = "matview-uploads"
 MAX_UPLOAD_BYTES = 256 << 20  # an uploaded photo's largest size
+FOLLOW_POLL_S = 0.5  # how often a page reads the run another page's kernel samples
 # What the working folder's SETTINGS_FILE keeps across kernel restarts: the one record of the
 # current photo and settings (`matview explore PHOTO` writes the photo there too).
 SAVED_SETTINGS = ("photos", "variant", "camera_distance", "num_seeds", "first_seed", "steps", "resolution",
@@ -177,11 +179,14 @@ class ReplicateCard(HasTraits):
 
 
 class PartialResult:
-    """A cancelled run's last estimates, ranked by render error: what `pick` needs of a CaptureResult."""
+    """What `pick` needs of a CaptureResult: a cancelled run's last estimates ranked by render
+    error, or a run read back from disk (`matview.app.runs`; `cancelled` as it was)."""
 
-    def __init__(self, *, replicates: np.ndarray, seeds: list[int], render_errors: np.ndarray, ranks: np.ndarray):
+    def __init__(self, *, replicates: np.ndarray, seeds: list[int], render_errors: np.ndarray, ranks: np.ndarray,
+                 features: dict | None = None, cancelled: bool = True):
         self.replicates, self.seeds, self.render_errors, self.ranks = replicates, seeds, render_errors, ranks
-        self.settings = {"cancelled": True}
+        self.features = features or None
+        self.settings = {"cancelled": cancelled}
 
 
 def _rank_estimates(maps: np.ndarray, photos: list[Path], variant: variants.Variant, camera_distance: float) -> np.ndarray:
@@ -307,7 +312,7 @@ class ExplorerState(HasTraits):
 
     def __init__(self, *, photo: str | os.PathLike | None = None, sampler: Callable | None = None,
                  workdir: str | os.PathLike | None = None, ranker: Callable | None = None,
-                 save_settings: bool = True, **settings):
+                 save_settings: bool = True, restore: bool = True, **settings):
         workdir = Path(workdir) if workdir is not None else Path.cwd()
         self.workdir = workdir
         if photo is not None:
@@ -344,15 +349,20 @@ class ExplorerState(HasTraits):
         self._db_path: str | None = None
         self._session_id: int | None = None
         self._recorded: tuple[Any, int] | None = None  # (CaptureResult, its capture id in the DB)
+        self._recorded_path: str | None = None  # the database of a restored run's `_recorded`
         self._active_pick: int | None = None  # the pick id `unpick` or a re-pick withdraws
         if sampler is not None:
             self._check_input()  # real use checks in the warm-up thread, once matview.capture is imported
         self._save_settings = save_settings
+        self._run_folder: str | None = None  # the run folder of the cards shown (own, restored or followed)
+        self._following: threading.Event | None = None  # set to stop following another page's run
         self.observe(self._settings_changed, names=list(SAVED_SETTINGS))
         self.observe(self._input_changed, names=["photos", "variant"])
         if sampler is None:
             self.status = "loading the capture pipeline"
             threading.Thread(target=self._warm_up, name="matview-warm-up", daemon=True).start()
+        if restore:
+            self._restore_last_run()
 
     # ---- the current input ----------------------------------------------------------------
 
@@ -367,9 +377,11 @@ class ExplorerState(HasTraits):
 
     def _input_changed(self, change) -> None:
         """A new photo or variant: what was sampled from the old one no longer belongs on screen."""
-        self.cancel()
+        self.cancel(followed=False)  # a run of another page that this one follows goes on
         with self._lock:
+            self._stop_following()
             self._run_id += 1
+            self._run_folder = None
             self.running = False
             self.result = None
             self.selection = None
@@ -595,6 +607,9 @@ class ExplorerState(HasTraits):
         if not self._check_input():
             raise ValueError(self.error)
         with self._lock:
+            if self._following is not None:  # the run of another page shown here: this one replaces it
+                self.cancel()
+                self._stop_following()
             previous = self._thread
             self._cancel.set()
             self._run_id += 1
@@ -625,19 +640,36 @@ class ExplorerState(HasTraits):
                             tileable=self.tileable, ranking=self.ranking,
                             ranker=self.ranker_file if self.ranking == "learned" else None)
             cards = {card.seed: card for card in self.cards}
+            writer = self._persisted("writing the run to disk", lambda: runs.RunWriter(
+                self.workdir, settings=dict(self._run_settings), seeds=seeds, steps=steps, photos=list(self.photos),
+                variant=self.variant))
+            self._run_folder = str(writer.folder) if writer is not None else None
             thread = threading.Thread(target=self._run, name=f"matview-capture-{run_id}", daemon=True,
-                                      args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter()))
+                                      args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter(), writer))
             self._thread = thread
         self.log_message(f"sampling seeds {seeds[0]}..{seeds[-1]} with model {self.model_id}, {steps} steps")
         thread.start()
         return thread
 
-    def cancel(self) -> None:
-        """Stop the running capture after its current step; the cards keep their last estimate."""
+    def cancel(self, *, followed: bool = True) -> None:
+        """Stop the running capture after its current step; the cards keep their last estimate.
+        A run of another page that this one follows is asked to stop too (`followed`)."""
         with self._lock:
-            if self.running:
+            if self.running and self._following is not None:
+                if followed and self._run_folder is not None:
+                    self._persisted("asking the other page's run to stop", runs.request_cancel, self._run_folder)
+                    self.status = "cancelling"
+            elif self.running:
                 self._cancel.set()
                 self.status = "cancelling"
+
+    def _persisted(self, action: str, function: Callable, *args, **kwargs) -> Any:
+        """Run a write of the run folder; a failure (a full disk) goes to the log, not into the run."""
+        try:
+            return function(*args, **kwargs)
+        except Exception as error:
+            self.log_message(f"{action} failed: {type(error).__name__}: {error}")
+            return None
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the current run ends; True if it has."""
@@ -648,12 +680,27 @@ class ExplorerState(HasTraits):
         return True
 
     def _run(self, run_id: int, cancel: threading.Event, previous: threading.Thread | None,
-             cards: dict[int, ReplicateCard], photos: list[Path], settings: dict, started: float) -> None:
+             cards: dict[int, ReplicateCard], photos: list[Path], settings: dict, started: float,
+             writer: runs.RunWriter | None = None) -> None:
         if previous is not None:
             previous.join()
 
+        def cancelled() -> bool:
+            return cancel.is_set() or (writer is not None and writer.cancel_requested())
+
+        def persist(force: bool = False) -> None:
+            nonlocal writer
+            if writer is None:
+                return
+            written = self._persisted("writing the run to disk", writer.update,
+                                      {seed: card.maps for seed, card in cards.items()},
+                                      {seed: card.step for seed, card in cards.items()},
+                                      self.overall_progress, self.seconds_left, force=force)
+            if written is None:
+                writer = None  # could not write: the run goes on in this page only
+
         def on_step(info: dict) -> None:
-            if cancel.is_set():
+            if cancelled():
                 raise SamplingCancelled()
             maps = _svbrdf_from_model_space(info["denoised"])
             step = int(info["i"]) + 1
@@ -670,16 +717,18 @@ class ExplorerState(HasTraits):
                 self.overall_progress = done
                 self.seconds_left = elapsed * (1.0 - done) / done if done > 0 else None
             note_first_estimate()
+            persist()
 
         def on_preview(info: dict) -> None:
             """The first replicates' estimates while the first step still runs for the others."""
-            if cancel.is_set():
+            if cancelled():
                 raise SamplingCancelled()
             for seed, replicate in zip(info["seeds"], _svbrdf_from_model_space(info["denoised"])):
                 card = cards.get(int(seed))
                 if card is not None and card.maps is None:
                     card.set_maps(replicate)
             note_first_estimate()
+            persist()
 
         def note_first_estimate() -> None:
             if self.first_preview_seconds is None:
@@ -690,55 +739,81 @@ class ExplorerState(HasTraits):
         kwargs["preview"] = on_preview
         chosen_label = None
         photo_arg = photos[0] if len(photos) == 1 else photos
+        def finish(status: str, message: str, result: Any = None) -> None:
+            if writer is None:
+                return
+            seeds = sorted(cards)
+            ranked = result is not None
+            maps = None
+            if all(cards[seed].maps is not None for seed in seeds):
+                maps = np.stack([cards[seed].maps for seed in seeds])
+            errors = ranks = features = None
+            if ranked:
+                order = {int(seed): index for index, seed in enumerate(result.seeds)}
+                index = [order[seed] for seed in seeds]
+                errors = _to_numpy(result.render_errors).reshape(-1)[index]
+                ranks = _to_numpy(result.ranks).reshape(-1).astype(int)[index]
+                features = {name: [float(values[i]) for i in index] for name, values in
+                            (getattr(result, "features", None) or {}).items()}
+            self._persisted("writing the run to disk", lambda: writer.finish(
+                status, message, maps=maps, render_errors=errors, ranks=ranks, features=features,
+                step={seed: card.step for seed, card in cards.items()}))
+
         try:
-            if cancel.is_set():
+            if cancelled():
                 raise SamplingCancelled()
             if self._models is not None:
                 kwargs["model"], chosen_label = self._models.get(settings["model"], settings["variant"], self.log_message)
             result = self.sampler(photo_arg, callback=on_step, progress=False, on_warning=self.log_message, **kwargs)
         except SamplingCancelled:
             self._finish(run_id, "cancelled", "sampling cancelled")
-            if run_id == self._run_id:
-                self._rank_cancelled(run_id, cards, photos)
+            finish("cancelled", "sampling cancelled", self._rank_cancelled(run_id, cards, photos))
             return
         except Exception as error:
             detail = explorer_wording(traceback.format_exception_only(type(error), error)[-1].strip())
             self._finish(run_id, "error", f"sampling failed: {detail}")
-            return
-        if run_id != self._run_id:
+            finish("error", f"sampling failed: {detail}")
             return
         label = chosen_label or (getattr(result, "settings", None) or {}).get("model")
-        if self.model is None and isinstance(label, str) and label:
-            self._run_settings["model_id"] = label  # what capture chose for "the default model"
+        if settings["model"] is None and isinstance(label, str) and label:  # what capture chose for "the default model"
+            with self._lock:
+                if run_id == self._run_id:
+                    self._run_settings["model_id"] = label
+            if writer is not None:
+                writer.record["settings"]["model_id"] = label
         self._apply_result(result, cards)
         seconds = time.perf_counter() - started
+        finish("done", f"sampling done in {seconds:.1f} s", result)
         self._finish(run_id, "done", f"sampling done in {seconds:.1f} s", result=result)
 
-    def _rank_cancelled(self, run_id: int, cards: dict[int, ReplicateCard], photos: list[Path]) -> None:
+    def _rank_cancelled(self, run_id: int, cards: dict[int, ReplicateCard], photos: list[Path], *,
+                        camera_distance: float | None = None, status: str = "cancelled") -> PartialResult | None:
         """Rank a cancelled run's last estimates (complete maps for every seed) by render error,
-        so they can be picked like a finished run's replicates."""
-        if not cards or any(card.maps is None for card in cards.values()):
-            return
+        so they can be picked like a finished run's replicates. Returns the ranking (None: none)."""
+        if run_id != self._run_id or not cards or any(card.maps is None for card in cards.values()):
+            return None
         seeds = sorted(cards)
         stack = np.stack([cards[seed].maps for seed in seeds])
+        distance = float(self.camera_distance if camera_distance is None else camera_distance)
         try:
-            errors = np.asarray(self.ranker(stack, photos, variants.get(self.variant), float(self.camera_distance)), dtype=np.float64)
+            errors = np.asarray(self.ranker(stack, photos, variants.get(self.variant), distance), dtype=np.float64)
         except Exception as error:
-            self.log_message(f"ranking the cancelled run's estimates failed: {type(error).__name__}: {error}")
-            return
+            self.log_message(f"ranking the {status} run's estimates failed: {type(error).__name__}: {error}")
+            return None
         order = np.argsort(errors, kind="stable")
         ranks = np.empty(len(seeds), dtype=np.int64)
         ranks[order] = np.arange(1, len(seeds) + 1)
         result = PartialResult(replicates=stack, seeds=seeds, render_errors=errors.astype(np.float32), ranks=ranks)
         with self._lock:
             if run_id != self._run_id:
-                return
+                return None
             for seed, error, rank in zip(seeds, errors, ranks):
                 with cards[seed].hold_trait_notifications():
                     cards[seed].render_error, cards[seed].rank, cards[seed].pickable = float(error), int(rank), True
             self.result = result
-            self.status = "cancelled"
-        self.log_message("the cancelled run's estimates are ranked and may be picked")
+            self.status = status
+        self.log_message(f"the {status} run's estimates are ranked and may be picked")
+        return result
 
     def _apply_result(self, result: Any, cards: dict[int, ReplicateCard]) -> None:
         replicates = clean_svbrdf(_to_numpy(result.replicates))
@@ -774,6 +849,151 @@ class ExplorerState(HasTraits):
                 self.error = message
         self.log_message(message)
 
+    # ---- runs of earlier pages (matview.app.runs) ------------------------------------------
+
+    def _restore_last_run(self) -> None:
+        """Show the newest run of the current photo and variant on disk: a page reloaded, a
+        notebook reopened or a new Voilà page finds the run its earlier page made, finished
+        (the cards, ranks and pick as they were) or still sampling in another kernel (followed)."""
+        try:
+            record = runs.latest_run(self.workdir, list(self.photos), self.variant)
+        except Exception as error:
+            self.log_message(f"reading the earlier runs failed: {type(error).__name__}: {error}")
+            return
+        if record is None:
+            return
+        with self._lock:
+            self._run_id += 1
+            run_id = self._run_id
+            self._run_folder = record["folder"]
+            self._run_settings = dict(record.get("settings") or {})
+            seeds, steps = [int(seed) for seed in record["seeds"]], int(record.get("steps", 1))
+            self.cards = [ReplicateCard(seed=seed, steps=steps) for seed in seeds]
+        cards = {card.seed: card for card in self.cards}
+        self._show_progress(record, cards, {})
+        if record.get("status") == "running" and runs.owner_alive(record):
+            stop = threading.Event()
+            with self._lock:
+                self._following = stop
+                self.running = True
+                self.status = f"following the run started {_clock(record)} in another page (this page may cancel it)"
+                self._thread = threading.Thread(target=self._follow, args=(run_id, record, cards, stop),
+                                                name="matview-follow", daemon=True)
+                thread = self._thread
+            self.log_message(f"following the run in {record['folder']}, started {_clock(record)} in another page")
+            thread.start()
+        else:
+            self._show_finished(run_id, record, cards)
+
+    def _stop_following(self) -> None:
+        if self._following is not None:
+            self._following.set()
+            self._following = None
+
+    def _follow(self, run_id: int, record: dict, cards: dict[int, "ReplicateCard"], stop: threading.Event) -> None:
+        """Poll a run another kernel samples until it ends, showing its progress in these cards."""
+        seen: dict = {}
+        while not stop.wait(FOLLOW_POLL_S):
+            latest = runs.read_run(record["folder"])
+            if latest is None:
+                continue
+            record = latest
+            if run_id != self._run_id:
+                return
+            self._show_progress(record, cards, seen)
+            if record.get("status") != "running":
+                break
+            if not runs.owner_alive(record):
+                record["status"] = "interrupted"
+                break
+        else:
+            return  # stopped: another run or input took over
+        with self._lock:
+            if run_id != self._run_id:
+                return
+            self._following = None
+            self.running = False
+        self._show_finished(run_id, record, cards)
+
+    def _show_progress(self, record: dict, cards: dict[int, "ReplicateCard"], seen: dict) -> None:
+        """Cards' maps and steps from a run's files (maps only when the file changed)."""
+        path = Path(record["folder"]) / runs.MAPS_FILE
+        try:
+            stamp = path.stat().st_mtime_ns
+        except OSError:
+            stamp = None
+        with_maps = {int(seed) for seed in record.get("with_maps", [])}
+        maps = runs.read_maps(record) if stamp is not None and stamp != seen.get("maps") and with_maps else None
+        if maps is not None:
+            seen["maps"] = stamp
+        steps = record.get("step", {})
+        for index, seed in enumerate(int(s) for s in record["seeds"]):
+            card = cards.get(seed)
+            if card is None:
+                continue
+            with card.hold_trait_notifications():
+                card.step = int(steps.get(str(seed), card.step))
+                card.progress = min(1.0, card.step / max(card.steps, 1))
+                if maps is not None and seed in with_maps and index < len(maps):
+                    card.set_maps(maps[index])  # written clean (float16 while running)
+        with self.hold_trait_notifications():
+            self.overall_progress = float(record.get("overall_progress") or 0.0)
+            self.seconds_left = record.get("seconds_left") if record.get("status") == "running" else None
+
+    def _show_finished(self, run_id: int, record: dict, cards: dict[int, "ReplicateCard"]) -> None:
+        """A finished (or interrupted) run in the cards: ranked ones may be picked, the pick shown."""
+        self._show_progress(record, cards, {})
+        status, seeds = record.get("status"), [int(seed) for seed in record["seeds"]]
+        if status not in runs.FINAL:
+            status = "interrupted"  # "running" in a kernel that is gone
+        ranking = record.get("ranking")
+        complete = all(cards[seed].maps is not None for seed in seeds)
+        result = None
+        if ranking and complete and len(ranking.get("ranks", [])) == len(seeds):
+            features = ranking.get("features") or {}
+            result = PartialResult(replicates=np.stack([cards[seed].maps for seed in seeds]), seeds=seeds,
+                                   render_errors=np.asarray(ranking["render_errors"], dtype=np.float32),
+                                   ranks=np.asarray(ranking["ranks"], dtype=np.int64), features=features,
+                                   cancelled=status != "done")
+            for index, seed in enumerate(seeds):
+                with cards[seed].hold_trait_notifications():
+                    cards[seed].features = {name: float(values[index]) for name, values in features.items()}
+                    cards[seed].render_error = float(ranking["render_errors"][index])
+                    cards[seed].rank = int(ranking["ranks"][index])
+                    cards[seed].done = status == "done"
+                    if status == "done":
+                        cards[seed].step, cards[seed].progress = cards[seed].steps, 1.0
+                    cards[seed].pickable = True
+        where = f"the run of {_clock(record)} ({Path(record['folder']).name})"
+        with self._lock:
+            if run_id != self._run_id:
+                return
+            self.result = result
+            self.status = status
+            if status == "done":
+                self.overall_progress = 1.0
+            if status == "error":
+                self.error = str(record.get("message") or "the run failed")
+        self.log_message(f"{where} is shown again: {record.get('message') or status}")
+        if result is None and complete and status != "error":  # a kernel that died or was culled mid-run
+            settings = record.get("settings") or {}
+            photos = [Path(p) for p in settings.get("inputs", self.photos)]
+            threading.Thread(target=self._rank_cancelled, args=(run_id, cards, photos), daemon=True,
+                             kwargs=dict(camera_distance=settings.get("camera_distance"), status=status),
+                             name="matview-rank-restored").start()
+            return
+        pick = runs.read_pick(record) if result is not None else None
+        if pick and pick.get("session_path") == str(self.session_path) and pick.get("seed") in cards:
+            with self._lock:
+                if run_id != self._run_id:
+                    return
+                self._recorded, self._recorded_path = (result, int(pick["capture_id"])), str(self.session_path)
+                self._active_pick = int(pick["pick_id"])
+                for card in cards.values():
+                    card.picked = card.seed == pick["seed"]
+                self.selection = int(pick["seed"])
+                self.last_pick = dict(pick.get("record") or {})
+
     # ---- picks ----------------------------------------------------------------------------
 
     def pick(self, seed: int) -> dict:
@@ -806,13 +1026,17 @@ class ExplorerState(HasTraits):
             record = dict(self._run_settings, replicates=replicates, chosen_seed=seed,
                           session_path=str(self.session_path), session_id=self._session_id,
                           capture_id=capture_id, pick_id=pick_id, replaced_pick_id=replaced,
-                          cancelled_run=isinstance(result, PartialResult),
+                          cancelled_run=bool((getattr(result, "settings", None) or {}).get("cancelled")),
                           timestamp=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
             record.update(self._export(self.card(seed).maps, record))
             for other in self.cards:
                 other.picked = other.seed == seed
             self.selection = seed
             self.last_pick = record
+            if self._run_folder is not None:  # a page opened later shows the pick too
+                self._persisted("recording the pick in the run folder", runs.write_pick, self._run_folder, {
+                    "seed": seed, "pick_id": pick_id, "capture_id": capture_id, "session_path": str(self.session_path),
+                    "record": record})
         self.log_message(f"picked seed {seed}: recorded in {self.session_path}, exported to {record['folder']}"
                          + (f" (replaces pick {replaced})" if replaced is not None else ""))
         return record
@@ -830,6 +1054,8 @@ class ExplorerState(HasTraits):
                 card.picked = False
             self.selection = None
             self.last_pick = {}
+            if self._run_folder is not None:
+                self._persisted("recording the un-pick in the run folder", runs.write_pick, self._run_folder, None)
         self.log_message(f"pick {withdrawn} withdrawn")
         return withdrawn
 
@@ -849,7 +1075,10 @@ class ExplorerState(HasTraits):
         from matview.app.session import SessionDB
 
         if self._db is None or self._db_path != self.session_path:
-            self.close_session()
+            if self._db is not None:
+                self.close_session()
+            elif self._recorded is not None and self._recorded_path != self.session_path:
+                self._recorded = None  # a restored run's capture is in another database
             Path(self.session_path).parent.mkdir(parents=True, exist_ok=True)
             self._db = SessionDB(self.session_path)
             self._db_path = self.session_path
@@ -926,6 +1155,14 @@ class ExplorerState(HasTraits):
             db = self._session_db()
             learned = PairwiseRanker.load(self.ranker_file) if self.ranker_file else None
             return {**db.stats().to_dict(), "rankers": ranker_agreement(db.ranker_groups(), learned)}
+
+
+def _clock(record: dict) -> str:
+    """When a run started, as the page's clock shows it (HH:MM:SS)."""
+    try:
+        return datetime.datetime.fromisoformat(record["started"]).astimezone().strftime("%H:%M:%S")
+    except (KeyError, TypeError, ValueError):
+        return "earlier"
 
 
 def _zip_folder(folder: Path) -> Path:

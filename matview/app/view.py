@@ -22,10 +22,12 @@ from ipyevents import Event
 from matview.app import imaging
 from matview.app.cards import CARD_PIXELS, CSS, CardRow, CardView, styled, without_tooltips
 from matview.app.compare import CompareView
+from matview.app.download import DownloadLink
 from matview.app.frames import FrameLoop
 from matview.app.keyboard import ROOT_CLASS as KEYBOARD_ROOT_CLASS
 from matview.app.keyboard import KeyboardShortcuts
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
+from matview.app.upload import ChunkedUpload
 
 ACK_EVERY = 8  # ~4 echoes a second at 30 fps
 FRAMES_IN_FLIGHT = 2 * ACK_EVERY  # the browser is never more than ~0.5 s of frames behind
@@ -79,10 +81,12 @@ class Explorer(widgets.VBox):
         self._build()
         self.compare = CompareView(self.state)
         self.shortcuts = KeyboardShortcuts(SHORTCUT_KEYS, self._key)
+        # What opens on demand (the pick bar, the compare view, the uncertainty) goes below the
+        # cards, so the cards stay where the eye is when it opens.
         super().__init__([widgets.HTML(CSS), self.help_box, self.controls, self.light_box, self.display_box,
-                          self.input_box, self.pick_info, self.compare.box, self.uncertainty_box, self.runbar, self.grid,
-                          self.preview_box, self.stats_box, self.log_box, self._frame_out, self._frame_in,
-                          self.shortcuts])
+                          self.input_box, self.runbar, self.grid, self.pick_info, self.compare.box,
+                          self.uncertainty_box, self.preview_box, self.stats_box, self.log_box, self._frame_out,
+                          self._frame_in, self.shortcuts])
         self.add_class(KEYBOARD_ROOT_CLASS)
         without_tooltips(self)
         self._frames = FrameLoop(self._draw, fps=fps, on_error=self._frame_error, cleanup=self._release_renderer)
@@ -91,8 +95,10 @@ class Explorer(widgets.VBox):
         self._frames3d = FrameLoop(self._draw3d, fps=fps, on_error=self._frame_error, cleanup=self._release_preview,
                                    name="matview-frames-3d")
         self._bind()
-        if self.state.cards:
+        if self.state.cards:  # a run shown again (matview.app.runs) or a state passed in
             self._rebuild_cards()
+            if self.state.selection is not None:
+                self._selection_changed()
         else:
             self._prebuild_cards()
         self._refresh_stats()
@@ -111,12 +117,17 @@ class Explorer(widgets.VBox):
                                                 placeholder="second photo (flash/no-flash)", layout=wide,
                                                 continuous_update=False,
                                                 tooltip="the no-flash photo of a flash/no-flash pair"), "matview-photo2")
-        self.upload = styled(widgets.FileUpload(accept="image/*", multiple=True, description="Upload photo",
-                                                tooltip="upload one photo (two for flash/no-flash)"), "matview-upload")
+        from matview.app.state import MAX_UPLOAD_BYTES
+
+        self.upload = styled(ChunkedUpload(self._uploaded, self._upload_error, max_bytes=MAX_UPLOAD_BYTES,
+                                           tooltip=f"upload one photo (two for flash/no-flash), up to "
+                                                   f"{MAX_UPLOAD_BYTES / 2**20:.0f} MiB each"), "matview-upload")
         self.variant = styled(widgets.Dropdown(options=list(VARIANTS), description="variant", layout=narrow,
                                                tooltip="how the photo was lit"), "matview-variant")
-        self.camera_distance = styled(widgets.BoundedFloatText(min=1.01, max=100.0, step=0.1, description="camera d",
-                                                                layout=narrow, tooltip="camera distance (the material spans [-1, 1])"),
+        self.camera_distance = styled(widgets.BoundedFloatText(min=1.01, max=100.0, step=0.1, description="camera distance",
+                                                                layout=widgets.Layout(width="220px"),
+                                                                style={"description_width": "110px"},
+                                                                tooltip="camera distance (the material spans [-1, 1])"),
                                       "matview-camera-distance")
         self.fov = styled(widgets.BoundedFloatText(min=1.0, max=89.9, step=1.0, description="fov °", layout=narrow,
                                                    tooltip="the camera's field of view"), "matview-fov")
@@ -138,7 +149,7 @@ class Explorer(widgets.VBox):
                                                        "(the medoid first), learned (a ranker file from matview session "
                                                        "fit-ranker, set as ranker_file=). Hover a card's rank for its features."),
                               "matview-ranking")
-        self.ranker_file = styled(widgets.Text(placeholder="ranker.json (for learned)", layout=widgets.Layout(width="170px"),
+        self.ranker_file = styled(widgets.Text(placeholder="ranker.json (for learned)", layout=widgets.Layout(width="230px"),
                                                tooltip="the learned ranker: a file written by matview session fit-ranker"),
                                   "matview-ranker-file")
         self.tileable = styled(widgets.Checkbox(description="tileable", indent=False, layout=widgets.Layout(width="90px"),
@@ -174,7 +185,10 @@ class Explorer(widgets.VBox):
             widgets.HBox([self.ranking, self.ranker_file, self.tileable]),
             self.message,
         ]), "matview-controls")
-        self.pick_info = styled(widgets.HTML(), "matview-pick-info")
+        self.pick_summary = styled(widgets.HTML(), "matview-pick-summary")
+        self.download = styled(DownloadLink(), "matview-download-link")
+        self.pick_info = styled(widgets.HBox([self.pick_summary, self.download], layout=widgets.Layout(display="none")),
+                                "matview-pick-info")
         # Right above the cards, where one watches the run: Sample, Cancel, overall progress, status.
         self.runbar = styled(widgets.HBox([self.sample_button, self.cancel_button, self.overall, self.time_left,
                                            self.status]), "matview-runbar")
@@ -298,7 +312,6 @@ class Explorer(widgets.VBox):
         self.photo_path.observe(self._photo_edited, names="value")
         self.photo_path2.observe(self._photo_edited, names="value")
         s.observe(self._photos_changed, names="photos")
-        self.upload.observe(self._uploaded, names="value")
         self.sample_button.on_click(lambda _: self._guarded("sampling", s.start_sampling))
         self.cancel_button.on_click(lambda _: s.cancel())
         self.stats_refresh.on_click(lambda _: self._refresh_stats())
@@ -487,7 +500,7 @@ class Explorer(widgets.VBox):
         self.cancel_button.disabled = not s.running
         self.sample_button.description = "Restart" if s.running else "Sample"
         text = html.escape(f"error: {s.error}" if s.status == "error" and s.error else s.status)
-        self.status.value = f"<span class='matview-status-{s.status.split()[0]}'>{text}</span>"
+        self.status.value = f"<span class='matview-status-{s.status.split()[0]}' title='{text}'>{text}</span>"
         self.message.value = f"⚠ {html.escape(s.error)}" if s.error else ""
         self.photo_path.tooltip = s.photos[0] if s.photos else "path to a photo"
         if s.error and not s.cards:
@@ -511,22 +524,19 @@ class Explorer(widgets.VBox):
     def _pick_changed(self, change=None) -> None:
         pick = self.state.last_pick
         if not pick:
-            self.pick_info.value = ""
+            self.pick_summary.value = ""
+            self.download.path = ""
+            self.pick_info.layout.display = "none"
             self._redraw()
             return
         folder = Path(pick["folder"])
-        link = ""
-        archive = Path(pick.get("archive", ""))
-        try:
-            relative = archive.resolve().relative_to(Path(self.state.workdir).resolve())
-            link = (f" · <a class='matview-download' href='../../files/{html.escape(relative.as_posix())}' "
-                    f"download='{html.escape(archive.name)}' target='_blank'>download {html.escape(archive.name)}</a>")
-        except (ValueError, OSError):
-            pass  # outside the folder JupyterLab serves: the path is all we can show
         replaced = f" (replaces pick {pick['replaced_pick_id']})" if pick.get("replaced_pick_id") else ""
-        self.pick_info.value = (f"<div class='matview-picked-summary'><span class='matview-picked-badge'>✓ picked</span> "
-                                f"seed {pick['chosen_seed']}{replaced}: exported to <code>{html.escape(str(folder))}</code>"
-                                f"{link}</div>")
+        self.pick_summary.value = (f"<div class='matview-picked-summary'><span class='matview-picked-badge'>✓ picked</span> "
+                                   f"seed {pick['chosen_seed']}{replaced}: exported to <code>{html.escape(str(folder))}</code>"
+                                   f"{' ·' if pick.get('archive') else ''}</div>")
+        # the zip comes through the widget's connection: no file server needed (Voilà serves none)
+        self.download.path = pick.get("archive", "")
+        self.pick_info.layout.display = ""
         self._redraw()
 
     def _log_changed(self, change=None) -> None:
@@ -594,12 +604,12 @@ class Explorer(widgets.VBox):
         self.photo_path.value = photos[0] if photos else ""
         self.photo_path2.value = photos[1] if len(photos) > 1 else ""
 
-    def _uploaded(self, change) -> None:
-        files = list(change.new or ())
-        if not files:
-            return
-        self._guarded("upload", self.state.use_uploads, [(item["name"], bytes(item["content"])) for item in files])
-        self.upload.value = ()  # the same file may be uploaded again
+    def _uploaded(self, files: list[tuple[str, bytes]]) -> None:
+        """The chosen photos have arrived (`ChunkedUpload`); an error shows beside the button and in the log."""
+        self.state.use_uploads(files)
+
+    def _upload_error(self, message: str) -> None:
+        self.state.log_message(message)
 
     def _pick(self, seed: int) -> None:
         if self.state.selection == seed:

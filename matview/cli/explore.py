@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from urllib.parse import quote
 
 from matview.app.notebook import NOTEBOOK_NAME, is_legacy_copy, write_notebook
 from matview.cli import explore_app
@@ -16,7 +17,8 @@ Start JupyterLab on the explorer notebook: sample replicates from a photo, relig
 a moving light, see them ranked by render error and pick the best one. The notebook is copied
 into the working folder (kept if it is already there); PHOTO is saved as the current photo in
 matview-explorer.json there, which the explorer reads and updates. Picks go to
-matview-session.sqlite and exports to matview-exports/ in that folder. Stop with Ctrl-C.
+matview-session.sqlite and exports to matview-exports/ in that folder. The URL JupyterLab prints
+opens the explorer notebook. Stop with Ctrl-C.
 
 With --app the explorer is served alone as a web page by Voilà (no notebook, no code cells)
 from explorer-app.ipynb, which is regenerated in the working folder on every start. It wants a
@@ -58,8 +60,9 @@ def prepare(args) -> tuple[list[str], dict[str, str], Path]:
     browser_relight = getattr(args, "browser_relight", None)  # callers building their own Namespace may leave it out
     if browser_relight is not None:
         env["MATVIEW_BROWSER_RELIGHT"] = "1" if browser_relight else "0"
+    # the URL JupyterLab prints (and `/`) opens the notebook, not the launcher
     command = [sys.executable, "-m", "jupyterlab", f"--ServerApp.root_dir={workdir}", f"--ServerApp.ip={args.ip}",
-               f"--ServerApp.port={args.port}"]
+               f"--ServerApp.port={args.port}", f"--LabApp.default_url=/lab/tree/{quote(NOTEBOOK_NAME)}"]
     if args.no_browser:
         command.append("--no-browser")
     if hasattr(os, "geteuid") and os.geteuid() == 0:
