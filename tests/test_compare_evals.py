@@ -46,3 +46,20 @@ def test_the_command_prints_the_table(tmp_path, capsys):
     (tmp_path / "bad.json").write_text("[1]")
     assert main(["compare-evals", str(tmp_path / "a.json"), str(tmp_path / "bad.json")]) == 1
     assert "bad.json: not a matview eval report" in capsys.readouterr().err
+
+
+def test_the_seed_noise_compares_the_render_error_picks_of_two_halves_of_the_seeds():
+    from matview.evaluation.compare import seed_split_noise
+
+    def material(name, scores):  # (render_error, lpips_dome) per seed
+        return {"name": name, "methods": {}, "replicates": [
+            {"seed": seed, "render_error": error, "lpips_dome": lpips} for seed, (error, lpips) in enumerate(scores)]}
+
+    report = {"materials": [material("a", [(0.2, 0.40), (0.1, 0.30), (0.3, 0.50), (0.05, 0.35)]),
+                            material("b", [(0.1, 0.20), (0.2, 0.90), (0.1, 0.25), (0.3, 0.10)])]}
+    noise = seed_split_noise(report)
+    # a: picks seed 1 (0.30) and seed 3 (0.35): +0.05; b: seed 0 (0.20) and seed 2 (0.25): +0.05
+    assert noise.seeds_per_half == 2 and noise.count == 2
+    assert noise.mean == pytest.approx(0.05) and noise.sd == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="at least 2"):
+        seed_split_noise({"materials": [material("a", [(0.1, 0.3)])]})

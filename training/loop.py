@@ -12,6 +12,7 @@ turns a run's EMA weights into a matview checkpoint.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -402,19 +403,18 @@ class _Validator:
         self.count = int(settings.get("count", 16))
         self.names = settings.get("sets")
         self.variant, self.path = variant, run_dir / VALIDATION_FILE
-        self._sets = None
-
-    def __call__(self, step: int, ema: EMA, network: nn.Module) -> None:
-        import copy
-
+        # imported and built now, not at the first validation: a long run must not import code
+        # that has changed on disk since it started
         from training import validation
 
-        if self._sets is None:
-            names = self.names if self.names is not None else validation.SET_NAMES
-            self._sets = validation.build_sets(self.variant, size=self.size, count=self.count, names=names)
+        self._validate = validation.validate
+        names = self.names if self.names is not None else validation.SET_NAMES
+        self._sets = validation.build_sets(self.variant, size=self.size, count=self.count, names=names)
+
+    def __call__(self, step: int, ema: EMA, network: nn.Module) -> None:
         averaged = copy.deepcopy(network).to("cpu")
         ema.copy_to(averaged)
-        results = validation.validate(averaged, self._sets)
+        results = self._validate(averaged, self._sets)
         _append_log(self.path, {"step": step, "samples": ema.samples_seen, "size": self.size, "results": results})
 
 

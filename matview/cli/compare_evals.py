@@ -23,6 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--metric", default="lpips_dome", choices=METRICS, help="metric (default lpips_dome)")
     parser.add_argument("--candidate-method", default=None,
                         help="the candidate's method when it differs (e.g. photo: the model against the baseline)")
+    parser.add_argument("--noise", action="store_true",
+                        help="also print each report's seed noise: its seeds split in halves, the render-error picks "
+                             "of the halves compared per material (how far two evals of one model differ by seeds alone)")
     parser.set_defaults(run=run)
 
 
@@ -37,4 +40,12 @@ def run(args: argparse.Namespace) -> int:
     result = compare_reports(baseline, candidate, method=args.method, metric=args.metric,
                              labels=(str(args.baseline), str(args.candidate)))
     print(result.table(args.baseline.stem, args.candidate.stem))
+    if args.noise:
+        from matview.evaluation.compare import seed_split_noise
+
+        for path, report in ((args.baseline, baseline), (args.candidate, candidate)):
+            noise = seed_split_noise(report, metric=args.metric)
+            print(f"seed noise of {path.stem}: {noise.seeds_per_half} seeds against {noise.seeds_per_half} other seeds, "
+                  f"{args.metric} of the render-error picks differs by sd {noise.sd:.4f} per material, "
+                  f"{noise.se:.4f} over the {noise.count} materials' mean (mean {noise.mean:+.4f})")
     return 0

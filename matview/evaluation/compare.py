@@ -93,3 +93,36 @@ def compare_reports(baseline: dict, candidate: dict, *, method: str = "render_er
     interval = (float(means.quantile(0.025)), float(means.quantile(0.975)))
     return PairedComparison(method, metric, names, [a[n] for n in names], [b[n] for n in names],
                             float(differences.mean()), interval, int((differences < 0).sum()))
+
+
+@dataclass(frozen=True)
+class SeedNoise:
+    """How much two evals of one model differ by their seeds alone: the report's seeds split
+    in two halves, each half's render-error pick scored; per material the difference of the two
+    picks' `metric`. sd: its standard deviation over materials (a single material's noise);
+    se: the standard error of the mean over `count` materials (an eval's noise)."""
+
+    metric: str
+    seeds_per_half: int
+    count: int
+    mean: float
+    sd: float
+    se: float
+
+
+def seed_split_noise(report: dict, *, metric: str = "lpips_dome") -> SeedNoise:
+    """The seed noise of an eval report's render-error selection (ValueError under 2 seeds)."""
+    differences, half = [], None
+    for entry in report["materials"]:
+        replicates = sorted(entry.get("replicates", []), key=lambda replicate: replicate["seed"])
+        if len(replicates) < 2:
+            continue
+        half = len(replicates) // 2
+        picks = [min(part, key=lambda replicate: replicate["render_error"])[metric]
+                 for part in (replicates[:half], replicates[half:2 * half])]
+        differences.append(picks[1] - picks[0])
+    if len(differences) < 2:
+        raise ValueError("the seed noise needs a report of at least 2 materials with 2 or more seeds each")
+    values = torch.tensor(differences, dtype=torch.float64)
+    sd = float(values.std())
+    return SeedNoise(metric, half, len(differences), float(values.mean()), sd, sd / len(differences) ** 0.5)
