@@ -205,3 +205,31 @@ def test_unit_normals_agree_with_maps_normalize_normals():
     vectors = torch.randn(2, 3, 16, 16)
     vectors[0, 2, 0, 0] = 0.0
     assert torch.allclose(unit_normals(vectors), normalize_normals(vectors), atol=1e-6)
+
+
+def test_scale_relief_scales_the_height_gradient():
+    from training.augment import scale_relief
+
+    svbrdf = torch.zeros(10, 4, 4)
+    svbrdf[7:10] = torch.nn.functional.normalize(torch.tensor([0.3, -0.1, 1.0]), dim=0).reshape(3, 1, 1)
+    doubled = scale_relief(svbrdf, 2.0)
+    slopes = doubled[7:9] / doubled[9:10]
+    assert torch.allclose(slopes[:, 0, 0], torch.tensor([0.6, -0.2]), atol=1e-6)
+    assert torch.allclose(doubled[7:10].norm(dim=0), torch.ones(4, 4), atol=1e-6)
+    assert torch.equal(doubled[:7], svbrdf[:7])
+    assert torch.allclose(scale_relief(svbrdf, 1.0), svbrdf, atol=1e-6)
+
+
+def test_relief_scaling_off_draws_nothing_and_on_changes_only_normals():
+    from training.augment import Augmentations
+
+    material = torch.rand(10, 8, 8)
+    material[7:10] = torch.nn.functional.normalize(material[7:10] * 0.2 + torch.tensor([0, 0, 1.0]).reshape(3, 1, 1), dim=0)
+    off, on = Augmentations(roughness_p=0.0), Augmentations(roughness_p=0.0, relief_p=1.0, relief_range=(2.0, 2.0))
+    generator, reference = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    assert torch.equal(off.finish(material, generator), material)
+    torch.rand((), generator=reference)  # the roughness draw, the only one
+    assert torch.equal(generator.get_state(), reference.get_state())
+    steeper = on.finish(material, torch.Generator().manual_seed(0))
+    assert torch.equal(steeper[:7], material[:7])
+    assert (steeper[9] < material[9] - 1e-4).any()

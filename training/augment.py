@@ -225,6 +225,17 @@ def diversify_roughness(
     return out
 
 
+def scale_relief(svbrdf: torch.Tensor, factor: float) -> torch.Tensor:
+    """(10, H, W) → the same material with its relief `factor` times as steep: the normals'
+    slopes (−n_x/n_z, −n_y/n_z), i.e. the height field's gradient, scaled by `factor`."""
+    _check(svbrdf)
+    normals = unit_normals(svbrdf[7:10])
+    slopes = normals[0:2] / normals[2:3] * factor
+    out = svbrdf.clone()
+    out[7:10] = unit_normals(torch.cat([slopes, torch.ones_like(normals[2:3])]))
+    return out
+
+
 def mixture_count(generator: torch.Generator) -> int:
     """2 materials with probability 66 %, else 3 (the paper's mixture recipe)."""
     return 2 if uniform(generator) < 0.66 else 3
@@ -264,21 +275,28 @@ class Augmentations:
 
     crop_scale: side of the random crop as a fraction of the source; rotate: random angle;
     dihedral: a random flip/quarter turn on top; roughness_p: chance of roughness
-    diversification; mixture_p: chance that a sample is a 2/3-material mixture."""
+    diversification; mixture_p: chance that a sample is a 2/3-material mixture; relief_p:
+    chance that the relief is scaled (`scale_relief`) by a log-uniform factor in relief_range
+    (0: never, and no random number is drawn, so streams without it are unchanged)."""
 
     crop_scale: tuple[float, float] = (0.5, 1.0)
     rotate: bool = True
     dihedral: bool = True
     roughness_p: float = 0.3
     mixture_p: float = 0.25
+    relief_p: float = 0.0
+    relief_range: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self):
         low, high = self.crop_scale
         if not 0 < low <= high:
             raise ValueError(f"crop_scale must satisfy 0 < low <= high, got {self.crop_scale}")
-        for name in ("roughness_p", "mixture_p"):
+        for name in ("roughness_p", "mixture_p", "relief_p"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        low, high = self.relief_range
+        if not 0 < low <= high:
+            raise ValueError(f"relief_range must satisfy 0 < low <= high, got {self.relief_range}")
 
     def view(self, svbrdf: torch.Tensor, size: int, generator: torch.Generator, *, wrap: bool = False) -> torch.Tensor:
         """Random crop (+ dihedral symmetry) of one material to (10, size, size)."""
@@ -286,7 +304,11 @@ class Augmentations:
         return random_dihedral(out, generator) if self.dihedral else out
 
     def finish(self, svbrdf: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """Roughness diversification with probability roughness_p."""
+        """Roughness diversification with probability roughness_p, then the relief scaled with
+        probability relief_p."""
         if uniform(generator) < self.roughness_p:
-            return diversify_roughness(svbrdf, generator)
+            svbrdf = diversify_roughness(svbrdf, generator)
+        if self.relief_p > 0 and uniform(generator) < self.relief_p:
+            low, high = self.relief_range
+            svbrdf = scale_relief(svbrdf, math.exp(uniform(generator, math.log(low), math.log(high))))
         return svbrdf
