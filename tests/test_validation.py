@@ -121,3 +121,13 @@ def test_a_fresh_clone_continues_the_curve_from_the_shipped_weights(tmp_path):
     assert [entry["step"] for entry in after] == [0, 2]
     assert after[0]["results"] == before[-1]["results"]
     assert after[1]["results"] != after[0]["results"]
+
+
+def test_the_condition_ablations_zero_or_swap_the_photos(tiny_model):
+    (vset,) = validation.build_sets("colocated", size=16, count=3, names=["procedural"])
+    zero, swap = validation.ablated(vset, "zero"), validation.ablated(vset, "swap")
+    assert torch.equal(zero.x0, vset.x0) and not zero.cond.any()
+    assert torch.equal(swap.cond[1], vset.cond[0]) and torch.equal(swap.photos[0], vset.photos[2])
+    assert validation.ablated(vset, "as-is") is vset
+    with pytest.raises(ValueError, match="ablation"):
+        validation.ablated(vset, "blur")

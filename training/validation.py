@@ -145,6 +145,21 @@ def _constants(references: Tensor, photos: Tensor) -> Tensor:
     return constants
 
 
+CONDITIONS = ("as-is", "zero", "swap")
+
+
+def ablated(vset: ValidationSet, condition: str) -> ValidationSet:
+    """The set with its conditions as they are, zeroed, or each material given the next one's
+    (`swap`): what the model makes of the maps without, or with the wrong, photo."""
+    if condition not in CONDITIONS:
+        raise ValueError(f"unknown condition ablation {condition!r}; known: {', '.join(CONDITIONS)}")
+    if condition == "zero":
+        return ValidationSet(vset.name, vset.x0, torch.zeros_like(vset.cond), vset.photos)
+    if condition == "swap":
+        return ValidationSet(vset.name, vset.x0, vset.cond.roll(1, 0), vset.photos.roll(1, 0))
+    return vset
+
+
 @torch.no_grad()
 def validate(model, sets: Sequence[ValidationSet], timesteps: Sequence[int] = TIMESTEPS, *, chunk: int = 8) -> dict:
     """{set: {"count", "constants": {map: [per material]}, "t": {t: {"v_loss": [...], map: [...]}}}}
@@ -261,12 +276,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sets", default=",".join(SET_NAMES), help=f"comma-separated subset of {','.join(SET_NAMES)}")
     parser.add_argument("--weights", choices=("ema", "raw"), default="ema",
                         help="for run folders: the EMA (default) or the raw network weights of the newest checkpoint")
+    parser.add_argument("--condition", choices=CONDITIONS, default="as-is",
+                        help="feed the conditions as they are (default), zeroed, or each material another's "
+                             "(swap): does the model use its photo?")
     parser.add_argument("--json", type=Path, default=None, help="write the per-material results here")
     args = parser.parse_args(argv)
     try:
         loaded = [load_model(source, weights=args.weights) for source in args.models]
         sets = build_sets(loaded[0].variant, size=args.size, count=args.count,
                           names=[s.strip() for s in args.sets.split(",") if s.strip()])
+        sets = [ablated(vset, args.condition) for vset in sets]
         results = {model.description: validate(model, sets) for model in loaded}
     except (ValueError, FileNotFoundError, KeyError) as error:
         print(f"error: {error}", file=sys.stderr)
