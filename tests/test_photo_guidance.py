@@ -120,21 +120,38 @@ def test_capture_and_cli_pass_photo_guidance(tmp_path):
     assert code == 0 and (tmp_path / "fitted" / "ranking.json").is_file()
 
 
-def test_guided_replicates_do_not_depend_on_the_batch():
-    """Batched convolutions round differently by ~1e-6; the guidance's Adam steps must not turn
-    that into visible differences (with the plain total variation and eps 1e-8 they did: 0.16
-    at 64²). The embedded model on a real photo at its own size (at 64², off its size, 0.3 % of
-    the values still differ by up to 0.03): an untrained network's wild maps sit on the clamps
-    of the renderer, where rounding decides more."""
-    photo = str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "photos" / "henzler-2001.jpg")
+def _written_maps(folder):
+    """The 8-bit maps a capture wrote for each seed: {seed folder: {map: (H, W, C) int array}}."""
+    from PIL import Image
+    import numpy as np
+    return {seed.name: {path.stem: np.asarray(Image.open(path)).astype(int) for path in sorted(seed.glob("*.png"))}
+            for seed in sorted(folder.glob("seed-*"))}
+
+
+def test_guided_replicates_do_not_depend_on_the_batch(tmp_path):
+    """Batched convolutions round differently by ~1e-6 and the guidance's Adam steps amplify
+    that (issue 30: a seed captured alone and in a batch of 3 differed by up to 57/255 in the
+    written diffuse map). The embedded model on a real photo whose dark regions show it within
+    3 steps (before the fix: 29/255 in specular here; henzler-2001, the photo this test used
+    before, differed by at most 1/255 at 3 steps and 8/255 at 20): seed 3 alone, in a batch of
+    3 whose first step the explorer's preview splits into chunks (1, 2), and one at a time
+    write the same maps."""
+    photo = str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "photos" / "henzler-0232.jpg")
     common = dict(variant="colocated", steps=3, resolution=128, device="cpu", progress=False, photo_guidance=1.0)
-    together = capture(photo, seeds=[5, 1, 9], batch_size=3, **common)
-    one_by_one = capture(photo, seeds=[5, 1, 9], batch_size=1, **common)
-    alone = capture(photo, seeds=[9], **common)
-    for a, b in ((together.replicates, one_by_one.replicates), (together.replicates[2:], alone.replicates)):
-        difference = (a - b).abs()
-        # measured: 3 of 491,520 values above 1e-3, the largest 0.003; before (eps 1e-8, plain TV): 66 %, 0.11
-        assert (difference > 1e-3).float().mean() < 1e-4 and difference.max() < 0.05, difference.max()
+    alone = capture(photo, seeds=[3], out=tmp_path / "alone", **common)
+    previewed = []
+    together = capture(photo, seeds=[1, 2, 3], batch_size=3, preview=previewed.append, out=tmp_path / "together",
+                       **common)
+    one_by_one = capture(photo, seeds=[1, 2, 3], batch_size=1, out=tmp_path / "one_by_one", **common)
+    assert [event["seeds"] for event in previewed] == [[1], [2, 3]]
+    written = {name: _written_maps(tmp_path / name) for name in ("alone", "together", "one_by_one")}
+    pairs = [(written["alone"]["seed-0003"], written["together"]["seed-0003"])]
+    pairs += [(written["together"][seed], written["one_by_one"][seed]) for seed in written["together"]]
+    for a, b in pairs:
+        for name in a:
+            assert abs(a[name] - b[name]).max() <= 1, name
+    assert (alone.replicates[0] - together.replicates[2]).abs().max() < 1e-4
+    assert (together.replicates - one_by_one.replicates).abs().max() < 1e-4
     assert not torch.allclose(together.replicates[0], together.replicates[1], atol=1e-2)
 
 

@@ -21,11 +21,18 @@ TV_δ(z[3:]): total variation of the specular, roughness and normal channels, wh
 Replicates must not depend on the batch they are sampled in (the explorer previews in chunks,
 `matview capture --batch-size` is free), yet batched convolutions round differently by ~1e-6.
 Adam normalises each value's gradient, so wherever that gradient is at rounding level, the
-rounding would pick the direction of a full lr-sized step (measured: 0.03–0.09 on [0, 1] maps
-between batch sizes). Two choices keep it at rounding level (< 1e-3): the plain total
+rounding would pick the direction of a full lr-sized step. Two choices damp that: the plain total
 variation's gradient jumps between ±1 where neighbours are equal and the smoothed one does not,
 and Adam runs on the loss summed over pixels with eps = 0.1 (`ADAM_EPS`), so values whose
-gradient is far below a typical one take proportionally small steps.
+gradient is far below a typical one take proportionally small steps. They do not make the fit
+stable: in dark regions, where the display gamma makes the photo term stiff and the albedos sit
+at the clamp of `from_model_space`, one sampler step's 32 iterations still turn a 1e-6 change
+of the estimate into up to 1e-2 (measured on henzler-0232; eps = 1 with the albedos clamped into
+range after each step brings that to ~5e-5, but weakens the fit: dome LPIPS 0.378 against 0.330
+on the first evaluation material). What keeps replicates independent of the batch is that
+nothing here mixes them (the losses and the Adam state are per replicate and the chunks' arithmetic
+is per replicate: measured, a replicate's fit is bitwise the same alone or in a batch of 3) and
+that guided captures run the network one replicate a call (`pipeline._AutocastModel`).
 
 The sampler then steps with the corrected estimate. Defaults (strength 1, proximity 1,
 smoothness 1, 32 iterations at lr 0.05) are the best of the settings tried on held-out

@@ -332,12 +332,28 @@ PREVIEW_CHUNKS = (1, 2, 3, 4)
 
 
 class _AutocastModel:
-    """The network under autocast to `dtype` (None: as is); the sampler's arithmetic stays float32."""
+    """The network under autocast to `dtype` (None: as is); the sampler's arithmetic stays float32.
 
-    def __init__(self, model: Any, device: torch.device, dtype: torch.dtype | None) -> None:
-        self.model, self.device, self.dtype = model, device, dtype
+    per_item: run the network on one batch item at a time. Batched convolutions round
+    differently from single ones (~1e-6), and photo guidance's Adam steps amplify that to
+    visible differences (measured before: up to 57/255 in diffuse and 40/255 in specular between
+    a seed captured alone and in a batch of 3, `photo_guidance`); one item a call gives each
+    replicate the same arithmetic whatever the batch, the preview's chunks or the tiled windows
+    a call holds. On this CPU it costs nothing (6 guided 128² replicates: 7.1-7.8 s one at a
+    time, 7.3-8.1 s in one batch)."""
+
+    def __init__(self, model: Any, device: torch.device, dtype: torch.dtype | None, *, per_item: bool = False) -> None:
+        self.model, self.device, self.dtype, self.per_item = model, device, dtype, per_item
 
     def __call__(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
+        if not self.per_item or len(y) == 1:
+            return self._network(y, t, cond)
+        t = torch.as_tensor(t, device=y.device).expand(len(y))
+        per_item_cond = cond is not None and cond.shape[0] == len(y)
+        return torch.cat([self._network(y[i : i + 1], t[i : i + 1], cond[i : i + 1] if per_item_cond else cond)
+                          for i in range(len(y))])
+
+    def _network(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
         if self.dtype is not None:
             with torch.autocast(self.device.type, dtype=self.dtype):
                 return self.model(y, t, cond).float()
@@ -561,13 +577,18 @@ def capture(
                                                           memory=max_memory)
     elif batch_size is None:
         batch_size = auto_batch_size(network, resolution, len(seed_list), device)
-    previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, network_dtype), network.schedule))
+    # photo guidance amplifies the ~1e-6 by which batched network calls round differently: one
+    # replicate a call keeps guided replicates independent of the batch (`_AutocastModel`)
+    per_item = bool(photo_guidance)
+    previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, network_dtype, per_item=per_item),
+                                                    network.schedule))
     denoiser = previewed
     circular_networks = [network]
     if guidance_scale != 1.0:
         backbone = _resolve_null_model(null_model).to(device)
         circular_networks.append(backbone)
-        null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype), network.schedule)
+        null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype, per_item=per_item),
+                                            network.schedule)
         denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
     if window:
         denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call, wrap=tileable)
