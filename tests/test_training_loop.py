@@ -321,3 +321,22 @@ def test_training_config_is_the_one_home_of_the_settings():
     parameters = inspect.signature(loop.training_loop).parameters
     assert not fields & set(parameters), "a training setting is declared twice"
     assert {"config", "progress", "command"} <= set(parameters)
+
+
+def test_precision_auto_is_bf16_on_gpus_and_native_bf16_cpus_only(monkeypatch):
+    monkeypatch.setattr(loop, "cpu_has_bf16", lambda: False)
+    assert loop.resolve_precision("auto", torch.device("cpu")) == "fp32"
+    assert loop.resolve_precision("auto", torch.device("cuda")) == "bf16"
+    monkeypatch.setattr(loop, "cpu_has_bf16", lambda: True)
+    assert loop.resolve_precision("auto", torch.device("cpu")) == "bf16"
+    assert loop.resolve_precision("fp32", torch.device("cpu")) == "fp32"
+
+
+def test_a_bf16_run_trains_and_resumes_exactly(tmp_path):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    run(straight, 4, precision="bf16")
+    run(resumed, 2, precision="bf16")
+    run(resumed, 4, precision="bf16")
+    a, b = final_state(straight), final_state(resumed)
+    assert_bit_equal(a["network"], b["network"], "network")
+    assert all(math.isfinite(entry["loss"]) for entry in loop.read_log(straight))

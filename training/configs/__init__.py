@@ -78,7 +78,8 @@ class TrainingConfig:
     log_every: int = _help("steps between log lines (mean loss, lr, grad norm, samples/s)", 5)
     seed: int = _help("seed of initialisation, data order, timesteps and noise", 0)
     device: str = _help("auto | cpu | cuda (under torchrun each process takes its local GPU)", "auto")
-    precision: str = _help("fp32 | bf16 (autocast of the forward pass, for GPUs)", "fp32")
+    precision: str = _help("fp32 | bf16 (autocast of the forward pass) | auto (bf16 on GPUs and on CPUs with "
+                           "native bf16, fp32 elsewhere: training.loop.resolve_precision)", "fp32")
     num_threads: int | None = _help("torch CPU threads per process (none: torch default)", None)
     loss: dict = _help("the objective: training.losses.LossSettings fields (map_weights, render_weight, "
                        "render_lights, render_alpha_power); empty: the paper's plain v-loss", None, compare=False)
@@ -217,9 +218,11 @@ def _configs() -> list[TrainingConfig]:
         out.append(TrainingConfig(
             name=f"{variant}-small-continue", variant=variant.name, init_from=f"small-{variant}",
             data=_continue_data(variant), max_steps=1_000_000, validate_every=250, loss={"render_weight": 1.0},
+            precision="auto",
             description=f"the embedded small-{variant} continued at 128², the size captures sample at (a "
             "network trained at 64² over-predicts roughness at 128²: training/README.md), on procedural + "
-            "pypbr + CC0 data, flash conditions at unit light, with the rendering loss (weight 1); its EMA "
+            "pypbr + CC0 data, flash conditions at unit light, with the rendering loss (weight 1), bf16 where "
+            "the CPU has it; its EMA "
             f"keeps the embedded weights as its start (no ramp-up), validated every 250 steps; embedded as small-{variant}",
             **dict(_SMALL, lr=1e-4, warmup_steps=50, ema_rampup=None)))
     for variant in variants.CONDITIONAL:
