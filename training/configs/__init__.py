@@ -154,16 +154,7 @@ def _continue_data(variant: Variant) -> dict:
             "weights": [3, 1, 1, 2], "num_workers": 1}
     if variant.needs_envmap:
         data.update(envmap_dir=DEFAULT_ENVMAPS, conditions={"env_samples": 8})
-    else:  # flash photos at the reference's unit light (± a little), never white-point normalised
-        data.update(conditions=dict(UNIT_LIGHT_CONDITIONS))
     return data
-
-
-#: colocated conditions near the reference's rasterised loader: the flash at unit light, exposure
-#: log-uniform in [0.8, 1.25], no white-point normalisation, so the network can read the albedo's
-#: level from the photo (the real flash photos of the evaluation set are at about unit light:
-#: their mean is 0.249, the references rendered at 2.414 give 0.255)
-UNIT_LIGHT_CONDITIONS = {"normalise_probability": 0.0, "exposure_range": [0.8, 1.25]}
 
 
 def _paper_data(variant: Variant) -> dict:
@@ -221,7 +212,7 @@ def _configs() -> list[TrainingConfig]:
             precision="auto",
             description=f"the embedded small-{variant} continued at 128², the size captures sample at (a "
             "network trained at 64² over-predicts roughness at 128²: training/README.md), on procedural + "
-            "pypbr + CC0 data, flash conditions at unit light, with the rendering loss (weight 1), bf16 where "
+            "pypbr + CC0 data, with the rendering loss (weight 1), bf16 where "
             "the CPU has it; its EMA "
             f"keeps the embedded weights as its start (no ramp-up), validated every 250 steps; embedded as small-{variant}",
             **dict(_SMALL, lr=1e-4, warmup_steps=50, ema_rampup=None)))
