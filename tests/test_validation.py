@@ -131,3 +131,14 @@ def test_the_condition_ablations_zero_or_swap_the_photos(tiny_model):
     assert validation.ablated(vset, "as-is") is vset
     with pytest.raises(ValueError, match="ablation"):
         validation.ablated(vset, "blur")
+
+
+@needs_shared
+def test_the_sampled_shadow_of_the_eval_is_deterministic(tiny_model):
+    (vset,) = validation.build_sets("colocated", size=32, names=["eval-photo"])
+    vset = validation.ValidationSet(vset.name, vset.x0[:2], vset.cond[:2], vset.photos[:2])
+    first = validation.sampled_dome_scores(tiny_model, vset, seeds=2, steps=2, lights=2)
+    assert first == validation.sampled_dome_scores(tiny_model, vset, seeds=2, steps=2, lights=2)
+    assert first["count"] == 2 and all(0 < value < 2 for value in first["dome_lpips"])
+    summary = validation.summarise({validation.SAMPLE_SET: first})[validation.SAMPLE_SET]
+    assert summary["dome_lpips"] == pytest.approx(sum(first["dome_lpips"]) / 2)

@@ -87,7 +87,7 @@ def read_validation(run_dir: Path) -> list[dict]:
         if not line.strip():
             continue
         entry = json.loads(line)
-        results = {name: {**value, "t": {int(t): row for t, row in value["t"].items()}}
+        results = {name: {**value, "t": {int(t): row for t, row in value["t"].items()}} if "t" in value else value
                    for name, value in entry["results"].items()}
         out.append({"step": entry["step"], "samples": entry["samples"], "results": results, "summary": summarise(results)})
     return out
@@ -151,18 +151,20 @@ def plot_validation(run_dirs: list[Path], dest: Path, *, sets: tuple[str, ...] =
 def validation_table(run_dirs: list[Path], *, set_name: str = "eval-photo") -> str:
     """Markdown: per run and validation, the set's mean v-loss and t = 999 map RMSEs, each ± the
     standard error of its paired difference from the run's first validation."""
-    lines = [f"| run | step | samples | {set_name} mean v-loss | diffuse@999 | roughness@999 | normals@999 |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [f"| run | step | samples | {set_name} mean v-loss | diffuse@999 | roughness@999 | normals@999 | "
+             "plain samples, dome LPIPS (16 lights) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     constants = None
     for run in run_dirs:
         entries = [e for e in read_validation(Path(run)) if set_name in e["results"]]
         for entry in entries:
             cells = [curve_point(entry, entries[0], set_name, key) for key in ("v_loss_mean", "diffuse", "roughness", "normals")]
+            sampled = entry["summary"].get("eval-samples")
             lines.append(f"| {Path(run).name} | {entry['step']} | {entry['samples']} | "
-                         + " | ".join(f"{value:.4f} ± {error:.4f}" for value, error in cells) + " |")
+                         + " | ".join(f"{value:.4f} ± {error:.4f}" for value, error in cells)
+                         + (f" | {sampled['dome_lpips']:.4f} ± {sampled['dome_lpips_se']:.4f} |" if sampled else " | |"))
             constants = entry["summary"][set_name]["constants"]
     if constants:
-        lines.append(f"| constants | | | | {constants['diffuse']:.4f} | {constants['roughness']:.4f} | {constants['normals']:.4f} |")
+        lines.append(f"| constants | | | | {constants['diffuse']:.4f} | {constants['roughness']:.4f} | {constants['normals']:.4f} | |")
     return "\n".join(lines)
 
 

@@ -417,9 +417,10 @@ class _Validator:
 
     def __init__(self, config: TrainingConfig, variant: Variant, run_dir: Path, *, data_size: int | None):
         settings = dict(config.validation)
-        unknown = sorted(set(settings) - {"size", "count", "sets"})
+        unknown = sorted(set(settings) - {"size", "count", "sets", "samples"})
         if unknown:
-            raise ValueError(f"unknown validation settings {unknown}; known: size, count, sets")
+            raise ValueError(f"unknown validation settings {unknown}; known: size, count, sets, samples")
+        self.samples = bool(settings.get("samples", False))
         self.size = int(settings.get("size") or data_size or 128)
         self.count = int(settings.get("count", 16))
         self.names = settings.get("sets")
@@ -428,14 +429,20 @@ class _Validator:
         # that has changed on disk since it started
         from training import validation
 
-        self._validate = validation.validate
+        self._validate, self._sample = validation.validate, validation.sampled_dome_scores
+        self._sample_set_name = validation.SAMPLE_SET
         names = self.names if self.names is not None else validation.SET_NAMES
         self._sets = validation.build_sets(self.variant, size=self.size, count=self.count, names=names)
+        self._photo_set = next((vset for vset in self._sets if vset.name == "eval-photo"), None)
+        if self.samples and self._photo_set is None:
+            raise ValueError("validation samples need the eval-photo set (a colocated run with it among the sets)")
 
     def __call__(self, step: int, ema: EMA, network: nn.Module) -> None:
         averaged = copy.deepcopy(network).to("cpu")
         ema.copy_to(averaged)
         results = self._validate(averaged, self._sets)
+        if self.samples:
+            results[self._sample_set_name] = self._sample(averaged, self._photo_set)
         _append_log(self.path, {"step": step, "samples": ema.samples_seen, "size": self.size, "results": results})
 
 

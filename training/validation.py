@@ -194,6 +194,27 @@ def validate(model, sets: Sequence[ValidationSet], timesteps: Sequence[int] = TI
     return results
 
 
+SAMPLE_SET = "eval-samples"
+
+
+def sampled_dome_scores(model, vset: ValidationSet, *, seeds: int = 2, steps: int = 8, lights: int = 16) -> dict:
+    """What plain sampling makes of the photos: for each material of an evaluation set (real
+    photos), `matview.capture` with photo guidance 0 (seeds 0..seeds−1, `steps` Euler-A steps),
+    its render-error pick scored by LPIPS over `lights` dome lights (linear renders, as `matview
+    eval` scores; the 128-light eval is the arbiter, this is its cheap, deterministic shadow).
+    → {"count", "dome_lpips": [per material], "seeds", "steps", "lights"}."""
+    from matview.capture import capture
+    from matview.evaluation.evaluate import DomeScorer
+
+    scores = []
+    for photo, x0 in zip(vset.photos, vset.x0):
+        result = capture([photo], variant=variants.COLOCATED, model=model, num_seeds=seeds, steps=steps,
+                         photo_guidance=0, progress=False, device="cpu", resolution=photo.shape[-1], batch_size=seeds)
+        pick = result.replicates[int(torch.argmin(result.ranks))]
+        scores.append(float(DomeScorer(from_model_space(x0), num_lights=lights)(pick[None])[0]))
+    return {"count": len(scores), "dome_lpips": scores, "seeds": seeds, "steps": steps, "lights": lights}
+
+
 def _mean(values: Sequence[float]) -> float:
     return sum(values) / len(values)
 
@@ -207,9 +228,14 @@ def _standard_error(values: Sequence[float]) -> float:
 
 def summarise(result: dict) -> dict:
     """Per set: the means of `validate`'s per-material values (same nesting), plus "v_loss_mean"
-    (over the timesteps) and "v_loss_mean_se" (its standard error over the materials)."""
+    (over the timesteps) and "v_loss_mean_se" (its standard error over the materials); the
+    sampled set (`SAMPLE_SET`) as its mean dome LPIPS and standard error."""
     out = {}
     for name, entry in result.items():
+        if name == SAMPLE_SET:
+            out[name] = {"count": entry["count"], "dome_lpips": _mean(entry["dome_lpips"]),
+                         "dome_lpips_se": _standard_error(entry["dome_lpips"])}
+            continue
         per_t = {t: {key: _mean(values) for key, values in row.items()} for t, row in entry["t"].items()}
         per_material = [_mean([row["v_loss"][i] for row in entry["t"].values()]) for i in range(entry["count"])]
         out[name] = {"count": entry["count"], "constants": {k: _mean(v) for k, v in entry["constants"].items()},
@@ -239,6 +265,9 @@ def format_table(label: str, summary: dict) -> str:
     lines = [f"**{label}**", "", "| set | t | v-loss | diffuse | specular | roughness | normals | roughness mean |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, entry in summary.items():
+        if name == SAMPLE_SET:
+            lines.append(f"| {name} | plain samples | dome LPIPS {entry['dome_lpips']:.4f} ± {entry['dome_lpips_se']:.4f} | | | | | |")
+            continue
         constants = entry["constants"]
         lines.append(f"| {name} | constants | | {constants['diffuse']:.4f} | {constants['specular']:.4f} | "
                      f"{constants['roughness']:.4f} | {constants['normals']:.4f} | {BASELINE_ROUGHNESS:.3f} |")
@@ -276,6 +305,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sets", default=",".join(SET_NAMES), help=f"comma-separated subset of {','.join(SET_NAMES)}")
     parser.add_argument("--weights", choices=("ema", "raw"), default="ema",
                         help="for run folders: the EMA (default) or the raw network weights of the newest checkpoint")
+    parser.add_argument("--samples", action="store_true",
+                        help="also sample the eval-photo set plainly (2 seeds × 8 steps) and score the render-error "
+                             "picks by LPIPS over 16 dome lights (the eval's cheap shadow; ~2 min at 128² on one thread)")
     parser.add_argument("--condition", choices=CONDITIONS, default="as-is",
                         help="feed the conditions as they are (default), zeroed, or each material another's "
                              "(swap): does the model use its photo?")
@@ -287,6 +319,12 @@ def main(argv: list[str] | None = None) -> int:
                           names=[s.strip() for s in args.sets.split(",") if s.strip()])
         sets = [ablated(vset, args.condition) for vset in sets]
         results = {model.description: validate(model, sets) for model in loaded}
+        if args.samples:
+            photo_set = next((vset for vset in sets if vset.name == "eval-photo"), None)
+            if photo_set is None:
+                raise ValueError("--samples needs the eval-photo set (a colocated model and --sets with eval-photo)")
+            for model in loaded:
+                results[model.description][SAMPLE_SET] = sampled_dome_scores(model, photo_set)
     except (ValueError, FileNotFoundError, KeyError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -297,6 +335,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"paired differences against {first_label} (mean ± standard error over materials; lower is better)")
         for label, result in list(results.items())[1:]:
             for name in result:
+                if name == SAMPLE_SET:
+                    differences = [b - a for a, b in zip(first[name]["dome_lpips"], result[name]["dome_lpips"])]
+                    print(f"  {label} {name}: dome LPIPS {_mean(differences):+.4f} ± {_standard_error(differences):.4f} "
+                          f"({sum(d < 0 for d in differences)}/{len(differences)} better)")
+                    continue
                 cells = [f"v-loss {_fmt(compare(first, result, name, 0, 'v_loss_mean'))}"]
                 for key in ("diffuse", "roughness", "normals"):
                     cells.append(f"{key}@999 {_fmt(compare(first, result, name, 999, key))}")
