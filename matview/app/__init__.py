@@ -26,16 +26,21 @@ def flag(text: str) -> bool:
 
 flag.expects = "1 or 0 (true/false, yes/no, on/off)"  # env_settings' error message
 
+def _capture_variables(*names: str) -> dict:
+    """MATVIEW_<FIELD> → (field, type) for CaptureSettings fields (int and float fields parsed as such)."""
+    from matview.core.settings import CaptureSettings
+
+    kinds = {"int": int, "float": float}
+    fields = CaptureSettings.__dataclass_fields__
+    return {f"MATVIEW_{name.upper()}": (name, kinds.get(fields[name].type.split(" ")[0], str)) for name in names}
+
+
+# The environment variables the explorer's notebook reads (`env_settings`): the capture settings
+# it offers by their field names (matview.core.settings.CaptureSettings), and the explorer's own.
 ENVIRONMENT = {
     "MATVIEW_PHOTO": ("photo", str),
     "MATVIEW_MODEL": ("model", str),
-    "MATVIEW_VARIANT": ("variant", str),
-    "MATVIEW_NUM_SEEDS": ("num_seeds", int),
-    "MATVIEW_STEPS": ("steps", int),
-    "MATVIEW_RESOLUTION": ("resolution", int),
-    "MATVIEW_CAMERA_DISTANCE": ("camera_distance", float),
-    "MATVIEW_DEVICE": ("device", str),
-    "MATVIEW_PHOTO_GUIDANCE": ("photo_guidance", float),
+    **_capture_variables("variant", "num_seeds", "steps", "resolution", "camera_distance", "device", "photo_guidance"),
     "MATVIEW_SESSION": ("session_path", str),
     "MATVIEW_EXPORT_DIR": ("export_dir", str),
     "MATVIEW_BROWSER_RELIGHT": ("browser_relight", flag),

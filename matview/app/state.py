@@ -30,6 +30,7 @@ from matview.app import runs
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, distance_to_fov, fov_to_distance
 from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor
+from matview.core.settings import EXPLORER, RANKINGS, CaptureSettings, setting_help
 
 #: the variants the explorer offers (the `variant` trait holds a name; it is parsed when sampling starts)
 VARIANTS = variants.CONDITIONAL_NAMES
@@ -44,11 +45,17 @@ SETTINGS_FILE = "matview-explorer.json"
 UPLOAD_FOLDER = "matview-uploads"
 MAX_UPLOAD_BYTES = 256 << 20  # an uploaded photo's largest size
 FOLLOW_POLL_S = 0.5  # how often a page reads the run another page's kernel samples
+# The CaptureSettings fields the explorer's traits hold (`ExplorerState.capture_settings()`),
+# and those of them a sampler is called with (besides the model; `seeds` stands for num_seeds).
+CAPTURE_TRAITS = ("variant", "camera_distance", "num_seeds", "steps", "resolution", "batch_size", "device",
+                  "photo_guidance", "photo_guidance_iterations", "tileable", "ranking")
+SAMPLER_SETTINGS = ("variant", "seeds", "steps", "camera_distance", "resolution", "batch_size", "device",
+                    "photo_guidance", "photo_guidance_iterations", "tileable", "ranking", "ranker")
 # What the working folder's SETTINGS_FILE keeps across kernel restarts: the one record of the
-# current photo and settings (`matview explore PHOTO` writes the photo there too).
-SAVED_SETTINGS = ("photos", "variant", "camera_distance", "num_seeds", "first_seed", "steps", "resolution",
-                  "photo_guidance", "photo_guidance_iterations", "tileable", "ranking", "ranker_file", "export_format", "model",
-                  "envmap")
+# current photo and settings (`matview explore PHOTO` writes the photo there too): the capture
+# settings but the machine's (batch size, device), and the explorer's own.
+SAVED_SETTINGS = ("photos", *(name for name in CAPTURE_TRAITS if name not in ("batch_size", "device")),
+                  "first_seed", "ranker_file", "export_format", "model", "envmap")
 
 
 def explorer_wording(message: str) -> str:
@@ -260,22 +267,21 @@ class ExplorerState(HasTraits):
     """
 
     photos = List(Unicode(), help="input photo path(s); flash/no-flash takes two")
-    variant = Enum(VARIANTS, default_value=variants.COLOCATED.name)
-    camera_distance = Float(DEFAULT_CAMERA_DISTANCE)
-    fov = Float(fov_from_distance(DEFAULT_CAMERA_DISTANCE), help="degrees, kept in step with camera_distance")
-    num_seeds = Int(4)
-    first_seed = Int(0)
-    steps = Int(20)
+    # the CaptureSettings fields the explorer shows (CAPTURE_TRAITS), from its named defaults EXPLORER
+    variant = Enum(VARIANTS, default_value=EXPLORER.variant.name, help=setting_help("variant"))
+    camera_distance = Float(EXPLORER.camera_distance, help=setting_help("camera_distance"))
+    fov = Float(fov_from_distance(EXPLORER.camera_distance), help="degrees, kept in step with camera_distance")
+    num_seeds = Int(EXPLORER.num_seeds, help=setting_help("num_seeds") + " (the explorer's default: EXPLORER)")
+    first_seed = Int(0, help="the first seed; the seeds are first_seed .. first_seed + num_seeds - 1")
+    steps = Int(EXPLORER.steps, help=setting_help("steps"))
     model = AnyTrait(None, allow_none=True, help="model name, path or loaded model; None: capture's default")
-    resolution = Int(None, allow_none=True, help="replicate size; None: the model's own")
-    batch_size = Int(None, allow_none=True)
-    device = Unicode(None, allow_none=True)
-    photo_guidance = Float(DEFAULT_PHOTO_GUIDANCE,
-                           help="strength of capture's photo-consistency step (0: off; see matview.capture.photo_guidance)")
-    photo_guidance_iterations = Int(DEFAULT_PHOTO_GUIDANCE_ITERATIONS, help="its Adam iterations per sampler step")
-    tileable = Bool(False, help="sample maps that tile without a seam (capture's tileable; matview.capture.tileable)")
-    ranking = Enum(("render_error", "consensus", "learned"), "render_error",
-                   help="how capture ranks the replicates (matview.capture.selection); learned needs `ranker_file`")
+    resolution = Int(EXPLORER.resolution, allow_none=True, help="replicate size; None: the model's own")
+    batch_size = Int(EXPLORER.batch_size, allow_none=True, help=setting_help("batch_size"))
+    device = Unicode(EXPLORER.device, allow_none=True, help=setting_help("device"))
+    photo_guidance = Float(EXPLORER.photo_guidance, help=setting_help("photo_guidance"))
+    photo_guidance_iterations = Int(EXPLORER.iterations, help=setting_help("photo_guidance_iterations"))
+    tileable = Bool(EXPLORER.tileable, help=setting_help("tileable"))
+    ranking = Enum(RANKINGS, EXPLORER.ranking, help=setting_help("ranking") + "; learned needs `ranker_file`")
     ranker_file = Unicode(None, allow_none=True, help="the learned ranker's JSON file (matview session fit-ranker)")
 
     light_azimuth = Float(45.0)
@@ -511,6 +517,14 @@ class ExplorerState(HasTraits):
             finally:
                 self._syncing_fov = False
 
+    def capture_settings(self) -> CaptureSettings:
+        """The CaptureSettings of the current traits (EXPLORER with CAPTURE_TRAITS and the seeds;
+        photo guidance's iterations only when it is on, the ranker file only for the learned ranking)."""
+        chosen = {name: getattr(self, name) for name in CAPTURE_TRAITS}
+        chosen["photo_guidance_iterations"] = self.photo_guidance_iterations if self.photo_guidance else None
+        return EXPLORER.replace(**chosen, seeds=tuple(self.seeds),
+                                ranker=self.ranker_file if self.ranking == "learned" else None)
+
     @property
     def seeds(self) -> list[int]:
         return list(range(self.first_seed, self.first_seed + self.num_seeds))
@@ -632,13 +646,8 @@ class ExplorerState(HasTraits):
             self.running = True
             self.error = ""
             self.status = f"sampling {len(seeds)} seed(s), {steps} steps"
-            settings = dict(variant=variants.get(self.variant), seeds=seeds, steps=steps, model=self.model,
-                            camera_distance=self.camera_distance, resolution=self.resolution,
-                            batch_size=self.batch_size, device=self.device,
-                            photo_guidance=self.photo_guidance,
-                            photo_guidance_iterations=self.photo_guidance_iterations if self.photo_guidance else None,
-                            tileable=self.tileable, ranking=self.ranking,
-                            ranker=self.ranker_file if self.ranking == "learned" else None)
+            chosen = self.capture_settings()
+            settings = dict(model=self.model, **{name: getattr(chosen, name) for name in SAMPLER_SETTINGS})
             cards = {card.seed: card for card in self.cards}
             writer = self._persisted("writing the run to disk", lambda: runs.RunWriter(
                 self.workdir, settings=dict(self._run_settings), seeds=seeds, steps=steps, photos=list(self.photos),

@@ -28,6 +28,7 @@ from matview.app.keyboard import ROOT_CLASS as KEYBOARD_ROOT_CLASS
 from matview.app.keyboard import KeyboardShortcuts
 from matview.app.state import DISPLAY_MODES, VARIANTS, ExplorerState, ReplicateCard
 from matview.app.upload import ChunkedUpload
+from matview.core.settings import RANKINGS
 
 ACK_EVERY = 8  # ~4 echoes a second at 30 fps
 FRAMES_IN_FLIGHT = 2 * ACK_EVERY  # the browser is never more than ~0.5 s of frames behind
@@ -143,8 +144,8 @@ class Explorer(widgets.VBox):
                     "estimate towards re-rendering the photo (sharper, truer colours, ~3x the time)"),
             "matview-photo-guidance")
         self.photo_guidance_cost = styled(widgets.HTML(), "matview-photo-guidance-cost")
-        self.ranking = styled(widgets.Dropdown(options=[("render error", "render_error"), ("consensus", "consensus"),
-                                                        ("learned", "learned")], description="rank by", layout=widgets.Layout(width="230px"),
+        self.ranking = styled(widgets.Dropdown(options=[(name.replace("_", " "), name) for name in RANKINGS],
+                                               description="rank by", layout=widgets.Layout(width="230px"),
                                                tooltip="how the cards are ranked: render error (the paper's), consensus "
                                                        "(the medoid first), learned (a ranker file from matview session "
                                                        "fit-ranker, set as ranker_file=). Hover a card's rank for its features."),

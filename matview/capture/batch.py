@@ -38,7 +38,7 @@ MAX_LIST_LINE = 4096               # bytes: PATH_MAX, the longest path Linux ope
 MAX_LIST_BYTES = 16 << 20          # a list file of more is not a list of photos
 SUMMARY_COLUMNS = ("name", "photo", "seeds", "chosen_seed", "render_error", "seconds", "error")
 # capture arguments that do not change the captures (or cannot be compared): not part of a request
-_NOT_REQUESTED = frozenset({"device", "batch_size", "max_memory", "progress", "callback", "preview", "on_warning", "out",
+_NOT_REQUESTED = frozenset({"settings", "device", "batch_size", "max_memory", "progress", "callback", "preview", "on_warning", "out",
                             "num_seeds"})
 
 

@@ -10,6 +10,7 @@ writes `OUT/seed-NNNN/` (MatFusion layout) per replicate plus `OUT/ranking.json`
 from __future__ import annotations
 
 import contextlib
+import inspect
 import json
 import math
 import numbers
@@ -27,24 +28,17 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from matview.capture.conditions import build_condition
-from matview.capture.photo_guidance import (
-    DEFAULT_ITERATIONS,
-    DEFAULT_PHOTO_GUIDANCE,
-    GUIDANCE_BYTES_PER_PIXEL,
-    GUIDANCE_PIXELS,
-    PhotoConsistentDenoiser,
-    check_iterations,
-)
+from matview.capture.photo_guidance import GUIDANCE_BYTES_PER_PIXEL, GUIDANCE_PIXELS, PhotoConsistentDenoiser
 from matview.capture.ranking import ranks as rank_errors
 from matview.capture.ranking import render_errors
-from matview.capture.selection import PairwiseRanker, ranking_keys, replicate_features, resolve_ranker
+from matview.capture.selection import ranking_keys, replicate_features, resolve_ranker
 from matview.capture.tileable import seam_ratios, tileable_condition
 from matview.core import variants
-from matview.core.defaults import DEFAULT_FIT_EXPOSURE, DEFAULT_PHOTO_GUIDANCE_WARM_START
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.io import MaterialError, atomic_path, check_replaceable_folder, check_writable, load_photo, remove_stale_temporaries, write_text_atomic
 from matview.core.maps import center_crop_square, from_model_space, resize
 from matview.core.materials import check_replaceable, foreign_files, save_material
+from matview.core.settings import CAPTURE, PRECISIONS, CaptureSettings
 from matview.core.variants import Variant
 from matview.diffusion import models
 from matview.diffusion.denoiser import GuidedDenoiser, PreviewDenoiser, VDenoiser
@@ -246,21 +240,6 @@ def _tile_window(model: Any, resolution: int, tile: int | None) -> int:
     return tile if 0 < tile < resolution else 0
 
 
-def _check_seeds(seeds: Sequence[int] | None, num_seeds: int) -> list[int]:
-    if seeds is None:
-        if not isinstance(num_seeds, int) or num_seeds < 1:
-            raise ValueError(f"num_seeds must be a positive integer, got {num_seeds!r}")
-        return list(range(num_seeds))
-    seeds = [int(seed) for seed in seeds]
-    if not seeds:
-        raise ValueError("seeds must list at least one seed")
-    if any(seed < 0 for seed in seeds):
-        raise ValueError(f"seeds must be non-negative integers, got {seeds}")
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds must be distinct (a seed always gives the same replicate), got {seeds}")
-    return seeds
-
-
 def activation_bytes(model: Any, size: int) -> int:
     """Rough bytes of network activations for one size² input: 40 live feature maps of the
     widest full-resolution level."""
@@ -311,9 +290,6 @@ def plan_tiled_batches(model: Any, resolution: int, window: int, num_seeds: int,
         batch_size = max(1, min(num_seeds, budget // (per_replicate + per_window)))
     windows = (budget - batch_size * per_replicate) // (batch_size * per_window)
     return int(batch_size), int(max(1, min(windows, MAX_WINDOWS_PER_CALL // batch_size)))
-
-
-PRECISIONS = ("auto", "fp32", "bf16")
 
 
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
@@ -446,59 +422,31 @@ def _link_or_copy(source: str | os.PathLike, target: str | os.PathLike) -> None:
 
 def capture(
     photos: PhotoInput | Sequence[PhotoInput] | None,
+    settings: CaptureSettings | None = None,
     *,
-    variant: Variant | str = variants.COLOCATED,
-    seeds: Sequence[int] | None = None,
-    num_seeds: int = 10,
-    steps: int = 20,
-    sampler: str = "euler_a",
     model: Any = None,
-    camera_distance: float = DEFAULT_CAMERA_DISTANCE,
-    batch_size: int | None = None,
-    device: str | torch.device | None = None,
-    resolution: int | None = None,
+    null_model: Any = None,
     callback: Callable[[dict[str, Any]], None] | None = None,
     preview: Callable[[dict[str, Any]], None] | None = None,
     progress: bool = True,
     out: str | os.PathLike | None = None,
-    format: str = "png",
-    guidance_scale: float = 1.0,
-    null_model: Any = None,
     on_warning: Callable[[str], None] | None = None,
-    precision: str = "auto",
-    photo_guidance: float = DEFAULT_PHOTO_GUIDANCE,
-    photo_guidance_iterations: int | None = None,
-    photo_guidance_warm_start: bool = DEFAULT_PHOTO_GUIDANCE_WARM_START,
-    fit_exposure: bool = DEFAULT_FIT_EXPOSURE,
-    tile: int | None = None,
-    tile_overlap: int | None = None,
-    tileable: bool = False,
-    ranking: str = "render_error",
-    ranker: Any = None,
-    max_memory: float | None = None,
+    **changes: Any,
 ) -> CaptureResult:
     """Sample ranked replicate SVBRDFs for one capture.
 
     photos: a path or a linear (3, H, W) tensor, or a list of them (flash-no-flash: flash
         first, then no-flash); none for the unconditional variant.
-    variant: a `matview.core.variants.Variant` or its name.
-    seeds: explicit replicate seeds (distinct, ≥ 0); default range(num_seeds).
-    steps, sampler: sampler steps and name (`matview.diffusion.samplers.SAMPLERS`).
+    settings: what to do (`matview.core.settings.CaptureSettings`, each field documented
+        there: variant, seeds / num_seeds, steps, sampler, camera_distance, resolution, tiling,
+        ranking, batch size and memory, device, precision, guidance, photo guidance, format);
+        default `CAPTURE`. `changes` are fields of it to change (`capture(photo, num_seeds=4)`).
     model: a MatviewModel, a checkpoint name/path, or None for the embedded default of the
         variant (an untrained small network, with a warning, while none is installed).
-        A given model is moved to `device`.
-    camera_distance: camera/flash distance, material spanning [−1, 1]² (2.414 ≈ 45° fov).
-    batch_size: replicates per sampler batch (default: all that fit); results do not depend on it.
-    max_memory: bytes a tiled capture's tensors may take (the finished replicates and a sampler
-        batch; default: half the available memory; `plan_tiled_batches`): more replicates than
-        fit are sampled in several batches. The ranking after sampling works a replicate at a
-        time at large sizes; measured, the whole run stays within the budget plus ~0.5 GiB for
-        the process itself (benchmarks/README.md).
-    device: torch device (default cuda if available, else cpu). On CPU the process keeps freed
-        large blocks for reuse (`keep_large_allocations`).
-    precision: the network's arithmetic: "auto" (bf16 autocast on CUDA, float32 on CPU), "fp32",
-        or "bf16" (autocast; on CPUs with bf16 instructions ~1.5× faster, replicates differ slightly).
-    resolution: replicate size (default: `default_resolution(model)`).
+        A given model is moved to the settings' device (default cuda if available, else cpu;
+        on CPU the process keeps freed large blocks for reuse, `keep_large_allocations`).
+    null_model: the unconditional backbone for classifier-free guidance (model, name or path;
+        default the embedded unconditional model).
     callback: called per sampler step with {"i", "sigma", "x", "denoised" (model space,
         the batch's x0 estimates), "seeds" (the batch's seeds), "batch", "num_batches", "steps"}.
     preview: called during the first network pass (first step, first batch) each time a
@@ -506,51 +454,31 @@ def capture(
         model space, before photo guidance)}: a live view shows them before the step ends.
         Not called for tiled or classifier-free-guided captures.
     progress: tqdm progress bar on stderr.
-    out: folder to write replicates and ranking.json to (see `write_capture`), in `format`.
-    guidance_scale: classifier-free guidance against an unconditional backbone,
-        x0 = null + s·(cond − null); 1 (the paper's setting) is plain conditional sampling.
-    null_model: the unconditional backbone for guidance (model, name or path; default the
-        embedded unconditional model).
+    out: folder to write replicates and ranking.json to (see `write_capture`), in the settings' format.
     on_warning: receives capture's warnings (e.g. an app's log) instead of `warnings.warn`.
-    photo_guidance: strength of the photo-consistency step on every x0 estimate
-        (`matview.capture.photo_guidance`); 0 samples the model as the paper does.
-    photo_guidance_iterations: Adam steps of that step per sampler step (default 32; fewer is
-        faster and fits the photo less closely).
-    photo_guidance_warm_start: start each step's iterations where the previous step's ended.
-    tile: window size of tiled diffusion (`matview.diffusion.tiled`): replicates larger than it
-        are denoised in overlapping windows blended at every step. None: windows of
-        `default_tile(model)` (twice the model's own size) once the resolution exceeds that;
-        0: never tile. tile_overlap: pixels neighbouring windows share (default tile/4).
-    tileable: maps that tile seamlessly (`matview.capture.tileable`): the condition (photo and geometry)
-        is cross-faded with its mirror image near the edges so that it is periodic, the network pads circularly (or,
-        when tiled, the windows wrap around the edges); the ranking still compares with the
-        photo as taken.
-    ranking: how the replicates are ranked (`matview.capture.selection`): "render_error" (the paper's),
-        "consensus" (the medoid first) or "learned" with `ranker` (a PairwiseRanker or the JSON
-        file `matview session fit-ranker` writes).
-    fit_exposure: the photo's brightness over the assumed flash is unknown (real flash photos
-        are 0.5–3× brighter): photo guidance fits a factor per replicate, and the ranking
-        compares each colocated render at its least-squares brightness (`matview.capture.ranking`).
+
+    Replicates do not depend on the batch size. A tiled capture (`tile`) fits `max_memory`
+    (`plan_tiled_batches`); the ranking after sampling works a replicate at a time at large
+    sizes; measured, the whole run stays within the budget plus ~0.5 GiB for the process
+    itself (benchmarks/README.md). The result's `settings` record is the resolved settings'
+    `to_dict()` (resolution, batch size, tile, seeds, device and precision as used) plus the
+    model's label and schedule.
     """
-    variant = variants.get(variant)
-    learned_ranker = resolve_ranker(ranking, ranker)
+    settings = (CAPTURE if settings is None else settings).replace(**changes)
+    variant = settings.variant
+    learned_ranker = resolve_ranker(settings.ranking, settings.ranker)
     photo_list = _as_photo_list(photos)
     variant.check_photo_count(len(photo_list))
-    sample = get_sampler(sampler)
-    seed_list = _check_seeds(seeds, num_seeds)
+    sample = get_sampler(settings.sampler)
+    seed_list = settings.seed_list
     if out is not None:
         check_capture_output(out, seed_list)
-    if not 0 < camera_distance < math.inf:
-        raise ValueError(f"camera distance must be a positive finite number, got {camera_distance}")
-    if not 0 <= photo_guidance < math.inf:
-        raise ValueError(f"photo guidance must be >= 0 and finite (0: off), got {photo_guidance}")
-    if not math.isfinite(guidance_scale):
-        raise ValueError(f"guidance scale must be a finite number (1: off), got {guidance_scale}")
-    guidance_iterations = DEFAULT_ITERATIONS if photo_guidance_iterations is None else check_iterations(photo_guidance_iterations)
-    if photo_guidance and not variant.conditional:
-        raise ValueError("photo guidance needs a photo: use a conditional variant or photo guidance 0")
-    device = resolve_device(device)
-    network_dtype = autocast_dtype(precision, device)
+    camera_distance, photo_guidance, tileable = settings.camera_distance, settings.photo_guidance, settings.tileable
+    guidance_scale, fit_exposure, steps = settings.guidance_scale, settings.fit_exposure, settings.steps
+    guidance_iterations, tile_overlap = settings.iterations, settings.tile_overlap
+    batch_size, resolution = settings.batch_size, settings.resolution
+    device = resolve_device(settings.device)
+    network_dtype = autocast_dtype(settings.precision, device)
     network, model_label = resolve_model(model, variant, on_warning)
     network = network.to(device)
     if device.type == "cpu":
@@ -564,17 +492,13 @@ def capture(
     if tileable and condition is not None:
         condition = tileable_condition(condition)
     cond = None if condition is None else condition[None].to(device)
-    window = _tile_window(network, resolution, tile)
+    window = _tile_window(network, resolution, settings.tile)
     if window:
         _check_resolution(network, window)
-    if batch_size is not None and (isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1):
-        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
-    if max_memory is not None and not (isinstance(max_memory, numbers.Real) and 0 < max_memory < math.inf):
-        raise ValueError(f"max_memory must be a positive number of bytes, got {max_memory!r}")
     if window:
         batch_size, windows_per_call = plan_tiled_batches(network, resolution, window, len(seed_list), device,
                                                           batch_size=batch_size, guided=bool(photo_guidance),
-                                                          memory=max_memory)
+                                                          memory=settings.max_memory)
     elif batch_size is None:
         batch_size = auto_batch_size(network, resolution, len(seed_list), device)
     # photo guidance amplifies the ~1e-6 by which batched network calls round differently: one
@@ -597,7 +521,7 @@ def capture(
         targets = [photo.to(device) for photo in inputs]
         denoiser = PhotoConsistentDenoiser(denoiser, targets, variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
-                                           iterations=guidance_iterations, warm_start=photo_guidance_warm_start,
+                                           iterations=guidance_iterations, warm_start=settings.photo_guidance_warm_start,
                                            fit_exposure=fit_exposure, periodic=tileable)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
@@ -638,29 +562,34 @@ def capture(
         replicates=replicates,
         seeds=seed_list,
         render_errors=errors,
-        ranks=rank_errors(ranking_keys(features, ranking, learned_ranker)),
+        ranks=rank_errors(ranking_keys(features, settings.ranking, learned_ranker)),
         inputs=inputs,
         variant=variant,
         condition=condition,
         features=features,
         settings={
-            "variant": variant.name, "steps": steps, "sampler": sampler, "camera_distance": float(camera_distance),
-            "resolution": resolution, "batch_size": batch_size, "device": str(device),
-            "precision": "fp32" if network_dtype is None else "bf16",
+            **settings.replace(seeds=tuple(seed_list), photo_guidance_iterations=guidance_iterations, num_seeds=len(seed_list), resolution=resolution,
+                               batch_size=batch_size, tile=window or None,
+                               tile_overlap=denoiser_overlap(window, tile_overlap) if window else None,
+                               device=str(device), precision="fp32" if network_dtype is None else "bf16").to_dict(),
             "model": model_label,
-            "guidance_scale": float(guidance_scale),
-            "photo_guidance": float(photo_guidance),
-            "photo_guidance_iterations": guidance_iterations if photo_guidance else None,
-            "photo_guidance_warm_start": bool(photo_guidance_warm_start) if photo_guidance else None,
-            "fit_exposure": bool(fit_exposure),
-            "tile": window or None,
-            "tile_overlap": (denoiser_overlap(window, tile_overlap) if window else None),
-            "tileable": bool(tileable),
-            "ranking": ranking,
-            "ranker": None if learned_ranker is None else (str(ranker) if not isinstance(ranker, PairwiseRanker) else "given"),
             "schedule": dict(network.schedule),
         },
     )
     if out is not None:
-        write_capture(result, out, format=format)
+        write_capture(result, out, format=settings.format)
     return result
+
+
+def _signature() -> inspect.Signature:
+    """capture's signature as `inspect` and `help()` show it: every CaptureSettings field a
+    keyword with its default (the `changes`), so the defaults read where they live."""
+    base = inspect.signature(capture)
+    fields = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=getattr(CAPTURE, name),
+                                annotation=CaptureSettings.__dataclass_fields__[name].type)
+              for name in CaptureSettings.__dataclass_fields__]
+    parameters = [p for p in base.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    return base.replace(parameters=parameters + fields)
+
+
+capture.__signature__ = _signature()

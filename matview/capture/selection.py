@@ -30,10 +30,11 @@ from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.io import write_text_atomic
 from matview.core.maps import to_model_space
+from matview.core.settings import RANKINGS
 from matview.core.variants import Variant
 from matview.render import render_colocated
 
-RANKERS = ("render_error", "consensus", "learned")
+RANKERS = RANKINGS  # matview.core.settings: the names capture, the CLI and the explorer offer
 FEATURES = ("render_error", "render_mse", "consensus_distance", "highlight_leak", "denoise_change",
             "diffuse_mean", "diffuse_std", "specular_mean", "roughness_mean", "roughness_std", "normal_tilt")
 RANKER_FORMAT = "matview-ranker"

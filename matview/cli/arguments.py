@@ -8,7 +8,7 @@ import argparse
 import math
 from pathlib import Path
 
-MAX_SEEDS = 1000  # replicates per capture or evaluation
+from matview.core.settings import MAX_SEEDS  # replicates per capture or evaluation  # noqa: F401
 MAX_SEED = 2**63 - 1  # seeds are stored as 64-bit integers
 MAX_IMAGE_SIZE = 8192  # renders and evaluation maps, pixels per side
 MAX_DISTANCE = 1e4  # camera distance in half-widths of the material (fov 0.01°)
@@ -101,3 +101,66 @@ def output_folder(text: str) -> Path:
         return check_writable(text, folder=True)
     except MaterialError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+
+
+# --- options made from matview.core.settings.CaptureSettings -----------------------------
+
+
+def _resolve(reference):
+    """A "module:NAME" reference of a setting's metadata, resolved (anything else as it is)."""
+    if isinstance(reference, str) and ":" in reference:
+        import importlib
+
+        module, _, name = reference.partition(":")
+        return getattr(importlib.import_module(module), name)
+    return reference
+
+
+def add_setting(parser, name: str, defaults=None, **overrides) -> None:
+    """Add the option of CaptureSettings field `name` to `parser` (or an argument group): its
+    flag (--num-seeds), help (the field's metadata, with the default), type (checked bounds,
+    choices, or the field's own parser), the default from `defaults` (a CaptureSettings,
+    default `CAPTURE`); `overrides` go to `add_argument` as they are."""
+    from matview.core.settings import CAPTURE, CaptureSettings
+
+    defaults = CAPTURE if defaults is None else defaults
+    field = CaptureSettings.__dataclass_fields__[name]
+    meta = field.metadata
+    default = getattr(defaults, name)
+    scale = meta.get("scale", 1)
+    kwargs: dict = {"default": default if default is None or scale == 1 else default / scale}
+    help_text = meta["help"]
+    if "default" not in help_text:
+        help_text += " (default: %(default)s)"
+    kwargs["help"] = help_text
+    kind = field.type
+    if "metavar" in meta:
+        kwargs["metavar"] = meta["metavar"]
+    if "choices" in meta:
+        kwargs["choices"] = list(_resolve(meta["choices"]))
+    elif "parse" in meta:
+        kwargs["type"] = _resolve(meta["parse"])
+    elif kind == "bool":
+        kwargs["action"] = argparse.BooleanOptionalAction
+    elif kind.startswith("int"):
+        kwargs["type"] = integer(int(_resolve(meta["low"])), int(_resolve(meta["high"])))
+    elif kind.startswith("float"):
+        kwargs["type"] = number(_resolve(meta.get("low", -math.inf)), _resolve(meta.get("high", math.inf)))
+    kwargs.update(overrides)
+    parser.add_argument("--" + name.replace("_", "-"), **kwargs)
+
+
+def settings_from_args(args: argparse.Namespace, defaults=None, **values):
+    """The CaptureSettings of parsed options: `defaults` (default `CAPTURE`) with every field that
+    has an option in `args` (in the field's unit), then `values`."""
+    from matview.core.settings import CAPTURE, CaptureSettings
+
+    defaults = CAPTURE if defaults is None else defaults
+    changes = {}
+    for name, field in CaptureSettings.__dataclass_fields__.items():
+        if hasattr(args, name):
+            value = getattr(args, name)
+            scale = field.metadata.get("scale", 1)
+            changes[name] = value * scale if value is not None and scale != 1 else value
+    changes.update(values)
+    return defaults.replace(**changes)

@@ -10,15 +10,14 @@ from pathlib import Path
 from matview.cli.arguments import (
     MAX_SEED,
     MAX_SEEDS,
-    device,
-    integer,
+    add_setting,
     number,
     output_folder,
     positive_distance,
+    settings_from_args,
 )
-from matview.core import variants
-from matview.core.defaults import DEFAULT_FIT_EXPOSURE, DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_WARM_START
-from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, fov_to_distance
+from matview.core.geometry import fov_to_distance
+from matview.core.settings import CAPTURE, FIELDS, CaptureSettings, setting_help
 
 DESCRIPTION = """\
 Estimate SVBRDFs (diffuse, specular, roughness, normal maps) of a flat material from a photo
@@ -78,82 +77,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def add_capture_options(parser: argparse.ArgumentParser) -> None:
-    """The sampling, geometry, guidance and output options `capture` and `capture-batch` share."""
-    from matview.capture import PRECISIONS
-    from matview.diffusion.samplers import SAMPLERS
-    from matview.core.materials import SAVE_FORMATS
-    from matview.diffusion.models import MAX_RESOLUTION
-
-    parser.add_argument("--variant", default=variants.COLOCATED.name, choices=variants.CONDITIONAL_NAMES,
-                        help="how the photo was lit (default: colocated, i.e. a flash next to the lens)")
+    """The sampling, geometry, guidance and output options `capture` and `capture-batch` share:
+    one per field of `matview.core.settings.CaptureSettings` (flag, help, type and default from
+    the field), the variant, seeds and geometry written out for their choices and groups."""
+    parser.add_argument("--variant", default=CAPTURE.variant.name, choices=_meta("variant")["choices"],
+                        help=setting_help("variant"))
     seeds = parser.add_mutually_exclusive_group()
-    seeds.add_argument("--num-seeds", type=integer(1, MAX_SEEDS), default=10, metavar="N",
-                       help="number of replicates, seeds 0..N-1 (default: 10)")
-    seeds.add_argument("--seeds", type=_seed_list, metavar="A,B,...", help="explicit replicate seeds, e.g. 3,7,11")
-    parser.add_argument("--steps", type=integer(1, 1000), default=20, help="sampler steps (default: 20)")
-    parser.add_argument("--sampler", default="euler_a", choices=list(SAMPLERS),
-                        help="sampler (default: euler_a, the paper's Euler-ancestral)")
+    add_setting(seeds, "num_seeds")
+    seeds.add_argument("--seeds", type=_seed_list, metavar=_meta("seeds")["metavar"], help=setting_help("seeds"))
+    for name in ("steps", "sampler"):
+        add_setting(parser, name)
     parser.add_argument("--model", default=None, metavar="NAME|PATH",
                         help="embedded or installed model name (`matview models list`; `matview import-weights ARCHIVE` "
                         "installs a released one) or checkpoint folder (default: the embedded model for the variant)")
     geometry = parser.add_mutually_exclusive_group()
     geometry.add_argument("--camera-distance", type=positive_distance, default=None, metavar="D",
-                          help="camera (and flash) distance in units of half the photographed width "
-                          f"(default: {DEFAULT_CAMERA_DISTANCE}, i.e. a 45° field of view)")
+                          help=setting_help("camera_distance") + f" (default: {CAPTURE.camera_distance})")
     geometry.add_argument("--fov", type=number(0.01, 179), default=None, metavar="DEG",
                           help="the camera's full field of view across the cropped square, in degrees "
                           "(instead of --camera-distance; distance = 1/tan(fov/2))")
-    parser.add_argument("--resolution", type=integer(1, MAX_RESOLUTION), default=None, metavar="S",
-                        help="replicate size in pixels (default: the model's own, recorded at export; "
-                        "the embedded models: 128)")
-    parser.add_argument("--tile", type=integer(0, MAX_RESOLUTION), default=None, metavar="W",
-                        help="tiled diffusion: denoise replicates larger than W in overlapping W x W windows, "
-                        "each with its part of the photo's geometry (default: twice the model's own size, so "
-                        "the embedded models tile above 256; 0: never)")
-    parser.add_argument("--tile-overlap", type=integer(0, MAX_RESOLUTION), default=None, metavar="P",
-                        help="pixels neighbouring windows share (default: W/4)")
-    parser.add_argument("--ranking", default="render_error", choices=["render_error", "consensus", "learned"],
-                        help="how the replicates are ranked: render_error (the paper's: LPIPS under the capture "
-                        "lighting), consensus (the medoid, closest to the other replicates first) or learned "
-                        "(with --ranker; see matview session fit-ranker)")
-    parser.add_argument("--ranker", default=None, metavar="RANKER.json",
-                        help="the learned ranker for --ranking learned (written by matview session fit-ranker)")
-    parser.add_argument("--tileable", action="store_true",
-                        help="maps that tile without a seam: the photo is cross-faded with its mirror image near the "
-                        "edges, the network wraps around them (circular padding, or windows that wrap when tiled); "
-                        "the seam metric (matview.capture.tileable.seam_ratios) goes into ranking.json")
-    parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, metavar="B",
-                        help="replicates sampled together (default: all that fit; results do not depend on it)")
-    parser.add_argument("--max-memory", type=number(0.05, 1 << 20), default=None, metavar="GIB",
-                        help="GiB a tiled capture's maps and network may take (default: half the available memory); "
-                        "replicates that do not fit are sampled in further batches")
-    parser.add_argument("--device", type=device, default=None, help="torch device, e.g. cpu or cuda (default: cuda if available)")
-    parser.add_argument("--precision", default="auto", choices=list(PRECISIONS),
-                        help="network arithmetic: auto = bf16 autocast on CUDA, float32 on CPU; bf16 on a CPU "
-                        "with bf16 instructions is ~1.5x faster and changes replicates slightly")
-    parser.add_argument("--guidance-scale", type=number(-100, 100), default=1.0, metavar="S",
-                        help="classifier-free guidance against an unconditional backbone (default: 1, i.e. off, "
-                        "the paper's setting)")
+    for name in ("resolution", "tile", "tile_overlap", "ranking", "ranker", "tileable", "batch_size", "max_memory",
+                 "device", "precision", "guidance_scale"):
+        add_setting(parser, name)
     parser.add_argument("--null-model", default=None, metavar="NAME|PATH",
                         help="unconditional backbone for --guidance-scale (default: the embedded one)")
-    parser.add_argument("--photo-guidance", type=number(0, 100), default=DEFAULT_PHOTO_GUIDANCE, metavar="S",
-                        help="pull every x0 estimate towards maps that re-render to the photo (strength S, "
-                        "1 recommended; default %(default)s, matview.core.defaults.DEFAULT_PHOTO_GUIDANCE, shared with "
-                        "the explorer; 0: the model sampled as the paper does). Better fits, "
-                        "about 3x the sampling time on a CPU; see matview.capture.photo_guidance")
-    parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
-                        help="Adam steps of the photo-consistency step per sampler step (default 32; "
-                        "8 takes about 1.7x the plain sampling time and fits the photo less closely)")
-    parser.add_argument("--photo-guidance-warm-start", action=argparse.BooleanOptionalAction,
-                        default=DEFAULT_PHOTO_GUIDANCE_WARM_START,
-                        help="start each sampler step's photo-consistency iterations where the previous step's ended "
-                        "(default: %(default)s)")
-    parser.add_argument("--fit-exposure", action=argparse.BooleanOptionalAction, default=DEFAULT_FIT_EXPOSURE,
-                        help="treat the photo's brightness as unknown (real flash photos are 0.5-3x brighter than the "
-                        "assumed flash): photo guidance fits it per replicate and the ranking compares renders at their "
-                        "best brightness (default: %(default)s)")
-    parser.add_argument("--format", default="png", choices=list(SAVE_FORMATS),
-                        help="map file format (default: png, 8-bit)")
+    for name in ("photo_guidance", "photo_guidance_iterations", "photo_guidance_warm_start", "fit_exposure", "format"):
+        add_setting(parser, name)
+
+
+def _meta(name: str):
+    return CaptureSettings.__dataclass_fields__[name].metadata
 
 
 def run(args: argparse.Namespace) -> int:
@@ -189,22 +142,21 @@ def camera_distance_of(args: argparse.Namespace) -> float:
     """--camera-distance, or the distance of --fov, or the default."""
     if args.fov is not None:
         return fov_to_distance(args.fov)
-    return args.camera_distance if args.camera_distance is not None else DEFAULT_CAMERA_DISTANCE
+    return args.camera_distance if args.camera_distance is not None else CAPTURE.camera_distance
+
+
+def capture_settings(args: argparse.Namespace, distance: float) -> CaptureSettings:
+    """The CaptureSettings of the shared options."""
+    return settings_from_args(args, camera_distance=distance)
 
 
 def capture_arguments(args: argparse.Namespace, distance: float) -> dict:
-    """`matview.capture.capture` keyword arguments of the shared options (no photos, out, progress)."""
-    return dict(
-        variant=variants.get(args.variant), seeds=args.seeds, num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler,
-        model=args.model, camera_distance=distance, batch_size=args.batch_size, device=args.device,
-        resolution=args.resolution, format=args.format, guidance_scale=args.guidance_scale, null_model=args.null_model,
-        precision=args.precision, photo_guidance=args.photo_guidance,
-        photo_guidance_iterations=args.photo_guidance_iterations,
-        photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure, tile=args.tile,
-        tile_overlap=args.tile_overlap, tileable=args.tileable, ranking=args.ranking, ranker=args.ranker,
-        max_memory=None if args.max_memory is None else args.max_memory * 2**30,
-    )
+    """`matview.capture.capture` keyword arguments of the shared options (no photos, out, progress):
+    the model, the null model and every field of `capture_settings`."""
+    settings = capture_settings(args, distance)
+    return dict(model=args.model, null_model=args.null_model, **{name: getattr(settings, name) for name in FIELDS})
 
 
 def _capture(capture, args: argparse.Namespace, distance: float):
-    return capture(args.photos, progress=not args.quiet, out=args.out, **capture_arguments(args, distance))
+    return capture(args.photos, capture_settings(args, distance), model=args.model, null_model=args.null_model,
+                   progress=not args.quiet, out=args.out)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from matview.cli.arguments import MAX_SEEDS, device, integer, number, output_file, positive_distance
+from matview.cli.arguments import add_setting, integer, number, output_file, positive_distance
 from matview.core import variants
-from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
+from matview.core.settings import EVALUATION
 
 DESCRIPTION = """\
 Score SVBRDF estimates against reference materials like the MatFusion paper (DESIGN §6).
@@ -23,7 +23,10 @@ replicates (seeds 0..N-1) per material; every replicate and every baseline is sc
   mean normal angle (degrees), mean LPIPS over the 128-light evaluation dome, and LPIPS of
   the re-render under the capture lighting against the input.
 
-Selections: fixed seed 0, render-error (the capture's ranking) and oracle (best dome LPIPS).
+Selections (the report's "selections"): fixed_seed (seed 0), render_error (the capture's
+ranking), consensus (the medoid of the replicates), oracle (best dome LPIPS) and replicate_mean
+(the mean over all replicates); with features recorded, the rankers' leave-one-material-out
+cross-validated picks (render error, consensus, learned) under "selection".
 Baselines: flat (constant diffuse whose flash render has the photo's mean), photo (the photo
 as diffuse), first-step (the model's x0 estimate at the first sampler step), optimise
 (gradient descent on the maps through the differentiable renderer, TV prior).
@@ -48,18 +51,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("dataset", type=Path, metavar="DATASET", help="folder of reference material folders")
     parser.add_argument("--variant", required=True, choices=variants.CONDITIONAL_NAMES,
                         help="model variant (which input the model takes)")
-    parser.add_argument("--num-seeds", type=integer(1, MAX_SEEDS), default=10, help="replicates per material, seeds 0..N-1 (default 10)")
-    parser.add_argument("--steps", type=integer(1, 1000), default=20, help="sampler steps (default 20)")
+    add_setting(parser, "num_seeds", EVALUATION, help="replicates per material, seeds 0..N-1 (default: %(default)s)")
+    add_setting(parser, "steps", EVALUATION)
     parser.add_argument("--model", default=None,
                         help="embedded or installed model name (`matview models list`) or checkpoint folder (default: the embedded model of the variant; "
                              "an untrained small network, said so in the report, while none is embedded)")
-    parser.add_argument("--sampler", default="euler_a", help="sampler name (default euler_a)")
+    add_setting(parser, "sampler", EVALUATION)
     parser.add_argument("--size", type=integer(MIN_RESOLUTION, MAX_RESOLUTION), default=256, help="evaluation resolution, maps and photos (default 256)")
     parser.add_argument("--baselines", default="all",
                         help="comma-separated subset of flat,photo,first-step,optimise, or all, or none (default all)")
     parser.add_argument("--limit", type=integer(1, 10**9), default=None, help="evaluate only the first K materials (by name)")
-    parser.add_argument("--camera-distance", type=positive_distance, default=DEFAULT_CAMERA_DISTANCE,
-                        help=f"camera (and flash) distance, material spanning [-1, 1]² (default {DEFAULT_CAMERA_DISTANCE} ≈ 45°)")
+    add_setting(parser, "camera_distance", EVALUATION, type=positive_distance)
     parser.add_argument("--envmap", type=Path, default=None,
                         help="equirectangular HDR (EXR) lighting the rendered inputs of the natural and flash-no-flash variants")
     parser.add_argument("--lpips-gamma", type=number(0.1, 10), default=1.0,
@@ -72,23 +74,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--optimise-steps", type=integer(0, 100000), default=200, help="Adam steps of the optimisation baseline (default 200)")
     parser.add_argument("--optimise-smoothness", type=number(0, 1e6), default=0.02, metavar="W",
                         help="weight of the optimisation baseline's total-variation prior (default 0.02)")
-    parser.add_argument("--photo-guidance", type=number(0, 100), default=0.0, metavar="S",
-                        help="strength of the photo-consistency step on the model's x0 estimates "
-                             "(matview.capture.photo_guidance; default 0: the model sampled as the paper does)")
-    parser.add_argument("--photo-guidance-iterations", type=integer(1, 1000), default=None, metavar="N",
-                        help="Adam steps of that step per sampler step (default 32)")
-    parser.add_argument("--photo-guidance-warm-start", action="store_true",
-                        help="start each sampler step's photo-consistency iterations where the previous step's ended")
-    parser.add_argument("--fit-exposure", action="store_true",
-                        help="fit the photo's brightness: in photo guidance per replicate, and in the render-error "
-                             "ranking (each colocated render at its least-squares brightness)")
-    parser.add_argument("--guidance-scale", type=number(-100, 100), default=1.0, metavar="S",
-                        help="classifier-free guidance against the embedded unconditional backbone (default 1: off)")
+    for name in ("photo_guidance", "photo_guidance_iterations", "photo_guidance_warm_start", "fit_exposure",
+                 "guidance_scale"):
+        add_setting(parser, name, EVALUATION)
     parser.add_argument("--capture-size", type=integer(MIN_RESOLUTION, MAX_RESOLUTION), default=None,
                         help="capture at this size (e.g. 1024: tiled diffusion) and score its replicates "
                              "area-averaged to --size (default: capture at --size)")
-    parser.add_argument("--batch-size", type=integer(1, MAX_SEEDS), default=None, help="replicates per sampler batch (default: all that fit)")
-    parser.add_argument("--device", type=device, default=None, help="torch device (default cuda if available, else cpu)")
+    add_setting(parser, "batch_size", EVALUATION)
+    add_setting(parser, "device", EVALUATION)
     parser.add_argument("--no-figures", action="store_true", help="skip the bar chart and the grid images")
     parser.add_argument("-o", "--output", type=output_file, required=True, metavar="REPORT.json", help="report file to write")
     parser.set_defaults(run=run)

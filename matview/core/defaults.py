@@ -1,17 +1,21 @@
 """Defaults that the API, the CLI and the explorer share, in a module that imports nothing heavy
-(the explorer reads them before torch is loaded). Change a value here and every user follows."""
+(the explorer reads them before torch is loaded). The capture settings' defaults live in
+`matview.core.settings.CaptureSettings`; this module names the photo-guidance ones and holds
+the measured cost of photo guidance."""
 
 from __future__ import annotations
 
+from matview.core.settings import CAPTURE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS
+
 # Photo guidance (matview.capture.photo_guidance): the strength `capture`, `matview capture` and the
-# explorer use unless told otherwise (0: the paper's plain sampling), and the Adam iterations
-# of its photo-consistency step per sampler step.
-DEFAULT_PHOTO_GUIDANCE = 1.0
-DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 32
-# Whether each sampler step's guidance starts where the previous one ended, and whether the
-# photo's brightness is fitted (guidance and ranking) rather than taken as the assumed flash's.
-DEFAULT_PHOTO_GUIDANCE_WARM_START = False
-DEFAULT_FIT_EXPOSURE = False
+# explorer use unless told otherwise (0: the paper's plain sampling), the Adam iterations of its
+# photo-consistency step per sampler step, whether each sampler step's guidance starts where the
+# previous one ended, and whether the photo's brightness is fitted (guidance and ranking) rather
+# than taken as the assumed flash's. Their home is `matview.core.settings.CaptureSettings`;
+# these names are kept for the code and notebooks that read them.
+DEFAULT_PHOTO_GUIDANCE = CAPTURE.photo_guidance
+DEFAULT_PHOTO_GUIDANCE_WARM_START = CAPTURE.photo_guidance_warm_start
+DEFAULT_FIT_EXPOSURE = CAPTURE.fit_exposure
 # Sampling time with photo guidance relative to plain sampling, by iterations per sampler step
 # (small models on this project's 2-core CPU; matview.capture.photo_guidance, benchmarks/README.md).
 MEASURED_TIME_FACTORS = {0: 1.0, 8: 1.6, 32: 3.5}

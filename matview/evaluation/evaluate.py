@@ -52,6 +52,7 @@ from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exp
 from matview.core.io import MaterialError, load_photo, write_text_atomic
 from matview.core.maps import SVBRDF, from_model_space
 from matview.core.materials import detect_layout, load_material
+from matview.core.settings import EVALUATION, CaptureSettings
 from matview.core.variants import Variant
 from matview.evaluation import figures as figure_module
 from matview.evaluation.figures import METHOD_NAMES
@@ -255,27 +256,37 @@ def material_inputs(
 class EvalSettings:
     """What `evaluate` does; see `matview eval --help` for each field."""
 
-    variant: Variant = variants.COLOCATED  # a name is parsed in __post_init__
-    num_seeds: int = 10
-    steps: int = 20
-    sampler: str = "euler_a"
+    variant: Variant = EVALUATION.variant  # a name is parsed in __post_init__
+    num_seeds: int = EVALUATION.num_seeds
+    steps: int = EVALUATION.steps
+    sampler: str = EVALUATION.sampler
     size: int = 256
     baselines: tuple[str, ...] = BASELINES
     limit: int | None = None
-    camera_distance: float = DEFAULT_CAMERA_DISTANCE
+    camera_distance: float = EVALUATION.camera_distance
     lpips_gamma: float = 1.0
     dome_lights: int = 128
     optimise_steps: int = 200
     optimise_smoothness: float = 0.02
-    photo_guidance: float = 0.0
-    photo_guidance_iterations: int | None = None  # None: matview.capture.photo_guidance.DEFAULT_ITERATIONS
-    photo_guidance_warm_start: bool = False
-    fit_exposure: bool = False
-    guidance_scale: float = 1.0
+    photo_guidance: float = EVALUATION.photo_guidance  # 0: eval samples as the paper does (matview.core.settings)
+    photo_guidance_iterations: int | None = EVALUATION.photo_guidance_iterations  # None: the default (32)
+    photo_guidance_warm_start: bool = EVALUATION.photo_guidance_warm_start
+    fit_exposure: bool = EVALUATION.fit_exposure
+    guidance_scale: float = EVALUATION.guidance_scale
     dome_renderer: str = "auto"
-    batch_size: int | None = None
-    device: str | None = None
+    batch_size: int | None = EVALUATION.batch_size
+    device: str | None = EVALUATION.device
     capture_size: int | None = None  # None: capture at `size`; else capture at it and score at `size`
+
+    #: the fields that are CaptureSettings fields (`capture_settings`)
+    CAPTURE_FIELDS = ("variant", "num_seeds", "steps", "sampler", "camera_distance", "photo_guidance",
+                      "photo_guidance_iterations", "photo_guidance_warm_start", "fit_exposure", "guidance_scale",
+                      "batch_size", "device")
+
+    def capture_settings(self, **changes: Any) -> CaptureSettings:
+        """What each material's capture runs with: EVALUATION with this eval's capture fields
+        (and `changes`, e.g. the resolution and device)."""
+        return EVALUATION.replace(**{**{name: getattr(self, name) for name in self.CAPTURE_FIELDS}, **changes})
 
     def __post_init__(self):
         object.__setattr__(self, "variant", variants.conditional(self.variant, "eval"))
@@ -355,13 +366,9 @@ def evaluate_material(
         if event["i"] == 0 and event["seeds"] and event["seeds"][0] == 0 and "x0" not in first_step:
             first_step["x0"] = from_model_space(event["denoised"][0].detach().float().cpu().clone())
 
-    result = capture([photo.cpu() for photo in capture_photos], variant=settings.variant, num_seeds=settings.num_seeds,
-                     steps=settings.steps, sampler=settings.sampler, model=model,
-                     camera_distance=settings.camera_distance, batch_size=settings.batch_size, device=device,
-                     resolution=capture_size, callback=keep_first_step, progress=False,
-                     photo_guidance=settings.photo_guidance, guidance_scale=settings.guidance_scale,
-                     photo_guidance_iterations=settings.photo_guidance_iterations,
-                     photo_guidance_warm_start=settings.photo_guidance_warm_start, fit_exposure=settings.fit_exposure)
+    result = capture([photo.cpu() for photo in capture_photos], settings.capture_settings(resolution=capture_size,
+                                                                                        device=str(device)),
+                     model=model, callback=keep_first_step, progress=False)
     sampling_seconds = time.perf_counter() - started
     dome = DomeScorer(reference, num_lights=settings.dome_lights, gamma=settings.lpips_gamma, renderer=dome_renderer)
 
