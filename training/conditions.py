@@ -1,6 +1,6 @@
 """Training-time condition rendering: SVBRDF batches → the photos each variant is conditioned
-on, and their model-space condition tensor (the layout of
-`matview.capture.conditions.build_condition`).
+on, and their model-space condition tensor (the variant's one layout,
+`matview.capture.behaviour`, which `matview.capture.conditions.build_condition` uses too).
 
 Colocated (DESIGN §6, the reference's rasterised loader): the GGX renderer of DESIGN §3 with
 the flash at the camera, camera distance d ~ Gamma(shape 2, scale 2) (units where the
@@ -50,7 +50,8 @@ from matview.core.geometry import white_point
 from matview.core.variants import Variant
 from matview.render.envlight import EnvironmentMap, ambient_occlusion_map, render_environment, surface_height
 from matview.core.io import MaterialError
-from matview.render import halfway_map, render_colocated
+from matview.render import render_colocated
+from matview.capture.behaviour import behaviour
 
 __all__ = [
     "ConditionRenderer",
@@ -219,15 +220,23 @@ class ConditionRenderer:
             raise ValueError(f"condition rendering expects (B, 10, H, W) SVBRDFs, got {tuple(svbrdfs.shape)}")
         if not self.variant.conditional:
             return Conditions(None, None, None)
-        if self.variant == variants.COLOCATED:
-            photo, distance = self.colocated(svbrdfs, generator)
-            halfway = halfway_map(*svbrdfs.shape[-2:], distance.to(svbrdfs.device), device=svbrdfs.device)
-            return Conditions(torch.cat([photo * 2 - 1, halfway], 1), photo[:, None], distance)
+        photos, distance = _SIMULATE[self.variant.name](self, svbrdfs, generator)  # (B, n, 3, H, W), (B,)
+        condition_distance = distance.to(svbrdfs.device) if self.variant.has_flash else distance
+        return Conditions(behaviour(self.variant).condition(photos, condition_distance), photos, distance)
+
+    def _flash_photos(self, svbrdfs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        photo, distance = self.colocated(svbrdfs, generator)
+        return photo[:, None], distance
+
+    def _environment_photos(self, svbrdfs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         distance = _uniform(generator, svbrdfs.shape[0], *self.settings.natural_distance_range).float()
         environment = self.natural(svbrdfs, distance, generator)
-        if self.variant == variants.NATURAL:
-            photo = self._finish(environment / white_point(environment).clamp_min(1e-8)[:, None, None, None], generator)
-            return Conditions(photo * 2 - 1, photo[:, None], distance)
+        photo = self._finish(environment / white_point(environment).clamp_min(1e-8)[:, None, None, None], generator)
+        return photo[:, None], distance
+
+    def _pair_photos(self, svbrdfs: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        distance = _uniform(generator, svbrdfs.shape[0], *self.settings.natural_distance_range).float()
+        environment = self.natural(svbrdfs, distance, generator)
         flash = render_colocated(svbrdfs, distance.to(svbrdfs.device), clip=False)
         ratio = _log_uniform(generator, svbrdfs.shape[0], *self.settings.flash_ratio_range).float().to(svbrdfs.device)
         environment = environment / white_point(environment).clamp_min(1e-8)[:, None, None, None]
@@ -235,8 +244,7 @@ class ConditionRenderer:
         flash_photo = environment + ratio[:, None, None, None] * flash
         exposure = 1 / white_point(flash_photo).clamp_min(1e-8)[:, None, None, None]
         pair = torch.stack([flash_photo * exposure, environment * exposure], 1)  # (B, 2, 3, H, W)
-        pair = self._finish(pair.flatten(0, 1), generator).unflatten(0, (-1, 2))
-        return Conditions(torch.cat([pair[:, 0] * 2 - 1, pair[:, 1] * 2 - 1], 1), pair, distance)
+        return self._finish(pair.flatten(0, 1), generator).unflatten(0, (-1, 2)), distance
 
     def _finish(self, photos: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         photos = photos.clamp(0, 1)
@@ -278,3 +286,12 @@ class ConditionRenderer:
             renders.append(image)
         return torch.cat(renders)
 
+
+
+# How training draws each variant's photos (its own random exposure, lighting and noise); the
+# condition is then the variant's own layout, `matview.capture.behaviour` (shared with capture).
+_SIMULATE = {
+    variants.COLOCATED.name: ConditionRenderer._flash_photos,
+    variants.NATURAL.name: ConditionRenderer._environment_photos,
+    variants.FLASH_NO_FLASH.name: ConditionRenderer._pair_photos,
+}

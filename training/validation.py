@@ -125,7 +125,7 @@ def build_sets(variant: Variant | str = variants.COLOCATED, *, size: int = 128, 
     for name in names:
         if name in FAMILY_SETS:
             sets.append(_family_set(name, variant, size, count))
-        elif variant == variants.COLOCATED:
+        elif variant.has_flash and variant.photos_needed == 1:  # the evaluation sets' photos are flash photos
             sets.append(_eval_set(name, variant, size, Path(dataset or DEFAULT_MATERIALS)))
     return sets
 

@@ -28,9 +28,6 @@ from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
 
 MAP_NAMES = ("diffuse", "specular", "roughness", "normals")
-#: what `matview.capture.ranking.capture_lighting_renders` compares with the photo, per variant
-CAPTURE_RENDER_TITLES = {variants.COLOCATED: "re-render (flash)", variants.NATURAL: "albedo, exposed",
-                         variants.FLASH_NO_FLASH: "no-flash photo\n+ re-rendered flash"}
 #: the raking light of the grids' last column (material spans [-1, 1]²)
 RAKING_LIGHT = (-1.6, 1.6, 1.6)
 
@@ -162,7 +159,8 @@ def replicate_grid(replicates: Tensor, *, ranks: Tensor | None = None, render_er
 
 def capture_grid(result: Any, *, title: str | None = None):
     """`replicate_grid` of a `CaptureResult`: its photo, its replicates best first with what the
-    ranking compared with the photo (CAPTURE_RENDER_TITLES), ranks and render errors."""
+    ranking compared with the photo (titled by the variant's `behaviour(variant).title`), ranks and render errors."""
+    from matview.capture.behaviour import behaviour
     from matview.capture.ranking import capture_lighting_renders
 
     camera_distance = float(result.settings.get("camera_distance", DEFAULT_CAMERA_DISTANCE))
@@ -171,7 +169,7 @@ def capture_grid(result: Any, *, title: str | None = None):
                                                   camera_distance=camera_distance)
     return replicate_grid(result.replicates, ranks=result.ranks, render_errors=result.render_errors, renders=renders,
                           photo=photo, camera_distance=camera_distance, labels=[f"seed {s}" for s in result.seeds],
-                          render_title=CAPTURE_RENDER_TITLES[variants.get(result.variant)],
+                          render_title=behaviour(variants.get(result.variant)).title,
                           title=title or f"{result.variant}: {len(result.seeds)} replicates, best first")
 
 

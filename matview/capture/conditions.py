@@ -1,6 +1,7 @@
 """Photos → the condition tensor each model variant is trained with (DESIGN §5, model space).
 
-The layout per variant is the table of `matview.core.variants`.
+The layout per variant is the table of `matview.core.variants`; it is built by the variant's
+`condition` (`matview.capture.behaviour`), which training's condition rendering shares.
 
 Photos are linear RGB (3, H, W) (`matview.core.io.load_photo` linearises 8-bit files with v^2.2)
 and are clipped to [0, 1] before the ·2−1 map, like the reference's clipped renders.
@@ -27,7 +28,7 @@ from torch import Tensor
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, white_point
 from matview.core.variants import Variant
-from matview.render import halfway_map
+from matview.capture.behaviour import behaviour
 
 
 def normalize_photo(photo: Tensor) -> Tensor:
@@ -76,11 +77,4 @@ def build_condition(
         if white > 0:
             photos = [photo / white for photo in photos]
     photos = [normalize_photo(photo) for photo in photos]
-    centered = [photo * 2.0 - 1.0 for photo in photos]
-    if variant == variants.COLOCATED:
-        if not camera_distance > 0:
-            raise ValueError(f"camera distance must be positive, got {camera_distance}")
-        height, width = photos[0].shape[1:]
-        halfway = halfway_map(height, width, float(camera_distance), device=photos[0].device, dtype=torch.float32)
-        centered.append(halfway)
-    return torch.cat(centered, dim=0)
+    return behaviour(variant).condition(torch.stack(photos), camera_distance)

@@ -198,7 +198,7 @@ def _resolve_null_model(model: Any):
         model = name
     if isinstance(model, (str, os.PathLike)):
         model = models.load(model)
-    if getattr(model, "variant", None) != variants.UNCONDITIONAL:
+    if getattr(getattr(model, "variant", None), "conditional", True):
         found = getattr(model, "variant", None)
         raise ValueError(f"the guidance null model must be unconditional, got a {getattr(found, 'name', found)!r} model")
     return model.eval()

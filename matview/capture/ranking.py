@@ -27,10 +27,7 @@ from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DISPLAY_GAMMA, to_dis
 from matview.core.variants import Variant
 from matview.capture.conditions import normalize_photo
 from matview.capture.lpips import lpips_distance
-from matview.render import render_colocated
-
-SATURATED = 0.99  # photo values at or above this (any channel) are taken as clipped
-EXPOSURE_RANGE = (0.25, 4.0)  # the flash photo's brightness over the assumed light's, when fitted
+from matview.capture.behaviour import EXPOSURE_RANGE, SATURATED, behaviour, fitted_exposures  # noqa: F401
 
 
 def capture_lighting_renders(
@@ -60,21 +57,9 @@ def capture_lighting_renders(
     if photo.shape != (3, *replicates.shape[2:]):
         raise ValueError(f"photo is {tuple(photo.shape)}, replicates are {tuple(replicates.shape)}; they need the same H, W")
     replicates = replicates.to(torch.float32)
-    if variant == variants.COLOCATED and fit_exposure:
-        renders = render_colocated(replicates, float(camera_distance), clip=False, positions=positions)
-        renders = (renders * fitted_exposures(renders, photo).view(-1, 1, 1, 1)).clamp(0.0, 1.0)
-    elif variant == variants.COLOCATED:
-        renders = render_colocated(replicates, float(camera_distance), positions=positions).clamp(0.0, 1.0)
-    elif variant == variants.FLASH_NO_FLASH:
-        ambient = normalize_photo(photos[1]).to(replicates.device)
-        flash = render_colocated(replicates, float(camera_distance), clip=False, positions=positions)
-        flash_part = photo - ambient
-        strength = (flash * flash_part).sum(dim=(1, 2, 3)) / flash.square().sum(dim=(1, 2, 3)).clamp_min(1e-12)
-        renders = (ambient + strength.clamp_min(0.0).view(-1, 1, 1, 1) * flash).clamp(0.0, 1.0)
-    else:  # natural
-        albedo = (replicates[:, 0:3] + replicates[:, 3:6]).clamp(0.0, 1.0)
-        exposure = photo.mean() / albedo.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
-        renders = (albedo * exposure).clamp(0.0, 1.0)
+    clipped = [photo] + [normalize_photo(other).to(replicates.device) for other in photos[1:]]
+    renders = behaviour(variant).rerender(replicates, clipped, camera_distance=camera_distance,
+                                          fit_exposure=fit_exposure, positions=positions)
     return renders, photo
 
 
@@ -82,16 +67,6 @@ def check_replicates(replicates: Tensor) -> None:
     """Refuse anything but a stack of SVBRDF maps (N, 10, H, W), naming the shape it got."""
     if replicates.ndim != 4 or replicates.shape[1] != 10:
         raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
-
-
-def fitted_exposures(renders: Tensor, photo: Tensor) -> Tensor:
-    """(N,): per render (N, 3, H, W, linear, unclipped) the factor e minimising Σ(e·render −
-    photo)² over the photo's unsaturated pixels, within EXPOSURE_RANGE (1 where nothing fits)."""
-    unsaturated = (photo < SATURATED).all(dim=0).to(renders.dtype)[None, None]
-    numerator = (renders * photo[None] * unsaturated).sum(dim=(1, 2, 3))
-    denominator = (renders.square() * unsaturated).sum(dim=(1, 2, 3))
-    exposures = torch.where(denominator > 1e-12, numerator / denominator.clamp_min(1e-12), torch.ones_like(numerator))
-    return exposures.clamp(*EXPOSURE_RANGE)
 
 
 def display_mse(renders: Tensor, photo: Tensor) -> Tensor:
