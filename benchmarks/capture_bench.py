@@ -27,11 +27,12 @@ GOAL_SECONDS = 10.0
 
 def _photo_file(folder: Path, size: int) -> Path:
     from matview.core.io import write_image
+    from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
     from matview.render import render_colocated
 
     from benchmarks.render_bench import synthetic_svbrdfs
 
-    photo = render_colocated(synthetic_svbrdfs(1, size)[0], 2.414).clamp(0, 1).pow(1 / 2.2)
+    photo = to_display(render_colocated(synthetic_svbrdfs(1, size)[0], DEFAULT_CAMERA_DISTANCE))
     path = folder / "photo.png"
     write_image(path, photo.permute(1, 2, 0))
     return path

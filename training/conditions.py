@@ -46,7 +46,7 @@ from pathlib import Path
 import torch
 
 from matview.core import variants
-from matview.core.geometry import white_point
+from matview.core.geometry import light_position, white_point
 from matview.core.variants import Variant
 from matview.render.envlight import EnvironmentMap, ambient_occlusion_map, render_environment, surface_height
 from matview.core.io import MaterialError
@@ -185,7 +185,7 @@ def procedural_environment(generator: torch.Generator, rows: int = 32) -> Enviro
         elevation = float(_uniform(generator, 1, math.radians(10), math.radians(85)))
         azimuth = float(_uniform(generator, 1, 0, 2 * math.pi))
         size = float(_uniform(generator, 1, math.radians(2), math.radians(12)))
-        d_sun = torch.tensor([math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
+        d_sun = torch.tensor(light_position(azimuth, elevation, degrees=False))
         dirs = torch.stack([torch.sin(theta)[:, None] * torch.cos(phi)[None], torch.sin(theta)[:, None] * torch.sin(phi)[None], cos_t])
         angle = torch.arccos((dirs * d_sun[:, None, None]).sum(0).clamp(-1, 1))
         disc = torch.exp(-0.5 * (angle / size) ** 2)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from matview.core.geometry import DOME_RADIUS
+from matview.core.geometry import DISPLAY_GAMMA, DOME_RADIUS
 from matview.core.maps import from_model_space
 from matview.diffusion.denoiser import noisy_input, v_target
 from matview.render import render
@@ -36,7 +36,6 @@ __all__ = ["LossSettings", "TrainingLoss", "display_transfer", "dome_light_posit
 
 MAP_CHANNELS = {"diffuse": (0, 3), "specular": (3, 6), "roughness": (6, 7), "normals": (7, 10)}
 DISPLAY_OFFSET = 0.01
-DISPLAY_GAMMA = 2.2
 
 
 @dataclass(frozen=True)

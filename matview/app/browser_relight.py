@@ -19,7 +19,7 @@ import numpy as np
 import traitlets
 
 from matview.app.imaging import PICKED_FRAME, PLACEHOLDER_LEVEL
-from matview.core.geometry import DISPLAY_GAMMA
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DISPLAY_GAMMA
 
 
 _STRIP_FRAGMENT = """
@@ -179,7 +179,7 @@ function render({ model, el }) {
     const tile = Math.floor(x);
     return { tile, u: x - tile, v: Math.min(Math.max((event.clientY - rect.top) / Math.max(rect.height, 1), 0), 1) };
   };
-  const distance = () => Math.hypot(light[0], light[1], light[2]) || 2.414;
+  const distance = () => Math.hypot(light[0], light[1], light[2]) || %(distance)s;
   const send = (kind, at) => {
     if (resting !== null) clearTimeout(resting);
     resting = null;
@@ -280,15 +280,15 @@ class RelitStrip(anywidget.AnyWidget):
     tiles = traitlets.Int(1).tag(sync=True)
     ready = traitlets.List(traitlets.Bool()).tag(sync=True)
     picked = traitlets.Int(-1).tag(sync=True)
-    light = traitlets.List(traitlets.Float(), default_value=[0.0, 0.0, 2.414]).tag(sync=True)
-    camera_distance = traitlets.Float(2.414).tag(sync=True)
+    light = traitlets.List(traitlets.Float(), default_value=[0.0, 0.0, DEFAULT_CAMERA_DISTANCE]).tag(sync=True)
+    camera_distance = traitlets.Float(DEFAULT_CAMERA_DISTANCE).tag(sync=True)
     exposure = traitlets.Float(1.0).tag(sync=True)
     gamma = traitlets.Float(DISPLAY_GAMMA).tag(sync=True)
     display_pixels = traitlets.Int(192).tag(sync=True)
 
     def __init__(self, tiles: int, display_pixels: int, on_pointer: Callable[[dict], None],
                  on_error: Callable[[str], None] | None = None, rest_ms: int = 150):
-        super().__init__(_esm=_ESM % {"rest": rest_ms}, _vertex=_HEADER + _shader_source("fullscreen.vert.glsl"),
+        super().__init__(_esm=_ESM % {"rest": rest_ms, "distance": DEFAULT_CAMERA_DISTANCE}, _vertex=_HEADER + _shader_source("fullscreen.vert.glsl"),
                          _fragment=_HEADER + _shader_source("ggx.glsl") + _shader_source("packed.glsl") + _STRIP_FRAGMENT, tiles=tiles,
                          display_pixels=display_pixels, ready=[False] * tiles)
         self._on_pointer, self._on_error = on_pointer, on_error

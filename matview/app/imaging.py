@@ -7,13 +7,13 @@ import io
 
 import numpy as np
 
-from matview.core.geometry import DISPLAY_GAMMA
+from matview.core.geometry import to_display as display_transfer
 
 
 def to_display(linear: np.ndarray) -> np.ndarray:
     """(..., 3) linear values in [0, 1] -> (..., 3) uint8 encoded with the display transfer
     (`matview.core.geometry.to_display`: clip, gamma 2.2), for numpy pixels."""
-    return (np.clip(linear, 0.0, 1.0) ** (1.0 / DISPLAY_GAMMA) * 255.0 + 0.5).astype(np.uint8)
+    return (display_transfer(np.asarray(linear)) * 255.0 + 0.5).astype(np.uint8)
 
 
 def map_image(maps: np.ndarray, part: str) -> np.ndarray:

@@ -26,6 +26,7 @@ from torch import Tensor
 
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
+from matview.core.geometry import light_position as geometry_light_position
 
 MAP_NAMES = ("diffuse", "specular", "roughness", "normals")
 #: the raking light of the grids' last column (material spans [-1, 1]²)
@@ -62,12 +63,10 @@ def map_images(svbrdf: Tensor) -> dict[str, np.ndarray]:
 def light_position(azimuth: float, elevation: float, distance: float) -> Tensor:
     """(3,) position of a light `distance` from the material's centre; degrees, azimuth from
     +x towards +y, elevation above the material plane."""
-    az, el = math.radians(azimuth), math.radians(elevation)
-    return torch.tensor([distance * math.cos(el) * math.cos(az), distance * math.cos(el) * math.sin(az),
-                         distance * math.sin(el)])
+    return torch.tensor(geometry_light_position(azimuth, elevation, distance))
 
 
-def relight(svbrdf: Tensor, *, azimuth: float = 135.0, elevation: float = 45.0, distance: float = 2.414,
+def relight(svbrdf: Tensor, *, azimuth: float = 135.0, elevation: float = 45.0, distance: float = DEFAULT_CAMERA_DISTANCE,
             camera_distance: float = DEFAULT_CAMERA_DISTANCE, exposure: float = 1.0) -> np.ndarray:
     """(H, W, 3) uint8: the (10, H, W) material under a point light at (azimuth, elevation,
     distance), seen from the camera at `camera_distance` (the GGX renderer of DESIGN §3)."""
@@ -97,7 +96,7 @@ class RelightView(widgets.VBox):
         slider = dict(continuous_update=True, layout=widgets.Layout(width="380px"))
         self.azimuth = widgets.FloatSlider(135.0, min=0.0, max=360.0, step=5.0, description="azimuth °", **slider)
         self.elevation = widgets.FloatSlider(45.0, min=5.0, max=90.0, step=5.0, description="elevation °", **slider)
-        self.distance = widgets.FloatSlider(2.414, min=0.8, max=6.0, step=0.1, description="distance", **slider)
+        self.distance = widgets.FloatSlider(DEFAULT_CAMERA_DISTANCE, min=0.8, max=6.0, step=0.1, description="distance", **slider)
         self.exposure = widgets.FloatLogSlider(1.0, base=2, min=-3, max=3, step=0.25, description="exposure", **slider)
         self.image = widgets.Image(format="png", width=display_size, height=display_size)
         for control in (self.azimuth, self.elevation, self.distance, self.exposure):

@@ -29,6 +29,7 @@ from traitlets import Bool, Dict, Enum, Float, HasTraits, Instance, Int, List, U
 from matview.app import runs
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, distance_to_fov, fov_to_distance
+from matview.core.geometry import light_position as geometry_light_position
 from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor
 from matview.core.settings import EXPLORER, RANKINGS, CaptureSettings, setting_help
 
@@ -117,11 +118,7 @@ distance_from_fov = fov_to_distance
 def light_position(azimuth: float, elevation: float, distance: float) -> np.ndarray:
     """(3,) float32 position of a light at `distance` from the origin; angles in degrees,
     azimuth from +x towards +y, elevation above the material plane z = 0."""
-    az, el = math.radians(azimuth), math.radians(elevation)
-    return np.array(
-        [distance * math.cos(el) * math.cos(az), distance * math.cos(el) * math.sin(az), distance * math.sin(el)],
-        dtype=np.float32,
-    )
+    return np.array(geometry_light_position(azimuth, elevation, distance), dtype=np.float32)
 
 
 def light_angles_from_pointer(u: float, v: float, min_elevation: float = 5.0) -> tuple[float, float]:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from matview.cli.arguments import add_setting, integer, number, output_file, positive_distance
 from matview.core import variants
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.settings import EVALUATION
 
 DESCRIPTION = """\
@@ -35,17 +36,18 @@ Writes the JSON report (rewritten after each material; rerunning the same comman
 interrupted eval, and a larger --limit extends a smaller one), a Markdown table next to it
 (.md) and figures in <report>-figures/: bars.png and NAME-grid.png (columns: input,
 reference, replicates in rank order; rows: capture lighting and two novel lights).
-Real photos: the camera distance is a guess (2.414, about 45 degrees); their framing may
+Real photos: the camera distance is a guess (%(distance)s, about 45 degrees); their framing may
 differ from the render geometry, which shows in the input LPIPS of the reference row."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION
+    from matview.render import RENDERERS
 
     parser = subparsers.add_parser(
         "eval",
         help="score a model and baselines on a folder of reference materials (JSON + Markdown + figures)",
-        description=DESCRIPTION,
+        description=DESCRIPTION % {"distance": DEFAULT_CAMERA_DISTANCE},
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("dataset", type=Path, metavar="DATASET", help="folder of reference material folders")
@@ -68,7 +70,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="LPIPS compares clip(render)^(1/gamma); 1 (default) compares linear renders like the "
                              "reference score.py, 2.2 display-encoded ones")
     parser.add_argument("--dome-lights", type=integer(1, 4096), default=128, help="evaluation dome lights (default 128, the paper's)")
-    parser.add_argument("--dome-renderer", choices=["auto", "gl", "torch"], default="auto",
+    parser.add_argument("--dome-renderer", choices=list(RENDERERS), default="auto",
                         help="renderer of the dome images: gl (OpenGL, same formulas, faster on a CPU), torch, or "
                              "auto (gl when an OpenGL context can be made; default)")
     parser.add_argument("--optimise-steps", type=integer(0, 100000), default=200, help="Adam steps of the optimisation baseline (default 200)")

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from matview.cli.arguments import MAX_COORDINATE, MAX_IMAGE_SIZE, device, integer, number, output_file, positive_distance
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DISPLAY_GAMMA, DOME_RADIUS, to_display
 
 DESCRIPTION = """\
 Render a material (a MatFusion-layout folder, a metal-rough set, or an INRIA/strip image) with
@@ -74,15 +75,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--camera-distance",
         type=positive_distance,
         metavar="D",
-        help="camera height above the material, in half-widths of the material (default 2.414, a 45° "
-        "field of view; 2.41 for --light dome)",
+        help=f"camera height above the material, in half-widths of the material (default {DEFAULT_CAMERA_DISTANCE}, "
+        f"a 45° field of view; {DOME_RADIUS} for --light dome)",
     )
     camera.add_argument(
         "--fov", type=number(0.01, 179), metavar="DEG", help="full field of view in degrees instead of a distance: D = 1/tan(fov/2)"
     )
     parser.add_argument("--size", type=integer(1, MAX_IMAGE_SIZE), metavar="N", help="resample the (square) material to N x N first")
     parser.add_argument("--exposure", type=number(high=1e6, above=0), default=1.0, metavar="E", help="multiply radiance by E before clipping (default 1)")
-    parser.add_argument("--gamma", type=number(0.1, 10), default=2.2, metavar="G", help="display gamma for PNG/JPEG/TIFF output (default 2.2)")
+    parser.add_argument("--gamma", type=number(0.1, 10), default=DISPLAY_GAMMA, metavar="G", help="display gamma for PNG/JPEG/TIFF output (default %(default)s)")
     parser.add_argument(
         "--backend", choices=("torch", "gl"), default="torch", help="torch (default) or gl (moderngl on EGL; same formulas)"
     )
@@ -114,24 +115,15 @@ def light_positions(light, distance: float) -> np.ndarray:
 
 def render_images(svbrdf: torch.Tensor, lights: np.ndarray, distance: float, exposure: float, backend: str, device: str) -> np.ndarray:
     """(10, H, W) material under (M, 3) lights → (M, H, W, 3) clipped linear float32."""
-    if backend == "gl":
-        from matview.render.gl import GLRenderer
+    from matview.render import open_renderer
 
-        height, width = svbrdf.shape[-2:]
-        if height != width:
-            raise ValueError(f"--backend gl renders square materials; this one is {width}x{height} (use --size N)")
-        with GLRenderer(height) as renderer:
-            return renderer.render(svbrdf[None], lights, distance, exposure=exposure, dtype=np.float32)[0]
-    from matview.render import colocated, render
-
+    height, width = svbrdf.shape[-2:]
+    if backend == "gl" and height != width:
+        raise ValueError(f"--backend gl renders square materials; this one is {width}x{height} (use --size N)")
     svbrdf = svbrdf.to(device)
-    camera = colocated(distance).to(device)
-    images = []
-    with torch.no_grad():
-        for start in range(0, len(lights), 16):
-            chunk = torch.from_numpy(lights[start : start + 16]).to(device)
-            images.append(render(svbrdf, chunk, camera, exposure=exposure).permute(0, 2, 3, 1).cpu().numpy())
-    return np.concatenate(images)
+    with open_renderer(backend, height) as renderer, torch.no_grad():
+        images = renderer.relight(svbrdf[None], torch.from_numpy(lights).to(device), distance, exposure=exposure)[0]
+    return images.permute(0, 2, 3, 1).cpu().numpy()
 
 
 def contact_sheet(images: np.ndarray, columns: int = DOME_COLUMNS) -> np.ndarray:
@@ -158,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"the render holds NaN/Inf values (light {args.light}, camera distance {distance:g}); nothing was written")
     depth = OUTPUT_DEPTHS[extension]
     if depth != "float":
-        image = np.clip(image, 0.0, 1.0) ** (1.0 / args.gamma)
+        image = to_display(image, args.gamma)
     write_image(args.output, image, bits=depth)
     height, width = image.shape[:2]
     print(f"wrote {args.output} ({width}x{height}, camera distance {distance:.4g}, {args.backend})")

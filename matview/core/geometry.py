@@ -37,13 +37,24 @@ def distance_to_fov(distance: float) -> float:
     return math.degrees(2 * math.atan(1.0 / distance))
 
 
-def to_display(linear: Tensor, gamma: float | None = DISPLAY_GAMMA, *, exposure: float | Tensor = 1.0) -> Tensor:
-    """Linear RGB (..., 3, H, W) → display values in [0, 1]: clip(linear·exposure)^(1/gamma).
+def light_position(azimuth: float, elevation: float, distance: float = 1.0, *,
+                   degrees: bool = True) -> tuple[float, float, float]:
+    """(x, y, z) of a point at `distance` from the material's centre: azimuth from +x towards
+    +y, elevation above the material plane z = 0 (degrees, or radians with degrees=False).
+    The one place angles become a light (or camera) position: the explorer's light, the plots'
+    relight, the 3D preview's orbit camera and training's procedural sun (a direction: distance 1)."""
+    az, el = (math.radians(azimuth), math.radians(elevation)) if degrees else (azimuth, elevation)
+    return (distance * math.cos(el) * math.cos(az), distance * math.cos(el) * math.sin(az), distance * math.sin(el))
+
+
+def to_display(linear, gamma: float | None = DISPLAY_GAMMA, *, exposure=1.0):
+    """Linear RGB → display values in [0, 1]: clip(linear·exposure)^(1/gamma), the one display
+    transfer. A tensor (..., 3, H, W) gives a tensor, a numpy array (any layout) an array.
 
     gamma=None keeps the clipped values linear.
     """
-    image = (linear * exposure).clamp(0.0, 1.0)
-    return image if gamma is None else image.pow(1.0 / gamma)
+    image = (linear * exposure).clip(0.0, 1.0)
+    return image if gamma is None else image ** (1.0 / gamma)
 
 
 def white_point(images: Tensor) -> Tensor:

@@ -25,11 +25,12 @@ import numpy as np
 import OpenImageIO as oiio
 import torch
 
+from matview.core.geometry import DISPLAY_GAMMA
 from matview.core.maps import resample_weights
 
 Depth = int | str
 MIN_PHOTO_SIDE = 16
-PHOTO_GAMMA = 2.2
+PHOTO_GAMMA = DISPLAY_GAMMA
 
 DEFAULT_MAX_IMAGE_PIXELS = 1 << 28
 MAX_PIXELS_VARIABLE = "MATVIEW_MAX_IMAGE_PIXELS"

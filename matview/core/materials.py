@@ -43,6 +43,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from matview.core.geometry import DISPLAY_GAMMA
 from matview.core.io import (
     DECODE_MEMORY_VARIABLE,
     MaterialError,
@@ -64,7 +65,7 @@ from matview.core.maps import (
 
 NormalConvention = Literal["auto", "gl", "dx"]
 
-MAP_GAMMA = 2.2
+MAP_GAMMA = DISPLAY_GAMMA
 MATFUSION_PARTS = ("diffuse", "specular", "roughness", "normals")
 MATFUSION_EXTENSIONS = (".png", ".exr", ".tif", ".tiff")
 IMPORT_EXTENSIONS = (".exr", ".tif", ".tiff", ".png", ".jpg", ".jpeg")  # preferred first

@@ -48,7 +48,7 @@ from matview.capture.photo_guidance import DEFAULT_ITERATIONS
 from matview.capture.ranking import capture_lighting_renders
 from matview.capture.selection import cross_validate, pick
 from matview.core import variants
-from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure, to_display
 from matview.core.io import MaterialError, load_photo, write_text_atomic
 from matview.core.maps import SVBRDF, from_model_space
 from matview.core.materials import detect_layout, load_material
@@ -56,7 +56,7 @@ from matview.core.settings import EVALUATION, CaptureSettings
 from matview.core.variants import Variant
 from matview.evaluation import figures as figure_module
 from matview.evaluation.figures import METHOD_NAMES
-from matview.render import colocated, dome_lights, render, render_colocated
+from matview.render import RENDERERS, TorchRenderer, colocated, dome_lights, open_renderer, render, render_colocated
 from matview.render.envlight import render_environment
 
 METRICS = ("lpips_dome", "lpips_input", "rmse_diffuse", "rmse_specular", "rmse_roughness", "rmse_normals", "normal_angle_deg")
@@ -106,8 +106,7 @@ def _lpips_from_units(units_a: list[Tensor], units_b: list[Tensor]) -> Tensor:
 
 
 def _gamma(images: Tensor, gamma: float) -> Tensor:
-    images = images.clamp(0.0, 1.0)
-    return images if gamma == 1.0 else images.pow(1.0 / gamma)
+    return to_display(images, None if gamma == 1.0 else gamma)
 
 
 class DomeScorer:
@@ -116,7 +115,7 @@ class DomeScorer:
     The reference's dome renders and their LPIPS features are computed once; `__call__`
     (N, 10, H, W) → (N,) renders each candidate under the same lights (clipped, then raised to
     1/gamma) and averages LPIPS over them. Equals `lpips_distance` per light, averaged.
-    renderer: None renders with the torch renderer (`matview.render.render`); a
+    renderer: a renderer of `matview.render.open_renderer` (None: the torch renderer); a
     `matview.render.gl.GLRenderer` of the maps' size renders the same formulas with OpenGL (float32
     readback, within ~4e-4 of torch per pixel, and several times faster on a CPU).
     """
@@ -124,19 +123,14 @@ class DomeScorer:
     def __init__(self, reference: Tensor, *, num_lights: int = 128, gamma: float = 1.0, chunk: int = DOME_CHUNK,
                  renderer: Any = None):
         self.gamma, self.chunk, self.renderer = gamma, chunk, renderer
+        self._renderer = TorchRenderer() if renderer is None else renderer  # the renderer interface
         self.lights = dome_lights(num_lights, device=reference.device)
         self.camera = colocated(DOME_RADIUS).to(reference.device)
         with torch.no_grad():
             self.reference_units = [self._units(reference, lights) for lights in self.lights.split(chunk)]
 
     def _units(self, svbrdf: Tensor, lights: Tensor) -> list[Tensor]:
-        if self.renderer is None:
-            renders = render(svbrdf[None], lights, self.camera)
-        else:
-            import numpy as np
-
-            images = self.renderer.render(svbrdf[None].cpu(), lights.cpu().numpy(), DOME_RADIUS, dtype=np.float32)
-            renders = torch.from_numpy(images[0]).permute(0, 3, 1, 2).to(svbrdf.device)
+        renders = self._renderer.relight(svbrdf[None], lights, DOME_RADIUS)[0]
         return _lpips_units(_gamma(renders, self.gamma))
 
     @torch.no_grad()
@@ -153,18 +147,10 @@ class DomeScorer:
 def open_dome_renderer(choice: str, size: int) -> tuple[Any, str]:
     """(renderer for `DomeScorer`, its name): "torch" → (None, "torch"); "gl" → a GLRenderer
     (RuntimeError if no OpenGL context can be made); "auto" → GL when possible, else torch."""
-    if choice not in ("auto", "gl", "torch"):
+    if choice not in RENDERERS:
         raise ValueError(f"dome renderer must be auto, gl or torch, got {choice!r}")
-    if choice == "torch":
-        return None, "torch"
-    try:
-        from matview.render.gl import GLRenderer  # moderngl and EGL may be missing: then torch renders the dome
-
-        return GLRenderer(size), "gl"
-    except (RuntimeError, ImportError):
-        if choice == "gl":
-            raise
-        return None, "torch"
+    renderer = open_renderer(choice, size)
+    return (None, "torch") if renderer.name == "torch" else (renderer, renderer.name)
 
 
 @torch.no_grad()

@@ -115,9 +115,13 @@ class GLRenderer:
     None picks moderngl's default). Use as a context manager or call `close()`. Every method
     makes the context current and holds a lock, so a renderer may be shared between threads.
 
-    Two ways to render: `render(svbrdfs, lights)` uploads, renders N×M images and returns them;
+    Three ways to render: `relight(svbrdfs, lights)`, the renderer interface every renderer
+    has (`matview.render.renderers`: tensors (N, M, 3, S, S), like the torch renderer);
+    `render(svbrdfs, lights)` uploads, renders N×M images and returns them as numpy arrays;
     for live relighting, `upload(svbrdfs)` once and then `render_uploaded(light)` per frame.
     """
+
+    name = "gl"
 
     def __init__(self, size: int = 256, *, backend: str | None = "egl"):
         import moderngl
@@ -230,6 +234,15 @@ class GLRenderer:
                     return self._render_all(count, lights, camera_distance, exposure, gamma, dtype, clip)
                 finally:
                     texture.release()
+
+    def relight(self, svbrdfs, lights, camera_distance: float = DEFAULT_CAMERA_DISTANCE, *, exposure: float = 1.0,
+                clip: bool = True) -> torch.Tensor:
+        """The renderer interface (`matview.render.renderers`): (N, 10, H, W) maps under (M, 3)
+        lights → (N, M, 3, S, S) float32 linear tensor on the maps' device, like `TorchRenderer`."""
+        device = svbrdfs.device if isinstance(svbrdfs, torch.Tensor) else torch.device("cpu")
+        maps = svbrdfs.detach().cpu() if isinstance(svbrdfs, torch.Tensor) else svbrdfs
+        images = self.render(maps, lights, camera_distance, exposure=exposure, dtype=np.float32, clip=clip)
+        return torch.from_numpy(images).permute(0, 1, 4, 2, 3).to(device)
 
     def _render_all(self, count, lights, camera_distance, exposure, gamma, dtype, clip) -> np.ndarray:
         size = self.size

@@ -13,7 +13,7 @@ import threading
 
 import numpy as np
 
-from matview.core.geometry import DISPLAY_GAMMA
+from matview.core.geometry import DISPLAY_GAMMA, light_position
 from matview.render.gl.renderer import EGL_HINT, _resampled, _shader, _texture_layers
 
 VIEW_FOV_DEGREES = 40.0
@@ -48,8 +48,7 @@ def perspective(fov_degrees: float, aspect: float, near: float = 0.05, far: floa
 def orbit_camera(azimuth: float, elevation: float, distance: float) -> tuple[float, float, float]:
     """Camera position at `distance` from the origin; degrees, azimuth from +x towards +y,
     elevation above the material plane."""
-    az, el = math.radians(azimuth), math.radians(elevation)
-    return (distance * math.cos(el) * math.cos(az), distance * math.cos(el) * math.sin(az), distance * math.sin(el))
+    return light_position(azimuth, elevation, distance)
 
 
 class SurfaceRenderer:
