@@ -156,3 +156,25 @@ def write_report(path: str | os.PathLike, report: dict[str, Any]) -> Path:
     path = Path(path)
     write_text_atomic(path, json.dumps(report, indent=2) + "\n")
     return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m benchmarks [--only NAME,...] [--quick] [-o BENCH.json]` (what `matview bench`
+    runs from the repository): the report as JSON on stdout, progress on stderr."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description="the project's performance figures as JSON")
+    parser.add_argument("--only", default=None, metavar="NAME,...", help=f"comma-separated subset of {','.join(NAMES)}")
+    parser.add_argument("--quick", action="store_true", help="small sizes, seconds in total (for tests)")
+    parser.add_argument("-o", "--output", default=None, metavar="BENCH.json", help="also write the JSON to this file")
+    args = parser.parse_args(argv)
+    try:
+        only = parse_only(args.only)
+    except ValueError as error:
+        parser.error(str(error))
+    report = run(only, quick=args.quick, log=lambda message: print(message, file=sys.stderr, flush=True))
+    print(json.dumps(report, indent=2))
+    if args.output is not None:
+        write_report(args.output, report)
+    return 0

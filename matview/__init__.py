@@ -13,8 +13,9 @@ The packages follow the data flow, each importing only the ones before it:
 
 `matview.capture(...)` is the main entry point; submodules are imported lazily so
 `import matview` stays cheap. The flat module paths of earlier versions (`matview.maps`,
-`matview.io`, `matview.models`, `matview.evaluate`, ...) still import: they name the same
-module objects as their new homes (`_MOVED`).
+`matview.io`, `matview.models`, `matview.evaluate`, ...) still import, with a
+DeprecationWarning naming the new home: they name the same module objects as their new homes
+(`_MOVED`); they go in matview `MOVED_PATHS_REMOVED_IN`.
 """
 
 from __future__ import annotations
@@ -23,9 +24,12 @@ import importlib
 import importlib.abc
 import importlib.util
 import sys
+import warnings
 
-__version__ = "0.1.0"
+from matview.core.version import __version__  # noqa: E402  (importlib.metadata)
 
+#: the version whose release drops the earlier module paths below
+MOVED_PATHS_REMOVED_IN = "0.3.0"
 #: earlier module paths → their homes since the package was laid out as the data flow
 _MOVED = {
     "matview.maps": "matview.core.maps",
@@ -68,7 +72,10 @@ class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
     def create_module(self, spec):
         old = next(name for name in _MOVED if spec.name == name or spec.name.startswith(name + "."))
-        module = importlib.import_module(_MOVED[old] + spec.name[len(old):])
+        home = _MOVED[old] + spec.name[len(old):]
+        warnings.warn(f"{spec.name} is {home} since matview 0.1: import that; the old path goes in matview "
+                      f"{MOVED_PATHS_REMOVED_IN}", DeprecationWarning, stacklevel=2)
+        module = importlib.import_module(home)
         self._spec = module.__spec__  # the import system sets the alias's spec on it next
         return module
 

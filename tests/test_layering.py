@@ -107,3 +107,50 @@ def test_no_layer_imports_a_later_one():
     upward = [(name, target) for name, targets in sorted(graph.items()) for target in sorted(targets)
               if layer(name) is not None and layer(target) is not None and layer(target) > layer(name)]
     assert not upward, f"imports against the data flow: {upward}"
+
+
+def _runtime_imports(path: Path) -> set[str]:
+    """Top-level package names `path` imports anywhere: import statements at the top or inside
+    functions, and importlib.import_module / __import__ calls with a literal name."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            found |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            found.add(node.module.split(".")[0])
+        elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) \
+                and isinstance(node.args[0].value, str):
+            function = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
+            if function in ("import_module", "__import__"):
+                found.add(node.args[0].value.split(".")[0])
+    return found
+
+
+def test_no_matview_module_imports_training_or_benchmarks_at_run_time():
+    """Not at import time (above) and not when a function runs: no import statement inside a
+    function, no import_module of them (`matview bench` runs the repository's harness in a child
+    process instead)."""
+    offenders = {name: sorted(_runtime_imports(path) & {"training", "benchmarks"}) for name, path in _modules().items()}
+    assert not {name: found for name, found in offenders.items() if found}
+
+
+def test_matview_bench_runs_the_harness_outside_the_process(tmp_path):
+    """From the repository: the figures, with neither package imported into matview's process;
+    an installed matview without the repository: an error that says so."""
+    script = (
+        "import json, os, sys\n"
+        "import matview.cli.bench as bench\n"
+        "from matview.cli import main\n"
+        "code = main(['bench', '--quick', '--only', 'render', '-o', sys.argv[1]])\n"
+        "imported = sorted(m for m in sys.modules if m.split('.')[0] in ('training', 'benchmarks'))\n"
+        f"os.chdir({str(tmp_path)!r}); bench.PACKAGE_PARENT = bench.Path({str(tmp_path)!r})\n"
+        "absent = main(['bench', '--quick'])\n"
+        "print(json.dumps([code, absent, imported]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "bench.json")], cwd=ROOT, capture_output=True,
+                         text=True, timeout=600, env={k: v for k, v in __import__("os").environ.items() if k != "MATVIEW_REPO"})
+    assert out.returncode == 0, out.stderr[-3000:]
+    code, absent, imported = json.loads(out.stdout.splitlines()[-1])
+    assert (code, absent, imported) == (0, 1, [])
+    assert json.loads((tmp_path / "bench.json").read_text())["benchmarks"]["render"]["status"] == "ok"
+    assert "matview bench: error: matview bench measures a matview source checkout" in out.stderr

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -26,7 +27,11 @@ Each measurement is guarded: one that fails is reported with its error ("status"
 one whose benchmark module does not exist yet as "missing"; the others still run. The full
 set takes long on a small CPU (about an hour on 2 busy cores, mostly the data pipeline;
 network and capture together 2.5 min on 2 idle cores); --quick runs every measurement at small sizes in
-seconds (for tests; not the figures to report)."""
+seconds (for tests; not the figures to report).
+
+The measurements belong to the repository, not to the installed package: the command runs
+`python -m benchmarks` from the repository root (the working folder or one above it, the folder
+above the matview package, or $MATVIEW_REPO) and says so when there is none."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,14 +49,39 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    # The measurements and their harness are the `benchmarks` package, shipped beside the library
-    # but no part of it: imported here, when the command runs, so no matview module depends on it.
-    from benchmarks import harness
+#: the harness a repository holds (the measurements are no part of the installed package)
+HARNESS = Path("benchmarks") / "harness.py"
+#: the folder above the matview package: a source checkout's root
+PACKAGE_PARENT = Path(__file__).resolve().parents[2]
 
-    report = harness.run(harness.parse_only(args.only), quick=args.quick,
-                         log=lambda message: print(message, file=sys.stderr, flush=True))
-    print(json.dumps(report, indent=2))
+
+def repository(start: Path | None = None) -> Path | None:
+    """The matview repository to measure: $MATVIEW_REPO, else the working folder or one above
+    it, else the folder above the imported matview package, whichever holds benchmarks/harness.py
+    (None: matview is installed without its repository)."""
+    candidates = [Path(os.environ["MATVIEW_REPO"])] if os.environ.get("MATVIEW_REPO") else []
+    start = Path.cwd() if start is None else Path(start)
+    candidates += [start, *start.resolve().parents, PACKAGE_PARENT]
+    return next((folder for folder in candidates if (folder / HARNESS).is_file()), None)
+
+
+def run(args: argparse.Namespace) -> int:
+    # The measurements are the repository's `benchmarks` package, no part of matview: they run in
+    # a child process from the repository's root (`python -m benchmarks`), so matview never
+    # imports them (nor `training`, which they use), installed or not.
+    root = repository()
+    if root is None:
+        raise ValueError("matview bench measures a matview source checkout and none was found: no "
+                         f"{HARNESS} in the working folder, its parents or beside the matview package "
+                         f"({PACKAGE_PARENT}); run it inside the repository or set MATVIEW_REPO to its folder")
+    command = [sys.executable, "-m", "benchmarks"]
+    if args.only is not None:
+        command += ["--only", args.only]
+    if args.quick:
+        command.append("--quick")
     if args.output is not None:
-        harness.write_report(args.output, report)
-    return 0
+        command += ["--output", str(Path(args.output).resolve())]
+    environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    done = subprocess.run(command, cwd=root, env=environment, stdout=subprocess.PIPE, text=True, check=False)
+    print(done.stdout, end="", flush=True)
+    return done.returncode

@@ -36,7 +36,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import torch
 
-from matview import __version__
+from matview.core.version import __version__
 from matview.core.io import MaterialError, check_plain_name, write_image, write_text_atomic
 from matview.core.maps import SVBRDF, diffuse_specular_to_metal_rough, normalize_normals
 
