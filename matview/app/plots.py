@@ -26,11 +26,9 @@ from torch import Tensor
 
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
+from matview.core.geometry import light_position as geometry_light_position
 
 MAP_NAMES = ("diffuse", "specular", "roughness", "normals")
-#: what `matview.capture.ranking.capture_lighting_renders` compares with the photo, per variant
-CAPTURE_RENDER_TITLES = {variants.COLOCATED: "re-render (flash)", variants.NATURAL: "albedo, exposed",
-                         variants.FLASH_NO_FLASH: "no-flash photo\n+ re-rendered flash"}
 #: the raking light of the grids' last column (material spans [-1, 1]²)
 RAKING_LIGHT = (-1.6, 1.6, 1.6)
 
@@ -65,12 +63,10 @@ def map_images(svbrdf: Tensor) -> dict[str, np.ndarray]:
 def light_position(azimuth: float, elevation: float, distance: float) -> Tensor:
     """(3,) position of a light `distance` from the material's centre; degrees, azimuth from
     +x towards +y, elevation above the material plane."""
-    az, el = math.radians(azimuth), math.radians(elevation)
-    return torch.tensor([distance * math.cos(el) * math.cos(az), distance * math.cos(el) * math.sin(az),
-                         distance * math.sin(el)])
+    return torch.tensor(geometry_light_position(azimuth, elevation, distance))
 
 
-def relight(svbrdf: Tensor, *, azimuth: float = 135.0, elevation: float = 45.0, distance: float = 2.414,
+def relight(svbrdf: Tensor, *, azimuth: float = 135.0, elevation: float = 45.0, distance: float = DEFAULT_CAMERA_DISTANCE,
             camera_distance: float = DEFAULT_CAMERA_DISTANCE, exposure: float = 1.0) -> np.ndarray:
     """(H, W, 3) uint8: the (10, H, W) material under a point light at (azimuth, elevation,
     distance), seen from the camera at `camera_distance` (the GGX renderer of DESIGN §3)."""
@@ -100,7 +96,7 @@ class RelightView(widgets.VBox):
         slider = dict(continuous_update=True, layout=widgets.Layout(width="380px"))
         self.azimuth = widgets.FloatSlider(135.0, min=0.0, max=360.0, step=5.0, description="azimuth °", **slider)
         self.elevation = widgets.FloatSlider(45.0, min=5.0, max=90.0, step=5.0, description="elevation °", **slider)
-        self.distance = widgets.FloatSlider(2.414, min=0.8, max=6.0, step=0.1, description="distance", **slider)
+        self.distance = widgets.FloatSlider(DEFAULT_CAMERA_DISTANCE, min=0.8, max=6.0, step=0.1, description="distance", **slider)
         self.exposure = widgets.FloatLogSlider(1.0, base=2, min=-3, max=3, step=0.25, description="exposure", **slider)
         self.image = widgets.Image(format="png", width=display_size, height=display_size)
         for control in (self.azimuth, self.elevation, self.distance, self.exposure):
@@ -162,7 +158,8 @@ def replicate_grid(replicates: Tensor, *, ranks: Tensor | None = None, render_er
 
 def capture_grid(result: Any, *, title: str | None = None):
     """`replicate_grid` of a `CaptureResult`: its photo, its replicates best first with what the
-    ranking compared with the photo (CAPTURE_RENDER_TITLES), ranks and render errors."""
+    ranking compared with the photo (titled by the variant's `behaviour(variant).title`), ranks and render errors."""
+    from matview.capture.behaviour import behaviour
     from matview.capture.ranking import capture_lighting_renders
 
     camera_distance = float(result.settings.get("camera_distance", DEFAULT_CAMERA_DISTANCE))
@@ -171,7 +168,7 @@ def capture_grid(result: Any, *, title: str | None = None):
                                                   camera_distance=camera_distance)
     return replicate_grid(result.replicates, ranks=result.ranks, render_errors=result.render_errors, renders=renders,
                           photo=photo, camera_distance=camera_distance, labels=[f"seed {s}" for s in result.seeds],
-                          render_title=CAPTURE_RENDER_TITLES[variants.get(result.variant)],
+                          render_title=behaviour(variants.get(result.variant)).title,
                           title=title or f"{result.variant}: {len(result.seeds)} replicates, best first")
 
 

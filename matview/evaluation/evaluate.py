@@ -48,14 +48,15 @@ from matview.capture.photo_guidance import DEFAULT_ITERATIONS
 from matview.capture.ranking import capture_lighting_renders
 from matview.capture.selection import cross_validate, pick
 from matview.core import variants
-from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure
+from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS, auto_exposure, to_display
 from matview.core.io import MaterialError, load_photo, write_text_atomic
 from matview.core.maps import SVBRDF, from_model_space
 from matview.core.materials import detect_layout, load_material
+from matview.core.settings import EVALUATION, CaptureSettings
 from matview.core.variants import Variant
 from matview.evaluation import figures as figure_module
 from matview.evaluation.figures import METHOD_NAMES
-from matview.render import colocated, dome_lights, render, render_colocated
+from matview.render import RENDERERS, TorchRenderer, colocated, dome_lights, open_renderer, render, render_colocated
 from matview.render.envlight import render_environment
 
 METRICS = ("lpips_dome", "lpips_input", "rmse_diffuse", "rmse_specular", "rmse_roughness", "rmse_normals", "normal_angle_deg")
@@ -105,8 +106,7 @@ def _lpips_from_units(units_a: list[Tensor], units_b: list[Tensor]) -> Tensor:
 
 
 def _gamma(images: Tensor, gamma: float) -> Tensor:
-    images = images.clamp(0.0, 1.0)
-    return images if gamma == 1.0 else images.pow(1.0 / gamma)
+    return to_display(images, None if gamma == 1.0 else gamma)
 
 
 class DomeScorer:
@@ -115,7 +115,7 @@ class DomeScorer:
     The reference's dome renders and their LPIPS features are computed once; `__call__`
     (N, 10, H, W) → (N,) renders each candidate under the same lights (clipped, then raised to
     1/gamma) and averages LPIPS over them. Equals `lpips_distance` per light, averaged.
-    renderer: None renders with the torch renderer (`matview.render.render`); a
+    renderer: a renderer of `matview.render.open_renderer` (None: the torch renderer); a
     `matview.render.gl.GLRenderer` of the maps' size renders the same formulas with OpenGL (float32
     readback, within ~4e-4 of torch per pixel, and several times faster on a CPU).
     """
@@ -123,19 +123,14 @@ class DomeScorer:
     def __init__(self, reference: Tensor, *, num_lights: int = 128, gamma: float = 1.0, chunk: int = DOME_CHUNK,
                  renderer: Any = None):
         self.gamma, self.chunk, self.renderer = gamma, chunk, renderer
+        self._renderer = TorchRenderer() if renderer is None else renderer  # the renderer interface
         self.lights = dome_lights(num_lights, device=reference.device)
         self.camera = colocated(DOME_RADIUS).to(reference.device)
         with torch.no_grad():
             self.reference_units = [self._units(reference, lights) for lights in self.lights.split(chunk)]
 
     def _units(self, svbrdf: Tensor, lights: Tensor) -> list[Tensor]:
-        if self.renderer is None:
-            renders = render(svbrdf[None], lights, self.camera)
-        else:
-            import numpy as np
-
-            images = self.renderer.render(svbrdf[None].cpu(), lights.cpu().numpy(), DOME_RADIUS, dtype=np.float32)
-            renders = torch.from_numpy(images[0]).permute(0, 3, 1, 2).to(svbrdf.device)
+        renders = self._renderer.relight(svbrdf[None], lights, DOME_RADIUS)[0]
         return _lpips_units(_gamma(renders, self.gamma))
 
     @torch.no_grad()
@@ -152,18 +147,10 @@ class DomeScorer:
 def open_dome_renderer(choice: str, size: int) -> tuple[Any, str]:
     """(renderer for `DomeScorer`, its name): "torch" → (None, "torch"); "gl" → a GLRenderer
     (RuntimeError if no OpenGL context can be made); "auto" → GL when possible, else torch."""
-    if choice not in ("auto", "gl", "torch"):
+    if choice not in RENDERERS:
         raise ValueError(f"dome renderer must be auto, gl or torch, got {choice!r}")
-    if choice == "torch":
-        return None, "torch"
-    try:
-        from matview.render.gl import GLRenderer  # moderngl and EGL may be missing: then torch renders the dome
-
-        return GLRenderer(size), "gl"
-    except (RuntimeError, ImportError):
-        if choice == "gl":
-            raise
-        return None, "torch"
+    renderer = open_renderer(choice, size)
+    return (None, "torch") if renderer.name == "torch" else (renderer, renderer.name)
 
 
 @torch.no_grad()
@@ -240,10 +227,12 @@ def render_inputs(reference: Tensor, variant: Variant | str, *, camera_distance:
 def material_inputs(
     folder: Path, reference: Tensor, variant: Variant | str, *, size: int, camera_distance: float, envmap: Any = None
 ) -> tuple[list[Tensor], str]:
-    """(linear input photos at size², "photo" or "rendered"): the real `photos/00.png` for
-    the colocated variant when the folder has one, else `render_inputs`."""
+    """(linear input photos at size², "photo" or "rendered"): the real `photos/00.png` (a flash
+    photo) for a variant whose one input is a flash photo (colocated) when the folder has one,
+    else `render_inputs`."""
     photo_path = folder / INPUT_PHOTO
-    if variants.get(variant) == variants.COLOCATED and photo_path.is_file():
+    variant = variants.get(variant)
+    if variant.has_flash and variant.photos_needed == 1 and photo_path.is_file():  # a flash photo is the whole input
         return [load_photo(photo_path, size)], "photo"
     return render_inputs(reference, variant, camera_distance=camera_distance, envmap=envmap), "rendered"
 
@@ -255,27 +244,37 @@ def material_inputs(
 class EvalSettings:
     """What `evaluate` does; see `matview eval --help` for each field."""
 
-    variant: Variant = variants.COLOCATED  # a name is parsed in __post_init__
-    num_seeds: int = 10
-    steps: int = 20
-    sampler: str = "euler_a"
+    variant: Variant = EVALUATION.variant  # a name is parsed in __post_init__
+    num_seeds: int = EVALUATION.num_seeds
+    steps: int = EVALUATION.steps
+    sampler: str = EVALUATION.sampler
     size: int = 256
     baselines: tuple[str, ...] = BASELINES
     limit: int | None = None
-    camera_distance: float = DEFAULT_CAMERA_DISTANCE
+    camera_distance: float = EVALUATION.camera_distance
     lpips_gamma: float = 1.0
     dome_lights: int = 128
     optimise_steps: int = 200
     optimise_smoothness: float = 0.02
-    photo_guidance: float = 0.0
-    photo_guidance_iterations: int | None = None  # None: matview.capture.photo_guidance.DEFAULT_ITERATIONS
-    photo_guidance_warm_start: bool = False
-    fit_exposure: bool = False
-    guidance_scale: float = 1.0
+    photo_guidance: float = EVALUATION.photo_guidance  # 0: eval samples as the paper does (matview.core.settings)
+    photo_guidance_iterations: int | None = EVALUATION.photo_guidance_iterations  # None: the default (32)
+    photo_guidance_warm_start: bool = EVALUATION.photo_guidance_warm_start
+    fit_exposure: bool = EVALUATION.fit_exposure
+    guidance_scale: float = EVALUATION.guidance_scale
     dome_renderer: str = "auto"
-    batch_size: int | None = None
-    device: str | None = None
+    batch_size: int | None = EVALUATION.batch_size
+    device: str | None = EVALUATION.device
     capture_size: int | None = None  # None: capture at `size`; else capture at it and score at `size`
+
+    #: the fields that are CaptureSettings fields (`capture_settings`)
+    CAPTURE_FIELDS = ("variant", "num_seeds", "steps", "sampler", "camera_distance", "photo_guidance",
+                      "photo_guidance_iterations", "photo_guidance_warm_start", "fit_exposure", "guidance_scale",
+                      "batch_size", "device")
+
+    def capture_settings(self, **changes: Any) -> CaptureSettings:
+        """What each material's capture runs with: EVALUATION with this eval's capture fields
+        (and `changes`, e.g. the resolution and device)."""
+        return EVALUATION.replace(**{**{name: getattr(self, name) for name in self.CAPTURE_FIELDS}, **changes})
 
     def __post_init__(self):
         object.__setattr__(self, "variant", variants.conditional(self.variant, "eval"))
@@ -355,13 +354,9 @@ def evaluate_material(
         if event["i"] == 0 and event["seeds"] and event["seeds"][0] == 0 and "x0" not in first_step:
             first_step["x0"] = from_model_space(event["denoised"][0].detach().float().cpu().clone())
 
-    result = capture([photo.cpu() for photo in capture_photos], variant=settings.variant, num_seeds=settings.num_seeds,
-                     steps=settings.steps, sampler=settings.sampler, model=model,
-                     camera_distance=settings.camera_distance, batch_size=settings.batch_size, device=device,
-                     resolution=capture_size, callback=keep_first_step, progress=False,
-                     photo_guidance=settings.photo_guidance, guidance_scale=settings.guidance_scale,
-                     photo_guidance_iterations=settings.photo_guidance_iterations,
-                     photo_guidance_warm_start=settings.photo_guidance_warm_start, fit_exposure=settings.fit_exposure)
+    result = capture([photo.cpu() for photo in capture_photos], settings.capture_settings(resolution=capture_size,
+                                                                                        device=str(device)),
+                     model=model, callback=keep_first_step, progress=False)
     sampling_seconds = time.perf_counter() - started
     dome = DomeScorer(reference, num_lights=settings.dome_lights, gamma=settings.lpips_gamma, renderer=dome_renderer)
 
