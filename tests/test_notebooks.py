@@ -26,6 +26,7 @@ def execute(name: str, workdir: Path, monkeypatch, *, data: Path | None) -> list
     for variable in [v for v in os.environ if v.startswith("MATVIEW_")]:
         monkeypatch.delenv(variable)
     monkeypatch.setenv("MATVIEW_NOTEBOOK_TINY", "1")
+    monkeypatch.setenv("MATVIEW_REPO", str(REPO))  # the training notebook finds training/ there (pip installs matview alone)
     monkeypatch.setenv("MATVIEW_DATA", str(data if data is not None else workdir / "no-shared-data"))
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     monkeypatch.setenv("IPYTHONDIR", str(workdir / ".ipython"))
