@@ -208,11 +208,12 @@ def _configs() -> list[TrainingConfig]:
     for variant in variants.CONDITIONAL:
         out.append(TrainingConfig(
             name=f"{variant}-small-continue", variant=variant.name, init_from=f"small-{variant}",
-            data=_continue_data(variant), max_steps=1_000_000, validate_every=250, loss={"render_weight": 1.0},
+            data=_continue_data(variant), max_steps=1_000_000, validate_every=250,
+            loss={"render_weight": 1.0, "map_weights": {"normals": 4.0}}, validation={"samples": True},
             precision="auto",
             description=f"the embedded small-{variant} continued at 128², the size captures sample at (a "
             "network trained at 64² over-predicts roughness at 128²: training/README.md), on procedural + "
-            "pypbr + CC0 data, with the rendering loss (weight 1), bf16 where "
+            "pypbr + CC0 data, with the rendering loss (weight 1) and the normals' v-error weighted 4, bf16 where "
             "the CPU has it; its EMA "
             f"keeps the embedded weights as its start (no ramp-up), validated every 250 steps; embedded as small-{variant}",
             **dict(_SMALL, lr=1e-4, warmup_steps=50, ema_rampup=None)))
