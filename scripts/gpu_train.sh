@@ -10,7 +10,7 @@
 # $PYTHON), no network; ../shared/data beside the repository (the training and eval data).
 # Rerunning it resumes the run in OUT_DIR/run. Environment:
 #   BATCH (64), LR (1e-4), WORKERS (cores - 2), EVAL_LIMIT (8 materials), EVAL_SEEDS (4)
-#   DRY_RUN=1: the same steps on the CPU at a tiny size (16² crops, 2 steps, 1 material, 1 seed),
+#   DRY_RUN=1: the same steps on the CPU at a tiny size (16² crops, 2 steps, 1 material, 1 seed; validation at 32², the smallest size the network samples),
 #   which tests/test_gpu_script.py runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,7 +32,7 @@ cores=$(nproc)
 if [ "${DRY_RUN:-0}" = 1 ]; then
   device=(--device cpu --num-threads 1)
   size=16; steps=(--max-steps 2); batch=2; workers=0; eval_size=32; eval_limit=1; eval_seeds=1; eval_steps=1
-  validation=(--validate-every 1 --validation size=16 --validation count=2 --validation 'sets=["procedural","eval-photo"]')
+  validation=(--validate-every 1 --validation size=32 --validation count=2 --validation 'sets=["procedural","eval-photo"]')
   validation_cli=(--size 16 --count 2 --sets procedural,eval-photo)
   precision=()
 else
