@@ -268,8 +268,10 @@ def test_an_hour_of_work(tmp_path, tiny_model):
 
             contents = [photo_bytes(1), photo_bytes(2)]                 # defect 2: two uploads named 00.png
             for content in contents:
-                upload(page, "00.png", content)
-                wait_until(lambda: "00.png" in page.locator(".matview-photo input").input_value(), 20, "the upload")
+                shown = page.locator(".matview-photo input").input_value()
+                upload(page, "00.png", content)                         # a new path (content-addressed), not the last one
+                wait_until(lambda: (value := page.locator(".matview-photo input").input_value()) != shown
+                           and value.endswith("00.png"), 20, "the upload")
                 sample_and_wait(page, 3)
                 before = len(lab_tools.picks_in(database))
                 page.locator(".matview-pick").first.click()
