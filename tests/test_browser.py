@@ -534,3 +534,43 @@ def test_the_standalone_app_finds_its_run_again_and_gives_the_export(tmp_path, t
             assert "✓ picked" in page.locator(".matview-pick-info").inner_text()
             assert page.locator(".matview-pick:not([disabled])").count() == 2
     assert len(picks) == 1
+
+
+def test_four_clicks_on_the_photo_rectify_it(tmp_path, tiny_model):
+    """Issue 26: Corners shows the whole photo; four clicks on it become the corners of the
+    rectification (in the photo's own pixels, drawn on it, saved with the settings) and a
+    capture runs with them."""
+    import json
+
+    workdir, jupyter_root = browser_folders(tmp_path)
+    env = {"MATVIEW_MODEL": str(tiny_model), "MATVIEW_NUM_SEEDS": "2", "MATVIEW_STEPS": "2",
+           "MATVIEW_RESOLUTION": "32", "MATVIEW_BROWSER_RELIGHT": "0"}
+    clicks = [(0.8, 0.15), (0.15, 0.2), (0.2, 0.85), (0.9, 0.8)]   # fractions of the shown photo, any order
+    with lab_tools.jupyterlab(workdir, jupyter_root, photo=PHOTO, env=env) as lab, lab_tools.chromium_page() as page:
+        with failure_report(page, tmp_path, jupyter_root):
+            lab_tools.open_and_run_all(page, lab)
+            page.locator(".matview-corners-toggle").click()
+            image = page.locator("img.matview-frame-photo")
+            page.wait_for_function("""() => { const i = document.querySelector('img.matview-frame-photo');
+                                              return i && i.complete && i.naturalWidth === 480; }""", timeout=60_000)
+            image.scroll_into_view_if_needed()
+            before = image.evaluate(lab_tools.JS_PIXELS)
+            box = image.bounding_box()
+            for u, v in clicks:
+                page.mouse.click(box["x"] + u * box["width"], box["y"] + v * box["height"])
+                time.sleep(0.2)
+            status = page.locator(".matview-corners-status")
+            wait_until(lambda: "rectified to the square of" in status.inner_text(), 30, "the fourth corner")
+            settings_file = workdir / "matview-explorer.json"
+            saved = wait_until(lambda: json.loads(settings_file.read_text()).get("corners"), 20, "the saved corners")
+            # 640 x 480 photo shown at 480 x 360: a shown pixel is 4/3 of the photo's; ordered TL, TR, BR, BL
+            expected = [(0.15, 0.2), (0.8, 0.15), (0.9, 0.8), (0.2, 0.85)]
+            for (x, y), (u, v) in zip(zip(saved[0::2], saved[1::2]), expected):
+                assert abs(x - u * 640) < 3 and abs(y - v * 480) < 3, (saved, expected)
+            wait_until(lambda: image.evaluate(lab_tools.JS_PIXELS) != before, 20, "the corners drawn on the photo")
+            pixels = image.evaluate(lab_tools.JS_PIXELS)
+            x, y = round(0.15 * 480), round(0.2 * 360)
+            offset = (y * 480 + x) * 4
+            assert pixels[offset : offset + 3] == [255, 64, 160]           # the marker where it was clicked
+            sample_and_wait(page, 2)
+            assert "rectifying the photo" in lab_tools.log_text(page)

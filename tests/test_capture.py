@@ -58,7 +58,7 @@ def test_cli_writes_ranked_replicates(model_dirs, photo_path, tmp_path, capsys):
     table = capsys.readouterr().out
     assert "rank  seed  render error" in table and "seed-0017" in table
     ranking = json.loads((out / "ranking.json").read_text())
-    assert [set(row) for row in ranking] == [{"seed", "render_error", "rank", "features"}] * 3
+    assert [set(row) for row in ranking] == [{"seed", "render_error", "rank", "features", "baked_light"}] * 3
     assert all(set(row["features"]) == set(FEATURES) for row in ranking)   # what the rankers choose by
     assert [row["rank"] for row in ranking] == [1, 2, 3]
     assert sorted(row["seed"] for row in ranking) == [0, 4, 17]

@@ -142,17 +142,17 @@ class CompareView:
         """(maps, photo, render) of the compared card, cached by its maps' version."""
         import torch
 
-        from matview.core.io import load_photo
         from matview.capture.ranking import capture_lighting_renders
 
         state = self.state
         card = state.card(state.compare_seed)
-        key = (card.seed, card.version, tuple(state.photos), state.variant, state.camera_distance)
+        key = (card.seed, card.version, tuple(state.photos), state.variant, state.camera_distance,
+               tuple(state.corners), state.white_balance)
         if self._cache.get("key") != key:
             maps = np.asarray(card.maps, dtype=np.float32)
             if self._cache.get("size") != maps.shape[-1]:  # a new size: about 512 px on screen to start with
                 self.zoom.value = int(np.clip(round(512 / maps.shape[-1]), 1, self.zoom.max))
-            photos = [load_photo(path, maps.shape[-1]) for path in state.photos]
+            photos = state.framed_photos(maps.shape[-1])
             renders, photo = capture_lighting_renders(torch.from_numpy(maps[None]), photos, state.variant,
                                                       camera_distance=state.camera_distance)
             photo_shown = imaging.to_display(photo.permute(1, 2, 0).numpy())

@@ -75,3 +75,25 @@ def decode_data_url(url: bytes | str) -> np.ndarray:
         raise ValueError(f"not a base64 image data URL: {text[:40]!r}")
     payload = base64.b64decode(text.split(";base64,", 1)[1])
     return np.asarray(Image.open(io.BytesIO(payload)).convert("RGB"))
+
+
+CORNER_COLOUR = np.array([255, 64, 160], dtype=np.uint8)  # the clicked corners and their outline on the photo
+
+
+def draw_corners(image: np.ndarray, points, *, radius: int = 3, closed: bool = False) -> np.ndarray:
+    """A copy of `image` (H, W, 3) uint8 with `points` ((x, y) in its pixels, x from the left
+    edge) marked by squares of side 2·radius + 1 and joined by lines in CORNER_COLOUR, the last
+    back to the first when `closed` (the four corners of a rectification)."""
+    out = np.array(image, copy=True)
+    height, width = out.shape[:2]
+    points = [(float(x), float(y)) for x, y in points]
+    segments = list(zip(points, points[1:] + points[:1] if closed else points[1:]))
+    for (x0, y0), (x1, y1) in segments:
+        count = int(max(abs(x1 - x0), abs(y1 - y0))) + 2
+        xs = np.clip(np.linspace(x0, x1, count).astype(int), 0, width - 1)
+        ys = np.clip(np.linspace(y0, y1, count).astype(int), 0, height - 1)
+        out[ys, xs] = CORNER_COLOUR
+    for x, y in points:
+        col, row = int(np.clip(x, 0, width - 1)), int(np.clip(y, 0, height - 1))
+        out[max(0, row - radius) : row + radius + 1, max(0, col - radius) : col + radius + 1] = CORNER_COLOUR
+    return out

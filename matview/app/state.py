@@ -49,9 +49,10 @@ FOLLOW_POLL_S = 0.5  # how often a page reads the run another page's kernel samp
 # The CaptureSettings fields the explorer's traits hold (`ExplorerState.capture_settings()`),
 # and those of them a sampler is called with (besides the model; `seeds` stands for num_seeds).
 CAPTURE_TRAITS = ("variant", "camera_distance", "num_seeds", "steps", "resolution", "batch_size", "device",
-                  "photo_guidance", "photo_guidance_iterations", "tileable", "ranking")
+                  "photo_guidance", "photo_guidance_iterations", "tileable", "ranking", "corners", "white_balance")
 SAMPLER_SETTINGS = ("variant", "seeds", "steps", "camera_distance", "resolution", "batch_size", "device",
-                    "photo_guidance", "photo_guidance_iterations", "tileable", "ranking", "ranker")
+                    "photo_guidance", "photo_guidance_iterations", "tileable", "ranking", "ranker", "corners",
+                    "white_balance")
 # What the working folder's SETTINGS_FILE keeps across kernel restarts: the one record of the
 # current photo and settings (`matview explore PHOTO` writes the photo there too): the capture
 # settings but the machine's (batch size, device), and the explorer's own.
@@ -193,15 +194,17 @@ class PartialResult:
         self.settings = {"cancelled": cancelled}
 
 
-def _rank_estimates(maps: np.ndarray, photos: list[Path], variant: variants.Variant, camera_distance: float) -> np.ndarray:
-    """Render errors (N,) of (N, 10, H, W) maps against the photos, as capture ranks replicates."""
+def _rank_estimates(maps: np.ndarray, photos: list[Path], variant: variants.Variant, camera_distance: float,
+                    framing: Any = None) -> np.ndarray:
+    """Render errors (N,) of (N, 10, H, W) maps against the photos (framed as capture frames
+    them, `matview.core.framing.Framing`), as capture ranks replicates."""
     import torch
 
-    from matview.core.io import load_photo
+    from matview.capture import load_photos
     from matview.capture.ranking import render_errors
 
     stack = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))
-    loaded = [load_photo(path, stack.shape[-1]) for path in photos]
+    loaded = load_photos(photos, variant, stack.shape[-1], framing)
     return render_errors(stack, loaded, variant, camera_distance=camera_distance).numpy()
 
 
@@ -280,6 +283,11 @@ class ExplorerState(HasTraits):
     tileable = Bool(EXPLORER.tileable, help=setting_help("tileable"))
     ranking = Enum(RANKINGS, EXPLORER.ranking, help=setting_help("ranking") + "; learned needs `ranker_file`")
     ranker_file = Unicode(None, allow_none=True, help="the learned ranker's JSON file (matview session fit-ranker)")
+    corners = List(Float(), help=setting_help("corners") + " As 8 numbers in the photo's pixels; []: none. "
+                   "`add_corner` sets it from four clicks.")
+    corner_clicks = List(List(Float()), help="the corners clicked so far, [x, y] in the photo's pixels (the fourth "
+                         "sets `corners`, ordered top-left, top-right, bottom-right, bottom-left)")
+    white_balance = Unicode("", help=setting_help("white_balance") + " ('': none)")
 
     light_azimuth = Float(45.0)
     light_elevation = Float(60.0)
@@ -336,6 +344,8 @@ class ExplorerState(HasTraits):
             super().__init__(**settings)
         except traitlets.TraitError as error:
             raise ValueError(f"ExplorerState: {error}") from None
+        if len(self.corners) == 8:
+            self.corner_clicks = [list(self.corners[i : i + 2]) for i in range(0, 8, 2)]
         if "fov" in settings and "camera_distance" not in settings:
             self.camera_distance = distance_from_fov(self.fov)
         else:
@@ -360,7 +370,7 @@ class ExplorerState(HasTraits):
         self._run_folder: str | None = None  # the run folder of the cards shown (own, restored or followed)
         self._following: threading.Event | None = None  # set to stop following another page's run
         self.observe(self._settings_changed, names=list(SAVED_SETTINGS))
-        self.observe(self._input_changed, names=["photos", "variant"])
+        self.observe(self._input_changed, names=["photos", "variant", "corners", "white_balance"])
         if sampler is None:
             self.status = "loading the capture pipeline"
             threading.Thread(target=self._warm_up, name="matview-warm-up", daemon=True).start()
@@ -379,7 +389,13 @@ class ExplorerState(HasTraits):
             save_settings(self.workdir, {change.name: str(value) if isinstance(value, os.PathLike) else value})
 
     def _input_changed(self, change) -> None:
-        """A new photo or variant: what was sampled from the old one no longer belongs on screen."""
+        """A new photo, variant or framing: what was sampled from the old one no longer belongs on
+        screen. A new photo also clears the corners (they were the old photo's)."""
+        if change.name == "photos":
+            self.corner_clicks = []
+            if self.corners:
+                self.corners = []  # observed: comes back here for the rest
+                return
         self.cancel(followed=False)  # a run of another page that this one follows goes on
         with self._lock:
             self._stop_following()
@@ -401,7 +417,7 @@ class ExplorerState(HasTraits):
                 raise ValueError("no input photo: type a photo path or upload one")
             from matview.capture import check_photos
 
-            check_photos(list(self.photos), self.variant)
+            check_photos(list(self.photos), self.variant, framing=self.framing())
         except Exception as error:
             self._show_error(f"{explorer_wording(str(error))}")
             return False
@@ -450,6 +466,48 @@ class ExplorerState(HasTraits):
         self.photos = [str(p) for p in paths]
         self.log_message(f"uploaded {', '.join(str(p) for p in paths)}")
         return paths
+
+    # ---- framing ----------------------------------------------------------------------------
+
+    def framing(self):
+        """The `matview.core.framing.Framing` of the corners and white balance (ValueError for a bad value)."""
+        from matview.core.framing import Framing
+
+        return Framing(corners=tuple(self.corners) or None, white_balance=self.white_balance.strip() or None)
+
+    def framed_photos(self, size: int) -> list:
+        """The input photos as capture frames and loads them: linear (3, size, size) tensors."""
+        from matview.capture import load_photos
+
+        return load_photos(list(self.photos), self.variant, size, self.framing())
+
+    def add_corner(self, x: float, y: float) -> None:
+        """A click on the photo at (x, y) of its pixels: the fourth click sets `corners` (the
+        photo is then rectified before capture); a fifth starts a new set."""
+        from matview.core.framing import order_corners
+
+        clicks = [] if len(self.corner_clicks) >= 4 else [list(point) for point in self.corner_clicks]
+        clicks.append([float(x), float(y)])
+        if len(clicks) < 4:
+            self.corner_clicks = clicks
+            if self.corners:
+                self.corners = []
+            return
+        try:
+            ordered = order_corners(clicks)
+        except ValueError as error:
+            self.corner_clicks = []
+            self._show_error(str(error))
+            return
+        self.corner_clicks = [list(point) for point in ordered]
+        self.corners = [round(value, 2) for point in ordered for value in point]
+        self.log_message("rectifying the photo to the square of the corners "
+                         + ", ".join(f"({x:.0f}, {y:.0f})" for x, y in ordered))
+
+    def clear_corners(self) -> None:
+        """No rectification: the photo is centre-cropped again."""
+        self.corner_clicks = []
+        self.corners = []
 
     @property
     def photo_guidance_cost(self) -> str:
@@ -519,6 +577,8 @@ class ExplorerState(HasTraits):
         photo guidance's iterations only when it is on, the ranker file only for the learned ranking)."""
         chosen = {name: getattr(self, name) for name in CAPTURE_TRAITS}
         chosen["photo_guidance_iterations"] = self.photo_guidance_iterations if self.photo_guidance else None
+        chosen["corners"] = tuple(self.corners) or None
+        chosen["white_balance"] = self.white_balance.strip() or None
         return EXPLORER.replace(**chosen, seeds=tuple(self.seeds),
                                 ranker=self.ranker_file if self.ranking == "learned" else None)
 
@@ -802,7 +862,9 @@ class ExplorerState(HasTraits):
         stack = np.stack([cards[seed].maps for seed in seeds])
         distance = float(self.camera_distance if camera_distance is None else camera_distance)
         try:
-            errors = np.asarray(self.ranker(stack, photos, variants.get(self.variant), distance), dtype=np.float64)
+            framing = self.framing()
+            errors = np.asarray(self.ranker(stack, photos, variants.get(self.variant), distance,
+                                            **({"framing": framing} if framing else {})), dtype=np.float64)
         except Exception as error:
             self.log_message(f"ranking the {status} run's estimates failed: {type(error).__name__}: {error}")
             return None

@@ -36,6 +36,7 @@ ACK_TIMEOUT_S = 0.5
 SLIDER_SYNC_S = 0.2
 DEFAULT_COLUMNS = 5
 PREVIEW_SIZE = (320, 240)
+FRAME_PIXELS = 480  # the longer side of the photo shown for clicking the corners
 PREVIEW_CAMERA = (-90.0, 40.0, 3.4)  # azimuth, elevation (degrees), distance: oblique from -y
 #: the keys `Explorer._key` handles (HELP lists them)
 SHORTCUT_KEYS = ("ArrowRight", "ArrowDown", "ArrowLeft", "ArrowUp", "p", "P", "Enter", "o", "O", "u", "U",
@@ -180,8 +181,30 @@ class Explorer(widgets.VBox):
         self.overall = styled(widgets.FloatProgress(min=0.0, max=1.0, layout=widgets.Layout(width="240px")),
                               "matview-overall-progress")
         self.time_left = styled(widgets.HTML(), "matview-time-left")
+        self.corners_toggle = styled(widgets.ToggleButton(
+            description="Corners", icon="crop", layout=widgets.Layout(width="110px"),
+            tooltip="rectify the photo: show it and click the four corners of a square patch of the material"),
+            "matview-corners-toggle")
+        self.corners_clear = styled(widgets.Button(description="No corners", icon="times",
+                                                   layout=widgets.Layout(width="120px"),
+                                                   tooltip="forget the corners: the photo is centre-cropped again"),
+                                    "matview-corners-clear")
+        self.white_balance = styled(widgets.Text(description="white bal.", placeholder="auto or X,Y,W,H of a grey patch",
+                                                 continuous_update=False, layout=widgets.Layout(width="330px"),
+                                                 tooltip="white balance: auto (grey world) or the X,Y,W,H pixels of a "
+                                                         "grey or white patch in the photo; empty: none"),
+                                    "matview-white-balance")
+        self.corners_status = styled(widgets.HTML(), "matview-corners-status")
+        self.frame_image = styled(widgets.Image(format="png", layout=widgets.Layout(max_width="100%")),
+                                  "matview-frame-photo")
+        self.frame_box = styled(widgets.VBox([
+            widgets.HTML("<b>click the four corners of a square patch of the material</b> (any order; a fifth click "
+                         "starts again): the photo is warped to that square before capture"),
+            self.frame_image], layout=widgets.Layout(display="none")), "matview-frame")
         self.controls = styled(widgets.VBox([
             widgets.HBox([self.photo_path, self.upload]), self.photo_path2,
+            widgets.HBox([self.corners_toggle, self.corners_clear, self.white_balance, self.corners_status]),
+            self.frame_box,
             widgets.HBox([self.variant, self.camera_distance, self.fov]),
             widgets.HBox([self.num_seeds, self.first_seed, self.steps, self.photo_guidance, self.photo_guidance_cost]),
             widgets.HBox([self.model, self.resolution, self.export_format]),
@@ -313,6 +336,16 @@ class Explorer(widgets.VBox):
         self.ranker_file.value = s.ranker_file or ""
         self.ranker_file.observe(lambda change: setattr(self.state, "ranker_file", change.new.strip() or None), names="value")
         self.photo_path.observe(self._photo_edited, names="value")
+        self.white_balance.value = s.white_balance
+        self._links.append(widgets.link((s, "white_balance"), (self.white_balance, "value")))
+        self.corners_toggle.observe(lambda change: self._frame_toggled(), names="value")
+        self.corners_clear.on_click(lambda _: self.state.clear_corners())
+        self._frame_events = Event(source=self.frame_image, watched_events=["click"], prevent_default_action=True)
+        self._frame_events.on_dom_event(self._frame_clicked)
+        self._frame = {"key": None, "image": None, "scale": 1.0}
+        s.observe(lambda change: self._guarded("drawing the corners", self._draw_frame), names=["corner_clicks", "photos"])
+        self._corners_changed()
+        s.observe(self._corners_changed, names=["corner_clicks", "corners"])
         self.photo_path2.observe(self._photo_edited, names="value")
         s.observe(self._photos_changed, names="photos")
         self.sample_button.on_click(lambda _: self._guarded("sampling", s.start_sampling))
@@ -333,7 +366,7 @@ class Explorer(widgets.VBox):
         s.observe(self._selection_changed, names="selection")
         s.observe(self._redraw, names=["light_azimuth", "light_elevation", "light_distance", "orbit", "display",
                                        "camera_distance", "envmap"])
-        s.observe(self._input_toggled, names=["show_input", "photos"])
+        s.observe(self._input_toggled, names=["show_input", "photos", "corners", "white_balance"])
         self._running_changed()
         self._log_changed()
         self._input_toggled()
@@ -566,10 +599,49 @@ class Explorer(widgets.VBox):
         if self.state.show_input:
             self._guarded("showing the input photo", self._show_input)
 
-    def _show_input(self) -> None:
-        from matview.core.io import load_photo
+    def _frame_toggled(self) -> None:
+        self.frame_box.layout.display = "" if self.corners_toggle.value else "none"
+        if self.corners_toggle.value:
+            self._guarded("showing the photo for its corners", self._draw_frame)
 
-        photo = load_photo(self.state.photos[0], 256)
+    def _draw_frame(self) -> None:
+        """The whole photo (FRAME_PIXELS on its longer side) with the corners clicked so far."""
+        if not self.corners_toggle.value or not self.state.photos:
+            return
+        path = self.state.photos[0]
+        if self._frame["key"] != path:
+            from matview.core.io import image_size, read_photo_region
+
+            width, height = image_size(path)
+            photo = read_photo_region(path, (0, 0, width, height), max_side=FRAME_PIXELS)
+            self._frame.update(key=path, image=imaging.to_display(np.moveaxis(photo.numpy(), 0, -1)),
+                               scale=width / photo.shape[-1])
+        scale = self._frame["scale"]
+        clicks = [(x / scale, y / scale) for x, y in self.state.corner_clicks]
+        image = imaging.draw_corners(self._frame["image"], clicks, closed=len(clicks) == 4)
+        self.frame_image.value = imaging.encode(image, "png")[0]
+
+    def _frame_clicked(self, event: dict) -> None:
+        """A click on the shown photo: a corner at that point of the photo's own pixels."""
+        if "dataX" not in event or self._frame["key"] is None:
+            return
+        scale = self._frame["scale"]
+        self._guarded("adding a corner", self.state.add_corner, event["dataX"] * scale,
+                      event["dataY"] * scale)
+
+    def _corners_changed(self, change=None) -> None:
+        s = self.state
+        if len(s.corners) == 8:
+            points = " ".join(f"({s.corners[i]:.0f}, {s.corners[i + 1]:.0f})" for i in range(0, 8, 2))
+            self.corners_status.value = f"<span class='matview-corners-set'>rectified to the square of {points}</span>"
+        elif s.corner_clicks:
+            self.corners_status.value = f"{len(s.corner_clicks)} of 4 corners"
+        else:
+            self.corners_status.value = "<i>no corners: the centre square of the photo</i>"
+        self.corners_clear.disabled = not (s.corners or s.corner_clicks)
+
+    def _show_input(self) -> None:
+        photo = self.state.framed_photos(256)[0]
         image = imaging.to_display(np.moveaxis(np.asarray(photo, dtype=np.float32), 0, -1))
         self.input_image.value, self.input_image.format = imaging.encode(image)
 
@@ -769,12 +841,11 @@ class Explorer(widgets.VBox):
         return imaging.to_display(renders.permute(0, 2, 3, 1).numpy())
 
     def _photos_at(self, size: int) -> list:
-        """The input photos, linear (3, size, size), as capture loads them (cached per path and size)."""
-        from matview.core.io import load_photo
-
-        key = (tuple(self.state.photos), size)
+        """The input photos, linear (3, size, size), as capture frames and loads them (cached per
+        path, size and framing)."""
+        key = (tuple(self.state.photos), size, tuple(self.state.corners), self.state.white_balance, self.state.variant)
         if self._frame_state["photo"] is None or self._frame_state["photo"][0] != key:
-            self._frame_state["photo"] = (key, [load_photo(path, size) for path in self.state.photos])
+            self._frame_state["photo"] = (key, self.state.framed_photos(size))
         return self._frame_state["photo"][1]
 
     def _relight(self, cards: list[ReplicateCard], environment: bool = False) -> np.ndarray:
@@ -939,6 +1010,7 @@ class Explorer(widgets.VBox):
         self._frames.close()
         self._frames3d.close()
         self._preview_events.close()
+        self._frame_events.close()
         self.compare.close()
         for widget in (self._frame_link, self._frame_out, self._frame_in, self.shortcuts):
             widget.close()

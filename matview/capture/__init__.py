@@ -19,6 +19,7 @@ from matview.capture.pipeline import (
     check_capture_output,
     check_photos,
     default_resolution,
+    load_photos,
     resolve_model,
     seed_folder_name,
     write_capture,
@@ -26,6 +27,6 @@ from matview.capture.pipeline import (
 
 __all__ = [
     "DEFAULT_MODELS", "DEFAULT_RESOLUTION", "PRECISIONS", "RANKING_FILE", "CaptureResult", "auto_batch_size",
-    "autocast_dtype", "capture", "check_capture_output", "check_photos", "default_resolution", "resolve_model", "seed_folder_name",
+    "autocast_dtype", "capture", "check_capture_output", "check_photos", "default_resolution", "load_photos", "resolve_model", "seed_folder_name",
     "write_capture",
 ]

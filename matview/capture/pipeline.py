@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from matview.capture.baked_light import baked_light_row
 from matview.capture.conditions import build_condition
 from matview.capture.photo_guidance import GUIDANCE_BYTES_PER_PIXEL, GUIDANCE_PIXELS, PhotoConsistentDenoiser
 from matview.capture.ranking import ranks as rank_errors
@@ -35,8 +36,9 @@ from matview.capture.selection import ranking_keys, replicate_features, resolve_
 from matview.capture.tileable import seam_ratios, tileable_condition
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
-from matview.core.io import MaterialError, atomic_path, check_replaceable_folder, check_writable, load_photo, remove_stale_temporaries, write_text_atomic
-from matview.core.maps import center_crop_square, from_model_space, resize
+from matview.core.framing import AUTO, FramedPhoto, Framing, frame_photo, pixel_box, pixel_corners
+from matview.core.io import MaterialError, atomic_path, check_replaceable_folder, check_writable, image_size, remove_stale_temporaries, write_text_atomic
+from matview.core.maps import from_model_space
 from matview.core.materials import check_replaceable, foreign_files, save_material
 from matview.core.settings import CAPTURE, PRECISIONS, CaptureSettings
 from matview.core.variants import Variant
@@ -81,11 +83,15 @@ class CaptureResult:
     features: dict[str, list[float]] | None = None
 
     def ranking(self) -> list[dict[str, Any]]:
-        """[{"seed", "render_error", "rank"}, …] ordered by rank (render_error None if NaN); a
-        tileable capture's rows also hold "seams", the seam metric per map (`matview.capture.tileable`)."""
+        """[{"seed", "render_error", "rank", "baked_light"}, …] ordered by rank (render_error None
+        if NaN; baked_light: the diffuse map's centre/edge ratio and flash-shading correlation at
+        the capture's camera distance, `matview.capture.baked_light`); a tileable capture's rows
+        also hold "seams", the seam metric per map (`matview.capture.tileable`)."""
         rows = []
+        distance = float(self.settings.get("camera_distance", DEFAULT_CAMERA_DISTANCE))
         for index, (seed, error, rank) in enumerate(zip(self.seeds, self.render_errors.tolist(), self.ranks.tolist())):
-            rows.append({"seed": int(seed), "render_error": None if math.isnan(error) else float(error), "rank": int(rank)})
+            rows.append({"seed": int(seed), "render_error": None if math.isnan(error) else float(error), "rank": int(rank),
+                         "baked_light": baked_light_row(self.replicates[index], distance)})
             if self.settings.get("tileable"):
                 rows[-1]["seams"] = seam_ratios(self.replicates[index])
             if self.features is not None:
@@ -112,25 +118,41 @@ def _as_photo_list(photos: PhotoInput | Sequence[PhotoInput] | None) -> list[Pho
     return list(photos)
 
 
-def check_photos(photos: PhotoInput | Sequence[PhotoInput], variant: Variant | str = variants.COLOCATED) -> None:
+def check_photos(photos: PhotoInput | Sequence[PhotoInput], variant: Variant | str = variants.COLOCATED, *,
+                 framing: Framing | CaptureSettings | None = None) -> None:
     """Refuse what `capture` would refuse about its photos, without a model: the count for
-    `variant` and each file (found, an image of at least 16x16 px). The same MaterialError /
+    `variant`, each file (found, an image of at least 16x16 px) and the framing (a crop,
+    corners or white-balance patch that does not fit the photo; `framing` a
+    `matview.core.framing.Framing` or the CaptureSettings holding it). The same MaterialError /
     ValueError as `capture`, so `matview explore` and the explorer say what `matview capture` says."""
     variant = variants.get(variant)
     photo_list = _as_photo_list(photos)
     variant.check_photo_count(len(photo_list))
-    _load_photos(photo_list, variant, 16)
+    load_photos(photo_list, variant, 16, framing)
 
 
-def _load_photos(photos: list[PhotoInput], variant: Variant, resolution: int) -> list[Tensor]:
-    """Linear (3, S, S) photos at `resolution`; MaterialError / ValueError naming the photo."""
+def load_photos(photos: Sequence[PhotoInput], variant: Variant | str, resolution: int,
+                framing: Framing | CaptureSettings | None = None) -> list[Tensor]:
+    """The capture's linear (3, S, S) photos at `resolution`, framed (`matview.core.framing`):
+    what the model is conditioned on and the ranking compares with. A white balance's gains
+    come from the first photo and apply to all (one camera). MaterialError / ValueError naming
+    the photo."""
+    return [framed.photo for framed in _load_photos(list(photos), variants.get(variant), resolution, framing)]
+
+
+def _load_photos(photos: list[PhotoInput], variant: Variant, resolution: int,
+                 framing: Framing | CaptureSettings | None = None) -> list[FramedPhoto]:
+    """Linear (3, S, S) photos at `resolution`, framed, with what was done; MaterialError /
+    ValueError naming the photo."""
+    framing = framing if isinstance(framing, Framing) or framing is None else Framing.of(framing)
     roles = variant.photo_roles
-    loaded = []
+    loaded: list[FramedPhoto] = []
     for index, photo in enumerate(photos):
         role = roles[index] if index < len(roles) else f"photo {index + 1}"
+        gains = None if not loaded else loaded[0].record.get("white_balance_gains")
         if isinstance(photo, (str, os.PathLike)):
             try:
-                loaded.append(load_photo(photo, resolution))
+                loaded.append(frame_photo(photo, resolution, framing, gains=gains))
             except MaterialError as error:
                 raise MaterialError(
                     f"{error} — {role} for the {variant} variant must be an 8/16-bit PNG, JPEG or TIFF "
@@ -142,8 +164,32 @@ def _load_photos(photos: list[PhotoInput], variant: Variant, resolution: int) ->
             raise ValueError(f"{role}: expected a file path or a linear RGB float tensor (3, H, W), got {tuple(tensor.shape)} {tensor.dtype}")
         if min(tensor.shape[1:]) < 16:
             raise ValueError(f"{role} is {tensor.shape[2]}x{tensor.shape[1]} px; need at least 16 px on each side")
-        loaded.append(resize(center_crop_square(tensor.to(torch.float32).cpu()), resolution).contiguous())
+        try:
+            loaded.append(frame_photo(tensor.to(torch.float32).cpu(), resolution, framing, gains=gains))
+        except ValueError as error:
+            raise ValueError(f"{role}: {error}") from None
     return loaded
+
+
+def _check_framing(photos: list[PhotoInput], framing: Framing) -> None:
+    """The framing against each photo's size (headers only): refused before the model loads."""
+    for photo in photos:
+        if isinstance(photo, (str, os.PathLike)):
+            try:
+                width, height = image_size(photo)
+            except MaterialError:
+                continue  # said with its context when the photo is loaded
+        elif isinstance(photo, Tensor) and photo.ndim == 3:
+            height, width = photo.shape[-2:]
+        else:
+            continue
+        name = photo if isinstance(photo, (str, os.PathLike)) else None
+        if framing.crop is not None:
+            pixel_box(framing.crop, width, height, "crop", name)
+        if framing.corners is not None:
+            pixel_corners(framing.corners, width, height, name)
+        if framing.white_balance not in (None, AUTO):
+            pixel_box(framing.white_balance, width, height, "white balance patch", name)
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
@@ -380,7 +426,7 @@ def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
 
 
 RANKING_KEYS = {"seed", "render_error", "rank"}
-OPTIONAL_RANKING_KEYS = {"features", "seams"}  # per replicate: what rankers choose by; tileable seams
+OPTIONAL_RANKING_KEYS = {"features", "seams", "baked_light"}  # per replicate: what rankers choose by; tileable seams; baked light
 
 
 def _earlier_seed_folders(out: Path) -> set[str]:
@@ -473,6 +519,8 @@ def capture(
     seed_list = settings.seed_list
     if out is not None:
         check_capture_output(out, seed_list)
+    framing = Framing.of(settings)
+    _check_framing(photo_list, framing)
     camera_distance, photo_guidance, tileable = settings.camera_distance, settings.photo_guidance, settings.tileable
     guidance_scale, fit_exposure, steps = settings.guidance_scale, settings.fit_exposure, settings.steps
     guidance_iterations, tile_overlap = settings.iterations, settings.tile_overlap
@@ -486,7 +534,8 @@ def capture(
     resolution = default_resolution(network) if resolution is None else resolution
     _check_resolution(network, resolution)
     sigmas = sampler_sigmas(network, steps)
-    inputs = _load_photos(photo_list, variant, resolution)
+    framed = _load_photos(photo_list, variant, resolution, framing)
+    inputs = [photo.photo for photo in framed]
     condition = build_condition(variant, inputs, camera_distance=camera_distance,
                                 normalize_exposure=variant.normalizes_exposure)
     if tileable and condition is not None:
@@ -574,6 +623,7 @@ def capture(
                                device=str(device), precision="fp32" if network_dtype is None else "bf16").to_dict(),
             "model": model_label,
             "schedule": dict(network.schedule),
+            **({"framing": [photo.record for photo in framed]} if framing else {}),
         },
     )
     if out is not None:

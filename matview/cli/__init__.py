@@ -12,6 +12,7 @@ SUBCOMMANDS = [
     "capture_batch",
     "export",
     "lpips",
+    "baked_light",
     "eval",
     "compare_evals",
     "import_weights",

@@ -75,6 +75,38 @@ def _not_empty(text: str) -> None:
         raise argparse.ArgumentTypeError(f"expected a path, got an empty path ({text!r}); an empty -o is not taken as '.'")
 
 
+def _framing_type(check, flag: str):
+    def parse(text: str):
+        try:
+            return check(text)
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+
+    parse.__name__ = flag
+    return parse
+
+
+def crop(text: str) -> tuple:
+    """An argparse type: --crop X,Y,W,H (pixels, or fractions all at most 1; `matview.core.framing`)."""
+    from matview.core.framing import check_box
+
+    return _framing_type(check_box, "crop")(text)
+
+
+def corners(text: str) -> tuple:
+    """An argparse type: --corners X1,Y1,...,X4,Y4 (`matview.core.framing.check_corners`)."""
+    from matview.core.framing import check_corners
+
+    return _framing_type(check_corners, "corners")(text)
+
+
+def white_balance(text: str):
+    """An argparse type: --white-balance auto|X,Y,W,H (`matview.core.framing.check_white_balance`)."""
+    from matview.core.framing import check_white_balance
+
+    return _framing_type(check_white_balance, "white balance")(text)
+
+
 def output_path(text: str) -> Path:
     """An argparse type: a path to write, not empty (Path("") would be the working folder)."""
     _not_empty(text)

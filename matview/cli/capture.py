@@ -25,7 +25,7 @@ with a MatFusion-style diffusion model. One replicate is sampled per seed; each 
 under the capture lighting and ranked by its LPIPS render error against the photo (1 = best).
 
 Writes OUT/seed-NNNN/{diffuse,specular,roughness,normals}.png per replicate (MatFusion layout)
-and OUT/ranking.json: a list of {"seed", "render_error", "rank", "features"} ordered by rank
+and OUT/ranking.json: a list of {"seed", "render_error", "rank", "baked_light", "features"} ordered by rank
 (--ranking: render error, the paper's; consensus; or a learned ranker). A capture
 into the folder of an earlier one replaces it as a whole, in one step: an interruption leaves
 the earlier capture or the new one, never a mix. Other files in OUT are kept; a ranking.json
@@ -42,7 +42,9 @@ resized to the model's resolution. The same seed gives the same replicate every 
 examples:
   matview capture photo.jpg --variant colocated --num-seeds 10 -o out/photo
   matview capture flash.png noflash.png --variant flash-no-flash --seeds 3,7 -o out/pair
-  matview capture photo.jpg --fov 60 --steps 30 --sampler dpmpp_2m -o out/wide"""
+  matview capture photo.jpg --fov 60 --steps 30 --sampler dpmpp_2m -o out/wide
+  matview capture wide.jpg --crop 0.25,0.2,0.5,0.5 --white-balance auto -o out/cropped
+  matview capture tilted.jpg --corners 120,80,520,95,560,470,90,440 --white-balance 10,10,40,40 -o out/face-on"""
 
 
 def _seed_list(text: str) -> list[int]:
@@ -96,6 +98,10 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
     geometry.add_argument("--fov", type=number(0.01, 179), default=None, metavar="DEG",
                           help="the camera's full field of view across the cropped square, in degrees "
                           "(instead of --camera-distance; distance = 1/tan(fov/2))")
+    framing = parser.add_argument_group("framing (before the photo is centre-cropped and resized; see "
+                                        "matview.core.framing)")
+    for name in ("crop", "corners", "white_balance"):
+        add_setting(framing, name)
     for name in ("resolution", "tile", "tile_overlap", "ranking", "ranker", "tileable", "batch_size", "max_memory",
                  "device", "precision", "guidance_scale"):
         add_setting(parser, name)
@@ -123,14 +129,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"{len(result.seeds)} replicates ({result.settings['model']}, {args.steps} {args.sampler} steps, "
               f"{result.settings['resolution']}²) in {args.out}")
-        print("rank  seed  render error  folder" + ("     worst seam ratio (1: seamless)" if args.tileable else ""))
+        print("rank  seed  render error  folder     centre/edge  flash r"
+              + ("  worst seam ratio (1: seamless)" if args.tileable else ""))
         for row in result.ranking():
             error = "n/a" if row["render_error"] is None else f"{row['render_error']:.4f}"
             seam = ""
             if "seams" in row:
                 name = max(row["seams"], key=row["seams"].get)
                 seam = f"  {row['seams'][name]:>6.2f} ({name})"
-            print(f"{row['rank']:>4}  {row['seed']:>4}  {error:>12}  {seed_folder_name(row['seed'])}{seam}")
+            baked = row["baked_light"]
+            print(f"{row['rank']:>4}  {row['seed']:>4}  {error:>12}  {seed_folder_name(row['seed'])}  "
+                  f"{baked['centre_edge_ratio']:>11.3f}  {baked['flash_correlation']:>7.3f}{seam}")
     return 0
 
 

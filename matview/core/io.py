@@ -612,46 +612,86 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         raise _write_error(Path(path), error.strerror or str(error)) from None
 
 
-def load_photo(path: str | os.PathLike, size: int, *, linearize: bool = True) -> torch.Tensor:
+def load_photo(path: str | os.PathLike, size: int, *, linearize: bool = True,
+               region: tuple[int, int, int, int] | None = None) -> torch.Tensor:
     """A photograph -> (3, size, size) float32 linear RGB.
 
     8/16-bit files are linearised with v^2.2 (the reference's convention; `linearize=False`
     keeps the stored values), float files are taken as linear. Grey images become 3 equal
-    channels, alpha is dropped. The photo is centre-cropped to a square and resized with
-    area averaging when shrinking (bilinear when enlarging), decoded in strips so a large
-    photo needs little memory. Raises MaterialError for files that are not images, smaller
-    than 16 px on a side or past `max_image_pixels()`.
+    channels, alpha is dropped. The photo (or its `region`, (x, y, w, h) whole pixels within
+    it: a crop, `matview.core.framing`) is centre-cropped to a square and resized with area
+    averaging when shrinking (bilinear when enlarging), decoded in strips so a large photo
+    needs little memory. Raises MaterialError for files that are not images, smaller than
+    16 px on a side or past `max_image_pixels()`.
     """
     if not isinstance(size, int) or size < 1:
         raise ValueError(f"load_photo: size must be a positive int, got {size!r}")
     path = Path(path)
     image_input, spec, depth = _open_image(path)
     try:
-        return _read_photo(path, image_input, spec, linearize and not is_float_depth(depth), size)
+        _check_photo_spec(path, spec)
+        x, y, w, h = _region(path, spec, region)
+        side = min(w, h)
+        square = (x + (w - side) // 2, y + (h - side) // 2, side, side)
+        return _read_photo(path, image_input, spec, linearize and not is_float_depth(depth), square, (size, size))
     finally:
         image_input.close()
 
 
-def _read_photo(path: Path, image_input, spec, linearize: bool, size: int) -> torch.Tensor:
-    """Decode the centre square in strips of PHOTO_STRIP_ROWS rows, each resampled at once
-    (`resize` is separable), so memory stays near one strip whatever the photo's size."""
-    width, height, channels = spec.width, spec.height, spec.nchannels
-    if min(height, width) < MIN_PHOTO_SIDE:
-        raise MaterialError(f"{path}: photo is {width}x{height} px; need at least {MIN_PHOTO_SIDE} px on each side")
-    if channels > 4:
-        raise MaterialError(f"{path}: photo has {channels} channels; expected grey, RGB or RGBA")
-    side = min(height, width)
-    top, left = (height - side) // 2, (width - side) // 2
-    rows = resample_weights(side, size).to(torch.float32)
-    cols = resample_weights(side, size).to(torch.float32).T.contiguous()
-    photo = torch.zeros(3, size, size)
-    for start in range(0, side, PHOTO_STRIP_ROWS):
-        end = min(start + PHOTO_STRIP_ROWS, side)
+def read_photo_region(path: str | os.PathLike, region: tuple[int, int, int, int], *, max_side: int | None = None,
+                      linearize: bool = True) -> torch.Tensor:
+    """(3, h, w) float32 linear RGB of the (x, y, w, h) pixels of a photo, decoded as
+    `load_photo` decodes (in strips); with `max_side`, area-resampled so its longer side is at
+    most that (the aspect kept)."""
+    path = Path(path)
+    image_input, spec, depth = _open_image(path)
+    try:
+        _check_photo_spec(path, spec)
+        box = _region(path, spec, region)
+        w, h = box[2], box[3]
+        out = (h, w)
+        if max_side is not None and max(w, h) > max_side:
+            scale = max_side / max(w, h)
+            out = (max(1, round(h * scale)), max(1, round(w * scale)))
+        return _read_photo(path, image_input, spec, linearize and not is_float_depth(depth), box, out)
+    finally:
+        image_input.close()
+
+
+def _check_photo_spec(path: Path, spec) -> None:
+    if min(spec.height, spec.width) < MIN_PHOTO_SIDE:
+        raise MaterialError(f"{path}: photo is {spec.width}x{spec.height} px; need at least {MIN_PHOTO_SIDE} px on each side")
+    if spec.nchannels > 4:
+        raise MaterialError(f"{path}: photo has {spec.nchannels} channels; expected grey, RGB or RGBA")
+
+
+def _region(path: Path, spec, region) -> tuple[int, int, int, int]:
+    """`region` (x, y, w, h) checked against the photo (the whole photo for None)."""
+    if region is None:
+        return 0, 0, spec.width, spec.height
+    x, y, w, h = (int(v) for v in region)
+    if x < 0 or y < 0 or w < 1 or h < 1 or x + w > spec.width or y + h > spec.height:
+        raise ValueError(f"{path}: region {x},{y},{w},{h} is not within the photo, which is {spec.width}x{spec.height} px")
+    return x, y, w, h
+
+
+def _read_photo(path: Path, image_input, spec, linearize: bool, box: tuple[int, int, int, int],
+                out: tuple[int, int]) -> torch.Tensor:
+    """Decode the pixels of `box` (x, y, w, h) in strips of PHOTO_STRIP_ROWS rows, each
+    resampled to `out` (h, w) at once (`resize` is separable), so memory stays near one strip
+    whatever the photo's size."""
+    width, channels = spec.width, spec.nchannels
+    left, top, box_w, box_h = box
+    rows = resample_weights(box_h, out[0]).to(torch.float32)
+    cols = resample_weights(box_w, out[1]).to(torch.float32).T.contiguous()
+    photo = torch.zeros(3, *out)
+    for start in range(0, box_h, PHOTO_STRIP_ROWS):
+        end = min(start + PHOTO_STRIP_ROWS, box_h)
         first = spec.y + top + start
         strip = image_input.read_scanlines(0, 0, first, first + end - start, 0, 0, channels, "float")
         if strip is None or image_input.has_error:
             raise MaterialError(f"{path}: unreadable or truncated image ({_oiio_message(image_input)})")
-        strip = np.asarray(strip, dtype=np.float32).reshape(end - start, width, channels)[:, left : left + side]
+        strip = np.asarray(strip, dtype=np.float32).reshape(end - start, width, channels)[:, left : left + box_w]
         if not np.isfinite(strip).all():
             raise MaterialError(f"{path}: NaN/Inf values in the image")
         rgb = np.repeat(strip[:, :, :1], 3, axis=2) if channels <= 2 else strip[:, :, :3]

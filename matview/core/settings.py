@@ -29,7 +29,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
-from matview.core import variants
+from matview.core import framing, variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.variants import Variant
 
@@ -72,6 +72,20 @@ class CaptureSettings:
     camera_distance: float = _setting(DEFAULT_CAMERA_DISTANCE, "camera (and flash) distance in units of half the "
                                       f"photographed width ({DEFAULT_CAMERA_DISTANCE}: a 45° field of view)",
                                       metavar="D", cli=False)
+    crop: tuple[float, ...] | None = _setting(None, "keep only this rectangle of the photo: X,Y,W,H in pixels (X, Y: "
+                                              "its top-left corner) or, all at most 1, in fractions of the photo's "
+                                              "width and height (0.25,0,0.5,1: the middle half); a crop that is not "
+                                              "square is then centre-cropped to a square", metavar="X,Y,W,H",
+                                              parse="matview.cli.arguments:crop")
+    corners: tuple[float, ...] | None = _setting(None, "perspective rectification: the four corners of a square patch "
+                                                 "of the material in the photo (pixels or fractions, any order); the "
+                                                 "photo is warped so they become a square (the explorer: four clicks "
+                                                 "on the photo); instead of a crop",
+                                                 metavar="X1,Y1,...,X4,Y4", parse="matview.cli.arguments:corners")
+    white_balance: str | tuple[float, ...] | None = _setting(
+        None, "white balance: X,Y,W,H of a grey or white patch anywhere in the photo (pixels or fractions), or auto "
+        "(grey world on the framed photo's low-pass); per-channel gains on the linear photo, recorded in the "
+        "capture's settings (white_balance_gains)", metavar="auto|X,Y,W,H", parse="matview.cli.arguments:white_balance")
     resolution: int | None = _setting(None, "replicate size in pixels (default: the model's own, recorded at export; "
                                       "the embedded models: 128)", low=1, high="matview.diffusion.models:MAX_RESOLUTION",
                                       metavar="S")
@@ -128,6 +142,11 @@ class CaptureSettings:
             raise ValueError(f"sampler must be a sampler's name, got {self.sampler!r}")
         if not (isinstance(self.camera_distance, numbers.Real) and 0 < self.camera_distance < math.inf):
             raise ValueError(f"camera distance must be a positive finite number, got {self.camera_distance}")
+        framing.Framing(self.crop, self.corners, self.white_balance)  # ValueErrors naming the setting
+        for name, check in (("crop", framing.check_box), ("corners", framing.check_corners),
+                            ("white_balance", framing.check_white_balance)):
+            if getattr(self, name) is not None:
+                set_(self, name, check(getattr(self, name)))
         if self.tile is not None and (isinstance(self.tile, bool) or not isinstance(self.tile, int) or self.tile < 0):
             raise ValueError(f"tile must be a window size in pixels (0: untiled), got {self.tile!r}")
         if self.ranking not in RANKINGS:
