@@ -112,10 +112,12 @@ def test_cli_measures_captures_materials_and_photos(tmp_path, capsys):
     for name in ("photo.png", "seed-0003"):   # 8-bit rounding: near, not exactly, the pattern
         row = next(r for (n, _), r in rows.items() if n == name)
         assert row["centre_edge_ratio"] > 1.2 and row["flash_correlation"] > 0.99
-    assert report["summary"]["count"] == 4
+    assert report["summary"]["count"] == 4 and report["summary"]["within_goal"] == 2
 
     assert main(["baked-light", str(capture), "--best"]) == 0
     table = capsys.readouterr().out
     assert "centre/edge  flash r" in table and "seed-0005" in table and "seed-0003" not in table
+    assert main(["baked-light", str(capture), "--summary-only"]) == 0
+    assert "within the goal (centre/edge within 15% of 1, flash r below 0.2): 1 of 2" in capsys.readouterr().out
     assert main(["baked-light", str(tmp_path / "missing")]) == 1
     assert "no such file or folder" in capsys.readouterr().err

@@ -195,7 +195,8 @@ class Explorer(widgets.VBox):
                                                          "grey or white patch in the photo; empty: none"),
                                     "matview-white-balance")
         self.corners_status = styled(widgets.HTML(), "matview-corners-status")
-        self.frame_image = styled(widgets.Image(format="png", layout=widgets.Layout(max_width="100%")),
+        self.frame_image = styled(widgets.Image(format="png", layout=widgets.Layout(width=f"{FRAME_PIXELS}px",
+                                                                                  max_width="100%")),
                                   "matview-frame-photo")
         self.frame_box = styled(widgets.VBox([
             widgets.HTML("<b>click the four corners of a square patch of the material</b> (any order; a fifth click "

@@ -41,6 +41,15 @@ PATTERN_PIXELS = 4 * LOW_PASS
 #: a low-pass whose standard deviation is below this fraction of its mean has no pattern (correlation 0)
 FLAT = 1e-6
 MEASURES = ("centre_edge_ratio", "flash_correlation")
+#: issue 26's goal for the default capture's diffuse maps: a centre/edge ratio within 15 % of 1, a correlation below 0.2
+GOAL_RATIO_TOLERANCE = 0.15
+GOAL_CORRELATION = 0.2
+
+
+def looks_unlit(row: dict) -> bool:
+    """Whether a measured map ({"centre_edge_ratio", "flash_correlation"}) meets the goal: no
+    hotspot or falloff left to see."""
+    return abs(row["centre_edge_ratio"] - 1) <= GOAL_RATIO_TOLERANCE and row["flash_correlation"] < GOAL_CORRELATION
 
 
 def luminance(rgb: Tensor) -> Tensor:

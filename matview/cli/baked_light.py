@@ -25,7 +25,8 @@ Each PATH is
   an image file: its centre square, linearised as capture loads a photo (v^2.2 for 8/16-bit)
       and as diffuse maps are stored, clipped to [0, 1]; a photo given this way is measured as
       its own diffuse map, the naive estimate ("photo as diffuse").
-With several maps a summary follows (median and quartiles).
+With several maps a summary follows (median and quartiles, and how many meet issue 26's goal:
+a centre/edge ratio within 15 % of 1 and a correlation below 0.2).
 
 examples:
   matview baked-light out/photo                       # a capture's replicates
@@ -100,9 +101,9 @@ def measure(paths: list[Path], distance: float, *, best: bool = False) -> list[d
 
 def summary(rows: list[dict]) -> dict:
     """{measure: {"median", "q1", "q3", "min", "max"}} and "count" of `rows`."""
-    from matview.capture.baked_light import MEASURES
+    from matview.capture.baked_light import MEASURES, looks_unlit
 
-    out: dict = {"count": len(rows)}
+    out: dict = {"count": len(rows), "within_goal": sum(looks_unlit(row) for row in rows)}
     for name in MEASURES:
         values = sorted(row[name] for row in rows)
         q1, _, q3 = statistics.quantiles(values, n=4, method="inclusive") if len(values) > 1 else (values[0],) * 3
@@ -111,6 +112,8 @@ def summary(rows: list[dict]) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    from matview.capture.baked_light import GOAL_CORRELATION, GOAL_RATIO_TOLERANCE
+
     distance = camera_distance(args)
     rows = measure(args.paths, distance, best=args.best)
     if not rows:
@@ -131,4 +134,6 @@ def run(args: argparse.Namespace) -> int:
             entry = stats[name]
             print(f"  {label:<11}  {entry['median']:.3f}  [{entry['q1']:.3f}, {entry['q3']:.3f}]  "
                   f"(min {entry['min']:.3f}, max {entry['max']:.3f})")
+        print(f"  within the goal (centre/edge within {GOAL_RATIO_TOLERANCE:.0%} of 1, flash r below "
+              f"{GOAL_CORRELATION:g}): {stats['within_goal']} of {stats['count']}")
     return 0
