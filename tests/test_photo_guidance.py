@@ -257,3 +257,59 @@ def test_render_error_at_fitted_exposure_prefers_the_true_maps_in_a_bright_photo
     plain = render_errors(replicates, [photo], "colocated")
     fitted = render_errors(replicates, [photo], "colocated", fit_exposure=True)
     assert plain[1] < plain[0] and fitted[0] < fitted[1]
+
+
+def test_the_tilt_prior_sees_a_bowl_and_not_fine_detail():
+    from matview.capture.photo_guidance import low_pass_tilt
+
+    height = width = 32
+    x = torch.linspace(-1, 1, width)
+    bowl = torch.zeros(1, 10, height, width)
+    bowl[:, 7] = 0.1 * x.sign()                               # normals tilted outwards, left and right
+    detail = torch.zeros(1, 10, height, width)
+    detail[:, 7] = 0.1 * (-1.0) ** torch.arange(width)         # a tilt that alternates every pixel
+    tilt = torch.zeros(1, 10, height, width)
+    tilt[:, 8] = 0.1
+    for wrap in (False, True):
+        assert low_pass_tilt(detail, wrap=wrap) < 0.01 * low_pass_tilt(bowl, wrap=wrap)
+        torch.testing.assert_close(low_pass_tilt(tilt, wrap=wrap), torch.tensor([0.01 / 2]))  # y of (x, y)
+    diffuse_only = torch.zeros(1, 10, height, width)
+    diffuse_only[:, :7] = 1.0
+    assert low_pass_tilt(diffuse_only) == 0
+
+
+def test_a_tileable_phone_photo_darker_at_its_edges_does_not_fit_as_a_bowl_of_normals():
+    """henzler-2001 (a phone's flash photo), tileable: without the tilt prior the guided replicate's
+    normals tilt outwards by 0.12 on average (the falloff the 45° flash does not predict), a
+    bowl whose wrap is a seam (normal seam ratio 6.4)."""
+    import matview.capture.photo_guidance as guidance
+    from matview.capture.tileable import SEAMLESS_RATIO, seam_ratios
+
+    photo = str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "photos" / "henzler-2001.jpg")
+
+    def outward_tilt(result) -> float:
+        normals = result.replicates[0][7:9].double()
+        side = torch.linspace(-1, 1, normals.shape[-1], dtype=torch.float64).sign()
+        return float((normals[0] * side).mean() - (normals[1] * side.view(-1, 1)).mean()) / 2
+
+    common = dict(num_seeds=1, steps=12, resolution=64, progress=False, photo_guidance=1.0, tileable=True)
+    with_prior = capture(photo, **common)
+    assert abs(outward_tilt(with_prior)) < 0.02 and seam_ratios(with_prior.replicates[0])["normals"] < SEAMLESS_RATIO
+    original = guidance.TILT_PRIOR
+    try:
+        guidance.TILT_PRIOR = 0.0
+        assert outward_tilt(capture(photo, **common)) > 0.05
+    finally:
+        guidance.TILT_PRIOR = original
+
+
+def test_a_weighted_photo_term_is_a_weighted_mean():
+    from matview.capture.tileable import photo_share
+
+    renders, photo = torch.rand(2, 3, 16, 16), torch.rand(3, 16, 16)
+    torch.testing.assert_close(display_mse(renders, photo, torch.ones(16, 16)), display_mse(renders, photo))
+    share = photo_share(16, 16)
+    assert share[0].abs().max() == 0 and share[:, -1].abs().max() == 0 and share[8, 8] == 1
+    inside = torch.zeros(16, 16)
+    inside[4:12, 4:12] = 1.0
+    torch.testing.assert_close(display_mse(renders, photo, inside), display_mse(renders[..., 4:12, 4:12], photo[:, 4:12, 4:12]))

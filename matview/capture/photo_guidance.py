@@ -53,7 +53,7 @@ import torch
 from torch import Tensor
 
 from matview.capture.ranking import SATURATED, capture_lighting_renders, display_mse
-from matview.capture.tileable import periodic_blend
+from matview.capture.tileable import periodic_blend, photo_share
 from matview.render.ggx import pixel_positions
 from matview.core import variants
 from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor  # noqa: F401
@@ -70,6 +70,13 @@ ADAM_EPS = 0.1  # Adam's eps for the loss summed over pixels: gradients far belo
 # pixel (measured: 4 × 1024² guided in one chunk peaked 2.7 GiB above plain sampling, one at a
 # time 0.35 GiB), so a chunk of 1M pixels (10 replicates of 256², or one of 1024²) takes ~0.7 GB
 GUIDANCE_PIXELS = 1 << 20
+#: weight of `low_pass_tilt` in a tileable capture: without it a photo darker towards its edges
+#: than the assumed flash (a phone's wider view and vignette) can fit as a bowl of normals tilted
+#: outwards, whose wrap is a seam. Not in ordinary captures: on the evaluation photos it cost
+#: +0.0046 dome LPIPS (benchmarks/README.md, "The normal-tilt prior")
+TILT_PRIOR = 10.0
+#: a tileable capture fits each pixel by `tileable.photo_share` (its border bands mix two places)
+PERIODIC_PHOTO_SHARE = True
 GUIDANCE_BYTES_PER_PIXEL = 40 * 4
 # One home for the defaults, shared with the CLI and the explorer (importable without torch).
 DEFAULT_ITERATIONS = DEFAULT_PHOTO_GUIDANCE_ITERATIONS
@@ -100,8 +107,12 @@ class PhotoConsistentDenoiser:
         condition shows them (`tileable.periodic_blend`), the renders see the pixels' surface
         points blended with their mirror images the same way, the geometry that condition describes (under
         the true one a normal tilted towards the flash at one edge faces away at the other:
-        normal seam ratios up to 48), and the smoothness prior spans the wrap (else it smooths
-        the inside but not across the wrap: ratios 16–28 on real photos).
+        normal seam ratios up to 48), the smoothness prior spans the wrap (else it smooths
+        the inside but not across the wrap: ratios 16–28 on real photos), and each pixel's photo
+        term is weighted by how much of it is the photo (`tileable.photo_share`: 0 on the edges).
+    tilt_prior: weight of the prior against a large-scale tilt of the normals' correction
+        (`low_pass_tilt`): the photo adds normal detail, not a bowl (default: TILT_PRIOR when
+        periodic, else 0).
     """
 
     def __init__(
@@ -119,6 +130,7 @@ class PhotoConsistentDenoiser:
         warm_start: bool = False,
         fit_exposure: bool = False,
         periodic: bool = False,
+        tilt_prior: float | None = None,
     ) -> None:
         variant = variants.conditional(variant, "photo guidance")
         variant.check_photo_count(len(photos))
@@ -140,8 +152,10 @@ class PhotoConsistentDenoiser:
         self.warm_start = bool(warm_start)
         self.fit_exposure = bool(fit_exposure)
         self.periodic = bool(periodic)
+        self.tilt_prior = float((TILT_PRIOR if self.periodic else 0.0) if tilt_prior is None else tilt_prior)
         height, width = self.photos[0].shape[-2:]
         self.positions = periodic_blend(pixel_positions(height, width)) if self.periodic else None
+        self.photo_weights = photo_share(height, width) if self.periodic and PERIODIC_PHOTO_SHARE else None
         self._carried: _Carried | None = None
         self.exposures: Tensor | None = None  # (N,) photo brightness over the maps' render, last step
 
@@ -189,9 +203,11 @@ class PhotoConsistentDenoiser:
                                                       camera_distance=self.camera_distance, positions=self.positions)
             if self.fit_exposure:
                 photo = self._at_render_exposure(photo, renders, log_exposure)
-            loss = (self.strength * display_mse(renders, photo)
+            loss = (self.strength * display_mse(renders, photo, self.photo_weights)
                     + closeness * (maps - estimate).square().mean(dim=(1, 2, 3))
                     + self.smoothness * smooth_total_variation(maps[:, 3:], TV_DELTA, wrap=self.periodic))
+            if self.tilt_prior:
+                loss = loss + self.tilt_prior * low_pass_tilt(maps - estimate, wrap=self.periodic)
             optimiser.zero_grad(set_to_none=True)
             (loss.sum() * pixels).backward()
             optimiser.step()
@@ -205,6 +221,20 @@ class PhotoConsistentDenoiser:
         scaled = photo[None] * torch.exp(-log_exposure)[:, None, None, None]
         saturated = (photo >= SATURATED).any(dim=0)[None, None]
         return torch.where(saturated, torch.maximum(scaled, renders.detach()), scaled).clamp(0.0, 1.0)
+
+
+def low_pass_tilt(correction: Tensor, *, wrap: bool = False) -> Tensor:
+    """(N,) mean square of the low-pass (an 8× box blur) of a correction's normal x and y
+    channels (N, 10, H, W): the large-scale tilt a single flash photo cannot tell from its
+    falloff (a photo darker at the edges than the assumed flash fits as a bowl of normals)."""
+    tilt = correction[:, 7:9]
+    size = max(1, min(tilt.shape[-2:]) // 8)
+    if wrap:
+        tilt = torch.nn.functional.pad(tilt, (size // 2, size - 1 - size // 2, size // 2, size - 1 - size // 2), mode="circular")
+        blurred = torch.nn.functional.avg_pool2d(tilt, size, stride=1)
+    else:
+        blurred = torch.nn.functional.avg_pool2d(tilt, size, stride=1, padding=size // 2, count_include_pad=False)
+    return blurred.square().mean(dim=(1, 2, 3))
 
 
 class _Carried:

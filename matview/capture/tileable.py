@@ -44,6 +44,17 @@ def periodic_blend(image: Tensor, band: int | None = None) -> Tensor:
     return out
 
 
+def photo_share(height: int, width: int, band: int | None = None) -> Tensor:
+    """(H, W): how much of each pixel of `periodic_blend`'s output is the photo's own pixel
+    rather than its mirror image's: 1 outside the border bands, 0 on the edges (an average of
+    two places of the photo, which no material renders to)."""
+    shares = []
+    for length in (height, width):
+        size = band if band is not None else max(1, round(length * DEFAULT_BAND))
+        shares.append(1 - 2 * _edge_weights(length, size, torch.float32, torch.device("cpu")))
+    return shares[0].view(-1, 1) * shares[1].view(1, -1)
+
+
 def tileable_condition(condition: Tensor, band: int | None = None) -> Tensor:
     """A model-space condition (k, H, W) made periodic by `periodic_blend`, every channel: the
     photos and the colocated halfway map alike (with the halfway map left as the true geometry
