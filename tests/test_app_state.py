@@ -585,6 +585,7 @@ def test_defaults_come_from_the_one_photo_guidance_constant(tmp_path, photo):
 def test_an_upload_that_is_no_image_too_big_or_long_named_is_handled(tmp_path, photo, monkeypatch):
     """Issue 27, defect 10: a 300 MB non-image was stored and made the current photo; names over
     ~230 bytes failed with ENAMETOOLONG."""
+    import matview.app.inputs as inputs_module
     import matview.app.state as state_module
     from matview.core.io import MAX_NAME_BYTES
 
@@ -592,7 +593,7 @@ def test_an_upload_that_is_no_image_too_big_or_long_named_is_handled(tmp_path, p
     before = list(state.photos)
     with pytest.raises(ValueError, match="upload 'notes.png': not an image"):
         state.use_uploads([("notes.png", b"not an image at all")])
-    monkeypatch.setattr(state_module, "MAX_UPLOAD_BYTES", 100)
+    monkeypatch.setattr(inputs_module, "MAX_UPLOAD_BYTES", 100)
     with pytest.raises(ValueError, match=r"upload 'big.png': [\d,]+ bytes, past the limit of 100 bytes"):
         state.use_uploads([("big.png", write_png(tmp_path / "big.png", 3).read_bytes())])
     monkeypatch.undo()

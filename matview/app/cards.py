@@ -19,7 +19,7 @@ from ipyevents import Event
 from ipywidgets.widgets.widget_description import DescriptionWidget
 
 from matview.app import imaging
-from matview.app.state import ReplicateCard
+from matview.app.replicates import ReplicateCard
 
 CARD_PIXELS = 192
 # At most 20 light moves a second while dragging. Each pointer event is a kernel request, and

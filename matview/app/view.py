@@ -119,7 +119,7 @@ class Explorer(widgets.VBox):
                                                 placeholder="second photo (flash/no-flash)", layout=wide,
                                                 continuous_update=False,
                                                 tooltip="the no-flash photo of a flash/no-flash pair"), "matview-photo2")
-        from matview.app.state import MAX_UPLOAD_BYTES
+        from matview.app.inputs import MAX_UPLOAD_BYTES
 
         self.upload = styled(ChunkedUpload(self._uploaded, self._upload_error, max_bytes=MAX_UPLOAD_BYTES,
                                            tooltip=f"upload one photo (two for flash/no-flash), up to "
