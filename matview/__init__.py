@@ -7,8 +7,9 @@ The packages follow the data flow, each importing only the ones before it:
     diffusion/  network, schedule, denoiser, samplers, tiled, models/ (checkpoints), weights_import
     capture/    conditions, lpips, ranking, photo_guidance, baselines, uncertainty, the
                 pipeline itself (`matview.capture.capture`) and batch (many photos)
+    sessions/   the session database of the explorer's picks (`SessionDB`)
     evaluation/ evaluate (the paper's metrics), figures
-    app/        the explorer (state, view, ...), session (the picks database), plots
+    app/        the explorer (state and its parts, view and its panels, ...), plots
     cli/        the `matview` command, one module per subcommand
 
 `matview.capture(...)` is the main entry point; submodules are imported lazily so
@@ -54,7 +55,8 @@ _MOVED = {
     "matview.selection": "matview.capture.selection",
     "matview.evaluate": "matview.evaluation.evaluate",
     "matview.figures": "matview.evaluation.figures",
-    "matview.session": "matview.app.session",
+    "matview.session": "matview.sessions.database",
+    "matview.app.session": "matview.sessions.database",  # its own package since issue 28
     "matview.plots": "matview.app.plots",
     "matview.commands": "matview.cli",
 }
@@ -93,6 +95,6 @@ def capture(*args, **kwargs):
 
 
 def __getattr__(name: str):
-    if name in {"core", "render", "diffusion", "capture", "evaluation", "app", "cli"} or f"matview.{name}" in _MOVED:
+    if name in {"core", "render", "diffusion", "capture", "sessions", "evaluation", "app", "cli"} or f"matview.{name}" in _MOVED:
         return importlib.import_module(f"matview.{name}")
     raise AttributeError(f"module 'matview' has no attribute {name!r}")

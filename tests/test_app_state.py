@@ -230,7 +230,7 @@ def test_photo_guidance_reaches_the_capture(tmp_path, photo):
     assert state.wait(20) and state.sampler.calls[-1]["photo_guidance"] == 1.5
     record = state.pick(state.cards[0].seed)                  # the session and the export record it
     assert record["photo_guidance"] == 1.5
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     with SessionDB(state.session_path, create=False) as db:
         assert db.captures()[-1].photo_guidance == 1.5
@@ -535,7 +535,7 @@ def test_unpick_and_repick_are_recorded_and_nothing_is_deleted(tmp_path, photo):
     assert len(rows["picks"]) == 2 and [u[0] for u in rows["unpicks"]] == [first["pick_id"]]
     assert Path(first["folder"]).is_dir()                                      # the export stays
     assert state.stats()["overall"]["count"] == 1
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     with SessionDB(state.session_path, create=False) as db:
         assert [p.withdrawn_at is not None for p in db.picks()] == [True, False]

@@ -360,7 +360,7 @@ def test_a_photo_listed_twice_through_a_link_is_refused(tmp_path):
 # --- defect 8: hand-made session databases gave tracebacks; extreme features a ranker of NaN -----------
 
 def session_with_features(path: Path, photo_path: Path) -> None:
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     with SessionDB(path) as db:
         replicates = [{"seed": seed, "render_error": 0.1 * (seed + 1), "rank": seed + 1,
@@ -544,7 +544,7 @@ def fill(folder: Path) -> None:
 
 
 def test_a_valid_session_database_on_a_full_disk_is_read_and_not_called_unusable(tmp_path, mounted, capsys):
-    from matview.app.session import SessionDB, SessionError
+    from matview.sessions import SessionDB, SessionError
 
     disk = mounted(tmp_path / "disk")
     path = disk / "s.sqlite"
@@ -564,7 +564,7 @@ def test_a_valid_session_database_on_a_full_disk_is_read_and_not_called_unusable
 
 
 def test_a_new_session_database_on_a_full_disk_leaves_no_empty_file(tmp_path, mounted):
-    from matview.app.session import SessionDB, SessionError
+    from matview.sessions import SessionDB, SessionError
 
     disk = mounted(tmp_path / "disk")
     fill(disk)

@@ -1,6 +1,6 @@
 """The package's layering: matview imports neither training nor benchmarks, its import graph has
 no circle, matview.core (the floor) imports nothing else of matview, and no layer of the data
-flow (core → render → diffusion → capture → evaluation → app → cli) imports a later one."""
+flow (core → render → diffusion → capture → sessions → evaluation → app → cli) imports a later one."""
 
 from __future__ import annotations
 
@@ -92,7 +92,7 @@ def test_core_is_the_floor():
     assert not any(upward.values()), upward
 
 
-LAYERS = ("core", "render", "diffusion", "capture", "evaluation", "app", "cli")  # the data flow, bottom up
+LAYERS = ("core", "render", "diffusion", "capture", "sessions", "evaluation", "app", "cli")  # the data flow, bottom up
 
 
 def test_no_layer_imports_a_later_one():

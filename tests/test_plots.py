@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from matview.app import plots
-from matview.app.session import SessionDB
+from matview.sessions import SessionDB
 
 
 def flat(diffuse: float, roughness: float = 0.5, size: int = 16) -> torch.Tensor:

@@ -313,7 +313,7 @@ def test_a_users_own_ranking_json_is_not_overwritten(tmp_path):
 # --- defect 5: session databases -------------------------------------------------------------
 
 def session_with_a_pick(path: Path, photo: Path) -> None:
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     with SessionDB(path) as db:
         capture = db.add_capture(db.start_session("s"), inputs=[photo], variant="colocated", model_id="m", steps=4,
@@ -344,7 +344,7 @@ def test_a_foreign_sqlite_file_is_refused_untouched(tmp_path, capsys):
     import sqlite3
 
     from matview.cli import main
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     path = tmp_path / "accounts.sqlite"
     raw = sqlite3.connect(path)
@@ -363,7 +363,7 @@ def test_a_foreign_sqlite_file_is_refused_untouched(tmp_path, capsys):
 
 def test_a_session_database_on_a_read_only_disk(small_disk, photo_file, capsys):
     from matview.cli import main
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     path = small_disk / "s.sqlite"
     session_with_a_pick(path, photo_file)
@@ -377,7 +377,7 @@ def test_a_session_database_on_a_read_only_disk(small_disk, photo_file, capsys):
 
 
 def test_a_pick_on_a_full_disk_is_a_clear_error_and_loses_nothing(small_disk, photo_file):
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     path = small_disk / "s.sqlite"
     session_with_a_pick(path, photo_file)
@@ -398,7 +398,7 @@ def test_opening_while_another_connection_creates_the_tables(tmp_path):
     import threading
     import time
 
-    from matview.app import session
+    from matview.sessions import database as session
 
     path = tmp_path / "s.sqlite"
     creator = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
@@ -434,7 +434,7 @@ def test_concurrent_creation_of_one_session_database(tmp_path):
         for worker in workers:
             worker.join()
         failures += [outcome for outcome in outcomes if outcome != "ok"]
-        from matview.app.session import SessionDB
+        from matview.sessions import SessionDB
 
         with SessionDB(path, readonly=True) as db:
             assert len(db.sessions()) == 4
@@ -444,7 +444,7 @@ def test_concurrent_creation_of_one_session_database(tmp_path):
 def create_and_start(path, barrier, results, delay):
     import time
 
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     try:
         barrier.wait()

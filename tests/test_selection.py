@@ -116,7 +116,7 @@ def test_capture_ranks_by_the_chosen_ranker(tmp_path, capsys):
 
 def test_fit_ranker_learns_from_recorded_picks_and_capture_uses_it(tmp_path, capsys):
     from matview.cli import main
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     rng = random.Random(2)
     database = tmp_path / "picks.sqlite"

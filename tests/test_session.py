@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from matview.cli import main
-from matview.app.session import SCHEMA_V1, SCHEMA_V2, SCHEMA_V3, SCHEMA_VERSION, AgreementStats, Replicate, SessionDB
+from matview.sessions import SCHEMA_V1, SCHEMA_V2, SCHEMA_V3, SCHEMA_VERSION, AgreementStats, Replicate, SessionDB
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -203,7 +203,7 @@ def test_two_connections_writing_at_once(tmp_path, photo):
 
 WRITER = """
 import sys
-from matview.app.session import SessionDB
+from matview.sessions import SessionDB
 db = SessionDB(sys.argv[1])
 session = db.start_session("killed")
 print("ready", flush=True)
@@ -249,7 +249,7 @@ def test_records_the_photo_guidance_strength(tmp_path, photo):
 
 def test_a_version_1_database_migrates_and_keeps_its_captures(tmp_path, photo):
     """A file written before photo guidance was recorded reads its captures as unguided."""
-    from matview.app.session import SCHEMA_V1
+    from matview.sessions import SCHEMA_V1
 
     path = tmp_path / "v1.sqlite"
     raw = sqlite3.connect(path)

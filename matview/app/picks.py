@@ -107,7 +107,7 @@ class Picks(HasTraits):
 
     def _session_db(self):
         """The open session database for `session_path` (reopened when the path changes)."""
-        from matview.app.session import SessionDB
+        from matview.sessions import SessionDB
 
         if self._db is None or self._db_path != self.session_path:
             if self._db is not None:

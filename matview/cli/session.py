@@ -7,7 +7,7 @@ import argparse
 import json
 from pathlib import Path
 
-from matview.app.session import DEFAULT_FILENAME, AgreementStats, SessionDB
+from matview.sessions import DEFAULT_FILENAME, AgreementStats, SessionDB
 from matview.cli.arguments import output_path
 
 STATS_DESCRIPTION = f"""\
