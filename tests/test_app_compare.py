@@ -93,11 +93,11 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         assert state.selection == state.focus
         assert "matview-focused" in app._card_views[state.focus].box._dom_classes
         app._key({"type": "keydown", "key": "u"})
-        assert state.show_uncertainty and app.uncertainty_box.layout.display == ""
-        assert all(png(image.value).shape == (8, 8, 3) for image in app.uncertainty_images.values())
-        assert "normals: 0 …" in app.uncertainty_legends["normals"].value
+        assert state.show_uncertainty and app.uncertainty.box.layout.display == ""
+        assert all(png(image.value).shape == (8, 8, 3) for image in app.uncertainty.images.values())
+        assert "normals: 0 …" in app.uncertainty.legends["normals"].value
         app._key({"type": "keydown", "key": "?"})
-        assert app.help_panel.layout.display == "" and "Esc" in app.help_panel.value
+        assert app.help.panel.layout.display == "" and "Esc" in app.help.panel.value
     finally:
         app.close()
 
@@ -110,10 +110,10 @@ def test_the_overall_progress_shows_the_time_left(tmp_path, photo):  # noqa: F81
     try:
         state.start_sampling()
         deadline = time.monotonic() + 10
-        while "s left" not in app.time_left.value:
-            assert time.monotonic() < deadline, app.time_left.value
+        while "s left" not in app.runbar.time_left.value:
+            assert time.monotonic() < deadline, app.runbar.time_left.value
             time.sleep(0.02)
-        assert 0 < app.overall.value < 1
-        assert state.wait(10) and app.overall.value == 1.0 and app.time_left.value == ""
+        assert 0 < app.runbar.overall.value < 1
+        assert state.wait(10) and app.runbar.overall.value == 1.0 and app.runbar.time_left.value == ""
     finally:
         app.close()

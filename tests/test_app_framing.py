@@ -112,17 +112,17 @@ def test_the_view_turns_clicks_into_photo_pixels(tmp_path, wide_photo):
     state = ExplorerState(photo=tmp_path / "big.png", sampler=FramingSampler(), workdir=tmp_path)
     app = Explorer(state, browser_relight=False)
     try:
-        app.corners_toggle.value = True
-        assert app.frame_box.layout.display == "" and app._frame["scale"] == pytest.approx(2.0)
-        before = bytes(app.frame_image.value)
+        app.controls.corners_toggle.value = True
+        assert app.controls.frame_box.layout.display == "" and app.controls._frame["scale"] == pytest.approx(2.0)
+        before = bytes(app.controls.frame_image.value)
         for x, y in [(100, 50), (400, 60), (420, 280), (80, 260)]:
-            app._frame_clicked({"type": "click", "dataX": x, "dataY": y})
+            app.controls._frame_clicked({"type": "click", "dataX": x, "dataY": y})
         assert state.corners == [200, 100, 800, 120, 840, 560, 160, 520]
-        assert "rectified to the square of (200, 100)" in app.corners_status.value
-        shown = np.asarray(Image.open(io.BytesIO(bytes(app.frame_image.value))).convert("RGB"))
-        assert bytes(app.frame_image.value) != before and shown.shape == (300, 480, 3)
+        assert "rectified to the square of (200, 100)" in app.controls.corners_status.value
+        shown = np.asarray(Image.open(io.BytesIO(bytes(app.controls.frame_image.value))).convert("RGB"))
+        assert bytes(app.controls.frame_image.value) != before and shown.shape == (300, 480, 3)
         assert (shown[50, 100] == imaging.CORNER_COLOUR).all()    # drawn where it was clicked
-        app.corners_clear.click()
-        assert state.corners == [] and app.corners_clear.disabled
+        app.controls.corners_clear.click()
+        assert state.corners == [] and app.controls.corners_clear.disabled
     finally:
         app.close()

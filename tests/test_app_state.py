@@ -487,7 +487,7 @@ def test_explore_relights_in_the_browser_unless_told_not_to(tmp_path, photo):
     state = ExplorerState(sampler=FakeSampler(), workdir=tmp_path)
     default, kernel = Explorer(state), Explorer(state, **env_settings({"MATVIEW_BROWSER_RELIGHT": "0"}))
     try:
-        assert default.browser_relight and default.in_browser.value and not kernel.browser_relight
+        assert default.browser_relight and default.display_options.in_browser.value and not kernel.browser_relight
     finally:
         default.close()
         kernel.close()

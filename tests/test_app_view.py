@@ -55,27 +55,27 @@ def shown(app) -> dict[int, bytes]:
 
 def test_controls_and_state_are_linked(app):
     state = app.state
-    app.azimuth.value = 123.0
+    app.light.azimuth.value = 123.0
     assert state.light_azimuth == 123.0
     state.light_elevation = 33.0                                     # sliders follow once per frame
-    wait_for(lambda: app.elevation.value == 33.0)
-    app.fov.value = 60.0
+    wait_for(lambda: app.light.elevation.value == 33.0)
+    app.controls.fov.value = 60.0
     assert state.camera_distance == pytest.approx(np.sqrt(3.0))
-    assert app.camera_distance.value == pytest.approx(np.sqrt(3.0))
-    app.resolution.value = 64
+    assert app.controls.camera_distance.value == pytest.approx(np.sqrt(3.0))
+    app.controls.resolution.value = 64
     assert state.resolution == 64
-    app.resolution.value = 0
+    app.controls.resolution.value = 0
     assert state.resolution is None                                  # 0: the model's own size
-    app.export_format.value = "materialx"
+    app.controls.export_format.value = "materialx"
     assert state.export_format == "materialx"
-    app.photo_guidance.value = 1.0
+    app.controls.photo_guidance.value = 1.0
     assert state.photo_guidance == 1.0
-    app.model.value = "some/model"
+    app.controls.model.value = "some/model"
     assert state.model == "some/model"
-    app.photo_path.value = "/elsewhere.png"
+    app.controls.photo_path.value = "/elsewhere.png"
     assert state.photos == ["/elsewhere.png"]
-    for widget, name in [(app.sample_button, "matview-sample"), (app.cancel_button, "matview-cancel"),
-                         (app.grid, "matview-grid"), (app.stats, "matview-stats")]:
+    for widget, name in [(app.runbar.sample_button, "matview-sample"), (app.runbar.cancel_button, "matview-cancel"),
+                         (app.grid, "matview-grid"), (app.stats_panel.stats, "matview-stats")]:
         assert name in widget._dom_classes
 
 
@@ -88,7 +88,7 @@ def test_sampling_fills_the_grid_and_sorting_reorders_it(tmp_path, photo):  # no
         prebuilt = dict(app._card_views)                                # the first run's cards, built hidden
         rows = list(app._rows)
         assert sorted(prebuilt) == [0, 1, 2, 3, 4] and app.grid.layout.display == "none"
-        app.sample_button.click()
+        app.runbar.sample_button.click()
         assert app._card_views == prebuilt and app._rows == rows and app.grid.layout.display == ""
         assert [row.seeds for row in app._rows] == [[0, 1], [2, 3], [4]]      # cards at once, in rows of 2
         assert all("matview-card" in view.box._dom_classes for view in app._card_views.values())
@@ -100,7 +100,7 @@ def test_sampling_fills_the_grid_and_sorting_reorders_it(tmp_path, photo):  # no
         first_row_cards = app._rows[0].controls.children
         assert [int(next(c for c in box._dom_classes if c.startswith("matview-seed-"))[13:])
                 for box in first_row_cards] == ranked[:2]
-        app.sort.value = "seed"
+        app.display_options.sort.value = "seed"
         assert [row.seeds for row in app._rows] == [[0, 1], [2, 3], [4]]
         for view in app._card_views.values():
             assert f"rank {view.card.rank}" in view.label.value and not view.pick_button.disabled
@@ -186,7 +186,7 @@ def test_drawing_errors_reach_the_log(tmp_path, photo):  # noqa: F811
         state.start_sampling()
         assert state.wait(10)
         wait_for(lambda: any("no GL here" in line for line in state.log))
-        assert "no GL here" in app.log_area.value
+        assert "no GL here" in app.log_panel.area.value
     finally:
         app.close()
 
@@ -265,27 +265,27 @@ def send_upload(upload, files, chunk=1 << 20) -> list[dict]:
 def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
     state = app.state
     data = (tmp_path / "flash.png").read_bytes()
-    assert send_upload(app.upload, [("phone shot.png", data)], chunk=100) == [{"kind": "ack"}] * (2 + -(-len(data) // 100))
+    assert send_upload(app.controls.upload, [("phone shot.png", data)], chunk=100) == [{"kind": "ack"}] * (2 + -(-len(data) // 100))
     (uploaded,) = (tmp_path / "matview-uploads").iterdir()
     assert uploaded.name.endswith("-phone_shot.png") and uploaded.read_bytes() == data
     assert state.photos == [str(uploaded)]
-    assert app.photo_path.value == str(uploaded)
-    app.show_input.value = True
-    assert state.show_input and app.input_box.layout.display == ""
-    shown = np.asarray(Image.open(io.BytesIO(bytes(app.input_image.value))).convert("RGB"))
+    assert app.controls.photo_path.value == str(uploaded)
+    app.display_options.show_input.value = True
+    assert state.show_input and app.display_options.input_box.layout.display == ""
+    shown = np.asarray(Image.open(io.BytesIO(bytes(app.display_options.input_image.value))).convert("RGB"))
     assert shown.shape == (256, 256, 3)
 
-    assert "no picks" in app.stats.value
+    assert "no picks" in app.stats_panel.stats.value
     state.start_sampling()
     assert state.wait(10)
     best = state.ordered_cards()[0]
     app._card_views[best.seed].pick_button.click()
     assert state.selection == best.seed and "matview-picked" in app._card_views[best.seed].box._dom_classes
-    assert "100%" in app.stats.value                                 # the one pick was rank 1
-    wait_for(lambda: bool(app.preview_image.value), timeout=60)
-    preview = np.asarray(Image.open(io.BytesIO(bytes(app.preview_image.value))).convert("RGB"))
-    assert preview.shape == (240, 320, 3) and app.preview_image.layout.display == ""
-    assert "under the current light" in app.preview_status.value
+    assert "100%" in app.stats_panel.stats.value                                 # the one pick was rank 1
+    wait_for(lambda: bool(app.preview3d.image.value), timeout=60)
+    preview = np.asarray(Image.open(io.BytesIO(bytes(app.preview3d.image.value))).convert("RGB"))
+    assert preview.shape == (240, 320, 3) and app.preview3d.image.layout.display == ""
+    assert "under the current light" in app.preview3d.status.value
 
 
 def test_pick_is_unmistakable_and_can_be_undone(app):
@@ -298,12 +298,12 @@ def test_pick_is_unmistakable_and_can_be_undone(app):
     view = app._card_views[seed]
     view.pick_button.click()
     assert state.selection == seed and view.pick_button.description == "Un-pick" and "✓ picked" in view.label.value
-    assert state.last_pick["folder"] in app.pick_summary.value and app.pick_info.layout.display == ""
-    assert app.download.path == state.last_pick["archive"] and app.download.label.startswith("download ")
+    assert state.last_pick["folder"] in app.pick_bar.summary.value and app.pick_bar.box.layout.display == ""
+    assert app.pick_bar.download.path == state.last_pick["archive"] and app.pick_bar.download.label.startswith("download ")
     wait_for(lambda: (app.shown_tile(seed)[0, 0] == [26, 143, 79]).all())   # framed in green
     view.pick_button.click()                                               # un-pick
-    assert state.selection is None and view.pick_button.description == "Pick" and app.pick_summary.value == ""
-    assert app.pick_info.layout.display == "none" and app.download.path == ""
+    assert state.selection is None and view.pick_button.description == "Pick" and app.pick_bar.summary.value == ""
+    assert app.pick_bar.box.layout.display == "none" and app.pick_bar.download.path == ""
     wait_for(lambda: not (app.shown_tile(seed)[0, 0] == [26, 143, 79]).all())
 
 
@@ -313,13 +313,13 @@ def test_errors_show_by_the_controls_and_stale_things_go(app, tmp_path):
     state.start_sampling()
     assert state.wait(10)
     app._card_views[state.cards[0].seed].pick_button.click()
-    wait_for(lambda: bool(app.preview_image.value), timeout=60)
-    app.photo_path.value = str(tmp_path / "nothing-here.png")
-    assert "nothing-here.png: no such file" in app.message.value and "error:" in app.status.value
-    assert app.preview_image.value == b"" and app.preview_image.layout.display == "none" and not app._rows
+    wait_for(lambda: bool(app.preview3d.image.value), timeout=60)
+    app.controls.photo_path.value = str(tmp_path / "nothing-here.png")
+    assert "nothing-here.png: no such file" in app.controls.message.value and "error:" in app.runbar.status.value
+    assert app.preview3d.image.value == b"" and app.preview3d.image.layout.display == "none" and not app._rows
     state.camera_distance = 2.414
-    assert app.fov.value == 45.0
-    assert "plain sampling" in app.photo_guidance_cost.value
+    assert app.controls.fov.value == 45.0
+    assert "plain sampling" in app.controls.photo_guidance_cost.value
 
 
 def test_the_3d_view_is_live_for_any_card(app):
@@ -329,27 +329,27 @@ def test_the_3d_view_is_live_for_any_card(app):
     assert state.wait(10)
     seed = state.ordered_cards()[2].seed
     state.focus = seed
-    app.preview_button.click()                                       # no pick needed
-    wait_for(lambda: bool(app.preview_image.value), timeout=30)
-    assert f"seed {seed}" in app.preview_status.value and app.preview_image.layout.display == ""
+    app.preview3d.button.click()                                       # no pick needed
+    wait_for(lambda: bool(app.preview3d.image.value), timeout=30)
+    assert f"seed {seed}" in app.preview3d.status.value and app.preview3d.image.layout.display == ""
 
     def frame():
-        return np.asarray(Image.open(io.BytesIO(bytes(app.preview_image.value))).convert("RGB"))
+        return np.asarray(Image.open(io.BytesIO(bytes(app.preview3d.image.value))).convert("RGB"))
 
-    first, count = frame(), app.preview_frames
+    first, count = frame(), app.preview3d.frames_sent
     assert first.shape == (240, 320, 3)
     state.light_azimuth, state.light_elevation = (state.light_azimuth + 120) % 360, 15.0   # follows the light
-    wait_for(lambda: app.preview_frames > count)
+    wait_for(lambda: app.preview3d.frames_sent > count)
     lit = frame()
     assert not np.array_equal(lit, first)
-    count = app.preview_frames
-    app._preview_pointer({"type": "mousedown", "relativeX": 100, "relativeY": 100})
-    app._preview_pointer({"type": "mousemove", "buttons": 1, "relativeX": 160, "relativeY": 120})
-    wait_for(lambda: app.preview_frames > count)
-    assert app._preview["camera"][0] == pytest.approx(-90.0 - 30.0 + 360.0) and not np.array_equal(frame(), lit)
-    count = app.preview_frames
-    app.preview_tiles.value = True
-    wait_for(lambda: app.preview_frames > count)
+    count = app.preview3d.frames_sent
+    app.preview3d._pointer({"type": "mousedown", "relativeX": 100, "relativeY": 100})
+    app.preview3d._pointer({"type": "mousemove", "buttons": 1, "relativeX": 160, "relativeY": 120})
+    wait_for(lambda: app.preview3d.frames_sent > count)
+    assert app.preview3d.camera[0] == pytest.approx(-90.0 - 30.0 + 360.0) and not np.array_equal(frame(), lit)
+    count = app.preview3d.frames_sent
+    app.preview3d.tiles.value = True
+    wait_for(lambda: app.preview3d.frames_sent > count)
 
 
 def test_environment_lighting_turns_with_the_light(app, tmp_path):
@@ -441,10 +441,10 @@ def test_a_cards_rank_names_its_features_on_hover():
 
 
 def test_the_ranker_file_field_sets_the_learned_ranker(app):
-    app.ranking.value = "learned"
-    app.ranker_file.value = " my-ranker.json "
+    app.controls.ranking.value = "learned"
+    app.controls.ranker_file.value = " my-ranker.json "
     assert (app.state.ranking, app.state.ranker_file) == ("learned", "my-ranker.json")
-    app.ranker_file.value = ""
+    app.controls.ranker_file.value = ""
     assert app.state.ranker_file is None
 
 
@@ -488,12 +488,12 @@ def test_the_in_browser_box_switches_the_rows_to_canvases(app):
     state.start_sampling()
     assert state.wait(20)
     wait_for(lambda: all(row.image.value != b"" for row in app._rows))
-    assert all(row.relit is None for row in app._rows) and not app.in_browser.value
-    app.in_browser.value = True
+    assert all(row.relit is None for row in app._rows) and not app.display_options.in_browser.value
+    app.display_options.in_browser.value = True
     assert app.browser_relight and all(row.relit is not None for row in app._rows)
     wait_for(lambda: all(row.relit_key is not None and row.relit.layout.display is None for row in app._rows))
     assert [view.card.seed for row in app._rows for view in row.cards] == [card.seed for card in state.ordered_cards()]
-    app.in_browser.value = False
+    app.display_options.in_browser.value = False
     wait_for(lambda: all(row.relit.layout.display == "none" and row.image.layout.display is None for row in app._rows))
 
 
@@ -501,19 +501,19 @@ def test_uploads_arrive_in_chunks_and_errors_are_answered(app, tmp_path):
     """Issue 26: a photo over the websocket's 10 MiB never arrived through FileUpload's one message."""
     from matview.app.upload import CHUNK_BYTES
 
-    assert CHUNK_BYTES < 10 << 20 and app.upload.max_bytes == 256 << 20 and "256 MiB" in app.upload.tooltip
+    assert CHUNK_BYTES < 10 << 20 and app.controls.upload.max_bytes == 256 << 20 and "256 MiB" in app.controls.upload.tooltip
     data = (tmp_path / "flash.png").read_bytes()
-    answers = send_upload(app.upload, [("a.png", data), ("b.png", data)], chunk=64)
+    answers = send_upload(app.controls.upload, [("a.png", data), ("b.png", data)], chunk=64)
     assert answers[-1] == {"kind": "ack"} and len(app.state.photos) == 2
-    answers = send_upload(app.upload, [("notes.png", b"not an image")])            # the state's refusal, answered
+    answers = send_upload(app.controls.upload, [("notes.png", b"not an image")])            # the state's refusal, answered
     assert "not an image" in answers[-1]["error"] and "upload failed" in app.state.log[-1]
     answers = []
-    app.upload.send = lambda content, buffers=None: answers.append(content)
-    app.upload._message(None, {"kind": "chunk", "id": "other", "index": 0, "offset": 0}, [memoryview(b"x")])
+    app.controls.upload.send = lambda content, buffers=None: answers.append(content)
+    app.controls.upload._message(None, {"kind": "chunk", "id": "other", "index": 0, "offset": 0}, [memoryview(b"x")])
     assert "choose the file again" in answers[-1]["error"]
-    app.upload._message(None, {"kind": "begin", "id": "big", "files": [{"name": "huge.png", "size": 300 << 20}]}, [])
+    app.controls.upload._message(None, {"kind": "begin", "id": "big", "files": [{"name": "huge.png", "size": 300 << 20}]}, [])
     assert "past the limit" in answers[-1]["error"]
-    app.upload._message(None, {"kind": "refused", "message": "huge.png: 300 MiB, more than the 256 MiB"}, [])
+    app.controls.upload._message(None, {"kind": "refused", "message": "huge.png: 300 MiB, more than the 256 MiB"}, [])
     assert app.state.log[-1].endswith(" huge.png: 300 MiB, more than the 256 MiB")
 
 
@@ -524,10 +524,10 @@ def test_the_download_link_sends_the_export_through_the_widget(app):
     assert state.wait(10)
     state.pick(state.ordered_cards()[0].seed)
     sent = []
-    app.download.send = lambda content, buffers=None: sent.append((content, buffers))
-    app.download._message(None, {"kind": "download", "filename": app.download.filename}, [])
+    app.pick_bar.download.send = lambda content, buffers=None: sent.append((content, buffers))
+    app.pick_bar.download._message(None, {"kind": "download", "filename": app.pick_bar.download.filename}, [])
     (content, buffers), = sent
     archive = Path(state.last_pick["archive"])
     assert content["name"] == archive.name and buffers == [archive.read_bytes()]
-    app.download._message(None, {"kind": "download", "filename": "../../etc/passwd"}, [])
+    app.pick_bar.download._message(None, {"kind": "download", "filename": "../../etc/passwd"}, [])
     assert "no longer the one shown" in sent[-1][0]["error"] and sent[-1][1] is None
