@@ -153,7 +153,7 @@ class CompareView:
             if self._cache.get("size") != maps.shape[-1]:  # a new size: about 512 px on screen to start with
                 self.zoom.value = int(np.clip(round(512 / maps.shape[-1]), 1, self.zoom.max))
             photos = state.framed_photos(maps.shape[-1])
-            renders, photo = capture_lighting_renders(torch.from_numpy(maps[None]), photos, state.variant,
+            renders, photo = capture_lighting_renders(torch.from_numpy(maps[None]), photos, state.parsed_variant,
                                                       camera_distance=state.camera_distance)
             photo_shown = imaging.to_display(photo.permute(1, 2, 0).numpy())
             render_shown = imaging.to_display(renders[0].permute(1, 2, 0).numpy())

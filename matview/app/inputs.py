@@ -57,7 +57,7 @@ class PhotoInput(HasTraits):
                 raise ValueError("no input photo: type a photo path or upload one")
             from matview.capture import check_photos
 
-            check_photos(list(self.photos), self.variant, framing=self.framing())
+            check_photos(list(self.photos), self.parsed_variant, framing=self.framing())
         except Exception as error:
             self._show_error(f"{explorer_wording(str(error))}")
             return False
@@ -117,7 +117,7 @@ class PhotoInput(HasTraits):
         """The input photos as capture frames and loads them: linear (3, size, size) tensors."""
         from matview.capture import load_photos
 
-        return load_photos(list(self.photos), self.variant, size, self.framing())
+        return load_photos(list(self.photos), self.parsed_variant, size, self.framing())
 
     def add_corner(self, x: float, y: float) -> None:
         """A click on the photo at (x, y) of its pixels: the fourth click sets `corners` (the

@@ -17,16 +17,18 @@ import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import ipywidgets as widgets
 import numpy as np
 import torch
 from torch import Tensor
 
-from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
 from matview.core.geometry import light_position as geometry_light_position
+
+if TYPE_CHECKING:
+    from matview.capture.pipeline import CaptureResult
 
 MAP_NAMES = ("diffuse", "specular", "roughness", "normals")
 #: the raking light of the grids' last column (material spans [-1, 1]²)
@@ -156,7 +158,7 @@ def replicate_grid(replicates: Tensor, *, ranks: Tensor | None = None, render_er
     return figure
 
 
-def capture_grid(result: Any, *, title: str | None = None):
+def capture_grid(result: CaptureResult, *, title: str | None = None):
     """`replicate_grid` of a `CaptureResult`: its photo, its replicates best first with what the
     ranking compared with the photo (titled by the variant's `behaviour(variant).title`), ranks and render errors."""
     from matview.capture.behaviour import behaviour
@@ -168,7 +170,7 @@ def capture_grid(result: Any, *, title: str | None = None):
                                                   camera_distance=camera_distance)
     return replicate_grid(result.replicates, ranks=result.ranks, render_errors=result.render_errors, renders=renders,
                           photo=photo, camera_distance=camera_distance, labels=[f"seed {s}" for s in result.seeds],
-                          render_title=behaviour(variants.get(result.variant)).title,
+                          render_title=behaviour(result.variant).title,  # a CaptureResult's variant is a Variant
                           title=title or f"{result.variant}: {len(result.seeds)} replicates, best first")
 
 

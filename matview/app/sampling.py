@@ -18,14 +18,14 @@ from traitlets import Float, HasTraits
 from matview.app import runs
 from matview.app.replicates import PartialResult, ReplicateCard, clean_svbrdf, svbrdf_from_model_space, to_numpy
 from matview.app.settings import SAMPLER_SETTINGS, explorer_wording
-from matview.core import variants
+from matview.core.variants import Variant
 
 
 class SamplingCancelled(Exception):
     """Raised from the capture callback to stop a run that `cancel()` (or a new run) ended."""
 
 
-def rank_estimates(maps: np.ndarray, photos: list[Path], variant: variants.Variant, camera_distance: float,
+def rank_estimates(maps: np.ndarray, photos: list[Path], variant: Variant, camera_distance: float,
                     framing: Any = None) -> np.ndarray:
     """Render errors (N,) of (N, 10, H, W) maps against the photos (framed as capture frames
     them, `matview.core.framing.Framing`), as capture ranks replicates."""
@@ -251,7 +251,7 @@ class SamplingRun(HasTraits):
         distance = float(self.camera_distance if camera_distance is None else camera_distance)
         try:
             framing = self.framing()
-            errors = np.asarray(self.ranker(stack, photos, variants.get(self.variant), distance,
+            errors = np.asarray(self.ranker(stack, photos, self.parsed_variant, distance,
                                             **({"framing": framing} if framing else {})), dtype=np.float64)
         except Exception as error:
             self.log_message(f"ranking the {status} run's estimates failed: {type(error).__name__}: {error}")

@@ -17,6 +17,7 @@ from matview.core import variants
 from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE, DEFAULT_PHOTO_GUIDANCE_ITERATIONS, time_factor
 from matview.core.geometry import distance_to_fov, fov_to_distance
 from matview.core.settings import EXPLORER, RANKINGS, CaptureSettings, setting_help
+from matview.core.variants import Variant
 
 #: the variants the explorer offers (the `variant` trait holds a name; it is parsed when sampling starts)
 VARIANTS = variants.CONDITIONAL_NAMES
@@ -171,6 +172,12 @@ class ExplorerSettings(HasTraits):
         chosen["white_balance"] = self.white_balance.strip() or None
         return EXPLORER.replace(**chosen, seeds=tuple(self.seeds),
                                 ranker=self.ranker_file if self.ranking == "learned" else None)
+
+    @property
+    def parsed_variant(self) -> Variant:
+        """The `variant` trait parsed: the trait holds the name (as the dropdown, the settings file
+        and the run records do); the explorer passes this `Variant` on."""
+        return variants.get(self.variant)
 
     @property
     def seeds(self) -> list[int]:

@@ -49,7 +49,6 @@ from matview.app.settings import (  # noqa: F401
     read_saved_settings,
     save_settings,
 )
-from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.geometry import light_position as geometry_light_position
 
@@ -173,7 +172,7 @@ class ExplorerState(PhotoInput, ExplorerSettings, SamplingRun, RestoredRuns, Pic
             self.log_message(f"loading the capture pipeline failed: {type(error).__name__}: {error}")
         self._check_input()
         try:
-            self._models.warm_up(self.model, variants.get(self.variant), self.resolution, self.device, self.log_message)
+            self._models.warm_up(self.model, self.parsed_variant, self.resolution, self.device, self.log_message)
         except Exception as error:  # sampling will report it again, with its context
             self.log_message(f"loading the model failed: {type(error).__name__}: {error}")
         with self._lock:

@@ -406,7 +406,7 @@ class Explorer(widgets.VBox):
         from matview.capture.ranking import capture_lighting_renders
 
         stack = torch.from_numpy(np.stack([card.maps for card in cards]).astype(np.float32))
-        renders, _ = capture_lighting_renders(stack, self._photos_at(stack.shape[-1]), self.state.variant,
+        renders, _ = capture_lighting_renders(stack, self._photos_at(stack.shape[-1]), self.state.parsed_variant,
                                               camera_distance=self.state.camera_distance)
         return imaging.to_display(renders.permute(0, 2, 3, 1).numpy())
 
