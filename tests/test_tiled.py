@@ -87,7 +87,7 @@ def test_cli_tiles_a_large_capture(tmp_path):
 
 
 def test_tiled_batches_fit_the_memory_budget(monkeypatch):
-    from matview.capture import pipeline
+    from matview.capture import runtime as pipeline  # memory planning (matview.capture.runtime)
 
     model, cpu = models.build("tiny", "colocated"), torch.device("cpu")
     per_window = pipeline.activation_bytes(model, 256)

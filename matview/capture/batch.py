@@ -27,6 +27,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from matview.capture.output import RANKING_FILE
 from matview.capture.pipeline import capture as capture_photos
 from matview.core.io import MaterialError, check_plain_name, plain_file_name, write_text_atomic
 
@@ -217,7 +218,7 @@ def _read_record(out: Path, name: str) -> dict | None:
 def is_complete(out: Path, name: str, request: dict | None = None) -> bool:
     """Whether OUT/NAME holds a capture recorded as done (with `request`'s arguments, if given)."""
     record = _read_record(out, name)
-    return (record is not None and record.get("error") is None and (out / name / "ranking.json").is_file()
+    return (record is not None and record.get("error") is None and (out / name / RANKING_FILE).is_file()
             and (request is None or not request_differences(record, request)))
 
 
@@ -298,7 +299,7 @@ def read_records(out: str | os.PathLike, *, failed: bool = False) -> list[dict]:
             continue
         if failed and record.get("error") is not None:
             records.append(record)
-        elif not failed and record.get("error") is None and (out / record["name"] / "ranking.json").is_file():
+        elif not failed and record.get("error") is None and (out / record["name"] / RANKING_FILE).is_file():
             records.append(record)
     return records
 

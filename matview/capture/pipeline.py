@@ -5,19 +5,18 @@ samples one replicate per seed (each from its own generator, so a seed gives the
 replicate whatever the batch), converts them to SVBRDF maps, scores each by render error
 (LPIPS against the photo under the capture lighting, `matview.capture.ranking`) and, with `out`,
 writes `OUT/seed-NNNN/` (MatFusion layout) per replicate plus `OUT/ranking.json`.
+
+Beside it: the capture folder's format in `matview.capture.output`, the device, memory planning
+and precision in `matview.capture.runtime`, and which model a capture uses by default in
+`matview.diffusion.models.defaults`; their names are imported from here too.
 """
 
 from __future__ import annotations
 
 import contextlib
 import inspect
-import json
 import math
-import numbers
 import os
-import re
-import shutil
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,31 +28,47 @@ from tqdm.auto import tqdm
 
 from matview.capture.baked_light import baked_light_row
 from matview.capture.conditions import build_condition
-from matview.capture.photo_guidance import GUIDANCE_BYTES_PER_PIXEL, GUIDANCE_PIXELS, PhotoConsistentDenoiser
+from matview.capture.output import (  # noqa: F401  (the capture folder's names are the pipeline's API too)
+    OPTIONAL_RANKING_KEYS,
+    RANKING_FILE,
+    RANKING_KEYS,
+    check_capture_output,
+    seed_folder_name,
+    write_capture,
+)
+from matview.capture.photo_guidance import PhotoConsistentDenoiser
 from matview.capture.ranking import ranks as rank_errors
 from matview.capture.ranking import render_errors
+from matview.capture.runtime import (  # noqa: F401  (as above)
+    GUIDED_STATE_STACKS,
+    MAX_WINDOWS_PER_CALL,
+    TILED_STATE_STACKS,
+    _AutocastModel,
+    activation_bytes,
+    auto_batch_size,
+    autocast_dtype,
+    available_memory,
+    plan_tiled_batches,
+    resolve_device,
+)
 from matview.capture.selection import ranking_keys, replicate_features, resolve_ranker
 from matview.capture.tileable import seam_ratios, tileable_condition
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.framing import AUTO, FramedPhoto, Framing, frame_photo, pixel_box, pixel_corners
-from matview.core.io import MaterialError, atomic_path, check_replaceable_folder, check_writable, image_size, remove_stale_temporaries, write_text_atomic
+from matview.core.io import MaterialError, image_size
 from matview.core.maps import from_model_space
-from matview.core.materials import check_replaceable, foreign_files, save_material
-from matview.core.settings import CAPTURE, PRECISIONS, CaptureSettings
+from matview.core.settings import CAPTURE, PRECISIONS, CaptureSettings  # noqa: F401  (PRECISIONS: matview.capture's)
 from matview.core.variants import Variant
-from matview.diffusion import models
 from matview.diffusion.denoiser import GuidedDenoiser, PreviewDenoiser, VDenoiser
-from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION, recorded_resolution
+from matview.diffusion.models import MAX_RESOLUTION, MIN_RESOLUTION
+from matview.diffusion.models.defaults import DEFAULT_MODELS, DEFAULT_RESOLUTION, default_resolution, resolve_model  # noqa: F401
+from matview.diffusion.models.defaults import resolve_null_model as _resolve_null_model
 from matview.diffusion.network import circular_padding, keep_large_allocations, release_free_memory
 from matview.diffusion.samplers import SeedNoise, get_sampler
 from matview.diffusion.schedule import sampler_sigmas
 from matview.diffusion.tiled import TiledDenoiser
 
-DEFAULT_MODELS = {name: f"small-{name}" for name in variants.NAMES}
-DEFAULT_RESOLUTION = 256
-MAX_WINDOWS_PER_CALL = 256  # tiled diffusion: windows (times replicates) per network call, memory permitting
-RANKING_FILE = "ranking.json"
 
 PhotoInput = str | os.PathLike | Tensor
 
@@ -101,11 +116,6 @@ class CaptureResult:
     def best(self) -> Tensor:
         """The rank-1 replicate, (10, H, W)."""
         return self.replicates[int(torch.argmin(self.ranks))]
-
-
-def seed_folder_name(seed: int) -> str:
-    """Folder of a replicate in a capture output: seed-0007."""
-    return f"seed-{int(seed):04d}"
 
 
 def _as_photo_list(photos: PhotoInput | Sequence[PhotoInput] | None) -> list[PhotoInput]:
@@ -192,71 +202,6 @@ def _check_framing(photos: list[PhotoInput], framing: Framing) -> None:
             pixel_box(framing.white_balance, width, height, "white balance patch", name)
 
 
-def resolve_device(device: str | torch.device | None) -> torch.device:
-    """The device capture runs on: the given one, else cuda when available, else cpu."""
-    return torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
-
-
-def resolve_model(model: Any, variant: Variant, warn: Callable[[str], None] | None = None) -> tuple[Any, str]:
-    """(MatviewModel for `variant`, a label for it): the given one, one loaded by name/path,
-    the embedded default, or (no embedded default yet) an untrained small preset with a warning
-    (to `warn`, else `warnings.warn`)."""
-    label = str(model) if isinstance(model, (str, os.PathLike)) else "given model"
-    if model is None:
-        label = DEFAULT_MODELS[variant.name]
-        name = DEFAULT_MODELS[variant.name]
-        if name in models.available():
-            model = models.load(name)
-        else:
-            message = (f"no embedded {variant} model ({name!r}) is installed: using a freshly built, UNTRAINED "
-                       "'small' network, whose replicates are noise-like; pass model=NAME|PATH (--model) for real results")
-            if warn is not None:
-                warn(message)
-            else:
-                warnings.warn(message, stacklevel=3)
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(0)
-                model = models.build("small", variant)
-            label = "untrained small preset"
-    elif isinstance(model, (str, os.PathLike)):
-        model = models.load(model)
-    model_variant = getattr(model, "variant", None)
-    if model_variant != variant:
-        takes = ""
-        if isinstance(model_variant, variants.Variant):
-            wanted = " and ".join(variant.photo_roles) or "no photo"
-            given = " and ".join(model_variant.photo_roles) or "no photo"
-            takes = f" ({label} takes {given}; this capture gives {wanted})"
-        model_variant = getattr(model_variant, "name", model_variant)
-        raise ValueError(
-            f"the model is a {model_variant!r} model but the capture asks for variant {variant.name!r}{takes}; "
-            f"pass --variant {model_variant} or a {variant} model"
-        )
-    return model.eval(), label
-
-
-def _resolve_null_model(model: Any):
-    """The unconditional backbone for guidance: the given model, a name/path, or the embedded one."""
-    if model is None:
-        name = DEFAULT_MODELS[variants.UNCONDITIONAL.name]
-        if name not in models.available():
-            raise ValueError(f"guidance needs an unconditional backbone: no embedded {name!r}; pass null_model=NAME|PATH (--null-model)")
-        model = name
-    if isinstance(model, (str, os.PathLike)):
-        model = models.load(model)
-    if getattr(getattr(model, "variant", None), "conditional", True):
-        found = getattr(model, "variant", None)
-        raise ValueError(f"the guidance null model must be unconditional, got a {getattr(found, 'name', found)!r} model")
-    return model.eval()
-
-
-def default_resolution(model: Any) -> int:
-    """The replicate size captures with `model` default to: the resolution its provenance
-    records (`models.recorded_resolution`: set at export, else the training resolution),
-    else DEFAULT_RESOLUTION."""
-    return recorded_resolution(getattr(model, "provenance", {}) or {}) or DEFAULT_RESOLUTION
-
-
 def _check_resolution(model: Any, resolution: int) -> None:
     multiple = model.unet.config.size_multiple if hasattr(model, "unet") else 1
     if isinstance(resolution, bool) or not isinstance(resolution, int) or not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION \
@@ -286,184 +231,10 @@ def _tile_window(model: Any, resolution: int, tile: int | None) -> int:
     return tile if 0 < tile < resolution else 0
 
 
-def activation_bytes(model: Any, size: int) -> int:
-    """Rough bytes of network activations for one size² input: 40 live feature maps of the
-    widest full-resolution level."""
-    config = model.unet.config if hasattr(model, "unet") else None
-    widths = config.widths if config else (128,)
-    top = size // (config.patch_size if config else 1)
-    return 40 * max(widths[0] * top**2, widths[-1] * (top // 2 ** (len(widths) - 1)) ** 2) * 4
-
-
-def available_memory(device: torch.device) -> int:
-    """Bytes free on `device` (CUDA: the allocator's view; CPU: available physical pages)."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return 8 << 30
-
-
-def auto_batch_size(model: Any, resolution: int, num_seeds: int, device: torch.device) -> int:
-    """Replicates per sampler batch: all of them unless the activations would not fit in
-    about a quarter of the free memory (`activation_bytes` per replicate)."""
-    return max(1, min(num_seeds, int(available_memory(device) // 4 // activation_bytes(model, resolution))))
-
-
-# Full-resolution stacks of 10 maps a tiled capture holds per replicate while it samples (the
-# state, the x0 estimate, the sampler's step and noise, the windows' blend sum and result, the
-# condition's crops; measured, benchmarks/README.md), and what photo guidance adds
-TILED_STATE_STACKS = 8
-GUIDED_STATE_STACKS = 3
-
-
-def plan_tiled_batches(model: Any, resolution: int, window: int, num_seeds: int, device: torch.device, *,
-                       batch_size: int | None = None, guided: bool = False, memory: int | None = None) -> tuple[int, int]:
-    """(replicates per sampler batch, windows per replicate per network call) of a tiled capture
-    that fits in `memory` bytes (default: half the available memory): the finished replicates
-    (one full-resolution map stack each, kept for the ranking), a batch's full-resolution maps
-    (TILED_STATE_STACKS, + GUIDED_STATE_STACKS and one guidance chunk when guided) and the
-    network's windows (`activation_bytes`), at least one replicate and one window a replicate
-    per call. A given batch_size is kept and only the windows per call fit to it."""
-    per_window = activation_bytes(model, window)
-    stack = 10 * resolution**2 * 4
-    per_replicate = (TILED_STATE_STACKS + (GUIDED_STATE_STACKS if guided else 0)) * stack
-    budget = (available_memory(device) // 2 if memory is None else int(memory)) - num_seeds * stack
-    if guided:
-        budget -= GUIDANCE_PIXELS * GUIDANCE_BYTES_PER_PIXEL
-    if batch_size is None:
-        batch_size = max(1, min(num_seeds, budget // (per_replicate + per_window)))
-    windows = (budget - batch_size * per_replicate) // (batch_size * per_window)
-    return int(batch_size), int(max(1, min(windows, MAX_WINDOWS_PER_CALL // batch_size)))
-
-
-def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
-    """The network's autocast type: "auto" is bf16 on CUDA and float32 (None) elsewhere."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    if precision == "bf16" or (precision == "auto" and device.type == "cuda"):
-        return torch.bfloat16
-    return None
-
-
 # replicates per network call in the previewed first pass: the first alone (measured, 10
 # replicates of 128²: first preview 0.18-0.24 s alone against 0.34-0.41 s in pairs), then
 # growing calls, which cost less per replicate
 PREVIEW_CHUNKS = (1, 2, 3, 4)
-
-
-class _AutocastModel:
-    """The network under autocast to `dtype` (None: as is); the sampler's arithmetic stays float32.
-
-    per_item: run the network on one batch item at a time. Batched convolutions round
-    differently from single ones (~1e-6), and photo guidance's Adam steps amplify that to
-    visible differences (measured before: up to 57/255 in diffuse and 40/255 in specular between
-    a seed captured alone and in a batch of 3, `photo_guidance`); one item a call gives each
-    replicate the same arithmetic whatever the batch, the preview's chunks or the tiled windows
-    a call holds. On this CPU it costs nothing (6 guided 128² replicates: 7.1-7.8 s one at a
-    time, 7.3-8.1 s in one batch)."""
-
-    def __init__(self, model: Any, device: torch.device, dtype: torch.dtype | None, *, per_item: bool = False) -> None:
-        self.model, self.device, self.dtype, self.per_item = model, device, dtype, per_item
-
-    def __call__(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
-        if not self.per_item or len(y) == 1:
-            return self._network(y, t, cond)
-        t = torch.as_tensor(t, device=y.device).expand(len(y))
-        per_item_cond = cond is not None and cond.shape[0] == len(y)
-        return torch.cat([self._network(y[i : i + 1], t[i : i + 1], cond[i : i + 1] if per_item_cond else cond)
-                          for i in range(len(y))])
-
-    def _network(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
-        if self.dtype is not None:
-            with torch.autocast(self.device.type, dtype=self.dtype):
-                return self.model(y, t, cond).float()
-        return self.model(y, t, cond)
-
-
-def write_capture(result: CaptureResult, out: str | os.PathLike, *, format: str = "png") -> Path:
-    """Write `OUT/seed-NNNN/` (MatFusion layout) per replicate and `OUT/ranking.json` as one
-    atomic replacement of OUT: the new capture is written into a temporary sibling folder that
-    then takes OUT's place in one exchange, so OUT always holds either the earlier capture or
-    this one, whole. Everything else in OUT is carried over (hard links): the user's files and
-    folders, and the earlier capture's seed folders that hold files of the user's. The earlier
-    capture's other seed folders and ranking go. Refusals (`check_capture_output`) come before
-    anything is written. Returns OUT."""
-    out = check_capture_output(out, result.seeds)
-    earlier = _earlier_seed_folders(out)
-    current = {seed_folder_name(seed) for seed in result.seeds}
-    with atomic_path(out, folder=True) as staging:
-        for seed, maps in zip(result.seeds, result.replicates):
-            save_material(maps, staging / seed_folder_name(seed), format=format)
-        write_text_atomic(staging / RANKING_FILE, json.dumps(result.ranking(), indent=2) + "\n")
-        for entry in sorted(out.iterdir()) if out.is_dir() else []:
-            replaced = entry.name in (RANKING_FILE, *current) or _CAPTURE_TEMPORARY.match(entry.name)
-            dropped = entry.name in earlier and entry.is_dir() and not entry.is_symlink() and not foreign_files(entry)
-            if not replaced and not dropped:
-                _link_copy(entry, staging / entry.name)
-    result.out = out
-    return out
-
-
-# Temporaries of seed folders and rankings (this version's and earlier ones'), never carried over.
-_CAPTURE_TEMPORARY = re.compile(r"^\.(seed-\d+|ranking)\.(.*\.)?(tmp|old)")
-
-
-def check_capture_output(out: str | os.PathLike, seeds: Sequence[int]) -> Path:
-    """The folder a capture of `seeds` will replace, checked before any work. MaterialError
-    naming the problem if OUT is a file or lies under one, its parent cannot be written (a
-    read-only disk, no permission), it is the working folder or holds it or a mount point, it holds a ranking.json that is not matview's, or one of
-    this capture's seed folders holds other files. Clears what killed captures left behind.
-    Returns OUT with symlinks resolved."""
-    out = check_replaceable_folder(check_writable(os.path.realpath(out), folder=True))
-    if out.is_dir():
-        remove_stale_temporaries(out)
-        _earlier_seed_folders(out)
-        for seed in seeds:
-            check_replaceable(out / seed_folder_name(seed))
-    return out
-
-
-RANKING_KEYS = {"seed", "render_error", "rank"}
-OPTIONAL_RANKING_KEYS = {"features", "seams", "baked_light"}  # per replicate: what rankers choose by; tileable seams; baked light
-
-
-def _earlier_seed_folders(out: Path) -> set[str]:
-    """The seed folder names the ranking.json in OUT lists (none if OUT has none); MaterialError
-    if that file is not a matview ranking, so it is never overwritten."""
-    path = out / RANKING_FILE
-    if not path.exists() and not path.is_symlink():
-        return set()
-    try:
-        rows = json.loads(path.read_text(encoding="utf-8"))
-        ours = isinstance(rows, list) and all(
-            isinstance(row, dict) and RANKING_KEYS <= set(row) <= RANKING_KEYS | OPTIONAL_RANKING_KEYS
-            and isinstance(row["seed"], int) and row["seed"] >= 0 for row in rows)
-    except (OSError, ValueError, RecursionError):
-        ours = False
-    if not ours:
-        raise MaterialError(f"{path}: not a matview ranking (a list of {{seed, render_error, rank}}); refusing to "
-                            "overwrite it: move it away or choose another output folder (-o)")
-    return {seed_folder_name(row["seed"]) for row in rows}
-
-
-def _link_copy(source: Path, target: Path) -> None:
-    """Hard-link `source` (a file, a symlink or a folder tree) at `target`, copying where a
-    link cannot be made."""
-    if source.is_symlink():
-        os.symlink(os.readlink(source), target)
-    elif source.is_dir():
-        shutil.copytree(source, target, symlinks=True, copy_function=_link_or_copy)
-    else:
-        _link_or_copy(source, target)
-
-
-def _link_or_copy(source: str | os.PathLike, target: str | os.PathLike) -> None:
-    try:
-        os.link(source, target)
-    except OSError:
-        shutil.copy2(source, target)
 
 
 def capture(
