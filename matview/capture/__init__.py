@@ -3,8 +3,9 @@
 `conditions` (photos → the model's condition tensor), `lpips` and `ranking` (render error:
 each replicate re-rendered under the capture lighting, LPIPS against the photo),
 `photo_guidance` (the optional photo-consistency step while sampling), `baselines`
-(non-diffusion estimates scored like replicates), `uncertainty` (the replicates' spread), and
-`pipeline`, the capture itself, whose API is this package's: `capture(photo, ...)`.
+(non-diffusion estimates scored like replicates), `uncertainty` (the replicates' spread),
+`output` (the capture folder), `runtime` (device, memory planning, precision), and `pipeline`,
+the capture itself, whose API is this package's: `capture(photo, ...)`.
 """
 
 from matview.capture.pipeline import (
