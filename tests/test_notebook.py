@@ -18,7 +18,7 @@ PHOTO = SHARED / "data" / "photos" / "henzler-0231.jpg"
 
 DRIVE_CELL = """\
 import time
-app.sample_button.click()
+app.runbar.sample_button.click()
 assert app.state.wait(120), "sampling did not finish"
 assert app.state.status == "done", app.state.log
 cards = app.state.ordered_cards()

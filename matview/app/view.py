@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+import warnings
 from typing import Any, Callable
 
 import ipywidgets as widgets
@@ -41,6 +42,74 @@ DEFAULT_COLUMNS = 5
 SHORTCUT_KEYS = ("ArrowRight", "ArrowDown", "ArrowLeft", "ArrowUp", "p", "P", "Enter", "o", "O", "u", "U",
                  "Escape", "?", "h", "H")
 CLOSE_DELAY_S = 5.0  # replaced widgets close later: the browser may still send them events
+#: the widgets the explorer had as attributes before it was made of panels (issue 28), by panel:
+#: `explorer.NAME` still reaches them (with a DeprecationWarning), as `explorer.PANEL.ATTRIBUTE`
+MOVED_WIDGETS = {
+    "photo_path": ("controls", "photo_path"),
+    "photo_path2": ("controls", "photo_path2"),
+    "upload": ("controls", "upload"),
+    "variant": ("controls", "variant"),
+    "camera_distance": ("controls", "camera_distance"),
+    "fov": ("controls", "fov"),
+    "num_seeds": ("controls", "num_seeds"),
+    "first_seed": ("controls", "first_seed"),
+    "steps": ("controls", "steps"),
+    "photo_guidance": ("controls", "photo_guidance"),
+    "photo_guidance_cost": ("controls", "photo_guidance_cost"),
+    "ranking": ("controls", "ranking"),
+    "ranker_file": ("controls", "ranker_file"),
+    "tileable": ("controls", "tileable"),
+    "model": ("controls", "model"),
+    "resolution": ("controls", "resolution"),
+    "export_format": ("controls", "export_format"),
+    "message": ("controls", "message"),
+    "corners_toggle": ("controls", "corners_toggle"),
+    "corners_clear": ("controls", "corners_clear"),
+    "white_balance": ("controls", "white_balance"),
+    "corners_status": ("controls", "corners_status"),
+    "frame_image": ("controls", "frame_image"),
+    "frame_box": ("controls", "frame_box"),
+    "sample_button": ("runbar", "sample_button"),
+    "cancel_button": ("runbar", "cancel_button"),
+    "status": ("runbar", "status"),
+    "overall": ("runbar", "overall"),
+    "time_left": ("runbar", "time_left"),
+    "azimuth": ("light", "azimuth"),
+    "elevation": ("light", "elevation"),
+    "light_distance": ("light", "light_distance"),
+    "orbit": ("light", "orbit"),
+    "display": ("display_options", "display"),
+    "show_input": ("display_options", "show_input"),
+    "sort": ("display_options", "sort"),
+    "envmap": ("display_options", "envmap"),
+    "envmaps": ("display_options", "envmaps"),
+    "in_browser": ("display_options", "in_browser"),
+    "input_image": ("display_options", "input_image"),
+    "input_box": ("display_options", "input_box"),
+    "display_box": ("display_options", "box"),
+    "uncertainty_toggle": ("uncertainty", "toggle"),
+    "uncertainty_images": ("uncertainty", "images"),
+    "uncertainty_legends": ("uncertainty", "legends"),
+    "uncertainty_box": ("uncertainty", "box"),
+    "download": ("pick_bar", "download"),
+    "pick_summary": ("pick_bar", "summary"),
+    "pick_info": ("pick_bar", "box"),
+    "preview_image": ("preview3d", "image"),
+    "preview_status": ("preview3d", "status"),
+    "preview_button": ("preview3d", "button"),
+    "preview_tiles": ("preview3d", "tiles"),
+    "preview_box": ("preview3d", "box"),
+    "preview_frames": ("preview3d", "frames_sent"),
+    "stats": ("stats_panel", "stats"),
+    "stats_refresh": ("stats_panel", "refresh_button"),
+    "stats_box": ("stats_panel", "box"),
+    "log_area": ("log_panel", "area"),
+    "log_box": ("log_panel", "box"),
+    "help_button": ("help", "button"),
+    "help_panel": ("help", "panel"),
+    "help_box": ("help", "box"),
+    "light_box": ("light", "box"),
+}
 
 
 class Explorer(widgets.VBox):
@@ -111,6 +180,16 @@ class Explorer(widgets.VBox):
         else:
             self._prebuild_cards()
         self.stats_panel.refresh()
+
+    def __getattr__(self, name: str):
+        """The widgets of MOVED_WIDGETS under their earlier names (called only for names that
+        are not attributes)."""
+        if name not in MOVED_WIDGETS:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        panel, attribute = MOVED_WIDGETS[name]
+        warnings.warn(f"Explorer.{name} is Explorer.{panel}.{attribute} since the explorer is made of panels; "
+                      "the old name goes in matview 0.3.0", DeprecationWarning, stacklevel=2)
+        return getattr(getattr(self, panel), attribute)
 
     def _bind(self) -> None:
         s = self.state
