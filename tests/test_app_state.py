@@ -230,7 +230,7 @@ def test_photo_guidance_reaches_the_capture(tmp_path, photo):
     assert state.wait(20) and state.sampler.calls[-1]["photo_guidance"] == 1.5
     record = state.pick(state.cards[0].seed)                  # the session and the export record it
     assert record["photo_guidance"] == 1.5
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     with SessionDB(state.session_path, create=False) as db:
         assert db.captures()[-1].photo_guidance == 1.5
@@ -487,7 +487,7 @@ def test_explore_relights_in_the_browser_unless_told_not_to(tmp_path, photo):
     state = ExplorerState(sampler=FakeSampler(), workdir=tmp_path)
     default, kernel = Explorer(state), Explorer(state, **env_settings({"MATVIEW_BROWSER_RELIGHT": "0"}))
     try:
-        assert default.browser_relight and default.in_browser.value and not kernel.browser_relight
+        assert default.browser_relight and default.display_options.in_browser.value and not kernel.browser_relight
     finally:
         default.close()
         kernel.close()
@@ -535,7 +535,7 @@ def test_unpick_and_repick_are_recorded_and_nothing_is_deleted(tmp_path, photo):
     assert len(rows["picks"]) == 2 and [u[0] for u in rows["unpicks"]] == [first["pick_id"]]
     assert Path(first["folder"]).is_dir()                                      # the export stays
     assert state.stats()["overall"]["count"] == 1
-    from matview.app.session import SessionDB
+    from matview.sessions import SessionDB
 
     with SessionDB(state.session_path, create=False) as db:
         assert [p.withdrawn_at is not None for p in db.picks()] == [True, False]
@@ -585,6 +585,7 @@ def test_defaults_come_from_the_one_photo_guidance_constant(tmp_path, photo):
 def test_an_upload_that_is_no_image_too_big_or_long_named_is_handled(tmp_path, photo, monkeypatch):
     """Issue 27, defect 10: a 300 MB non-image was stored and made the current photo; names over
     ~230 bytes failed with ENAMETOOLONG."""
+    import matview.app.inputs as inputs_module
     import matview.app.state as state_module
     from matview.core.io import MAX_NAME_BYTES
 
@@ -592,7 +593,7 @@ def test_an_upload_that_is_no_image_too_big_or_long_named_is_handled(tmp_path, p
     before = list(state.photos)
     with pytest.raises(ValueError, match="upload 'notes.png': not an image"):
         state.use_uploads([("notes.png", b"not an image at all")])
-    monkeypatch.setattr(state_module, "MAX_UPLOAD_BYTES", 100)
+    monkeypatch.setattr(inputs_module, "MAX_UPLOAD_BYTES", 100)
     with pytest.raises(ValueError, match=r"upload 'big.png': [\d,]+ bytes, past the limit of 100 bytes"):
         state.use_uploads([("big.png", write_png(tmp_path / "big.png", 3).read_bytes())])
     monkeypatch.undo()
