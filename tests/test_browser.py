@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import re
 import sqlite3
 import time
 from pathlib import Path
@@ -223,8 +224,15 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             assert "normals: 0 …" in page.locator(".matview-uncertainty").inner_text()
             page.screenshot(path=str(tmp_path / "uncertainty.png"), full_page=True)
             page.locator(".matview-compare-close").click()
-            page.locator(".matview-sort button", has_text="by seed").click()
+            def shown_order(key: str) -> list[int]:
+                """The cards' seeds or ranks in the order the page shows them ("seed 2 · rank 1")."""
+                texts = page.locator(".matview-card").evaluate_all("cards => cards.map(c => c.innerText)")
+                return [int(re.search(key + r" (\d+)", text).group(1)) for text in texts if re.search(key + r" (\d+)", text)]
+
+            page.locator(".matview-sort button", has_text="by seed").click()  # each sort shown before the next
+            wait_until(lambda: (seeds := shown_order("seed")) == sorted(seeds) and len(seeds) == 3, 30, "the cards by seed")
             page.locator(".matview-sort button", has_text="by rank").click()
+            wait_until(lambda: (ranks := shown_order("rank")) == sorted(ranks) and len(ranks) == 3, 30, "the cards by rank")
 
             def focused_seed() -> str | None:
                 """The seed class of the one focused card (None while none or two are: an update in flight)."""
