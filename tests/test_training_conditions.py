@@ -180,3 +180,28 @@ def test_training_and_capture_feed_the_network_the_same_condition_bit_for_bit(ma
     capture([trained.photos[0, 0]], variant="colocated", model=recorder, num_seeds=1, steps=1, resolution=SIZE,
             photo_guidance=0, progress=False, device="cpu")
     assert torch.equal(recorder.seen[0][0], trained.cond[0])
+
+
+def test_phone_flash_variation_is_off_by_default_and_reshaded_when_on(materials):
+    from matview.capture.flash_geometry import FlashGeometry
+
+    plain = ConditionSettings(noise=False, normalise_probability=0.0, exposure_range=(1.0, 1.0))
+    assert ConditionSettings().phone_probability == 0.0
+    default = ConditionRenderer("colocated", plain)(materials, torch.Generator().manual_seed(3))
+    # every photo is the paper's render when the variation is off
+    for index in range(4):
+        expected = render_colocated(materials[index], float(default.distance[index])).clamp(0, 1)
+        torch.testing.assert_close(default.photos[index, 0], expected, rtol=1e-5, atol=1e-6)
+    raw_settings = ConditionSettings(noise=False, normalise_probability=0.0, exposure_range=(1.0, 1.0),
+                                     phone_probability=1.0, phone_reshade=False, phone_vignette_range=(-0.6, -0.4))
+    raw = ConditionRenderer("colocated", raw_settings)(materials, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(raw.distance, default.distance)  # the same draws before the variation
+    paper = torch.stack([FlashGeometry.paper(float(d)).shading(SIZE, SIZE) for d in raw.distance])
+    shading = lambda photos: photos[:, 0].mean(1) / materials[:, 0:3].mean(1) / paper  # albedo-free, paper-relative
+    corner = lambda photos: float(shading(photos)[:, :4, :4].mean() / shading(photos)[:, 14:18, 14:18].mean())
+    assert corner(raw.photos) < 0.8 * corner(default.photos)  # falloff and vignette darken the corners
+    reshaded = ConditionRenderer("colocated", ConditionSettings(**{**raw_settings.__dict__, "phone_reshade": True}))(
+        materials, torch.Generator().manual_seed(3))
+    assert abs(corner(reshaded.photos) - corner(default.photos)) < 0.5 * abs(corner(raw.photos) - corner(default.photos))
+    with pytest.raises(ValueError, match="phone_probability"):
+        ConditionSettings(phone_probability=1.5)

@@ -26,6 +26,12 @@ Environment maps come from a folder given in the settings (`envmap_dir`, e.g.
 ../shared/data/envmaps for this project); without one, procedural skies (sun + sky gradient +
 ground bounce) are used, so the package never needs ../shared.
 
+Phone flash (colocated, off unless `phone_probability` > 0): a share of the photos is rendered
+with the flash beside the lens, 1/r² falloff and a radial vignette gain
+(`matview.capture.flash_geometry.FlashGeometry`) and, with `phone_reshade`, re-shaded by the
+geometry estimated from the photo, as `matview capture` re-shades its photos: the network learns
+the residual that estimate leaves (issue 26).
+
 Flash/no-flash: the no-flash photo is the natural render; the flash photo adds a colocated
 flash render, each first normalised to its own white point, with
 log(flash/environment) ~ U[log 1/50, log 3/2]. Both photos share one exposure (the flash
@@ -52,6 +58,7 @@ from matview.render.envlight import EnvironmentMap, ambient_occlusion_map, rende
 from matview.core.io import MaterialError
 from matview.render import render_colocated
 from matview.capture.behaviour import behaviour
+from matview.capture.flash_geometry import FlashGeometry, estimate
 
 __all__ = [
     "ConditionRenderer",
@@ -86,6 +93,14 @@ class ConditionSettings:
     occlusion_range: tuple[float, float] = (0.5, 1.0)  # strength of the ambient occlusion
     noise: bool = True
     envmap_dir: str | None = None
+    # colocated: the chance that a photo is taken as a phone takes it (`matview.capture.flash_geometry`):
+    # the flash beside the lens (offset up to phone_offset, uniform in a disc), 1/r² falloff and a
+    # radial vignette gain in phone_vignette_range; then, with phone_reshade, re-shaded by the
+    # geometry estimated from it, as `matview capture` does. 0 (the default): the paper's flash only
+    phone_probability: float = 0.0
+    phone_offset: float = 0.3
+    phone_vignette_range: tuple[float, float] = (-0.6, 0.0)
+    phone_reshade: bool = True
 
     def __post_init__(self):
         pairs = ("distance_gamma", "distance_range", "exposure_range", "natural_distance_range",
@@ -94,6 +109,11 @@ class ConditionSettings:
             low, high = getattr(self, name)
             if not (0 <= low <= high) or (name != "occlusion_range" and low <= 0):
                 raise ValueError(f"{name} must be a pair 0 < low <= high, got {getattr(self, name)}")
+        if not 0 <= self.phone_probability <= 1:
+            raise ValueError(f"phone_probability must be in [0, 1], got {self.phone_probability}")
+        if not self.phone_offset >= 0 or not self.phone_vignette_range[0] <= self.phone_vignette_range[1]:
+            raise ValueError(f"phone_offset must be >= 0 and phone_vignette_range a pair low <= high, got "
+                             f"{self.phone_offset}, {self.phone_vignette_range}")
         if not 0 <= self.normalise_probability <= 1:
             raise ValueError(f"normalise_probability must be in [0, 1], got {self.normalise_probability}")
         if self.env_samples < 1:
@@ -257,10 +277,32 @@ class ConditionRenderer:
         count = svbrdfs.shape[0]
         distance = sample_camera_distance(generator, count, self.settings)
         raw = render_colocated(svbrdfs, distance.to(svbrdfs.device), clip=False)
+        if self.settings.phone_probability > 0:
+            raw = self._phone_flash(svbrdfs, raw, distance, generator)
         normalise = torch.rand(count, generator=generator) < self.settings.normalise_probability
         scale = torch.where(normalise.to(raw.device), 1 / white_point(raw).clamp_min(1e-8), torch.ones(count, device=raw.device))
         scale = scale * _log_uniform(generator, count, *self.settings.exposure_range).float().to(raw.device)
         return self._finish(raw * scale[:, None, None, None], generator), distance
+
+    def _phone_flash(self, svbrdfs: torch.Tensor, raw: torch.Tensor, distance: torch.Tensor,
+                     generator: torch.Generator) -> torch.Tensor:
+        """`raw` with a `phone_probability` share of its photos rendered as a phone takes them
+        (ConditionSettings.phone_*), re-shaded by their estimated geometry with phone_reshade."""
+        count = svbrdfs.shape[0]
+        chosen = torch.rand(count, generator=generator) < self.settings.phone_probability
+        radius = self.settings.phone_offset * torch.rand(count, generator=generator, dtype=torch.float64).sqrt()
+        angle = 2 * math.pi * torch.rand(count, generator=generator, dtype=torch.float64)
+        vignette = _uniform(generator, count, *self.settings.phone_vignette_range)
+        raw = raw.clone()
+        for index in torch.nonzero(chosen).flatten().tolist():
+            geometry = FlashGeometry(float(distance[index]), (float(radius[index] * torch.cos(angle[index])),
+                                                              float(radius[index] * torch.sin(angle[index]))),
+                                     True, float(vignette[index]), "training")
+            photo = geometry.render(svbrdfs[index], clip=False)
+            if self.settings.phone_reshade:
+                photo = estimate(photo.clamp(0, 1), camera_distance=geometry.camera_distance).reshade(photo)
+            raw[index] = photo
+        return raw
 
     def _environment(self, generator: torch.Generator) -> EnvironmentMap:
         if self._envmaps is None:

@@ -24,7 +24,8 @@ from torch import Tensor
 
 from matview.core import variants
 from matview.core.variants import Variant
-from matview.render import halfway_map, render_colocated
+from matview.capture.flash_geometry import FlashGeometry
+from matview.render import halfway_map
 
 SATURATED = 0.99  # photo values at or above this (any channel) are taken as clipped
 EXPOSURE_RANGE = (0.25, 4.0)  # the flash photo's brightness over the assumed light's, when fitted
@@ -55,9 +56,11 @@ class VariantBehaviour:
         return (photos * 2 - 1).flatten(-4, -3)
 
     def rerender(self, replicates: Tensor, photos: Sequence[Tensor], *, camera_distance: float,
-                 fit_exposure: bool = False, positions: Tensor | None = None) -> Tensor:
+                 fit_exposure: bool = False, positions: Tensor | None = None,
+                 flash: FlashGeometry | None = None) -> Tensor:
         """Replicates (N, 10, H, W) under the capture lighting of `photos` (linear (3, H, W), clipped
-        to [0, 1], on the replicates' device): (N, 3, H, W) linear, clipped to [0, 1]."""
+        to [0, 1], on the replicates' device): (N, 3, H, W) linear, clipped to [0, 1]. flash: the
+        flash's geometry (`matview.capture.flash_geometry`), default the paper's at camera_distance."""
         raise NotImplementedError
 
 
@@ -65,7 +68,7 @@ class _Unconditional(VariantBehaviour):
     def condition(self, photos: Tensor, distance: float | Tensor) -> None:  # the model gets cond=None
         return None
 
-    def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None) -> Tensor:
+    def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None, flash=None) -> Tensor:
         raise ValueError("unconditional replicates have no photo to rank against; render errors need a conditional variant")
 
 
@@ -84,11 +87,12 @@ class _Colocated(VariantBehaviour):
             halfway = halfway_map(height, width, float(distance), device=photos.device, dtype=torch.float32)
         return torch.cat([super().condition(photos, distance), halfway], dim=-3)
 
-    def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None) -> Tensor:
+    def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None, flash=None) -> Tensor:
+        flash = FlashGeometry.paper(camera_distance) if flash is None else flash
         if fit_exposure:  # the photo's brightness over the assumed flash is unknown
-            renders = render_colocated(replicates, float(camera_distance), clip=False, positions=positions)
+            renders = flash.render(replicates, clip=False, positions=positions)
             return (renders * fitted_exposures(renders, photos[0]).view(-1, 1, 1, 1)).clamp(0.0, 1.0)
-        return render_colocated(replicates, float(camera_distance), positions=positions).clamp(0.0, 1.0)
+        return flash.render(replicates, positions=positions).clamp(0.0, 1.0)
 
 
 class _Natural(VariantBehaviour):
@@ -97,7 +101,7 @@ class _Natural(VariantBehaviour):
 
     title = "albedo, exposed"
 
-    def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None) -> Tensor:
+    def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None, flash=None) -> Tensor:
         albedo = (replicates[:, 0:3] + replicates[:, 3:6]).clamp(0.0, 1.0)
         exposure = photos[0].mean() / albedo.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
         return (albedo * exposure).clamp(0.0, 1.0)
@@ -109,9 +113,10 @@ class _FlashNoFlash(VariantBehaviour):
 
     title = "no-flash photo\n+ re-rendered flash"
 
-    def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None) -> Tensor:
+    def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None, flash=None) -> Tensor:
         photo, ambient = photos[0], photos[1]
-        flash = render_colocated(replicates, float(camera_distance), clip=False, positions=positions)
+        flash = (FlashGeometry.paper(camera_distance) if flash is None else flash).render(replicates, clip=False,
+                                                                                           positions=positions)
         flash_part = photo - ambient
         strength = (flash * flash_part).sum(dim=(1, 2, 3)) / flash.square().sum(dim=(1, 2, 3)).clamp_min(1e-12)
         return (ambient + strength.clamp_min(0.0).view(-1, 1, 1, 1) * flash).clamp(0.0, 1.0)

@@ -29,6 +29,7 @@ from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, white_point
 from matview.core.variants import Variant
 from matview.capture.behaviour import behaviour
+from matview.capture.flash_geometry import FlashGeometry
 
 
 def normalize_photo(photo: Tensor) -> Tensor:
@@ -57,6 +58,7 @@ def build_condition(
     *,
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
     normalize_exposure: bool = False,
+    flash: FlashGeometry | None = None,
 ) -> Tensor | None:
     """The model-space condition for `variant`: (k, H, W) float32, or None for unconditional.
 
@@ -65,6 +67,11 @@ def build_condition(
     [−1, 1]² (2.414 ≈ a 45° field of view); it shapes the colocated halfway map.
     normalize_exposure: divide the photos by the first photo's white point first (see the
     module doc; `matview.capture` sets it where `variant.normalizes_exposure`).
+    flash: the flash photo's estimated geometry (`matview.capture.flash_geometry`; colocated):
+    the photo is re-shaded into the paper's geometry at `flash.camera_distance` first
+    (`FlashGeometry.reshade`: the estimated falloff and vignette divided out), so the network
+    sees what it was trained on; its camera distance replaces `camera_distance`. None or the
+    paper's geometry: the photo as it is.
     """
     variant = variants.get(variant)
     photos = list(photos)
@@ -72,6 +79,9 @@ def build_condition(
     if not variant.conditional:
         return None
     photos = _check_photos(photos)
+    if flash is not None and variant.has_flash and variant.photos_needed == 1:
+        photos = [flash.reshade(photos[0])]
+        camera_distance = flash.camera_distance
     if normalize_exposure:
         white = white_point(photos[0])
         if white > 0:

@@ -52,6 +52,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
+from matview.capture.flash_geometry import FlashGeometry
 from matview.capture.ranking import SATURATED, capture_lighting_renders, display_mse
 from matview.capture.tileable import periodic_blend
 from matview.render.ggx import pixel_positions
@@ -102,6 +103,9 @@ class PhotoConsistentDenoiser:
         the true one a normal tilted towards the flash at one edge faces away at the other:
         normal seam ratios up to 48), and the smoothness prior spans the wrap (else it smooths
         the inside but not across the wrap: ratios 16–28 on real photos).
+    flash: the flash's geometry the renders use (`matview.capture.flash_geometry`: an estimated
+        offset, 1/r² falloff and vignette; default the paper's at camera_distance), so that the
+        fit does not explain a phone's falloff by darker albedo towards the edges.
     """
 
     def __init__(
@@ -119,6 +123,7 @@ class PhotoConsistentDenoiser:
         warm_start: bool = False,
         fit_exposure: bool = False,
         periodic: bool = False,
+        flash: FlashGeometry | None = None,
     ) -> None:
         variant = variants.conditional(variant, "photo guidance")
         variant.check_photo_count(len(photos))
@@ -140,6 +145,7 @@ class PhotoConsistentDenoiser:
         self.warm_start = bool(warm_start)
         self.fit_exposure = bool(fit_exposure)
         self.periodic = bool(periodic)
+        self.flash = FlashGeometry.paper(self.camera_distance) if flash is None else flash
         height, width = self.photos[0].shape[-2:]
         self.positions = periodic_blend(pixel_positions(height, width)) if self.periodic else None
         self._carried: _Carried | None = None
@@ -186,7 +192,8 @@ class PhotoConsistentDenoiser:
             optimiser.load_state_dict(carried[2])
         for _ in range(self.iterations):
             renders, photo = capture_lighting_renders(from_model_space(maps), photos, self.variant,
-                                                      camera_distance=self.camera_distance, positions=self.positions)
+                                                      camera_distance=self.camera_distance, positions=self.positions,
+                                                      flash=self.flash)
             if self.fit_exposure:
                 photo = self._at_render_exposure(photo, renders, log_exposure)
             loss = (self.strength * display_mse(renders, photo)

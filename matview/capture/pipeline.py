@@ -29,6 +29,8 @@ from tqdm.auto import tqdm
 
 from matview.capture.baked_light import baked_light_row
 from matview.capture.conditions import build_condition
+from matview.capture.flash_geometry import FlashGeometry, exif_camera_distance
+from matview.capture.flash_geometry import resolve as resolve_flash
 from matview.capture.photo_guidance import GUIDANCE_BYTES_PER_PIXEL, GUIDANCE_PIXELS, PhotoConsistentDenoiser
 from matview.capture.ranking import ranks as rank_errors
 from matview.capture.ranking import render_errors
@@ -69,6 +71,8 @@ class CaptureResult:
     condition: the model-space condition (k, H, W), None when unconditional.
     features: per replicate, the features the rankers choose by (`matview.capture.selection`).
     ranks follow `settings["ranking"]` (render error unless another ranker was asked for).
+    flash: the flash geometry the condition, ranking and photo guidance used
+    (`matview.capture.flash_geometry`; recorded as settings["flash"]), None without a flash.
     """
 
     replicates: Tensor
@@ -81,6 +85,7 @@ class CaptureResult:
     settings: dict[str, Any] = field(default_factory=dict)
     out: Path | None = None
     features: dict[str, list[float]] | None = None
+    flash: FlashGeometry | None = None
 
     def ranking(self) -> list[dict[str, Any]]:
         """[{"seed", "render_error", "rank", "baked_light"}, …] ordered by rank (render_error None
@@ -536,8 +541,11 @@ def capture(
     sigmas = sampler_sigmas(network, steps)
     framed = _load_photos(photo_list, variant, resolution, framing)
     inputs = [photo.photo for photo in framed]
+    flash = flash_geometry_of(settings, photo_list, framed)
+    if flash is not None:
+        camera_distance = flash.camera_distance
     condition = build_condition(variant, inputs, camera_distance=camera_distance,
-                                normalize_exposure=variant.normalizes_exposure)
+                                normalize_exposure=variant.normalizes_exposure, flash=flash)
     if tileable and condition is not None:
         condition = tileable_condition(condition)
     cond = None if condition is None else condition[None].to(device)
@@ -571,7 +579,7 @@ def capture(
         denoiser = PhotoConsistentDenoiser(denoiser, targets, variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
                                            iterations=guidance_iterations, warm_start=settings.photo_guidance_warm_start,
-                                           fit_exposure=fit_exposure, periodic=tileable)
+                                           fit_exposure=fit_exposure, periodic=tileable, flash=flash)
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)
@@ -603,10 +611,11 @@ def capture(
         errors = torch.full((len(seed_list),), float("nan"))
     else:
         errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance,
-                               fit_exposure=fit_exposure)
+                               fit_exposure=fit_exposure, flash=flash)
     with torch.inference_mode():
         features = replicate_features(replicates.to(device), inputs, variant, render_errors=errors,
-                                      camera_distance=camera_distance, denoiser=model_denoiser, condition=condition)
+                                      camera_distance=camera_distance, denoiser=model_denoiser, condition=condition,
+                                      flash=flash)
     result = CaptureResult(
         replicates=replicates,
         seeds=seed_list,
@@ -616,19 +625,39 @@ def capture(
         variant=variant,
         condition=condition,
         features=features,
+        flash=flash,
         settings={
-            **settings.replace(seeds=tuple(seed_list), photo_guidance_iterations=guidance_iterations, num_seeds=len(seed_list), resolution=resolution,
+            **settings.replace(seeds=tuple(seed_list), camera_distance=camera_distance, photo_guidance_iterations=guidance_iterations, num_seeds=len(seed_list), resolution=resolution,
                                batch_size=batch_size, tile=window or None,
                                tile_overlap=denoiser_overlap(window, tile_overlap) if window else None,
                                device=str(device), precision="fp32" if network_dtype is None else "bf16").to_dict(),
             "model": model_label,
             "schedule": dict(network.schedule),
+            "flash": None if flash is None else flash.to_dict(),
             **({"framing": [photo.record for photo in framed]} if framing else {}),
         },
     )
     if out is not None:
         write_capture(result, out, format=settings.format)
     return result
+
+
+def flash_geometry_of(settings: CaptureSettings, photos: Sequence[PhotoInput],
+                      framed: Sequence[FramedPhoto]) -> FlashGeometry | None:
+    """The flash geometry a capture assumes (setting `flash_geometry`,
+    `matview.capture.flash_geometry`): for the colocated variant, the paper's at the camera
+    distance or the one estimated from the framed photo (with "estimate-fov", at the camera
+    distance of the photo file's EXIF focal length where it has one); None for variants whose
+    photo is not a single flash photo (their light is not this model's)."""
+    variant = settings.variant
+    if not (variant.has_flash and variant.photos_needed == 1):
+        return None
+    exif = None
+    if settings.flash_geometry == "estimate-fov" and isinstance(photos[0], (str, os.PathLike)):
+        from matview.core.io import focal_length_35mm
+
+        exif = exif_camera_distance(focal_length_35mm(photos[0]), framed[0].record)
+    return resolve_flash(settings.flash_geometry, framed[0].photo, settings.camera_distance, exif_distance=exif)
 
 
 def _signature() -> inspect.Signature:

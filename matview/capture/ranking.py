@@ -28,6 +28,7 @@ from matview.core.variants import Variant
 from matview.capture.conditions import normalize_photo
 from matview.capture.lpips import lpips_distance
 from matview.capture.behaviour import EXPOSURE_RANGE, SATURATED, behaviour, fitted_exposures  # noqa: F401
+from matview.capture.flash_geometry import FlashGeometry
 
 
 def capture_lighting_renders(
@@ -38,6 +39,7 @@ def capture_lighting_renders(
     camera_distance: float = DEFAULT_CAMERA_DISTANCE,
     fit_exposure: bool = False,
     positions: Tensor | None = None,
+    flash: FlashGeometry | None = None,
 ) -> tuple[Tensor, Tensor]:
     """(renders (N, 3, H, W), photo (3, H, W)): the replicates re-rendered under the capture
     lighting and the photo they should match, both linear and clipped to [0, 1].
@@ -47,6 +49,8 @@ def capture_lighting_renders(
     render by the least-squares brightness factor to the photo (`fitted_exposures`), for
     photos whose exposure is unknown; the other variants always fit their light's strength.
     positions: (3, H, W) surface points for the flash renders (`matview.render.ggx.render`).
+    flash: the flash's geometry (`matview.capture.flash_geometry`: an estimate's offset,
+    falloff and vignette); default the paper's at `camera_distance`.
     """
     variant = variants.get(variant)
     if not variant.conditional:
@@ -59,7 +63,7 @@ def capture_lighting_renders(
     replicates = replicates.to(torch.float32)
     clipped = [photo] + [normalize_photo(other).to(replicates.device) for other in photos[1:]]
     renders = behaviour(variant).rerender(replicates, clipped, camera_distance=camera_distance,
-                                          fit_exposure=fit_exposure, positions=positions)
+                                          fit_exposure=fit_exposure, positions=positions, flash=flash)
     return renders, photo
 
 
@@ -93,12 +97,14 @@ def render_errors(
     batch_size: int = 16,
     fit_exposure: bool = False,
     max_pixels: int = LPIPS_PIXELS,
+    flash: FlashGeometry | None = None,
 ) -> Tensor:
     """LPIPS between the photo and each replicate under the capture lighting: (N,) float32.
 
     replicates: (N, 10, H, W) SVBRDF maps; photos: the capture's linear (3, H, W) photos
     (H, W ≥ 31 for LPIPS); camera_distance: of the capture (its flash, where the variant has one);
-    fit_exposure: compare each render at its fitted brightness (`capture_lighting_renders`).
+    fit_exposure: compare each render at its fitted brightness (`capture_lighting_renders`);
+    flash: the flash's geometry (`capture_lighting_renders`).
     Renders at most batch_size replicates and max_pixels pixels (≥ one replicate) at a time;
     the errors do not depend on either.
     """
@@ -107,7 +113,7 @@ def render_errors(
     errors = []
     for chunk in replicates.split(per_call):
         renders, photo = capture_lighting_renders(chunk, photos, variant, camera_distance=camera_distance,
-                                                  fit_exposure=fit_exposure)
+                                                  fit_exposure=fit_exposure, flash=flash)
         target = to_display(photo)
         errors.append(lpips_distance(to_display(renders), target.expand_as(renders)))
     return torch.cat(errors).to(torch.float32).cpu()

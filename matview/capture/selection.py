@@ -76,6 +76,7 @@ def replicate_features(
     condition: Tensor | None = None,
     seed: int = 0,
     max_pixels: int = FEATURE_PIXELS,
+    flash: Any = None,
 ) -> dict[str, list[float]]:
     """Per replicate, each of FEATURES (lower is not always better; rankers decide):
 
@@ -86,7 +87,8 @@ def replicate_features(
     model-space `condition` (k, H, W); without them it is 0. Deterministic for a `seed`.
     max_pixels: work on at most this many pixels (replicates × H × W, at least one replicate
     or one row of all of them) at a time, to bound memory at large sizes; the features do not
-    depend on it beyond rounding.
+    depend on it beyond rounding. flash: the capture's flash geometry for the render features
+    (`matview.capture.flash_geometry`; default the paper's at camera_distance).
     """
     variant = variants.get(variant)
     check_replicates(replicates)
@@ -95,7 +97,7 @@ def replicate_features(
     per_call = max(1, max_pixels // (height * width))
     parts = [_replicate_features(replicates[start : start + per_call].float(), start, photos, variant,
                                  camera_distance=camera_distance, pattern=pattern, denoiser=denoiser,
-                                 condition=condition, seed=seed)
+                                 condition=condition, seed=seed, flash=flash)
              for start in range(0, n, per_call)]
     out = {name: torch.cat([part[name] for part in parts]) for name in parts[0]}
     out["render_error"] = torch.as_tensor(render_errors, dtype=torch.float32).cpu()
@@ -105,13 +107,13 @@ def replicate_features(
 
 def _replicate_features(maps: Tensor, first: int, photos: Sequence[Tensor], variant: Variant, *,
                         camera_distance: float, pattern: Tensor | None, denoiser: Callable[..., Tensor] | None,
-                        condition: Tensor | None, seed: int) -> dict[str, Tensor]:
+                        condition: Tensor | None, seed: int, flash: Any = None) -> dict[str, Tensor]:
     """The features of replicates first, first + 1, ... ((k, 10, H, W) float32 maps) that need
     no other replicate: {name: (k,) tensor}. pattern: `flash_pattern` (H, W) for flash variants."""
     k = maps.shape[0]
     out: dict[str, Tensor] = {}
     if variant.conditional:
-        renders, photo = capture_lighting_renders(maps, photos, variant, camera_distance=camera_distance)
+        renders, photo = capture_lighting_renders(maps, photos, variant, camera_distance=camera_distance, flash=flash)
         out["render_mse"] = display_mse(renders, photo).cpu()
         del renders
     else:

@@ -39,10 +39,19 @@ Variants and their photos:
 8-bit photos are taken as sRGB-ish (linearised with v^2.2), centre-cropped to a square and
 resized to the model's resolution. The same seed gives the same replicate every time.
 
+Flash photos (colocated): by default the flash's geometry is estimated from the photo
+(--flash-geometry estimate: its offset beside the lens, 1/r² falloff and a radial vignette
+gain, fitted to the photo's low-pass at the camera distance); the condition is the photo
+re-shaded into the paper's flash geometry, and the ranking and photo guidance render under the
+estimate, so the falloff is not baked into the diffuse map. The estimate is recorded in the
+capture's settings ("flash"); see matview.capture.flash_geometry.
+
 examples:
   matview capture photo.jpg --variant colocated --num-seeds 10 -o out/photo
   matview capture flash.png noflash.png --variant flash-no-flash --seeds 3,7 -o out/pair
   matview capture photo.jpg --fov 60 --steps 30 --sampler dpmpp_2m -o out/wide
+  matview capture phone.jpg --flash-geometry estimate-fov -o out/phone    # fov from EXIF or fitted
+  matview capture render.png --flash-geometry paper -o out/render          # the paper's flash, as trained
   matview capture wide.jpg --crop 0.25,0.2,0.5,0.5 --white-balance auto -o out/cropped
   matview capture tilted.jpg --corners 120,80,520,95,560,470,90,440 --white-balance 10,10,40,40 -o out/face-on"""
 
@@ -98,6 +107,7 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
     geometry.add_argument("--fov", type=number(0.01, 179), default=None, metavar="DEG",
                           help="the camera's full field of view across the cropped square, in degrees "
                           "(instead of --camera-distance; distance = 1/tan(fov/2))")
+    add_setting(parser, "flash_geometry")
     framing = parser.add_argument_group("framing (before the photo is centre-cropped and resized; see "
                                         "matview.core.framing)")
     for name in ("crop", "corners", "white_balance"):
@@ -155,8 +165,13 @@ def camera_distance_of(args: argparse.Namespace) -> float:
 
 
 def capture_settings(args: argparse.Namespace, distance: float) -> CaptureSettings:
-    """The CaptureSettings of the shared options."""
-    return settings_from_args(args, camera_distance=distance)
+    """The CaptureSettings of the shared options. A --fov or --camera-distance given overrides
+    what --flash-geometry estimate-fov would estimate: the flash is still estimated, at that distance."""
+    settings = settings_from_args(args, camera_distance=distance)
+    given = getattr(args, "fov", None) is not None or getattr(args, "camera_distance", None) is not None
+    if given and settings.flash_geometry == "estimate-fov":
+        settings = settings.replace(flash_geometry="estimate")
+    return settings
 
 
 def capture_arguments(args: argparse.Namespace, distance: float) -> dict:

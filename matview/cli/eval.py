@@ -64,6 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="comma-separated subset of flat,photo,first-step,optimise, or all, or none (default all)")
     parser.add_argument("--limit", type=integer(1, 10**9), default=None, help="evaluate only the first K materials (by name)")
     add_setting(parser, "camera_distance", EVALUATION, type=positive_distance)
+    add_setting(parser, "flash_geometry", EVALUATION)
     parser.add_argument("--envmap", type=Path, default=None,
                         help="equirectangular HDR (EXR) lighting the rendered inputs of the natural and flash-no-flash variants")
     parser.add_argument("--lpips-gamma", type=number(0.1, 10), default=1.0,
@@ -97,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
     baselines = parse_baselines(args.baselines)
     settings = EvalSettings(
         variant=variants.get(args.variant), num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler, size=args.size,
-        baselines=baselines, limit=args.limit, camera_distance=args.camera_distance, lpips_gamma=args.lpips_gamma,
+        baselines=baselines, limit=args.limit, camera_distance=args.camera_distance,
+        flash_geometry=args.flash_geometry, lpips_gamma=args.lpips_gamma,
         dome_lights=args.dome_lights, optimise_steps=args.optimise_steps,
         optimise_smoothness=args.optimise_smoothness, dome_renderer=args.dome_renderer,
         batch_size=args.batch_size, device=args.device, photo_guidance=args.photo_guidance,

@@ -154,6 +154,27 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
     return spec.width, spec.height
 
 
+def focal_length_35mm(path: str | os.PathLike) -> float | None:
+    """The photo's EXIF focal length in 35 mm film terms (mm), from its header; None when the file
+    has none (or is not an image OpenImageIO reads). `matview.capture.flash_geometry` turns it
+    into a camera distance."""
+    try:
+        image_input = oiio.ImageInput.open(str(path))
+    except Exception:  # noqa: BLE001 - no metadata is not an error here
+        return None
+    if image_input is None:
+        return None
+    try:
+        value = image_input.spec().getattribute("Exif:FocalLengthIn35mmFilm")
+    finally:
+        image_input.close()
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if 0 < value < 10000 else None
+
+
 def image_shape(path: str | os.PathLike) -> tuple[int, int, int]:
     """(width, height, channels) of an image file from its header, checked against the decoding
     limits (`max_image_pixels`, MAX_CHANNELS) as reading it would be; MaterialError if it is not one."""

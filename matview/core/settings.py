@@ -42,6 +42,10 @@ PRECISIONS = ("auto", "fp32", "bf16")
 MAX_SEEDS = 1000
 #: the Adam iterations of photo guidance's photo-consistency step per sampler step
 DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 32
+#: what a capture assumes about the flash photo's light (`matview.capture.flash_geometry`): estimate
+#: the flash (its offset beside the lens, 1/r² falloff, a radial gain) at the camera distance,
+#: also estimate the field of view (EXIF focal length, else fitted), or the paper's geometry
+FLASH_GEOMETRIES = ("estimate", "estimate-fov", "paper")
 
 
 def _setting(default: Any, help: str, **cli: Any):
@@ -72,6 +76,13 @@ class CaptureSettings:
     camera_distance: float = _setting(DEFAULT_CAMERA_DISTANCE, "camera (and flash) distance in units of half the "
                                       f"photographed width ({DEFAULT_CAMERA_DISTANCE}: a 45° field of view)",
                                       metavar="D", cli=False)
+    flash_geometry: str = _setting(FLASH_GEOMETRIES[0], "the flash photo's light: estimate (fit the flash's offset "
+                                   "beside the lens, its 1/r² falloff and a radial vignette gain to the photo, at the "
+                                   "camera distance; the condition is re-shaded to the paper's geometry, the ranking "
+                                   "and photo guidance render under the estimate), estimate-fov (the same, and the "
+                                   "field of view too: EXIF focal length when present, else fitted; --fov / "
+                                   "--camera-distance fix it) or paper (the paper's: flash at the lens, no falloff)",
+                                   choices=FLASH_GEOMETRIES)
     crop: tuple[float, ...] | None = _setting(None, "keep only this rectangle of the photo: X,Y,W,H in pixels (X, Y: "
                                               "its top-left corner) or, all at most 1, in fractions of the photo's "
                                               "width and height (0.25,0,0.5,1: the middle half); a crop that is not "
@@ -147,6 +158,8 @@ class CaptureSettings:
                             ("white_balance", framing.check_white_balance)):
             if getattr(self, name) is not None:
                 set_(self, name, check(getattr(self, name)))
+        if self.flash_geometry not in FLASH_GEOMETRIES:
+            raise ValueError(f"unknown flash geometry {self.flash_geometry!r}: expected one of {', '.join(FLASH_GEOMETRIES)}")
         if self.tile is not None and (isinstance(self.tile, bool) or not isinstance(self.tile, int) or self.tile < 0):
             raise ValueError(f"tile must be a window size in pixels (0: untiled), got {self.tile!r}")
         if self.ranking not in RANKINGS:
