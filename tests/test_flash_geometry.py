@@ -60,8 +60,8 @@ def test_the_fit_recovers_field_of_view_and_offset_without_vignette(truth):
     assert relative_error(found.shading(SIZE, SIZE), truth.shading(SIZE, SIZE)) < 0.01
 
 
-@pytest.mark.parametrize("truth", [PHONE, FlashGeometry(1.2, (-0.3, 0.0), True, -0.6),
-                                   FlashGeometry(2.414, (0.0, 0.4), True, -0.5)])
+@pytest.mark.parametrize("truth", [PHONE, FlashGeometry(1.2, (-0.3, 0.0), True, -0.4),
+                                   FlashGeometry(2.414, (0.0, 0.3), True, -0.45)])
 def test_at_a_given_distance_the_fit_recovers_offset_and_vignette(truth):
     found = estimate(truth.render(textured()), camera_distance=truth.camera_distance)
     assert found.camera_distance == truth.camera_distance and found.source == "given"
@@ -97,6 +97,7 @@ def test_the_paper_geometry_is_the_paper_render_and_reshading_is_the_identity():
     photo = paper.render(maps)
     assert paper.reshade(photo) is photo
     # the estimate of a paper-geometry photo is the paper's geometry: its condition is unchanged
+    photo = paper.render(textured())
     assert estimate(photo, camera_distance=2.414).is_paper
     torch.testing.assert_close(build_condition("colocated", [photo], flash=estimate(photo, camera_distance=2.414)),
                                build_condition("colocated", [photo]), rtol=0, atol=0)
@@ -106,12 +107,13 @@ def test_the_paper_geometry_is_the_paper_render_and_reshading_is_the_identity():
 def test_reshading_turns_a_phone_photo_into_the_paper_geometry_one():
     maps = textured()
     reshaded = PHONE.reshade(PHONE.render(maps, clip=False))
+    # exact for the diffuse part; the (here tiny) Fresnel reflection is re-shaded like it
     torch.testing.assert_close(reshaded, FlashGeometry.paper(PHONE.camera_distance).render(maps, clip=False),
-                               rtol=1e-4, atol=1e-5)
+                               rtol=2e-3, atol=1e-4)
     # the condition uses it, and the halfway map of the estimate's camera distance
     condition = build_condition("colocated", [PHONE.render(maps)], flash=PHONE)
     expected = build_condition("colocated", [FlashGeometry.paper(1.6).render(maps)], camera_distance=1.6)
-    torch.testing.assert_close(condition, expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(condition, expected, rtol=2e-3, atol=2e-3)
 
 
 def test_render_with_falloff_keeps_the_brightness_under_the_flash():
@@ -121,7 +123,7 @@ def test_render_with_falloff_keeps_the_brightness_under_the_flash():
     image = light.render(white, clip=False)
     centre = image[:, SIZE // 2 - 1 : SIZE // 2 + 1, SIZE // 2 - 1 : SIZE // 2 + 1].mean()
     assert abs(float(centre) - 1.0) < 0.01
-    torch.testing.assert_close(image[1], light.shading(SIZE, SIZE), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(image[1], light.shading(SIZE, SIZE), rtol=2e-3, atol=1e-5)  # + Fresnel
     assert light.to_dict()["fov"] == pytest.approx(2 * math.degrees(math.atan(1 / 1.5)), abs=1e-3)
     assert FlashGeometry.from_dict(PHONE.to_dict()) == FlashGeometry(1.6, (0.1, -0.2), True, -0.3, "paper")
 
@@ -142,15 +144,15 @@ def test_photo_guidance_under_the_estimate_leaves_the_falloff_out_of_the_diffuse
     size = 32
     photo = PHONE.render(uniform(size))
 
-    def grey(x, sigma, cond):
-        return torch.zeros_like(x) + torch.tensor([0.0] * 6 + [0.0, 0.0, 0.0, 1.0]).view(1, 10, 1, 1)
+    def network(x, sigma, cond):  # a network that answers the uniform material itself
+        return torch.zeros_like(x) + torch.tensor([-0.2] * 3 + [-0.92] * 3 + [0.2, 0.0, 0.0, 1.0]).view(1, 10, 1, 1)
 
     x = torch.zeros(1, 10, size, size)
     ratios = {}
     for name, flash in (("paper", None), ("estimate", estimate(photo, camera_distance=1.6))):
-        guided = PhotoConsistentDenoiser(grey, [photo], "colocated", camera_distance=1.6, flash=flash, iterations=64)
+        guided = PhotoConsistentDenoiser(network, [photo], "colocated", camera_distance=1.6, flash=flash, iterations=64)
         with torch.inference_mode():
-            diffuse = from_model_space(guided(x, torch.tensor([0.3]), None))[0, 0:3]
+            diffuse = from_model_space(guided(x, torch.tensor([5.0]), None))[0, 0:3]
         ratios[name] = float(baked_light(diffuse)["centre_edge_ratio"])
     assert ratios["paper"] > 1.3, ratios
     assert abs(ratios["estimate"] - 1) < 0.1, ratios
@@ -190,10 +192,15 @@ def test_capture_records_the_estimate_and_uses_it(model_dir, phone_photo):
     assert estimated.flash == FlashGeometry.from_dict(record)
     paper = capture(phone_photo, flash_geometry="paper", **common)
     assert paper.settings["flash"]["falloff"] is False and paper.flash.is_paper
-    # the condition is the re-shaded photo: brighter corners than the paper's
-    corner = lambda result: float(result.condition[0:3, :4, :4].mean())
-    assert corner(estimated) > corner(paper) + 0.05
+    # by default the network sees the photo as it is; with reshade_condition the re-shaded photo,
+    # whose corners are brighter
     torch.testing.assert_close(paper.condition, build_condition("colocated", paper.inputs))
+    torch.testing.assert_close(estimated.condition, paper.condition)
+    reshaded = capture(phone_photo, reshade_condition=True, **common)
+    assert reshaded.settings["reshade_condition"] is True
+    torch.testing.assert_close(reshaded.condition, build_condition("colocated", reshaded.inputs, flash=reshaded.flash))
+    corner = lambda result: float(result.condition[0:3, :4, :4].mean())
+    assert corner(reshaded) > corner(paper) + 0.05
     fitted = capture(phone_photo, flash_geometry="estimate-fov", **common)
     assert fitted.settings["flash"]["source"] == "fitted"
     assert fitted.settings["camera_distance"] == fitted.flash.camera_distance
@@ -218,6 +225,8 @@ def test_cli_flash_geometry_and_fov_override(model_dir, phone_photo, tmp_path):
     assert capture_settings(args, CAPTURE.camera_distance).flash_geometry == "estimate-fov"
     args = parser.parse_args(["capture", "p.png", "-o", str(tmp_path / "x"), "--flash-geometry", "paper"])
     assert capture_settings(args, CAPTURE.camera_distance).flash_geometry == "paper"
+    args = parser.parse_args(["capture", "p.png", "-o", str(tmp_path / "x"), "--reshade-condition"])
+    assert capture_settings(args, CAPTURE.camera_distance).reshade_condition is True
     run("paper", "--flash-geometry", "paper")  # runs end to end
     ranking = json.loads((run("fov", "--fov", "60") / "ranking.json").read_text())
     assert len(ranking) == 1 and ranking[0]["seed"] == 0

@@ -29,8 +29,9 @@ ground bounce) are used, so the package never needs ../shared.
 Phone flash (colocated, off unless `phone_probability` > 0): a share of the photos is rendered
 with the flash beside the lens, 1/r² falloff and a radial vignette gain
 (`matview.capture.flash_geometry.FlashGeometry`) and, with `phone_reshade`, re-shaded by the
-geometry estimated from the photo, as `matview capture` re-shades its photos: the network learns
-the residual that estimate leaves (issue 26).
+geometry estimated from the photo, as `matview capture --reshade-condition` re-shades its photos
+(the network then learns the residual that estimate leaves); without it the network learns to
+read phone photos as they are, which is what capture feeds it by default (issue 26).
 
 Flash/no-flash: the no-flash photo is the natural render; the flash photo adds a colocated
 flash render, each first normalised to its own white point, with
@@ -96,11 +97,12 @@ class ConditionSettings:
     # colocated: the chance that a photo is taken as a phone takes it (`matview.capture.flash_geometry`):
     # the flash beside the lens (offset up to phone_offset, uniform in a disc), 1/r² falloff and a
     # radial vignette gain in phone_vignette_range; then, with phone_reshade, re-shaded by the
-    # geometry estimated from it, as `matview capture` does. 0 (the default): the paper's flash only
+    # geometry estimated from it, as `matview capture --reshade-condition` does. 0 (the default):
+    # the paper's flash only
     phone_probability: float = 0.0
     phone_offset: float = 0.3
     phone_vignette_range: tuple[float, float] = (-0.6, 0.0)
-    phone_reshade: bool = True
+    phone_reshade: bool = False
 
     def __post_init__(self):
         pairs = ("distance_gamma", "distance_range", "exposure_range", "natural_distance_range",

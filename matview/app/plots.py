@@ -165,7 +165,7 @@ def capture_grid(result: Any, *, title: str | None = None):
     camera_distance = float(result.settings.get("camera_distance", DEFAULT_CAMERA_DISTANCE))
     with torch.no_grad():
         renders, photo = capture_lighting_renders(result.replicates, result.inputs, result.variant,
-                                                  camera_distance=camera_distance)
+                                                  camera_distance=camera_distance, flash=getattr(result, "flash", None))
     return replicate_grid(result.replicates, ranks=result.ranks, render_errors=result.render_errors, renders=renders,
                           photo=photo, camera_distance=camera_distance, labels=[f"seed {s}" for s in result.seeds],
                           render_title=behaviour(variants.get(result.variant)).title,

@@ -23,21 +23,32 @@ convention of DESIGN §3 and only the shape of the shading changes. `FlashGeomet
 the paper's geometry, and everything below is then exactly what it was before (`render` is
 `render_colocated`, `reshade` the identity).
 
-`estimate(photo)` fits d, (lx, ly) and v to the photo's low-pass luminance (`FIT_GRID` blocks a
-side), taken as albedo × `shading` with the albedo's own variation an outlier: log luminance =
-c + log shading(d, lx, ly) + v·ρ², a grid search over the field of view (`FOV_RANGE`) and the
-offset (`OFFSET_RANGE`) with c and v solved in closed form for each (weighted least squares,
-a small ridge on v), then refined on a finer grid around the best, three rounds of robust
-(Cauchy) reweighting so texture and the specular highlight do not pull it, saturated blocks
-left out. ~0.1 s at 256² on a CPU. A given camera distance (`--fov`, `--camera-distance`, EXIF)
-is kept and only the light is fitted.
+`estimate(photo, camera_distance=d)` fits (lx, ly) and v (and d itself when none is given) to the
+photo's low-pass luminance (`FIT_GRID` blocks a side), taken as albedo × `shading` with the
+albedo's own variation an outlier: log luminance = c + log shading(d, lx, ly) + v·ρ², a grid
+search over the offset (`OFFSET_RANGE`) and, without a given d, the field of view (`FOV_RANGE`),
+with c and v solved in closed form for each (weighted least squares, a small ridge on v, v
+within `VIGNETTE_RANGE`), three rounds of robust (Cauchy) reweighting so texture and the
+specular highlight pull it less, saturated blocks left out, then a finer grid around the best.
+Where the paper's light explains the photo as well (`PAPER_TOLERANCE`) the paper's geometry is
+returned, so a render in the paper's geometry stays as it is. ~0.05 s at 256² on one CPU core.
 
-How a capture uses it (`matview.capture.capture`, setting `flash_geometry`): the condition sees
-the photo re-shaded into the paper's geometry (`reshade`: photo × shading_paper / shading, i.e.
-the estimated falloff and vignette divided out, the paper's cos θ pattern multiplied in), which
-is what the network was trained on; the render-error ranking and photo guidance render under the
-estimated light (`render`), so neither pushes the falloff into the diffuse map. The capture
-records it (`to_dict`) in its settings.
+Limits, measured (tests/test_flash_geometry.py, benchmarks/README.md): on a textured diffuse
+material the fitted shading matches the true one within ~1 %; the field of view and the radial
+gain both darken the corners, so without a given d the fit may trade one for the other (the
+shading stays right, the fov does not); a broad specular sheen or a large-scale albedo pattern
+looks like falloff, and the fit takes part of it for light.
+
+How a capture uses it (`matview.capture.capture`, setting `flash_geometry`, default "estimate":
+d as set by --camera-distance / --fov, the flash fitted; "estimate-fov" also fits d or takes it
+from the EXIF focal length; "paper" is the old behaviour): the render-error ranking and photo
+guidance render under the estimated light (`render`), so neither pushes the falloff into the
+diffuse map. With `reshade_condition` the network is also conditioned on the photo re-shaded
+into the paper's geometry (`reshade`: photo × shading_paper / shading, the estimated falloff and
+vignette divided out, the paper's cos θ pattern multiplied in); it is off by default because on
+the evaluation photos it made the dome LPIPS worse (the fit mistakes highlights and texture for
+falloff, and the re-shading then spreads a highlight over the photo). The capture records the
+estimate (`to_dict`) in its settings ("flash").
 """
 
 from __future__ import annotations
@@ -257,7 +268,11 @@ def estimate(photo: Tensor, *, camera_distance: float | None = None, grid: int =
     mean = (weights * residual).sum() / weights.sum()
     if float((weights * (residual - mean).square()).sum() / weights.sum()) <= cost + PAPER_TOLERANCE:
         return paper
-    return FlashGeometry(distance, offset, True, v, "fitted" if camera_distance is None else "given")
+    # rounded as recorded (`to_dict`), so a capture's record gives back its geometry exactly
+    if camera_distance is None:
+        distance = round(distance, 6)
+    return FlashGeometry(distance, (round(offset[0], 6), round(offset[1], 6)), True, round(v, 6),
+                         "fitted" if camera_distance is None else "given")
 
 
 def _search(target, log_shading, rho2, weights, distances, offsets):

@@ -545,7 +545,8 @@ def capture(
     if flash is not None:
         camera_distance = flash.camera_distance
     condition = build_condition(variant, inputs, camera_distance=camera_distance,
-                                normalize_exposure=variant.normalizes_exposure, flash=flash)
+                                normalize_exposure=variant.normalizes_exposure,
+                                flash=flash if settings.reshade_condition else None)
     if tileable and condition is not None:
         condition = tileable_condition(condition)
     cond = None if condition is None else condition[None].to(device)

@@ -108,6 +108,7 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
                           help="the camera's full field of view across the cropped square, in degrees "
                           "(instead of --camera-distance; distance = 1/tan(fov/2))")
     add_setting(parser, "flash_geometry")
+    add_setting(parser, "reshade_condition")
     framing = parser.add_argument_group("framing (before the photo is centre-cropped and resized; see "
                                         "matview.core.framing)")
     for name in ("crop", "corners", "white_balance"):

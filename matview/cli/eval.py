@@ -65,6 +65,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--limit", type=integer(1, 10**9), default=None, help="evaluate only the first K materials (by name)")
     add_setting(parser, "camera_distance", EVALUATION, type=positive_distance)
     add_setting(parser, "flash_geometry", EVALUATION)
+    add_setting(parser, "reshade_condition", EVALUATION)
     parser.add_argument("--envmap", type=Path, default=None,
                         help="equirectangular HDR (EXR) lighting the rendered inputs of the natural and flash-no-flash variants")
     parser.add_argument("--lpips-gamma", type=number(0.1, 10), default=1.0,
@@ -99,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     settings = EvalSettings(
         variant=variants.get(args.variant), num_seeds=args.num_seeds, steps=args.steps, sampler=args.sampler, size=args.size,
         baselines=baselines, limit=args.limit, camera_distance=args.camera_distance,
-        flash_geometry=args.flash_geometry, lpips_gamma=args.lpips_gamma,
+        flash_geometry=args.flash_geometry, reshade_condition=args.reshade_condition, lpips_gamma=args.lpips_gamma,
         dome_lights=args.dome_lights, optimise_steps=args.optimise_steps,
         optimise_smoothness=args.optimise_smoothness, dome_renderer=args.dome_renderer,
         batch_size=args.batch_size, device=args.device, photo_guidance=args.photo_guidance,

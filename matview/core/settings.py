@@ -83,6 +83,12 @@ class CaptureSettings:
                                    "field of view too: EXIF focal length when present, else fitted; --fov / "
                                    "--camera-distance fix it) or paper (the paper's: flash at the lens, no falloff)",
                                    choices=FLASH_GEOMETRIES)
+    reshade_condition: bool = _setting(False, "with an estimated flash geometry, also re-shade the photo the network "
+                                       "is conditioned on into the paper's geometry (the estimated falloff and "
+                                       "vignette divided out); off: the network sees the photo as it is and only the "
+                                       "ranking and photo guidance use the estimate (benchmarks/README.md: the "
+                                       "re-shading hurt specular and textured photos, where the fit mistakes the "
+                                       "highlight or the texture for falloff)")
     crop: tuple[float, ...] | None = _setting(None, "keep only this rectangle of the photo: X,Y,W,H in pixels (X, Y: "
                                               "its top-left corner) or, all at most 1, in fractions of the photo's "
                                               "width and height (0.25,0,0.5,1: the middle half); a crop that is not "

@@ -253,6 +253,7 @@ class EvalSettings:
     limit: int | None = None
     camera_distance: float = EVALUATION.camera_distance
     flash_geometry: str = EVALUATION.flash_geometry  # matview.capture.flash_geometry: what the capture assumes
+    reshade_condition: bool = EVALUATION.reshade_condition
     lpips_gamma: float = 1.0
     dome_lights: int = 128
     optimise_steps: int = 200
@@ -268,7 +269,8 @@ class EvalSettings:
     capture_size: int | None = None  # None: capture at `size`; else capture at it and score at `size`
 
     #: the fields that are CaptureSettings fields (`capture_settings`)
-    CAPTURE_FIELDS = ("variant", "num_seeds", "steps", "sampler", "camera_distance", "flash_geometry", "photo_guidance",
+    CAPTURE_FIELDS = ("variant", "num_seeds", "steps", "sampler", "camera_distance", "flash_geometry", "reshade_condition",
+                      "photo_guidance",
                       "photo_guidance_iterations", "photo_guidance_warm_start", "fit_exposure", "guidance_scale",
                       "batch_size", "device")
 
