@@ -154,7 +154,8 @@ class CompareView:
                 self.zoom.value = int(np.clip(round(512 / maps.shape[-1]), 1, self.zoom.max))
             photos = state.framed_photos(maps.shape[-1])
             renders, photo = capture_lighting_renders(torch.from_numpy(maps[None]), photos, state.variant,
-                                                      camera_distance=state.camera_distance)
+                                                      camera_distance=state.camera_distance,
+                                                      flash=_flash_geometry(state, photos))
             photo_shown = imaging.to_display(photo.permute(1, 2, 0).numpy())
             render_shown = imaging.to_display(renders[0].permute(1, 2, 0).numpy())
             self._cache = {"key": key, "maps": maps, "size": maps.shape[-1], "photo": photo_shown, "render": render_shown,
@@ -236,3 +237,17 @@ class CompareView:
         for event in self.events:
             event.close()
         self.wipe_view.close()
+
+
+def _flash_geometry(state, photos):
+    """The flash geometry the capture assumed for these photos (`matview.capture.flash_geometry`,
+    the capture default's mode at the explorer's camera distance), None where there is no flash."""
+    from matview.capture.flash_geometry import resolve
+    from matview.core import variants
+    from matview.core.settings import CAPTURE
+
+    variant = variants.get(state.variant)
+    if not (variant.has_flash and variant.photos_needed == 1) or not photos:
+        return None
+    mode = CAPTURE.flash_geometry if CAPTURE.flash_geometry != "estimate-fov" else "estimate"
+    return resolve(mode, photos[0], float(state.camera_distance))

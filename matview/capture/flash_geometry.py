@@ -69,9 +69,9 @@ FIT_GRID = 24
 #: the fields of view (degrees, across the square) the fit searches
 FOV_RANGE = (20.0, 90.0)
 #: the flash's offset from the lens the fit searches, in half-widths of the material, each axis
-OFFSET_RANGE = 0.35
+OFFSET_RANGE = 0.6
 #: the radial gain's coefficient is kept within this range (exp(v·ρ²): 0.14–1.65 in the corners)
-VIGNETTE_RANGE = (-0.5, 0.1)
+VIGNETTE_RANGE = (-1.0, 0.25)
 #: ridge on the radial gain's coefficient (per unit weight): it takes what the geometry leaves
 VIGNETTE_RIDGE = 0.002
 #: photo values at or above this (any channel) are clipped: such blocks are left out of the fit
