@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from matview.core.geometry import fov_to_distance
 from matview.diffusion import models
 from matview.capture import CaptureResult, capture
 from matview.cli import main
@@ -70,11 +71,14 @@ def test_cli_writes_ranked_replicates(model_dirs, photo_path, tmp_path, capsys):
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporaries left
 
     # the same capture through the API gives the same replicates, errors and ranks
+    # (at the --fov's distance: the flash geometry is estimated at it)
     result = capture(photo_path, variant="colocated", seeds=[4, 0, 17], steps=4, model=str(model_dirs["colocated"]),
-                     resolution=SIZE, device="cpu", progress=False, photo_guidance=0.0)
+                     resolution=SIZE, device="cpu", progress=False, photo_guidance=0.0, camera_distance=fov_to_distance(45))
     assert [(r["seed"], r["rank"]) for r in result.ranking()] == [(r["seed"], r["rank"]) for r in ranking]
     assert [r["render_error"] for r in result.ranking()] == pytest.approx(errors, rel=1e-5)
-    torch.testing.assert_close(result.render_errors, render_errors(result.replicates, result.inputs, "colocated"))
+    torch.testing.assert_close(result.render_errors, render_errors(result.replicates, result.inputs, "colocated",
+                                                                   camera_distance=fov_to_distance(45),
+                                                                   flash=result.flash))
 
 
 def test_a_capture_over_an_earlier_one_replaces_its_seed_folders(model_dirs, photo_path, tmp_path):

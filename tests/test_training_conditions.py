@@ -182,9 +182,11 @@ def test_training_and_capture_feed_the_network_the_same_condition_bit_for_bit(ma
     assert torch.equal(recorder.seen[0][0], trained.cond[0])
 
 
-def test_phone_flash_variation_is_off_by_default_and_reshaded_when_on(materials):
+def test_phone_flash_variation_is_off_by_default_and_reshaded_when_on():
     from matview.capture.flash_geometry import FlashGeometry
 
+    materials = torch.zeros(4, 10, SIZE, SIZE)  # uniform, so the photos show the light alone
+    materials[:, 0:3], materials[:, 3:6], materials[:, 6], materials[:, 9] = 0.5, 0.0, 0.6, 1.0
     plain = ConditionSettings(noise=False, normalise_probability=0.0, exposure_range=(1.0, 1.0))
     assert ConditionSettings().phone_probability == 0.0
     default = ConditionRenderer("colocated", plain)(materials, torch.Generator().manual_seed(3))
@@ -197,11 +199,12 @@ def test_phone_flash_variation_is_off_by_default_and_reshaded_when_on(materials)
     raw = ConditionRenderer("colocated", raw_settings)(materials, torch.Generator().manual_seed(3))
     torch.testing.assert_close(raw.distance, default.distance)  # the same draws before the variation
     paper = torch.stack([FlashGeometry.paper(float(d)).shading(SIZE, SIZE) for d in raw.distance])
-    shading = lambda photos: photos[:, 0].mean(1) / materials[:, 0:3].mean(1) / paper  # albedo-free, paper-relative
-    corner = lambda photos: float(shading(photos)[:, :4, :4].mean() / shading(photos)[:, 14:18, 14:18].mean())
-    assert corner(raw.photos) < 0.8 * corner(default.photos)  # falloff and vignette darken the corners
+    shading = lambda photos: photos[:, 0].mean(1) / paper  # the light relative to the paper's
+    corner = lambda photos: float((shading(photos)[:, :4, :4].mean((1, 2)) / shading(photos)[:, 14:18, 14:18].mean((1, 2))).mean())
+    assert corner(default.photos) == pytest.approx(1.0, abs=0.02)
+    assert corner(raw.photos) < 0.8  # falloff and vignette darken the corners
     reshaded = ConditionRenderer("colocated", ConditionSettings(**{**raw_settings.__dict__, "phone_reshade": True}))(
         materials, torch.Generator().manual_seed(3))
-    assert abs(corner(reshaded.photos) - corner(default.photos)) < 0.5 * abs(corner(raw.photos) - corner(default.photos))
+    assert abs(corner(reshaded.photos) - 1) < 0.5 * abs(corner(raw.photos) - 1)
     with pytest.raises(ValueError, match="phone_probability"):
         ConditionSettings(phone_probability=1.5)
