@@ -41,10 +41,10 @@ resized to the model's resolution. The same seed gives the same replicate every 
 
 Flash photos (colocated): by default the flash's geometry is estimated from the photo
 (--flash-geometry estimate: its offset beside the lens, 1/r² falloff and a radial vignette
-gain, fitted to the photo's low-pass at the camera distance); the condition is the photo
-re-shaded into the paper's flash geometry, and the ranking and photo guidance render under the
-estimate, so the falloff is not baked into the diffuse map. The estimate is recorded in the
-capture's settings ("flash"); see matview.capture.flash_geometry.
+gain, fitted to the photo's low-pass at the camera distance) and the ranking and photo guidance
+render under it, so the phone's falloff is not pushed into the diffuse map; --reshade-condition
+also shows the network the photo re-shaded into the paper's flash geometry. The estimate is
+recorded in the capture's settings ("flash"); see matview.capture.flash_geometry.
 
 examples:
   matview capture photo.jpg --variant colocated --num-seeds 10 -o out/photo
