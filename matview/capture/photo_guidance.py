@@ -52,6 +52,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
+from matview.capture.flash_geometry import FlashGeometry
 from matview.capture.ranking import SATURATED, capture_lighting_renders, display_mse
 from matview.capture.tileable import periodic_blend, photo_share
 from matview.render.ggx import pixel_positions
@@ -113,6 +114,9 @@ class PhotoConsistentDenoiser:
     tilt_prior: weight of the prior against a large-scale tilt of the normals' correction
         (`low_pass_tilt`): the photo adds normal detail, not a bowl (default: TILT_PRIOR when
         periodic, else 0).
+    flash: the flash's geometry the renders use (`matview.capture.flash_geometry`: an estimated
+        offset, 1/r² falloff and vignette; default the paper's at camera_distance), so that the
+        fit does not explain a phone's falloff by darker albedo towards the edges.
     """
 
     def __init__(
@@ -131,6 +135,7 @@ class PhotoConsistentDenoiser:
         fit_exposure: bool = False,
         periodic: bool = False,
         tilt_prior: float | None = None,
+        flash: FlashGeometry | None = None,
     ) -> None:
         variant = variants.conditional(variant, "photo guidance")
         variant.check_photo_count(len(photos))
@@ -153,6 +158,7 @@ class PhotoConsistentDenoiser:
         self.fit_exposure = bool(fit_exposure)
         self.periodic = bool(periodic)
         self.tilt_prior = float((TILT_PRIOR if self.periodic else 0.0) if tilt_prior is None else tilt_prior)
+        self.flash = FlashGeometry.paper(self.camera_distance) if flash is None else flash
         height, width = self.photos[0].shape[-2:]
         self.positions = periodic_blend(pixel_positions(height, width)) if self.periodic else None
         self.photo_weights = photo_share(height, width) if self.periodic and PERIODIC_PHOTO_SHARE else None
@@ -200,7 +206,8 @@ class PhotoConsistentDenoiser:
             optimiser.load_state_dict(carried[2])
         for _ in range(self.iterations):
             renders, photo = capture_lighting_renders(from_model_space(maps), photos, self.variant,
-                                                      camera_distance=self.camera_distance, positions=self.positions)
+                                                      camera_distance=self.camera_distance, positions=self.positions,
+                                                      flash=self.flash)
             if self.fit_exposure:
                 photo = self._at_render_exposure(photo, renders, log_exposure)
             loss = (self.strength * display_mse(renders, photo, self.photo_weights)
