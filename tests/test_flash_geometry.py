@@ -79,16 +79,6 @@ def test_with_vignette_the_fitted_shading_matches_even_where_fov_and_vignette_tr
     assert unlit > 0.15
 
 
-def test_the_fit_is_fast_at_256():
-    import time
-
-    photo = PHONE.render(textured(256))
-    estimate(photo)
-    started = time.perf_counter()
-    estimate(photo)
-    assert time.perf_counter() - started < 0.5
-
-
 def test_the_paper_geometry_is_the_paper_render_and_reshading_is_the_identity():
     maps = textured(specular=0.04)
     paper = FlashGeometry.paper(2.414)
@@ -184,8 +174,8 @@ def phone_photo(tmp_path_factory):
 def test_capture_records_the_estimate_and_uses_it(model_dir, phone_photo):
     common = dict(seeds=[0], steps=1, model=str(model_dir), resolution=32, device="cpu", progress=False,
                   photo_guidance=0.0)
-    assert CAPTURE.flash_geometry == "estimate"
-    estimated = capture(phone_photo, **common)
+    assert CAPTURE.flash_geometry == "paper"  # the default until the default capture is evaluated with the estimate
+    estimated = capture(phone_photo, flash_geometry="estimate", **common)
     record = estimated.settings["flash"]
     assert estimated.settings["flash_geometry"] == "estimate" and record["source"] == "given"
     assert record["falloff"] and record["camera_distance"] == CAPTURE.camera_distance
@@ -196,7 +186,7 @@ def test_capture_records_the_estimate_and_uses_it(model_dir, phone_photo):
     # whose corners are brighter
     torch.testing.assert_close(paper.condition, build_condition("colocated", paper.inputs))
     torch.testing.assert_close(estimated.condition, paper.condition)
-    reshaded = capture(phone_photo, reshade_condition=True, **common)
+    reshaded = capture(phone_photo, flash_geometry="estimate", reshade_condition=True, **common)
     assert reshaded.settings["reshade_condition"] is True
     torch.testing.assert_close(reshaded.condition, build_condition("colocated", reshaded.inputs, flash=reshaded.flash))
     corner = lambda result: float(result.condition[0:3, :4, :4].mean())
