@@ -39,10 +39,11 @@ Variants and their photos:
 8-bit photos are taken as sRGB-ish (linearised with v^2.2), centre-cropped to a square and
 resized to the model's resolution. The same seed gives the same replicate every time.
 
-Flash photos (colocated): by default the flash's geometry is estimated from the photo
-(--flash-geometry estimate: its offset beside the lens, 1/r² falloff and a radial vignette
-gain, fitted to the photo's low-pass at the camera distance) and the ranking and photo guidance
-render under it, so the phone's falloff is not pushed into the diffuse map; --reshade-condition
+Flash photos (colocated): by default the paper's flash geometry (at the lens, no falloff). With
+--flash-geometry estimate the flash is estimated from the photo (its offset beside the lens, 1/r²
+falloff and a radial vignette gain, fitted to the photo's low-pass at the camera distance) and the
+ranking and photo guidance render under it, so a phone's falloff is not pushed into the diffuse
+map (on photos taken in the paper's geometry it scores worse: benchmarks/README.md); --reshade-condition
 also shows the network the photo re-shaded into the paper's flash geometry. The estimate is
 recorded in the capture's settings ("flash"); see matview.capture.flash_geometry.
 
@@ -51,7 +52,7 @@ examples:
   matview capture flash.png noflash.png --variant flash-no-flash --seeds 3,7 -o out/pair
   matview capture photo.jpg --fov 60 --steps 30 --sampler dpmpp_2m -o out/wide
   matview capture phone.jpg --flash-geometry estimate-fov -o out/phone    # fov from EXIF or fitted
-  matview capture render.png --flash-geometry paper -o out/render          # the paper's flash, as trained
+  matview capture phone.jpg --flash-geometry estimate -o out/phone-est     # the flash estimated, the default distance
   matview capture wide.jpg --crop 0.25,0.2,0.5,0.5 --white-balance auto -o out/cropped
   matview capture tilted.jpg --corners 120,80,520,95,560,470,90,440 --white-balance 10,10,40,40 -o out/face-on"""
 
