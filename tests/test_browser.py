@@ -221,7 +221,8 @@ def test_an_hour_of_work(tmp_path, tiny_model):
             page.locator(".matview-uncertainty-toggle").click()             # the uncertainty view
             page.wait_for_function("""() => Array.from(document.querySelectorAll('.matview-uncertainty img'))
                                       .filter(i => i.complete && i.naturalWidth === 32).length === 4""", timeout=30_000)
-            assert "normals: 0 …" in page.locator(".matview-uncertainty").inner_text()
+            wait_until(lambda: "normals: 0 …" in page.locator(".matview-uncertainty").inner_text(), 20,
+                       "the uncertainty's last label")                 # labels and images arrive as separate updates
             page.screenshot(path=str(tmp_path / "uncertainty.png"), full_page=True)
             page.locator(".matview-compare-close").click()
             def shown_order(key: str) -> list[int]:
