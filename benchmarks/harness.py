@@ -11,6 +11,7 @@ library itself never imports this package.)
 | network  | benchmarks.network_bench   | paper forward at 256² vs the fp32 matmul rate; embedded-model forward, 10 replicates |
 | render   | benchmarks.render_bench    | torch dome render time, GL live-relight fps (and GL dome time) |
 | capture  | benchmarks.capture_bench   | 10-replicate × 20-step capture time, end to end |
+| front    | benchmarks.front_bench     | quality-versus-time table: 10-replicate capture time per configuration |
 | production | benchmarks.production_bench | tiled capture at 512²-2048²: s/step, peak RSS; seams vs --tileable |
 | data     | benchmarks.data_bench      | data-pipeline samples/s |
 | train    | benchmarks.train_bench     | training samples/s with 1 and 2 DDP processes |
@@ -58,6 +59,7 @@ MEASUREMENTS: tuple[Measurement, ...] = (
     Measurement("data", "benchmarks.data_bench", "data-pipeline samples/s"),
     Measurement("train", "benchmarks.train_bench", "training samples/s, 1 and 2 DDP processes"),
     Measurement("app", "benchmarks.app_bench", "time to first preview, browser relight fps"),
+    Measurement("front", "benchmarks.front_bench", "10-replicate capture time of each quality-versus-time configuration"),
     Measurement("production", "benchmarks.production_bench", "tiled capture at 512²-2048² (s/step, peak RSS); seam ratio "
                 "ordinary vs tileable"),
 )

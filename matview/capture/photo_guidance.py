@@ -76,8 +76,6 @@ GUIDANCE_PIXELS = 1 << 20
 #: outwards, whose wrap is a seam. Not in ordinary captures: on the evaluation photos it cost
 #: +0.0046 dome LPIPS (benchmarks/README.md, "The normal-tilt prior")
 TILT_PRIOR = 10.0
-#: a tileable capture fits each pixel by `tileable.photo_share` (its border bands mix two places)
-PERIODIC_PHOTO_SHARE = True
 GUIDANCE_BYTES_PER_PIXEL = 40 * 4
 # One home for the defaults, shared with the CLI and the explorer (importable without torch).
 DEFAULT_ITERATIONS = DEFAULT_PHOTO_GUIDANCE_ITERATIONS
@@ -161,7 +159,7 @@ class PhotoConsistentDenoiser:
         self.flash = FlashGeometry.paper(self.camera_distance) if flash is None else flash
         height, width = self.photos[0].shape[-2:]
         self.positions = periodic_blend(pixel_positions(height, width)) if self.periodic else None
-        self.photo_weights = photo_share(height, width) if self.periodic and PERIODIC_PHOTO_SHARE else None
+        self.photo_weights = photo_share(height, width) if self.periodic else None
         self._carried: _Carried | None = None
         self.exposures: Tensor | None = None  # (N,) photo brightness over the maps' render, last step
 

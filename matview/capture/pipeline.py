@@ -41,6 +41,7 @@ from matview.capture.flash_geometry import resolve as resolve_flash
 from matview.capture.photo_guidance import PhotoConsistentDenoiser
 from matview.capture.ranking import ranks as rank_errors
 from matview.capture.ranking import render_errors
+from matview.capture.refine import refine
 from matview.capture.runtime import (  # noqa: F401  (as above)
     GUIDED_STATE_STACKS,
     MAX_WINDOWS_PER_CALL,
@@ -217,6 +218,16 @@ def _check_resolution(model: Any, resolution: int) -> None:
         )
 
 
+def _sample_size(sample_resolution: int | None, resolution: int) -> int:
+    """The size the network samples at: `sample_resolution` (at most `resolution`), else `resolution`."""
+    if sample_resolution is None:
+        return resolution
+    if sample_resolution > resolution:
+        raise ValueError(f"sample_resolution {sample_resolution} is above the capture's resolution {resolution}: "
+                         "the network samples at most at the capture's size")
+    return sample_resolution
+
+
 def default_tile(model: Any) -> int:
     """Window of tiled diffusion for `model`: twice its own size (`default_resolution`)."""
     return 2 * default_resolution(model)
@@ -309,27 +320,31 @@ def capture(
         keep_large_allocations()
     resolution = default_resolution(network) if resolution is None else resolution
     _check_resolution(network, resolution)
+    sample_size = _sample_size(settings.sample_resolution, resolution)
+    _check_resolution(network, sample_size)
     sigmas = sampler_sigmas(network, steps)
     framed = _load_photos(photo_list, variant, resolution, framing)
     inputs = [photo.photo for photo in framed]
+    sampled_inputs = inputs if sample_size == resolution else [
+        photo.photo for photo in _load_photos(photo_list, variant, sample_size, framing)]
     flash = flash_geometry_of(settings, photo_list, framed)
     if flash is not None:
         camera_distance = flash.camera_distance
-    condition = build_condition(variant, inputs, camera_distance=camera_distance,
+    condition = build_condition(variant, sampled_inputs, camera_distance=camera_distance,
                                 normalize_exposure=variant.normalizes_exposure,
                                 flash=flash if settings.reshade_condition else None)
     if tileable and condition is not None:
         condition = tileable_condition(condition)
     cond = None if condition is None else condition[None].to(device)
-    window = _tile_window(network, resolution, settings.tile)
+    window = _tile_window(network, sample_size, settings.tile)
     if window:
         _check_resolution(network, window)
     if window:
-        batch_size, windows_per_call = plan_tiled_batches(network, resolution, window, len(seed_list), device,
+        batch_size, windows_per_call = plan_tiled_batches(network, sample_size, window, len(seed_list), device,
                                                           batch_size=batch_size, guided=bool(photo_guidance),
                                                           memory=settings.max_memory)
     elif batch_size is None:
-        batch_size = auto_batch_size(network, resolution, len(seed_list), device)
+        batch_size = auto_batch_size(network, sample_size, len(seed_list), device)
     # photo guidance amplifies the ~1e-6 by which batched network calls round differently: one
     # replicate a call keeps guided replicates independent of the batch (`_AutocastModel`)
     per_item = bool(photo_guidance)
@@ -347,7 +362,7 @@ def capture(
         denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call, wrap=tileable)
     model_denoiser = denoiser  # without photo guidance: the denoising-consistency feature
     if photo_guidance:
-        targets = [photo.to(device) for photo in inputs]
+        targets = [photo.to(device) for photo in sampled_inputs]
         denoiser = PhotoConsistentDenoiser(denoiser, targets, variant,
                                            camera_distance=camera_distance, strength=photo_guidance,
                                            iterations=guidance_iterations, warm_start=settings.photo_guidance_warm_start,
@@ -355,7 +370,7 @@ def capture(
     batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
 
     bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)
-    replicates = torch.empty(len(seed_list), 10, resolution, resolution)  # filled batch by batch, never copied
+    replicates = torch.empty(len(seed_list), 10, sample_size, sample_size)  # filled batch by batch, never copied
     try:
         for index, batch_seeds in enumerate(batches):
             def on_step(event: dict[str, Any], batch_seeds=batch_seeds, index=index) -> None:
@@ -368,7 +383,7 @@ def capture(
                     preview({"seeds": list(batch_seeds[start:stop]), "denoised": x0})
                 previewed.preview_next(PREVIEW_CHUNKS, on_chunk)
             noise = SeedNoise(batch_seeds, device=device)
-            x = noise((10, resolution, resolution)) * sigmas[0].item()
+            x = noise((10, sample_size, sample_size)) * sigmas[0].item()
             with torch.inference_mode(), contextlib.ExitStack() as padding:
                 for net in (circular_networks if tileable and not window else []):
                     padding.enter_context(circular_padding(net))
@@ -377,6 +392,10 @@ def capture(
                     sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu())
     finally:
         bar.close()
+    if sample_size != resolution:
+        replicates = refine(replicates.to(device), [photo.to(device) for photo in inputs], variant,
+                            iterations=settings.refine_iterations, strength=photo_guidance,
+                            camera_distance=camera_distance, flash=flash, periodic=tileable).cpu()
     if device.type == "cpu":
         release_free_memory()
     if not variant.conditional:
@@ -400,6 +419,7 @@ def capture(
         flash=flash,
         settings={
             **settings.replace(seeds=tuple(seed_list), camera_distance=camera_distance, photo_guidance_iterations=guidance_iterations, num_seeds=len(seed_list), resolution=resolution,
+                               sample_resolution=sample_size,
                                batch_size=batch_size, tile=window or None,
                                tile_overlap=denoiser_overlap(window, tile_overlap) if window else None,
                                device=str(device), precision="fp32" if network_dtype is None else "bf16").to_dict(),

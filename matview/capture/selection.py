@@ -29,7 +29,7 @@ from matview.capture.ranking import capture_lighting_renders, check_replicates, 
 from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.io import write_text_atomic
-from matview.core.maps import to_model_space
+from matview.core.maps import SVBRDF, to_model_space
 from matview.core.settings import RANKINGS
 from matview.core.variants import Variant
 from matview.render import render_colocated
@@ -119,8 +119,10 @@ def _replicate_features(maps: Tensor, first: int, photos: Sequence[Tensor], vari
     else:
         out["render_mse"] = torch.zeros(k)
     out["highlight_leak"] = torch.zeros(k) if pattern is None else _correlation(_luminance(maps[:, 0:3]), pattern).cpu()
-    if denoiser is not None:
-        clean = to_model_space(maps)
+    if denoiser is not None:  # at the size the model sampled (the condition's) when the capture refined it larger
+        sampled = maps if condition is None or condition.shape[-2:] == maps.shape[-2:] else SVBRDF(maps).resized(
+            tuple(condition.shape[-2:])).tensor
+        clean = to_model_space(sampled)
         noise = torch.stack([torch.randn(clean.shape[1:], generator=torch.Generator().manual_seed(seed * 1_000_003 + index))
                              for index in range(first, first + k)]).to(clean.device)
         cond = None if condition is None else condition[None].to(clean.device).expand(k, -1, -1, -1)

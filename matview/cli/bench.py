@@ -19,6 +19,8 @@ measured on (CPU model, cores, torch version, device):
            for 10 replicates at 256² and 128²
   render   torch dome render time, GL live-relight frames per second
   capture  10 replicates × 20 steps capture time, end to end (256² fp32 and bf16, 128²)
+  front    10-replicate capture time of each configuration of the quality-versus-time table
+           (benchmarks/front_bench.py; its --commands print the evals that score them)
   data     data-pipeline samples per second
   train    training samples per second with 1 and 2 DDP processes
   app      explorer time to first preview and relight fps in a browser

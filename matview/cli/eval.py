@@ -84,8 +84,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--capture-size", type=integer(MIN_RESOLUTION, MAX_RESOLUTION), default=None,
                         help="capture at this size (e.g. 1024: tiled diffusion) and score its replicates "
                              "area-averaged to --size (default: capture at --size)")
-    add_setting(parser, "batch_size", EVALUATION)
-    add_setting(parser, "device", EVALUATION)
+    for name in ("sample_resolution", "refine_iterations", "precision", "batch_size", "device"):
+        add_setting(parser, name, EVALUATION)
     parser.add_argument("--no-figures", action="store_true", help="skip the bar chart and the grid images")
     parser.add_argument("-o", "--output", type=output_file, required=True, metavar="REPORT.json", help="report file to write")
     parser.set_defaults(run=run)
@@ -106,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size, device=args.device, photo_guidance=args.photo_guidance,
         guidance_scale=args.guidance_scale, photo_guidance_iterations=args.photo_guidance_iterations,
         photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure,
-        capture_size=args.capture_size,
+        capture_size=args.capture_size, sample_resolution=args.sample_resolution,
+        refine_iterations=args.refine_iterations, precision=args.precision,
     )
     envmap = None
     if args.envmap is not None:

@@ -132,7 +132,15 @@ def normalize_normals(normals: torch.Tensor, min_z: float = 1e-4) -> torch.Tenso
     sign = torch.where(normals[..., 2:3, :, :] < 0, -1.0, 1.0).to(normals.dtype)
     flipped = normals * sign
     xy, z = flipped[..., 0:2, :, :], flipped[..., 2:3, :, :].clamp(min=min_z)
-    return torch.nn.functional.normalize(torch.cat([xy, z], dim=-3), dim=-3)
+    return unit_vectors(torch.cat([xy, z], dim=-3))
+
+
+def unit_vectors(vectors: torch.Tensor, dim: int = -3) -> torch.Tensor:
+    """`vectors` / max(|vectors|, 1e-12) along `dim`, as `torch.nn.functional.normalize`, but by a
+    plain sum of squares: its vector norm over a dimension that is not the innermost is ~35x
+    slower on a CPU (measured: 30 ms against 0.8 ms for (10, 3, 128, 128), a quarter of a photo
+    guidance iteration)."""
+    return vectors * (vectors * vectors).sum(dim=dim, keepdim=True).clamp_min(1e-24).rsqrt()
 
 
 def to_model_space(maps: torch.Tensor | SVBRDF) -> torch.Tensor:
@@ -281,7 +289,7 @@ def normals_from_height(height: torch.Tensor, *, boundary: Boundary = "edge") ->
     _check_boundary(boundary)
     dh_dx, dh_dy = _gradient(height[..., 0, :, :].double(), boundary)
     vector = torch.stack([-dh_dx, -dh_dy, torch.ones_like(dh_dx)], dim=-3)
-    return torch.nn.functional.normalize(vector, dim=-3).to(height.dtype)
+    return unit_vectors(vector).to(height.dtype)
 
 
 def _mirror(field: torch.Tensor, dim: int, odd: bool) -> torch.Tensor:

@@ -42,6 +42,8 @@ PRECISIONS = ("auto", "fp32", "bf16")
 MAX_SEEDS = 1000
 #: the Adam iterations of photo guidance's photo-consistency step per sampler step
 DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 32
+#: the Adam iterations that refine replicates sampled below the capture's size (`matview.capture.refine`)
+DEFAULT_REFINE_ITERATIONS = 16
 #: what a capture assumes about the flash photo's light (`matview.capture.flash_geometry`): estimate
 #: the flash (its offset beside the lens, 1/r² falloff, a radial gain) at the camera distance,
 #: also estimate the field of view (EXIF focal length, else fitted), or the paper's geometry
@@ -107,6 +109,14 @@ class CaptureSettings:
     resolution: int | None = _setting(None, "replicate size in pixels (default: the model's own, recorded at export; "
                                       "the embedded models: 128)", low=1, high="matview.diffusion.models:MAX_RESOLUTION",
                                       metavar="S")
+    sample_resolution: int | None = _setting(None, "the size the network samples at; below --resolution the "
+                                             "replicates are then enlarged to --resolution and fitted to the photo "
+                                             "there (--refine-iterations Adam steps of photo guidance's objective; "
+                                             "matview.capture.refine), at a fraction of the cost of sampling at full "
+                                             "size (default: --resolution)", low=1,
+                                             high="matview.diffusion.models:MAX_RESOLUTION", metavar="S")
+    refine_iterations: int = _setting(DEFAULT_REFINE_ITERATIONS, "Adam steps of the fit that refines replicates "
+                                      "sampled below --resolution", low=1, high=1000, metavar="N")
     tile: int | None = _setting(None, "tiled diffusion: denoise replicates larger than W in overlapping W x W windows, "
                                 "each with its part of the photo's geometry (default: twice the model's own size, so "
                                 "the embedded models tile above 256; 0: never)",
@@ -169,6 +179,12 @@ class CaptureSettings:
             raise ValueError(f"unknown flash geometry {self.flash_geometry!r}: expected one of {', '.join(FLASH_GEOMETRIES)}")
         if self.tile is not None and (isinstance(self.tile, bool) or not isinstance(self.tile, int) or self.tile < 0):
             raise ValueError(f"tile must be a window size in pixels (0: untiled), got {self.tile!r}")
+        if self.sample_resolution is not None:
+            _positive_int("sample_resolution", self.sample_resolution)
+            if self.resolution is not None and self.sample_resolution > self.resolution:
+                raise ValueError(f"sample_resolution {self.sample_resolution} is above resolution {self.resolution}: the "
+                                 "network samples at most at the capture's size")
+        _positive_int("refine_iterations", self.refine_iterations)
         if self.ranking not in RANKINGS:
             raise ValueError(f"unknown ranking {self.ranking!r}: expected one of {', '.join(RANKINGS)}")
         if self.batch_size is not None and (isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int)
@@ -223,6 +239,8 @@ class CaptureSettings:
             out[name] = value
         if not self.photo_guidance:
             out["photo_guidance_iterations"] = out["photo_guidance_warm_start"] = None
+        if self.sample_resolution is None or self.sample_resolution == self.resolution or not self.photo_guidance:
+            out["refine_iterations"] = None
         if self.ranking != "learned":
             out["ranker"] = None
         elif self.ranker is not None and not isinstance(self.ranker, (str, os.PathLike)):

@@ -15,6 +15,7 @@ from torch import Tensor
 from matview.capture.lpips import lpips_distance, model_on, unit_channels
 from matview.capture.ranking import capture_lighting_renders
 from matview.core.geometry import DOME_RADIUS, to_display
+from matview.core.maps import unit_vectors
 from matview.core.variants import Variant
 from matview.render import RENDERERS, TorchRenderer, colocated, dome_lights, open_renderer
 
@@ -33,8 +34,8 @@ def map_errors(reference: Tensor, estimates: Tensor) -> dict[str, Tensor]:
     def rmse(channels: slice, scale: float = 1.0) -> Tensor:
         return squared[:, channels].mean(dim=(1, 2, 3)).sqrt() * scale
 
-    unit_reference = torch.nn.functional.normalize(reference[7:10], dim=0)
-    unit_estimates = torch.nn.functional.normalize(estimates[:, 7:10], dim=1)
+    unit_reference = unit_vectors(reference[7:10], dim=0)
+    unit_estimates = unit_vectors(estimates[:, 7:10], dim=1)
     cosine = (unit_reference * unit_estimates).sum(dim=1).clamp(-1.0, 1.0)
     return {
         "rmse_diffuse": rmse(slice(0, 3)),

@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, DOME_RADIUS
+from matview.core.maps import unit_vectors
 
 EPS = 1e-8
 DOME_SOBOL_SEED = 51234
@@ -43,9 +44,7 @@ def pixel_positions(
     return torch.stack((x, y, torch.zeros_like(x)))
 
 
-def _normalize(v: Tensor, dim: int = -3) -> Tensor:
-    # A plain sum of squares: torch.linalg.vector_norm over a non-innermost dim is ~10x slower on CPU.
-    return v * (v * v).sum(dim=dim, keepdim=True).clamp_min(1e-24).rsqrt()
+_normalize = unit_vectors  # noqa: E305
 
 
 def _dot(a: Tensor, b: Tensor) -> Tensor:
