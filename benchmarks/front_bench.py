@@ -35,6 +35,7 @@ class Configuration:
     size: int
     changes: dict[str, Any] = field(default_factory=dict)
     what: str = ""
+    scored: bool = True  # False: timed only (its eval would take too long on this machine)
 
     def eval_arguments(self) -> list[str]:
         """The `matview eval` options that sample as this configuration does, scored at its size."""
@@ -59,7 +60,25 @@ CONFIGURATIONS: tuple[Configuration, ...] = (
     Configuration("dpm8-it8-c128-s256", 256, {"resolution": 128, **FAST}, "8 steps, 8 iterations at 128², enlarged"),
     Configuration("dpm8-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16, **FAST},
                   "8 steps, 8 iterations at 128², refined at 256² (16 iterations)"),
-    Configuration("default-256", 256, {"resolution": 256, **GUIDED}, "today's default sampled at 256² (time only)"),
+    Configuration("dpm8-it8-r32-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 32, **FAST},
+                  "the same, refined with 32 iterations"),
+    Configuration("dpm8-it4-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
+                                             **FAST, "photo_guidance_iterations": 4}, "8 steps, 4 iterations, refined 16"),
+    Configuration("dpm12-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
+                                              **FAST, "steps": 12}, "12 steps, 8 iterations, refined 16"),
+    Configuration("euler-a8-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
+                                                 **FAST, "sampler": "euler_a"}, "Euler-A 8 steps, 8 iterations, refined 16"),
+    Configuration("heun4-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
+                                              **FAST, "sampler": "heun", "steps": 4},
+                  "Heun 4 steps (7 network calls), 8 iterations, refined 16"),
+    Configuration("dpm8-it8-r16-s256-bf16", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
+                                                  "precision": "bf16", **FAST}, "the same, the network in bf16"),
+    Configuration("dpm8-plain-256", 256, {"resolution": 256, "sampler": "dpmpp_2m", "steps": 8, "photo_guidance": 0},
+                  "plain DPM-Solver++(2M) 8 steps sampled at 256² (time only)", scored=False),
+    Configuration("dpm8-plain-256-bf16", 256, {"resolution": 256, "sampler": "dpmpp_2m", "steps": 8, "photo_guidance": 0,
+                                               "precision": "bf16"}, "the same in bf16 (time only)", scored=False),
+    Configuration("plain-256", 256, {"resolution": 256, "photo_guidance": 0}, "plain Euler-A 20 steps at 256² (time only)", scored=False),
+    Configuration("default-256", 256, {"resolution": 256, **GUIDED}, "today's default sampled at 256² (time only)", scored=False),
 )
 BY_NAME = {configuration.name: configuration for configuration in CONFIGURATIONS}
 
@@ -93,16 +112,26 @@ def run_all(quick: bool = False, only: list[str] | None = None) -> list[dict]:
         quick_configuration = Configuration("quick", 64, {"resolution": 64, "sample_resolution": 32, "steps": 2,
                                                           "photo_guidance_iterations": 2, "refine_iterations": 2})
         return [capture_seconds(quick_configuration, num_seeds=2, photo_size=64, model=tiny)]
+    from benchmarks.network_bench import matmul_rate
+
     chosen = [BY_NAME[name] for name in only] if only else list(CONFIGURATIONS)
-    return [capture_seconds(configuration) for configuration in chosen]
+    rates = [matmul_rate()["gflops"]]
+    results = []
+    for configuration in chosen:
+        results.append(capture_seconds(configuration))
+        rates.append(matmul_rate()["gflops"])
+    # each time in GFLOP of this machine's fp32 matmul, at the rate measured around it
+    for entry, before, after in zip(results, rates, rates[1:]):
+        entry["matmul_gflops_per_s"] = round((before + after) / 2, 1)
+        entry["matmul_gflop_equivalent"] = round(entry["seconds"] * entry["matmul_gflops_per_s"])
+    return results
 
 
 def eval_commands(folder: str = "out/eval30") -> list[str]:
     """The `matview eval` command line of each configuration whose quality the table shows."""
     base = ("matview eval ../shared/data/materials --variant colocated --limit 19 --num-seeds 4 --no-figures "
             "--baselines none")
-    return [f"{base} {' '.join(c.eval_arguments())} -o {folder}/{c.name}.json" for c in CONFIGURATIONS
-            if not c.name.endswith("-256")]
+    return [f"{base} {' '.join(c.eval_arguments())} -o {folder}/{c.name}.json" for c in CONFIGURATIONS if c.scored]
 
 
 def pareto(rows: list[dict[str, Any]]) -> set[str]:
@@ -118,30 +147,33 @@ def pareto(rows: list[dict[str, Any]]) -> set[str]:
     return front
 
 
-def table(eval_folder: str | Path, times: list[dict[str, Any]]) -> str:
-    """Markdown: configuration, size, seconds (and relative to the first), dome LPIPS, Pareto mark."""
-    seconds = {entry["configuration"]: entry["seconds"] for entry in times}
+def table(eval_folder: str | Path, times: list[dict[str, Any]], *, reference: str = "default-256") -> str:
+    """Markdown: configuration, size, seconds, time over the `reference` configuration's, the time
+    in GFLOP of the fp32 matmul measured around it, dome LPIPS (its eval report's render-error
+    pick, if complete), Pareto mark (★, among the scored rows of the same size)."""
+    timed = {entry["configuration"]: entry for entry in times}
     rows = []
     for configuration in CONFIGURATIONS:
-        report = Path(eval_folder) / f"{configuration.name}.json"
-        if configuration.name not in seconds:
+        if configuration.name not in timed:
             continue
         lpips = None
-        if report.is_file():
+        report = Path(eval_folder) / f"{configuration.name}.json"
+        if configuration.scored and report.is_file():
             data = json.loads(report.read_text())
             if data.get("complete"):
                 lpips = data["aggregate"]["render_error"]["lpips_dome"]
-        rows.append({"name": configuration.name, "size": configuration.size, "seconds": seconds[configuration.name],
-                     "lpips": lpips, "what": configuration.what})
-    scored = [row for row in rows if row["lpips"] is not None]
-    front = pareto(scored)
-    reference = rows[0]["seconds"] if rows else 1.0
-    lines = ["| configuration | output | 10 replicates, s | × the first row | dome LPIPS (render-error pick) | front |",
-             "|---|---:|---:|---:|---:|:---:|"]
+        entry = timed[configuration.name]
+        rows.append({"name": configuration.name, "size": configuration.size, "seconds": entry["seconds"],
+                     "gflop": entry.get("matmul_gflop_equivalent"), "lpips": lpips, "what": configuration.what})
+    front = pareto([row for row in rows if row["lpips"] is not None])
+    base = timed[reference]["seconds"] if reference in timed else rows[0]["seconds"]
+    lines = [f"| configuration | output | 10 replicates, s | × `{reference}` | fp32-matmul GFLOP in that time | "
+             "dome LPIPS (render-error pick) | front |", "|---|---:|---:|---:|---:|---:|:---:|"]
     for row in rows:
         lpips = "—" if row["lpips"] is None else f"{row['lpips']:.4f}"
+        gflop = "—" if row["gflop"] is None else f"{row['gflop']:,}"
         lines.append(f"| `{row['name']}`: {row['what']} | {row['size']}² | {row['seconds']:.1f} | "
-                     f"{row['seconds'] / reference:.2f} | {lpips} | {'★' if row['name'] in front else ''} |")
+                     f"{row['seconds'] / base:.3f} | {gflop} | {lpips} | {'★' if row['name'] in front else ''} |")
     return "\n".join(lines)
 
 

@@ -86,3 +86,22 @@ def test_quick_bench_cli_json(tmp_path, capsys):
             assert values, f"{name}: no {key!r} figure in {entry['results']}"
             assert all(isinstance(v, (int, float)) and v > 0 for v in values), (name, key, values)
         assert all(math.isfinite(number) for number in _numbers(entry["results"]))
+
+
+def test_the_quality_time_front_marks_what_nothing_beats_and_evaluates_what_it_times():
+    from benchmarks import front_bench
+
+    rows = [{"name": "fast", "size": 256, "seconds": 1, "lpips": 0.3}, {"name": "good", "size": 256, "seconds": 2, "lpips": 0.2},
+            {"name": "beaten", "size": 256, "seconds": 3, "lpips": 0.25}, {"name": "other-size", "size": 128, "seconds": 3, "lpips": 0.25}]
+    assert front_bench.pareto(rows) == {"fast", "good", "other-size"}
+    refined = front_bench.BY_NAME["dpm8-it8-r16-s256"]
+    arguments = refined.eval_arguments()
+    assert arguments[:2] == ["--size", "256"] and "--capture-size" not in arguments
+    assert arguments[arguments.index("--sample-resolution") + 1] == "128"
+    enlarged = front_bench.BY_NAME["default-c128-s256"].eval_arguments()
+    assert enlarged[:4] == ["--size", "256", "--capture-size", "128"]
+    commands = front_bench.eval_commands()
+    assert all("-o out/eval30/" in command for command in commands)
+    assert not any("default-256.json" in command for command in commands)  # timed only
+    (quick,) = front_bench.run_all(quick=True)
+    assert quick["configuration"] == "quick" and quick["seconds"] > 0

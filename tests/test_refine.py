@@ -74,4 +74,17 @@ def test_a_sample_size_above_the_capture_size_is_an_error():
     with pytest.raises(ValueError, match="sample_resolution 256 is above resolution 128"):
         CAPTURE.replace(resolution=128, sample_resolution=256)
     with pytest.raises(ValueError, match="sample_resolution 256 is above the capture's resolution 128"):
-        capture(str(PHOTO), num_seeds=1, steps=1, sample_resolution=256, progress=False, device="cpu")
+        capture(str(PHOTO), num_seeds=1, steps=1, sample_resolution=256, photo_guidance=0.0, progress=False, device="cpu")
+
+
+def test_the_default_sizes_refine_guided_captures_to_twice_the_models_size():
+    from matview.capture.pipeline import capture_sizes
+    from matview.diffusion import models
+
+    model = models.load("small-colocated")  # its own size: 128
+    assert capture_sizes(CAPTURE, model) == (256, 128)
+    assert capture_sizes(CAPTURE.replace(photo_guidance=0.0), model) == (128, 128)
+    assert capture_sizes(CAPTURE.replace(resolution=192), model) == (192, 128)
+    assert capture_sizes(CAPTURE.replace(resolution=512), model) == (512, 512)  # tiled, as before
+    assert capture_sizes(CAPTURE.replace(resolution=128), model) == (128, 128)
+    assert capture_sizes(CAPTURE.replace(resolution=256, sample_resolution=256), model) == (256, 256)

@@ -83,7 +83,7 @@ class SettingsPanel:
                                                      "installed are offered) or checkpoint folder; empty: the default model"),
                             "matview-model")
         self.resolution = styled(widgets.BoundedIntText(min=0, max=4096, step=32, description="size px",
-                                                         tooltip="replicate size; 0: the model's own", layout=narrow),
+                                                         tooltip="replicate size; 0: the default (twice the model's own with photo fit: sampled at its own size and refined)", layout=narrow),
                                   "matview-resolution")
         self.export_format = styled(widgets.Dropdown(options=[("glTF 2.0", "gltf"), ("MaterialX", "materialx"), ("Poly Haven", "polyhaven"),
                                                                ("ambientCG", "ambientcg"), ("Unreal", "unreal"),

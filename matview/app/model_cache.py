@@ -35,17 +35,18 @@ class ModelCache:
                 self._loaded[key] = resolve_model(model, variant, warn)
             return self._loaded[key]
 
-    def warm_up(self, model: Any, variant: Any, resolution: int | None, device: str | None,
+    def warm_up(self, model: Any, variant: Any, settings: Any, device: str | None,
                 warn: Callable[[str], None]) -> None:
-        """Load the model and run its network once at the size of the first preview's calls."""
+        """Load the model and run its network once at the size of the first preview's calls
+        (settings: the run's `CaptureSettings`, whose sizes decide it)."""
         import torch
 
-        from matview.capture.pipeline import PREVIEW_CHUNKS, default_resolution, resolve_device
+        from matview.capture.pipeline import PREVIEW_CHUNKS, capture_sizes, resolve_device
 
         network, _ = self.get(model, variant, warn)
         device = resolve_device(device or None)
         network = network.to(device)
-        size = resolution or default_resolution(network)
+        _, size = capture_sizes(settings, network)
         channels = getattr(network, "condition_channels", 0)
         x = torch.zeros(PREVIEW_CHUNKS[0], 10, size, size, device=device)
         cond = torch.zeros(1, channels, size, size, device=device) if channels else None

@@ -87,7 +87,7 @@ class ExplorerSettings(HasTraits):
     first_seed = Int(0, help="the first seed; the seeds are first_seed .. first_seed + num_seeds - 1")
     steps = Int(EXPLORER.steps, help=setting_help("steps"))
     model = AnyTrait(None, allow_none=True, help="model name, path or loaded model; None: capture's default")
-    resolution = Int(EXPLORER.resolution, allow_none=True, help="replicate size; None: the model's own")
+    resolution = Int(EXPLORER.resolution, allow_none=True, help="replicate size; None: the capture default (matview.capture.pipeline.capture_sizes)")
     batch_size = Int(EXPLORER.batch_size, allow_none=True, help=setting_help("batch_size"))
     device = Unicode(EXPLORER.device, allow_none=True, help=setting_help("device"))
     photo_guidance = Float(EXPLORER.photo_guidance, help=setting_help("photo_guidance"))

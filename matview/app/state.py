@@ -172,7 +172,7 @@ class ExplorerState(PhotoInput, ExplorerSettings, SamplingRun, RestoredRuns, Pic
             self.log_message(f"loading the capture pipeline failed: {type(error).__name__}: {error}")
         self._check_input()
         try:
-            self._models.warm_up(self.model, self.parsed_variant, self.resolution, self.device, self.log_message)
+            self._models.warm_up(self.model, self.parsed_variant, self.capture_settings(), self.device, self.log_message)
         except Exception as error:  # sampling will report it again, with its context
             self.log_message(f"loading the model failed: {type(error).__name__}: {error}")
         with self._lock:

@@ -218,14 +218,31 @@ def _check_resolution(model: Any, resolution: int) -> None:
         )
 
 
-def _sample_size(sample_resolution: int | None, resolution: int) -> int:
-    """The size the network samples at: `sample_resolution` (at most `resolution`), else `resolution`."""
-    if sample_resolution is None:
-        return resolution
-    if sample_resolution > resolution:
-        raise ValueError(f"sample_resolution {sample_resolution} is above the capture's resolution {resolution}: "
+#: a guided capture's default size over the model's own: sampled at the model's size, refined to this
+#: (benchmarks/README.md, "Quality versus time": at 256² the refined default scores better than the
+#: 128² default enlarged, in a fraction of its time)
+REFINE_FACTOR = 2
+
+
+def capture_sizes(settings: CaptureSettings, model: Any) -> tuple[int, int]:
+    """(the maps' size, the size the network samples at) of a capture with `model`.
+
+    Given sizes are kept. By default a guided capture (photo guidance on) writes REFINE_FACTOR
+    times the model's own size (`default_resolution`), sampled at the model's own and refined
+    (`matview.capture.refine`); an unguided one writes and samples at the model's own. A given
+    resolution above the model's own size and at most REFINE_FACTOR times it is sampled at the
+    model's own size when guided; others are sampled at their own size (tiled above `--tile`).
+    """
+    own = default_resolution(model)
+    guided = bool(settings.photo_guidance) and settings.variant.conditional
+    resolution = settings.resolution or (REFINE_FACTOR * own if guided else own)
+    sample_size = settings.sample_resolution
+    if sample_size is None:
+        sample_size = own if guided and own < resolution <= REFINE_FACTOR * own else resolution
+    if sample_size > resolution:
+        raise ValueError(f"sample_resolution {sample_size} is above the capture's resolution {resolution}: "
                          "the network samples at most at the capture's size")
-    return sample_resolution
+    return resolution, sample_size
 
 
 def default_tile(model: Any) -> int:
@@ -318,9 +335,8 @@ def capture(
     network = network.to(device)
     if device.type == "cpu":
         keep_large_allocations()
-    resolution = default_resolution(network) if resolution is None else resolution
+    resolution, sample_size = capture_sizes(settings, network)
     _check_resolution(network, resolution)
-    sample_size = _sample_size(settings.sample_resolution, resolution)
     _check_resolution(network, sample_size)
     sigmas = sampler_sigmas(network, steps)
     framed = _load_photos(photo_list, variant, resolution, framing)

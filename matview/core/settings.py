@@ -106,14 +106,16 @@ class CaptureSettings:
         None, "white balance: X,Y,W,H of a grey or white patch anywhere in the photo (pixels or fractions), or auto "
         "(grey world on the framed photo's low-pass); per-channel gains on the linear photo, recorded in the "
         "capture's settings (white_balance_gains)", metavar="auto|X,Y,W,H", parse="matview.cli.arguments:white_balance")
-    resolution: int | None = _setting(None, "replicate size in pixels (default: the model's own, recorded at export; "
-                                      "the embedded models: 128)", low=1, high="matview.diffusion.models:MAX_RESOLUTION",
+    resolution: int | None = _setting(None, "replicate size in pixels (default: with photo guidance twice the model's "
+                                      "own size, recorded at export, sampled at the model's size and refined, see "
+                                      "--sample-resolution; without it the model's own; the embedded models: 256 / 128)", low=1, high="matview.diffusion.models:MAX_RESOLUTION",
                                       metavar="S")
     sample_resolution: int | None = _setting(None, "the size the network samples at; below --resolution the "
                                              "replicates are then enlarged to --resolution and fitted to the photo "
                                              "there (--refine-iterations Adam steps of photo guidance's objective; "
                                              "matview.capture.refine), at a fraction of the cost of sampling at full "
-                                             "size (default: --resolution)", low=1,
+                                             "size (default: with photo guidance the model's own size when --resolution "
+                                             "is above it and at most twice it, else --resolution)", low=1,
                                              high="matview.diffusion.models:MAX_RESOLUTION", metavar="S")
     refine_iterations: int = _setting(DEFAULT_REFINE_ITERATIONS, "Adam steps of the fit that refines replicates "
                                       "sampled below --resolution", low=1, high=1000, metavar="N")
