@@ -50,18 +50,24 @@ class Configuration:
         return arguments
 
 
-GUIDED = {"photo_guidance": 1}
-FAST = {"sampler": "dpmpp_2m", "steps": 8, "photo_guidance_iterations": 8, **GUIDED}
+# every configuration spells out its sampling, so the rows keep their meaning when the defaults change
+PAPER = {"sampler": "euler_a", "steps": 20}
+GUIDED = {**PAPER, "photo_guidance": 1, "photo_guidance_iterations": 32}  # the default before issue 30
+FAST = {**GUIDED, "sampler": "dpmpp_2m", "steps": 8, "photo_guidance_iterations": 8}
 CONFIGURATIONS: tuple[Configuration, ...] = (
-    Configuration("default-128", 128, {"resolution": 128, **GUIDED}, "today's default: guided, Euler-A 20 steps, 32 iterations"),
-    Configuration("plain-128", 128, {"resolution": 128, "photo_guidance": 0}, "the paper's sampling, Euler-A 20 steps"),
+    Configuration("default-128", 128, {"resolution": 128, **GUIDED}, "the default before: guided, Euler-A 20 steps, 32 iterations"),
+    Configuration("plain-128", 128, {"resolution": 128, **PAPER, "photo_guidance": 0}, "the paper's sampling, Euler-A 20 steps"),
     Configuration("dpm8-it8-128", 128, {"resolution": 128, **FAST}, "DPM-Solver++(2M) 8 steps, 8 iterations"),
-    Configuration("default-c128-s256", 256, {"resolution": 128, **GUIDED}, "today's default at 128², enlarged to 256²"),
+    Configuration("default-c128-s256", 256, {"resolution": 128, **GUIDED}, "the default before at 128², enlarged to 256²"),
     Configuration("dpm8-it8-c128-s256", 256, {"resolution": 128, **FAST}, "8 steps, 8 iterations at 128², enlarged"),
     Configuration("dpm8-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16, **FAST},
                   "8 steps, 8 iterations at 128², refined at 256² (16 iterations)"),
     Configuration("dpm8-it8-r32-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 32, **FAST},
                   "the same, refined with 32 iterations"),
+    Configuration("dpm8-it8-r8-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 8, **FAST},
+                  "the same, refined with 8 iterations"),
+    Configuration("dpm6-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
+                                             **FAST, "steps": 6}, "6 steps, 8 iterations, refined 16"),
     Configuration("dpm8-it4-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
                                              **FAST, "photo_guidance_iterations": 4}, "8 steps, 4 iterations, refined 16"),
     Configuration("dpm12-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
@@ -73,12 +79,12 @@ CONFIGURATIONS: tuple[Configuration, ...] = (
                   "Heun 4 steps (7 network calls), 8 iterations, refined 16"),
     Configuration("dpm8-it8-r16-s256-bf16", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
                                                   "precision": "bf16", **FAST}, "the same, the network in bf16"),
-    Configuration("dpm8-plain-256", 256, {"resolution": 256, "sampler": "dpmpp_2m", "steps": 8, "photo_guidance": 0},
+    Configuration("dpm8-plain-256", 256, {"resolution": 256, "sample_resolution": 256, "sampler": "dpmpp_2m", "steps": 8, "photo_guidance": 0},
                   "plain DPM-Solver++(2M) 8 steps sampled at 256² (time only)", scored=False),
-    Configuration("dpm8-plain-256-bf16", 256, {"resolution": 256, "sampler": "dpmpp_2m", "steps": 8, "photo_guidance": 0,
+    Configuration("dpm8-plain-256-bf16", 256, {"resolution": 256, "sample_resolution": 256, "sampler": "dpmpp_2m", "steps": 8, "photo_guidance": 0,
                                                "precision": "bf16"}, "the same in bf16 (time only)", scored=False),
-    Configuration("plain-256", 256, {"resolution": 256, "photo_guidance": 0}, "plain Euler-A 20 steps at 256² (time only)", scored=False),
-    Configuration("default-256", 256, {"resolution": 256, **GUIDED}, "today's default sampled at 256² (time only)", scored=False),
+    Configuration("plain-256", 256, {"resolution": 256, "sample_resolution": 256, **PAPER, "photo_guidance": 0}, "plain Euler-A 20 steps at 256² (time only)", scored=False),
+    Configuration("default-256", 256, {"resolution": 256, "sample_resolution": 256, **GUIDED}, "the default before, sampled at 256² (time only)", scored=False),
 )
 BY_NAME = {configuration.name: configuration for configuration in CONFIGURATIONS}
 
@@ -147,7 +153,7 @@ def pareto(rows: list[dict[str, Any]]) -> set[str]:
     return front
 
 
-def table(eval_folder: str | Path, times: list[dict[str, Any]], *, reference: str = "default-256") -> str:
+def table(eval_folder: str | Path, times: list[dict[str, Any]], *, reference: str = "default-128") -> str:
     """Markdown: configuration, size, seconds, time over the `reference` configuration's, the time
     in GFLOP of the fp32 matmul measured around it, dome LPIPS (its eval report's render-error
     pick, if complete), Pareto mark (★, among the scored rows of the same size)."""

@@ -222,7 +222,7 @@ def test_photo_guidance_reaches_the_capture(tmp_path, photo):
     state = make_state(tmp_path, photo, FakeSampler(), num_seeds=1, steps=1)
     state.start_sampling()
     assert state.wait(20) and state.sampler.calls[-1]["photo_guidance"] == DEFAULT_PHOTO_GUIDANCE == 1.0
-    assert f"(the default): about {time_factor(1.0, 32):.1f}× the time of plain sampling" in state.photo_guidance_cost
+    assert f"(the default): about {time_factor(1.0, 8):.1f}× the time of plain sampling" in state.photo_guidance_cost
     state.photo_guidance = 0.0
     assert "photo fit off" in state.photo_guidance_cost
     state.photo_guidance = 1.5
@@ -577,9 +577,9 @@ def test_defaults_come_from_the_one_photo_guidance_constant(tmp_path, photo):
     assert state.photo_guidance == signature["photo_guidance"].default == photo_guidance.DEFAULT_PHOTO_GUIDANCE
     assert state.photo_guidance_iterations == photo_guidance.DEFAULT_ITERATIONS
     assert state.photo_guidance == 1.0 and "(the default)" in state.photo_guidance_cost
-    assert "3.5×" in state.photo_guidance_cost                  # 32 iterations: measured 3.4-3.6x
-    state.photo_guidance_iterations = 8
-    assert "1.6×" in state.photo_guidance_cost and "(the default)" not in state.photo_guidance_cost
+    assert "1.6×" in state.photo_guidance_cost                  # 8 iterations: measured 1.6x
+    state.photo_guidance_iterations = 32
+    assert "3.5×" in state.photo_guidance_cost and "(the default)" not in state.photo_guidance_cost
 
 
 def test_an_upload_that_is_no_image_too_big_or_long_named_is_handled(tmp_path, photo, monkeypatch):

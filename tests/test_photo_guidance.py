@@ -12,7 +12,7 @@ from matview.cli import main
 from matview.core.defaults import DEFAULT_PHOTO_GUIDANCE
 from matview.core.io import write_image
 from matview.core.maps import from_model_space, smooth_total_variation, to_model_space, total_variation
-from matview.capture.photo_guidance import PhotoConsistentDenoiser
+from matview.capture.photo_guidance import DEFAULT_ITERATIONS, PhotoConsistentDenoiser
 from matview.capture.ranking import capture_lighting_renders, display_mse
 from matview.render import render_colocated
 from synthetic_materials import smooth_material
@@ -87,7 +87,7 @@ def test_capture_and_cli_pass_photo_guidance(tmp_path):
     guided = capture(photo, **common)  # photo guidance is on by default (matview.core.defaults)
     assert DEFAULT_PHOTO_GUIDANCE == 1.0
     assert guided.settings["photo_guidance"] == 1.0 and plain.settings["photo_guidance"] == 0.0
-    assert guided.settings["photo_guidance_iterations"] == 32 and plain.settings["photo_guidance_iterations"] is None
+    assert guided.settings["photo_guidance_iterations"] == DEFAULT_ITERATIONS == 8 and plain.settings["photo_guidance_iterations"] is None
     # an untrained network's replicates are noise; guided ones re-render close to the photo
     assert (guided.render_errors < plain.render_errors).all()
     assert (render_loss_of(to_model_space(guided.replicates), photo)
@@ -292,7 +292,8 @@ def test_a_tileable_phone_photo_darker_at_its_edges_does_not_fit_as_a_bowl_of_no
         side = torch.linspace(-1, 1, normals.shape[-1], dtype=torch.float64).sign()
         return float((normals[0] * side).mean() - (normals[1] * side.view(-1, 1)).mean()) / 2
 
-    common = dict(num_seeds=1, steps=12, resolution=64, progress=False, photo_guidance=1.0, tileable=True)
+    common = dict(num_seeds=1, steps=12, sampler="euler_a", photo_guidance_iterations=32, resolution=64, progress=False,
+                  photo_guidance=1.0, tileable=True)  # the sampling this was measured with (before issue 30's defaults)
     with_prior = capture(photo, **common)
     assert abs(outward_tilt(with_prior)) < 0.02 and seam_ratios(with_prior.replicates[0])["normals"] < SEAMLESS_RATIO
     original = guidance.TILT_PRIOR
