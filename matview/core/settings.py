@@ -149,8 +149,9 @@ class CaptureSettings:
     guidance_scale: float = _setting(1.0, "classifier-free guidance against an unconditional backbone (1: off, the "
                                      "paper's setting)", low=-100, high=100, metavar="S")
     photo_guidance: float = _setting(1.0, "pull every x0 estimate towards maps that re-render to the photo (strength "
-                                     "S, 1 recommended; 0: the model sampled as the paper does). Better fits, about 3x "
-                                     "the sampling time on a CPU; see matview.capture.photo_guidance",
+                                     "S, 1 recommended; 0: the network's samples as they are, the paper's sampling with --sampler "
+                                     "euler_a --steps 20). Better fits, about 1.6x the sampling time on a CPU with the default "
+                                     "8 iterations; see matview.capture.photo_guidance",
                                      low=0, high=100, metavar="S")
     photo_guidance_iterations: int | None = _setting(None, "Adam steps of the photo-consistency step per sampler step "
                                                      f"(default {DEFAULT_PHOTO_GUIDANCE_ITERATIONS}; 32 with the paper's 20 Euler-A steps fits closer, ~5x the time; 8 takes about 1.7x "
