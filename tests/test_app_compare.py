@@ -48,7 +48,7 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         assert state.wait(10)
         assert app.compare.box.layout.display == "none"
         seed = state.ordered_cards()[1].seed
-        app._card_views[seed].open_button.click()
+        app.cards.views[seed].open_button.click()
         assert state.compare_seed == seed and app.compare.box.layout.display == ""
         assert f"seed {seed}" in app.compare.title.value
         before = bytes(app.compare.main_image.value)
@@ -81,7 +81,7 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         assert state.compare_seed == state.focus and state.focus != seed
         app._key({"type": "keydown", "key": "Escape"})
         assert state.compare_seed is None and app.compare.box.layout.display == "none"
-        row = app._rows[0]                                              # a double click on a tile opens it too
+        row = app.cards.rows[0]                                              # a double click on a tile opens it too
         row._pointer({"type": "dblclick", "relativeX": 8 * 2 + 1, "relativeY": 3, "boundingRectWidth": 8 * 3,
                       "boundingRectHeight": 8}, app._pointer)
         assert state.compare_seed == row.seeds[2]
@@ -91,7 +91,7 @@ def test_compare_view_shows_the_card_beside_the_photo(tmp_path, photo):  # noqa:
         app._key({"type": "keydown", "key": "Escape"})
         app._key({"type": "keydown", "key": "p"})
         assert state.selection == state.focus
-        assert "matview-focused" in app._card_views[state.focus].box._dom_classes
+        assert "matview-focused" in app.cards.views[state.focus].box._dom_classes
         app._key({"type": "keydown", "key": "u"})
         assert state.show_uncertainty and app.uncertainty.box.layout.display == ""
         assert all(png(image.value).shape == (8, 8, 3) for image in app.uncertainty.images.values())

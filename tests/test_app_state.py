@@ -565,6 +565,31 @@ def test_a_cancelled_runs_estimates_can_be_picked(tmp_path, photo):
     assert record["cancelled_run"] and read_rows(tmp_path / "matview-session.sqlite")["picks"]
 
 
+def test_a_cancelled_run_is_ranked_by_the_pipelines_ranking_step(tmp_path, photo):
+    """Issue 28: a cancelled run's estimates are ranked by capture's own ranking step, so the
+    `ranking` setting holds for them too (consensus: the medoid first, not the lowest error)."""
+    def ranker(maps, photos, variant, camera_distance):
+        return np.abs(maps[:, 0, 0, 0] - 0.5)                       # the highest seed has the lowest error
+
+    state = make_state(tmp_path, photo, FakeSampler(step_delay=0.02), steps=200, ranker=ranker, ranking="consensus")
+    state.start_sampling()
+    while not all(card.maps is not None for card in state.cards):
+        time.sleep(0.01)
+    state.cancel()
+    assert state.wait(5)
+    deadline = time.monotonic() + 10
+    while state.result is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    cards = sorted(state.cards, key=lambda card: card.seed)
+    errors = [card.render_error for card in cards]
+    assert errors == sorted(errors, reverse=True)                       # by render error the last seed would lead
+    distances = [card.features["consensus_distance"] for card in cards]
+    assert [card.rank for card in cards][1] == 1 and min(distances) == distances[1]   # the medoid leads
+    assert [card.rank for card in cards] == list(np.argsort(np.argsort(distances, kind="stable"), kind="stable") + 1)
+    assert list(state.result.features) and state.status == "cancelled" and all(card.pickable for card in cards)
+
+
 def test_defaults_come_from_the_one_photo_guidance_constant(tmp_path, photo):
     """Defect 8: the explorer and capture must not disagree on the default photo guidance."""
     import inspect

@@ -22,7 +22,7 @@ ipywidgets = pytest.importorskip("ipywidgets")
 
 def decode(app, seed) -> np.ndarray:
     """The tile of `seed` as the browser receives it: decoded from its row's strip."""
-    row = next(row for row in app._rows if seed in row.seeds)
+    row = next(row for row in app.cards.rows if seed in row.seeds)
     strip = decode_data_url(bytes(row.image.value))
     size = strip.shape[0]
     index = row.seeds.index(seed)
@@ -50,7 +50,7 @@ def app(tmp_path, photo):  # noqa: F811
 
 
 def shown(app) -> dict[int, bytes]:
-    return {seed: app.shown_tile(seed).tobytes() for seed in app._card_views}
+    return {seed: app.shown_tile(seed).tobytes() for seed in app.cards.views}
 
 
 def test_controls_and_state_are_linked(app):
@@ -85,28 +85,28 @@ def test_sampling_fills_the_grid_and_sorting_reorders_it(tmp_path, photo):  # no
     state = ExplorerState(photo=photo, sampler=FakeSampler(), workdir=tmp_path, num_seeds=5, steps=3)
     app = Explorer(state, columns=2, browser_relight=False)
     try:
-        prebuilt = dict(app._card_views)                                # the first run's cards, built hidden
-        rows = list(app._rows)
+        prebuilt = dict(app.cards.views)                                # the first run's cards, built hidden
+        rows = list(app.cards.rows)
         assert sorted(prebuilt) == [0, 1, 2, 3, 4] and app.grid.layout.display == "none"
         app.runbar.sample_button.click()
-        assert app._card_views == prebuilt and app._rows == rows and app.grid.layout.display == ""
-        assert [row.seeds for row in app._rows] == [[0, 1], [2, 3], [4]]      # cards at once, in rows of 2
-        assert all("matview-card" in view.box._dom_classes for view in app._card_views.values())
+        assert app.cards.views == prebuilt and app.cards.rows == rows and app.grid.layout.display == ""
+        assert [row.seeds for row in app.cards.rows] == [[0, 1], [2, 3], [4]]      # cards at once, in rows of 2
+        assert all("matview-card" in view.box._dom_classes for view in app.cards.views.values())
         assert state.wait(10) and state.status == "done"
         wait_for(app.images_ready)
         ranked = [card.seed for card in state.ordered_cards()]
-        assert [seed for row in app._rows for seed in row.seeds] == ranked
-        assert list(app.grid.children) == [row.box for row in app._rows]
-        first_row_cards = app._rows[0].controls.children
+        assert [seed for row in app.cards.rows for seed in row.seeds] == ranked
+        assert list(app.grid.children) == [row.box for row in app.cards.rows]
+        first_row_cards = app.cards.rows[0].controls.children
         assert [int(next(c for c in box._dom_classes if c.startswith("matview-seed-"))[13:])
                 for box in first_row_cards] == ranked[:2]
         app.display_options.sort.value = "seed"
-        assert [row.seeds for row in app._rows] == [[0, 1], [2, 3], [4]]
-        for view in app._card_views.values():
+        assert [row.seeds for row in app.cards.rows] == [[0, 1], [2, 3], [4]]
+        for view in app.cards.views.values():
             assert f"rank {view.card.rank}" in view.label.value and not view.pick_button.disabled
             assert view.progress.value == 1.0
         wait_for(app.images_ready)
-        assert decode_data_url(bytes(app._rows[2].image.value)).shape == (SIZE, SIZE, 3)   # a row of one
+        assert decode_data_url(bytes(app.cards.rows[2].image.value)).shape == (SIZE, SIZE, 3)   # a row of one
     finally:
         app.close()
 
@@ -115,26 +115,26 @@ def test_frames_follow_the_light_and_the_display_mode(app):
     state = app.state
     state.start_sampling()
     assert state.wait(10)
-    wait_for(lambda: app.images_ready() and all(view.card.done for view in app._card_views.values()))
+    wait_for(lambda: app.images_ready() and all(view.card.done for view in app.cards.views.values()))
     time.sleep(0.2)
     before = shown(app)
     state.light_azimuth, state.light_elevation = 180.0, 20.0
     wait_for(lambda: all(shown(app)[seed] != before[seed] for seed in before))
-    for seed in app._card_views:
+    for seed in app.cards.views:
         assert decode(app, seed).shape == (SIZE, SIZE, 3)
     state.display = "roughness"                                      # a flat roughness per seed
-    wait_for(lambda: all(row.shown_key[0][0][0] == "roughness" for row in app._rows))
-    for seed in app._card_views:
+    wait_for(lambda: all(row.shown_key[0][0][0] == "roughness" for row in app.cards.rows))
+    for seed in app.cards.views:
         expected = (model_space_level(seed, 2) + 1) / 2 * 255
         assert np.abs(decode(app, seed).astype(float) - expected).max() <= 1.0
     state.display = "capture"                                        # what the ranking compares with the photo
-    wait_for(lambda: all(row.shown_key[0][0][0] == "capture" for row in app._rows))
+    wait_for(lambda: all(row.shown_key[0][0][0] == "capture" for row in app.cards.rows))
     import torch
 
     from matview.capture.ranking import capture_lighting_renders, to_display
     from matview.core.io import load_photo
 
-    for seed, view in app._card_views.items():
+    for seed, view in app.cards.views.items():
         renders, _ = capture_lighting_renders(torch.from_numpy(view.card.maps[None]), [load_photo(state.photos[0], SIZE)],
                                               "colocated", camera_distance=state.camera_distance)
         expected = to_display(renders)[0].permute(1, 2, 0).numpy() * 255
@@ -147,7 +147,7 @@ def test_pointer_on_a_card_moves_the_light(app):
     state = app.state
     app.state.start_sampling()
     assert state.wait(10)
-    row = app._rows[0]
+    row = app.cards.rows[0]
     assert len(row.seeds) == 3
     geometry = {"boundingRectWidth": 3 * 192, "boundingRectHeight": 192}
     row._pointer({"type": "mousedown", "relativeX": 192 + 96, "relativeY": 96, **geometry}, app._pointer)
@@ -226,27 +226,27 @@ def test_frame_loop_animates_while_draw_asks_for_more():
 
 
 def test_frames_wait_for_the_browser_to_acknowledge(app, monkeypatch):
-    from matview.app import view
-    from matview.app.view import ACK_EVERY, FRAMES_IN_FLIGHT
+    from matview.app import card_frames as view
+    from matview.app.card_frames import ACK_EVERY, FRAMES_IN_FLIGHT
 
     state = app.state
     state.start_sampling()
     assert state.wait(10)
     time.sleep(4 * view.ACK_TIMEOUT_S)                 # let the frames of the run go out (they time out unacked)
     monkeypatch.setattr(view, "ACK_TIMEOUT_S", 30.0)   # a slow browser rather than none
-    app._frame_in.value = app._frames_pushed           # the browser has caught up
+    app.card_frames.frame_in.value = app.card_frames.frames_pushed           # the browser has caught up
     start = app.frames_sent
     for k in range(100):                               # a fast drag, nobody acknowledging
         state.light_azimuth = 1.0 * k
         time.sleep(0.01)
     time.sleep(0.1)
     assert app.frames_sent - start == FRAMES_IN_FLIGHT
-    assert app._frame_out.value % ACK_EVERY == 0 and app._frame_out.value > app._frame_in.value
-    app._frame_in.value = app._frame_out.value         # the echo of the jsdlink arrives: more frames go out
+    assert app.card_frames.frame_out.value % ACK_EVERY == 0 and app.card_frames.frame_out.value > app.card_frames.frame_in.value
+    app.card_frames.frame_in.value = app.card_frames.frame_out.value         # the echo of the jsdlink arrives: more frames go out
     wait_for(lambda: app.frames_sent - start > FRAMES_IN_FLIGHT, timeout=2)
     time.sleep(0.3)
     assert app.frames_sent - start == FRAMES_IN_FLIGHT + 1        # coalesced: one frame for the last position
-    assert app._frame_link.source == (app._frame_out, "value") and app._frame_link.target == (app._frame_in, "value")
+    assert app.card_frames.frame_link.source == (app.card_frames.frame_out, "value") and app.card_frames.frame_link.target == (app.card_frames.frame_in, "value")
 
 
 def send_upload(upload, files, chunk=1 << 20) -> list[dict]:
@@ -279,8 +279,8 @@ def test_upload_input_photo_pick_stats_and_3d_preview(app, tmp_path):
     state.start_sampling()
     assert state.wait(10)
     best = state.ordered_cards()[0]
-    app._card_views[best.seed].pick_button.click()
-    assert state.selection == best.seed and "matview-picked" in app._card_views[best.seed].box._dom_classes
+    app.cards.views[best.seed].pick_button.click()
+    assert state.selection == best.seed and "matview-picked" in app.cards.views[best.seed].box._dom_classes
     assert "100%" in app.stats_panel.stats.value                                 # the one pick was rank 1
     wait_for(lambda: bool(app.preview3d.image.value), timeout=60)
     preview = np.asarray(Image.open(io.BytesIO(bytes(app.preview3d.image.value))).convert("RGB"))
@@ -295,7 +295,7 @@ def test_pick_is_unmistakable_and_can_be_undone(app):
     assert state.wait(10)
     wait_for(app.images_ready)
     seed = state.ordered_cards()[0].seed
-    view = app._card_views[seed]
+    view = app.cards.views[seed]
     view.pick_button.click()
     assert state.selection == seed and view.pick_button.description == "Un-pick" and "✓ picked" in view.label.value
     assert state.last_pick["folder"] in app.pick_bar.summary.value and app.pick_bar.box.layout.display == ""
@@ -312,11 +312,11 @@ def test_errors_show_by_the_controls_and_stale_things_go(app, tmp_path):
     state = app.state
     state.start_sampling()
     assert state.wait(10)
-    app._card_views[state.cards[0].seed].pick_button.click()
+    app.cards.views[state.cards[0].seed].pick_button.click()
     wait_for(lambda: bool(app.preview3d.image.value), timeout=60)
     app.controls.photo_path.value = str(tmp_path / "nothing-here.png")
     assert "nothing-here.png: no such file" in app.controls.message.value and "error:" in app.runbar.status.value
-    assert app.preview3d.image.value == b"" and app.preview3d.image.layout.display == "none" and not app._rows
+    assert app.preview3d.image.value == b"" and app.preview3d.image.layout.display == "none" and not app.cards.rows
     state.camera_distance = 2.414
     assert app.controls.fov.value == 45.0
     assert "plain sampling" in app.controls.photo_guidance_cost.value
@@ -366,11 +366,11 @@ def test_environment_lighting_turns_with_the_light(app, tmp_path):
     assert state.wait(10)
     wait_for(app.images_ready)
     state.display = "environment"
-    wait_for(lambda: all(row.shown_key[0][0][0] == "environment" for row in app._rows))
+    wait_for(lambda: all(row.shown_key[0][0][0] == "environment" for row in app.cards.rows))
     seed = state.cards[0].seed
     lit = decode(app, seed).astype(int)
     state.light_azimuth = (state.light_azimuth + 180.0) % 360.0     # turns the map
-    wait_for(lambda: app._rows[0].shown_key[0][0][2] == round(state.light_azimuth, 3))
+    wait_for(lambda: app.cards.rows[0].shown_key[0][0][2] == round(state.light_azimuth, 3))
     assert np.abs(decode(app, seed).astype(int) - lit).max() > 3
 
 
@@ -417,9 +417,9 @@ def test_a_step_landing_during_a_frame_is_uploaded_by_the_next(app):
             card.set_maps(new)
             return old
 
-    app._relight([SteppedWhileRead(), *state.cards[1:]])
-    latest = app._relight(state.cards)
-    fresh = app._renderer_factory(old.shape[-1])
+    app.card_frames.relight([SteppedWhileRead(), *state.cards[1:]])
+    latest = app.card_frames.relight(state.cards)
+    fresh = app.card_frames.renderer_factory(old.shape[-1])
     try:
         fresh.upload(np.stack([c.maps for c in state.cards]))
         expected = fresh.render_uploaded(state.light, camera_distance=state.camera_distance)
@@ -457,7 +457,7 @@ def test_browser_relit_rows_get_maps_and_light_not_frames(tmp_path, photo):  # n
     try:
         state.start_sampling()
         assert state.wait(20)
-        rows = app._rows
+        rows = app.cards.rows
         wait_for(lambda: all(row.relit_key is not None and all(row.relit.ready) for row in rows))
         assert [row.relit.tiles for row in rows] == [2, 1] and all(row.image.value == b"" for row in rows)
         assert [row.relit.layout.display for row in rows] == [None, None]
@@ -487,14 +487,14 @@ def test_the_in_browser_box_switches_the_rows_to_canvases(app):
     state = app.state
     state.start_sampling()
     assert state.wait(20)
-    wait_for(lambda: all(row.image.value != b"" for row in app._rows))
-    assert all(row.relit is None for row in app._rows) and not app.display_options.in_browser.value
+    wait_for(lambda: all(row.image.value != b"" for row in app.cards.rows))
+    assert all(row.relit is None for row in app.cards.rows) and not app.display_options.in_browser.value
     app.display_options.in_browser.value = True
-    assert app.browser_relight and all(row.relit is not None for row in app._rows)
-    wait_for(lambda: all(row.relit_key is not None and row.relit.layout.display is None for row in app._rows))
-    assert [view.card.seed for row in app._rows for view in row.cards] == [card.seed for card in state.ordered_cards()]
+    assert app.browser_relight and all(row.relit is not None for row in app.cards.rows)
+    wait_for(lambda: all(row.relit_key is not None and row.relit.layout.display is None for row in app.cards.rows))
+    assert [view.card.seed for row in app.cards.rows for view in row.cards] == [card.seed for card in state.ordered_cards()]
     app.display_options.in_browser.value = False
-    wait_for(lambda: all(row.relit.layout.display == "none" and row.image.layout.display is None for row in app._rows))
+    wait_for(lambda: all(row.relit.layout.display == "none" and row.image.layout.display is None for row in app.cards.rows))
 
 
 def test_uploads_arrive_in_chunks_and_errors_are_answered(app, tmp_path):

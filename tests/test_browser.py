@@ -340,7 +340,7 @@ def test_the_browser_relights_the_cards(tmp_path, tiny_model):
             page.evaluate(JS_KERNEL_EXEC, (
                 "import numpy as np\n"
                 "from matview.render.gl import GLRenderer\n"
-                "_row = app._rows[0]\n"
+                "_row = app.cards.rows[0]\n"
                 "_renderer = GLRenderer(32)\n"
                 "_renderer.upload(np.stack([app.state.card(s).maps for s in _row.seeds]))\n"
                 f"np.save({str(rendered)!r}, np.asarray(_renderer.render_uploaded(app.state.light, "

@@ -28,7 +28,7 @@ while not app.images_ready():
     assert time.monotonic() < deadline, "card images were not drawn"
     time.sleep(0.05)
 picked = cards[-1].seed
-app._card_views[picked].pick_button.click()
+app.cards.views[picked].pick_button.click()
 assert app.state.selection == picked, app.state.log
 print("PICKED", picked, app.state.last_pick["folder"])
 """

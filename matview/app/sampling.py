@@ -18,6 +18,7 @@ from traitlets import Float, HasTraits
 from matview.app import runs
 from matview.app.replicates import PartialResult, ReplicateCard, clean_svbrdf, svbrdf_from_model_space, to_numpy
 from matview.app.settings import SAMPLER_SETTINGS, explorer_wording
+from matview.core.settings import CaptureSettings
 from matview.core.variants import Variant
 
 
@@ -26,23 +27,25 @@ class SamplingCancelled(Exception):
 
 
 def rank_estimates(maps: np.ndarray, photos: list[Path], variant: Variant, camera_distance: float,
-                    framing: Any = None) -> np.ndarray:
+                   framing: Any = None) -> np.ndarray:
     """Render errors (N,) of (N, 10, H, W) maps against the photos (framed as capture frames
-    them, `matview.core.framing.Framing`), as capture ranks replicates."""
+    them, `matview.core.framing.Framing`), by the capture's ranking step
+    (`matview.capture.pipeline.rank_maps`)."""
     import torch
 
-    from matview.capture import load_photos
-    from matview.capture.ranking import render_errors
+    from matview.capture.pipeline import rank_maps
+    from matview.core.settings import EXPLORER
 
+    framed = {} if not framing else dict(crop=framing.crop, corners=framing.corners, white_balance=framing.white_balance)
+    settings = EXPLORER.replace(variant=variant, camera_distance=camera_distance, flash_geometry="paper", **framed)
     stack = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))
-    loaded = load_photos(photos, variant, stack.shape[-1], framing)
-    return render_errors(stack, loaded, variant, camera_distance=camera_distance).numpy()
+    return rank_maps(stack, photos, settings).render_errors.numpy()
 
 
 class SamplingRun(HasTraits):
     """A capture in a worker thread, streamed into `cards`. A part of `ExplorerState`: it uses
     the state's lock, log, cards, settings (`capture_settings`, `model_id`) and the input checks,
-    `sampler` (capture's signature), `ranker` (a cancelled run's render errors) and `_models` (`matview.app.model_cache`)."""
+    `sampler` (capture's signature), `ranker` (None, or what measures a cancelled run's render errors) and `_models` (`matview.app.model_cache`)."""
 
     first_preview_seconds = Float(None, allow_none=True, help="time from start_sampling to the first x0 estimate")
     overall_progress = Float(0.0, help="fraction of the run's sampler steps done over all cards, 0..1")
@@ -99,7 +102,7 @@ class SamplingRun(HasTraits):
                 variant=self.variant))
             self._run_folder = str(writer.folder) if writer is not None else None
             thread = threading.Thread(target=self._run, name=f"matview-capture-{run_id}", daemon=True,
-                                      args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter(), writer))
+                                      args=(run_id, cancel, previous, cards, photos, settings, time.perf_counter(), writer, chosen))
             self._thread = thread
         self.log_message(f"sampling seeds {seeds[0]}..{seeds[-1]} with model {self.model_id}, {steps} steps")
         thread.start()
@@ -135,7 +138,7 @@ class SamplingRun(HasTraits):
 
     def _run(self, run_id: int, cancel: threading.Event, previous: threading.Thread | None,
              cards: dict[int, ReplicateCard], photos: list[Path], settings: dict, started: float,
-             writer: runs.RunWriter | None = None) -> None:
+             writer: runs.RunWriter | None = None, chosen: CaptureSettings | None = None) -> None:
         if previous is not None:
             previous.join()
 
@@ -221,7 +224,7 @@ class SamplingRun(HasTraits):
             result = self.sampler(photo_arg, callback=on_step, progress=False, on_warning=self.log_message, **kwargs)
         except SamplingCancelled:
             self._finish(run_id, "cancelled", "sampling cancelled")
-            finish("cancelled", "sampling cancelled", self._rank_cancelled(run_id, cards, photos))
+            finish("cancelled", "sampling cancelled", self._rank_cancelled(run_id, cards, photos, settings=chosen))
             return
         except Exception as error:
             detail = explorer_wording(traceback.format_exception_only(type(error), error)[-1].strip())
@@ -241,30 +244,43 @@ class SamplingRun(HasTraits):
         self._finish(run_id, "done", f"sampling done in {seconds:.1f} s", result=result)
 
     def _rank_cancelled(self, run_id: int, cards: dict[int, ReplicateCard], photos: list[Path], *,
-                        camera_distance: float | None = None, status: str = "cancelled") -> PartialResult | None:
-        """Rank a cancelled run's last estimates (complete maps for every seed) by render error,
-        so they can be picked like a finished run's replicates. Returns the ranking (None: none)."""
+                        camera_distance: float | None = None, status: str = "cancelled",
+                        settings: CaptureSettings | None = None) -> PartialResult | None:
+        """Rank a cancelled run's last estimates (complete maps for every seed) by the capture's
+        own ranking step (`matview.capture.pipeline.rank_maps`: the run's `ranking`, render
+        errors and features), so they can be picked like a finished run's replicates. settings:
+        the run's (default the current ones); `ranker`, where given, measures the render errors.
+        Returns the ranking (None: none)."""
         if run_id != self._run_id or not cards or any(card.maps is None for card in cards.values()):
             return None
         seeds = sorted(cards)
         stack = np.stack([cards[seed].maps for seed in seeds])
-        distance = float(self.camera_distance if camera_distance is None else camera_distance)
         try:
-            framing = self.framing()
-            errors = np.asarray(self.ranker(stack, photos, self.parsed_variant, distance,
-                                            **({"framing": framing} if framing else {})), dtype=np.float64)
+            import torch
+
+            from matview.capture.pipeline import rank_maps
+
+            settings = settings if settings is not None else self.capture_settings()
+            if camera_distance is not None:
+                settings = settings.replace(camera_distance=float(camera_distance))
+            errors = None
+            if self.ranker is not None:
+                framing = self.framing()
+                errors = np.asarray(self.ranker(stack, photos, settings.variant, settings.camera_distance,
+                                                **({"framing": framing} if framing else {})), dtype=np.float32)
+            ranked = rank_maps(torch.from_numpy(np.ascontiguousarray(stack, dtype=np.float32)), photos, settings,
+                               errors=errors)
         except Exception as error:
             self.log_message(f"ranking the {status} run's estimates failed: {type(error).__name__}: {error}")
             return None
-        order = np.argsort(errors, kind="stable")
-        ranks = np.empty(len(seeds), dtype=np.int64)
-        ranks[order] = np.arange(1, len(seeds) + 1)
-        result = PartialResult(replicates=stack, seeds=seeds, render_errors=errors.astype(np.float32), ranks=ranks)
+        errors, ranks = to_numpy(ranked.render_errors).reshape(-1), ranked.ranks.numpy().astype(np.int64)
+        result = PartialResult(replicates=stack, seeds=seeds, render_errors=errors, ranks=ranks, features=ranked.features)
         with self._lock:
             if run_id != self._run_id:
                 return None
-            for seed, error, rank in zip(seeds, errors, ranks):
+            for index, (seed, error, rank) in enumerate(zip(seeds, errors, ranks)):
                 with cards[seed].hold_trait_notifications():
+                    cards[seed].features = {name: float(values[index]) for name, values in ranked.features.items()}
                     cards[seed].render_error, cards[seed].rank, cards[seed].pickable = float(error), int(rank), True
             self.result = result
             self.status = status

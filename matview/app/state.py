@@ -140,7 +140,7 @@ class ExplorerState(PhotoInput, ExplorerSettings, SamplingRun, RestoredRuns, Pic
             self.fov = fov_from_distance(self.camera_distance)
         self.sampler = sampler or _capture
         self._models = ModelCache() if sampler is None else None  # the real pipeline: load each model once
-        self.ranker = ranker or rank_estimates
+        self.ranker = ranker  # None: the capture's ranking step measures the render errors too
         self._lock = threading.RLock()
         self._run_id = 0
         self._cancel = threading.Event()

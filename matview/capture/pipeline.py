@@ -379,24 +379,17 @@ def capture(
         bar.close()
     if device.type == "cpu":
         release_free_memory()
-    if not variant.conditional:
-        errors = torch.full((len(seed_list),), float("nan"))
-    else:
-        errors = render_errors(replicates.to(device), inputs, variant, camera_distance=camera_distance,
-                               fit_exposure=fit_exposure, flash=flash)
-    with torch.inference_mode():
-        features = replicate_features(replicates.to(device), inputs, variant, render_errors=errors,
-                                      camera_distance=camera_distance, denoiser=model_denoiser, condition=condition,
-                                      flash=flash)
+    ranked = rank_replicates(replicates.to(device), inputs, settings, camera_distance=camera_distance, flash=flash,
+                             learned=learned_ranker, denoiser=model_denoiser, condition=condition)
     result = CaptureResult(
         replicates=replicates,
         seeds=seed_list,
-        render_errors=errors,
-        ranks=rank_errors(ranking_keys(features, settings.ranking, learned_ranker)),
+        render_errors=ranked.render_errors,
+        ranks=ranked.ranks,
         inputs=inputs,
         variant=variant,
         condition=condition,
-        features=features,
+        features=ranked.features,
         flash=flash,
         settings={
             **settings.replace(seeds=tuple(seed_list), camera_distance=camera_distance, photo_guidance_iterations=guidance_iterations, num_seeds=len(seed_list), resolution=resolution,
@@ -412,6 +405,61 @@ def capture(
     if out is not None:
         write_capture(result, out, format=settings.format)
     return result
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """What the ranking step gives, per replicate in the order given: render_errors (N,) float32
+    (NaN when unconditional), features {name: [N floats]} (`matview.capture.selection.FEATURES`)
+    and ranks (N,) int64, 1 = preferred by the settings' `ranking`."""
+
+    render_errors: Tensor
+    features: dict[str, list[float]]
+    ranks: Tensor
+
+
+def rank_replicates(replicates: Tensor, inputs: Sequence[Tensor], settings: CaptureSettings, *,
+                    camera_distance: float | None = None, flash: FlashGeometry | None = None,
+                    learned: Any = None, denoiser: Callable[..., Tensor] | None = None,
+                    condition: Tensor | None = None, errors: Tensor | Sequence[float] | None = None) -> Ranking:
+    """The capture's ranking step: render errors (LPIPS under the capture lighting), the
+    rankers' features and the ranks by `settings.ranking` (`matview.capture.selection`).
+
+    replicates (N, 10, H, W) SVBRDF maps; inputs the linear (3, H, W) photos at H × W, framed as
+    the capture frames them; camera_distance (default the settings') and flash as the capture
+    used; learned: the resolved ranker of the learned ranking (default resolved from the
+    settings); denoiser and condition feed the denoising-consistency feature (without them it
+    is 0). errors: render errors already measured (N,), used instead of measuring them.
+    """
+    variant = settings.variant
+    camera_distance = settings.camera_distance if camera_distance is None else camera_distance
+    if learned is None:
+        learned = resolve_ranker(settings.ranking, settings.ranker)
+    if errors is not None:
+        errors = torch.as_tensor(errors, dtype=torch.float32).reshape(-1).cpu()
+    elif not variant.conditional:
+        errors = torch.full((replicates.shape[0],), float("nan"))
+    else:
+        errors = render_errors(replicates, inputs, variant, camera_distance=camera_distance,
+                               fit_exposure=settings.fit_exposure, flash=flash)
+    with torch.inference_mode():
+        features = replicate_features(replicates, inputs, variant, render_errors=errors,
+                                      camera_distance=camera_distance, denoiser=denoiser, condition=condition,
+                                      flash=flash)
+    return Ranking(render_errors=errors, features=features, ranks=rank_errors(ranking_keys(features, settings.ranking, learned)))
+
+
+def rank_maps(replicates: Tensor, photos: PhotoInput | Sequence[PhotoInput], settings: CaptureSettings, *,
+              errors: Tensor | Sequence[float] | None = None) -> Ranking:
+    """`rank_replicates` for maps that did not come out of `capture` (the explorer's cancelled
+    or interrupted run): the photos loaded and framed at the maps' size and the flash geometry
+    found as `capture` does, then the capture's ranking step. errors: as `rank_replicates`."""
+    photo_list = _as_photo_list(photos)
+    framed = _load_photos(photo_list, settings.variant, replicates.shape[-1], Framing.of(settings))
+    flash = flash_geometry_of(settings, photo_list, framed)
+    camera_distance = settings.camera_distance if flash is None else flash.camera_distance
+    return rank_replicates(replicates, [photo.photo for photo in framed], settings, camera_distance=camera_distance,
+                           flash=flash, errors=errors)
 
 
 def flash_geometry_of(settings: CaptureSettings, photos: Sequence[PhotoInput],
