@@ -1,6 +1,9 @@
 """The session database of the explorer's picks (`SessionDB`, in `database`): which replicate a
 user chose among the ranked ones of a capture, with the capture's photos, settings and ranking.
 No widgets: the explorer (`matview.app`), `matview session` and the notebooks read and write it.
+Its modules: `database` (`SessionDB`: opening, checking, migrating, writing), `queries` (the
+reading side), `records` (the records and the checks of what is recorded), `schema` (the SQL of
+each version, the migrations) and `sqlite` (transactions, locks, full disks, `SessionError`).
 """
 
 from matview.sessions.database import (
