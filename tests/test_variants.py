@@ -64,3 +64,52 @@ def test_the_listing_check_sees_lists():
     assert _listings('x = {\n  "colocated": 1,\n  "natural": 2,\n}')
     assert _listings("needs a conditional variant (colocated, natural or flash-no-flash)")
     assert not _listings('default="colocated"  # a flash photo')
+
+
+#: where a variant's name is parsed (issue 28): the entry points, public functions and records that
+#: take `Variant | str` (the command line, the explorer's settings, config and checkpoint files, the
+#: API); everything inside is passed the `Variant`
+ENTRY_POINTS = {
+    "matview/app/settings.py": {"ExplorerSettings.parsed_variant"},
+    "matview/capture/baselines.py": {"flat_material", "optimise"},
+    "matview/capture/conditions.py": {"build_condition"},
+    "matview/capture/pipeline.py": {"check_photos", "load_photos"},
+    "matview/capture/ranking.py": {"capture_lighting_renders"},
+    "matview/capture/selection.py": {"replicate_features"},
+    "matview/cli/capture_batch.py": {"run"},
+    "matview/cli/eval.py": {"run"},
+    "matview/cli/import_weights.py": {"run"},
+    "matview/cli/models.py": {"run_add"},
+    "matview/core/settings.py": {"CaptureSettings.__post_init__"},
+    "matview/diffusion/models/__init__.py": {"MatviewModel.__init__", "build", "widen_input"},
+    "matview/diffusion/models/checkpoint_format.py": {"CheckpointConfig.__post_init__"},
+    "matview/diffusion/weights_import.py": {"import_weights"},
+    "matview/evaluation/dataset.py": {"render_inputs"},
+    "training/conditions.py": {"ConditionRenderer.__post_init__"},
+    "training/configs/__init__.py": {"TrainingConfig.parsed_variant"},
+    "training/loop.py": {"_make_batches"},  # a data spec of the config file may name a variant
+    "training/pipeline.py": {"TrainingBatches.__init__"},
+    "training/validation.py": {"build_sets"},
+}
+
+
+def test_variant_names_are_parsed_at_the_entry_points_only():
+    import ast
+
+    found: dict[str, set[str]] = {}
+    for folder in ("matview", "training"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            def visit(node, scope, path=path):
+                for child in ast.iter_child_nodes(node):
+                    if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                        visit(child, [*scope, child.name])
+                        continue
+                    if (isinstance(child, ast.Call) and isinstance(child.func, ast.Attribute) and child.func.attr == "get"
+                            and isinstance(child.func.value, ast.Name) and child.func.value.id == "variants"):
+                        found.setdefault(path.relative_to(ROOT).as_posix(), set()).add(".".join(scope))
+                    visit(child, scope)
+
+            visit(ast.parse(path.read_text(encoding="utf-8")), [])
+    inside = {path: sorted(places - ENTRY_POINTS.get(path, set())) for path, places in found.items()
+              if places - ENTRY_POINTS.get(path, set())}
+    assert not inside, f"variants.get() inside the code (pass the Variant parsed at the entry point): {inside}"

@@ -82,7 +82,7 @@ def training_loop(config: TrainingConfig | None = None, /, *, progress: bool = T
         )
     if config.precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {config.precision!r}")
-    variant = variants.get(config.variant)
+    variant = config.parsed_variant
     if config.num_threads is not None:
         torch.set_num_threads(config.num_threads)
     processes = distributed.start(config.device)

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import torch
 
-from matview.core import variants
 from training.validation import load_model  # noqa: F401  (the CLI's model loader)
 
 TIMESTEPS = (50, 100, 250, 500, 750, 950)
@@ -40,7 +39,7 @@ def fixed_batches(config_name: str, *, batches: int = 4, batch_size: int = 8, si
     if size is not None:
         data.pop("size", None)
         data["resolution"] = size
-    stream = iter(_make_batches(data, variant=variants.get(config.variant)))
+    stream = iter(_make_batches(data, variant=config.parsed_variant))
     return [next(stream) for _ in range(batches)]
 
 

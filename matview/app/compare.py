@@ -243,10 +243,9 @@ def _flash_geometry(state, photos):
     """The flash geometry the capture assumed for these photos (`matview.capture.flash_geometry`,
     the capture default's mode at the explorer's camera distance), None where there is no flash."""
     from matview.capture.flash_geometry import resolve
-    from matview.core import variants
     from matview.core.settings import CAPTURE
 
-    variant = variants.get(state.variant)
+    variant = state.parsed_variant
     if not (variant.has_flash and variant.photos_needed == 1) or not photos:
         return None
     mode = CAPTURE.flash_geometry if CAPTURE.flash_geometry != "estimate-fov" else "estimate"

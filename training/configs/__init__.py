@@ -89,7 +89,7 @@ class TrainingConfig:
                              "(training.validation.build_sets)", None, compare=False)
 
     def __post_init__(self):
-        variants.get(self.variant)  # ValueError naming the choices; kept as the name (JSON, the command line)
+        self.parsed_variant  # noqa: B018  ValueError naming the choices; kept as the name (JSON, the command line)
         if not self.run_dir:
             object.__setattr__(self, "run_dir", str(Path("runs") / self.name))
         if not callable(self.data):
@@ -100,6 +100,12 @@ class TrainingConfig:
         if self.validate_every < 0:
             raise ValueError(f"validate_every must be >= 0, got {self.validate_every}")
         object.__setattr__(self, "adam_betas", tuple(self.adam_betas))
+
+    @property
+    def parsed_variant(self) -> Variant:
+        """`variant` parsed: the field keeps the name (JSON, the command line); the training code
+        is passed this `Variant`."""
+        return variants.get(self.variant)
 
     def to_dict(self) -> dict:
         """JSON-friendly fields (a callable `data` as its dotted name)."""
