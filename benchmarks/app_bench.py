@@ -21,7 +21,7 @@ Two figures, both taken with page JavaScript in the browser:
   runs: on an idle 2-core machine about 2000 / cpu_ms_per_frame frames per second fit.
 The model is a freshly built (untrained) `--preset` network saved to a temporary folder: the
 timings depend on its size, not on its training. JupyterLab, its kernel and chromium run as in
-tests/test_browser.py (hermetic Jupyter folders, OMP_NUM_THREADS=1 unless set). Prints JSON.
+tests/e2e/test_browser.py (hermetic Jupyter folders, OMP_NUM_THREADS=1 unless set). Prints JSON.
 """
 
 from __future__ import annotations
@@ -181,7 +181,7 @@ def measure(*, preset: str = "tiny", seeds: int = 10, resolution: int | None = 6
     import torch
 
     if str(REPO / "tests") not in sys.path:
-        sys.path.insert(0, str(REPO / "tests"))  # the JupyterLab + chromium helpers shared with test_browser.py
+        sys.path.insert(0, str(REPO / "tests"))  # the JupyterLab + chromium helpers shared with tests/e2e/test_browser.py
     import lab_harness as lab_tools
     from matview.diffusion import models
 

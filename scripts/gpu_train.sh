@@ -11,7 +11,7 @@
 # Rerunning it resumes the run in OUT_DIR/run. Environment:
 #   BATCH (64), LR (1e-4), WORKERS (cores - 2), EVAL_LIMIT (8 materials), EVAL_SEEDS (4)
 #   DRY_RUN=1: the same steps on the CPU at a tiny size (16² crops, 2 steps, 1 material, 1 seed; validation at 32², the smallest size the network samples),
-#   which tests/test_gpu_script.py runs.
+#   which tests/training/test_gpu_script.py runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-out/gpu-run}

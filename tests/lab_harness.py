@@ -1,7 +1,7 @@
 """Helpers for driving the explorer in a real browser: JupyterLab started through
 `matview explore` (or Voilà through `matview explore --app`) on 127.0.0.1 with hermetic Jupyter
 folders, and Debian's chromium through Playwright (never a Playwright browser download). Used by
-test_browser.py and benchmarks/app_bench.py."""
+tests/e2e/test_browser.py and benchmarks/app_bench.py."""
 
 from __future__ import annotations
 

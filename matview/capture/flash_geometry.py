@@ -33,7 +33,7 @@ specular highlight pull it less, saturated blocks left out, then a finer grid ar
 Where the paper's light explains the photo as well (`PAPER_TOLERANCE`) the paper's geometry is
 returned, so a render in the paper's geometry stays as it is. ~0.05 s at 256² on one CPU core.
 
-Limits, measured (tests/test_flash_geometry.py, benchmarks/README.md): on a textured diffuse
+Limits, measured (tests/capture/test_flash_geometry.py, benchmarks/README.md): on a textured diffuse
 material the fitted shading matches the true one within ~1 %; the field of view and the radial
 gain both darken the corners, so without a given d the fit may trade one for the other (the
 shading stays right, the fov does not); a broad specular sheen or a large-scale albedo pattern

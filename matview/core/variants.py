@@ -4,7 +4,7 @@ A `Variant` is parsed once where a name comes in (the CLI, `capture`, the explor
 a checkpoint's config.json, the training config) and passed on as the object; the code below
 those entry points asks it questions (`variant.condition_channels`, `variant.has_flash`, …)
 instead of comparing names. This is the only module that spells the variant names out
-(`tests/test_variants.py` checks that).
+(`tests/core/test_variants.py` checks that).
 
 | variant        | photos                   | condition channels                               |
 |----------------|--------------------------|--------------------------------------------------|

@@ -5,7 +5,7 @@
 -> (N, M, 3, H, W)` float32 linear tensors on the maps' device, image rows top to bottom,
 chunked inside, and is a context manager (`close()` releases what it holds). The torch
 renderer is the reference formulation; the GL one renders the same formulas on the GPU or
-llvmpipe, within ~4e-4 per pixel (`tests/test_gl.py`), resampling maps to its `size`.
+llvmpipe, within ~4e-4 per pixel (`tests/render/test_gl.py`), resampling maps to its `size`.
 """
 
 from __future__ import annotations
