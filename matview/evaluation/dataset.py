@@ -66,12 +66,13 @@ def render_inputs(reference: Tensor, variant: Variant | str, *, camera_distance:
 
 
 def material_inputs(
-    folder: Path, reference: Tensor, variant: Variant, *, size: int, camera_distance: float, envmap: Any = None
+    folder: Path, reference: Tensor, variant: Variant | str, *, size: int, camera_distance: float, envmap: Any = None
 ) -> tuple[list[Tensor], str]:
     """(linear input photos at size², "photo" or "rendered"): the real `photos/00.png` (a flash
     photo) for a variant whose one input is a flash photo (colocated) when the folder has one,
     else `render_inputs`."""
     photo_path = folder / INPUT_PHOTO
+    variant = variants.get(variant)
     if variant.has_flash and variant.photos_needed == 1 and photo_path.is_file():  # a flash photo is the whole input
         return [load_photo(photo_path, size)], "photo"
     return render_inputs(reference, variant, camera_distance=camera_distance, envmap=envmap), "rendered"

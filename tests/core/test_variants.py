@@ -84,7 +84,7 @@ ENTRY_POINTS = {
     "matview/diffusion/models/__init__.py": {"MatviewModel.__init__", "build", "widen_input"},
     "matview/diffusion/models/checkpoint_format.py": {"CheckpointConfig.__post_init__"},
     "matview/diffusion/weights_import.py": {"import_weights"},
-    "matview/evaluation/dataset.py": {"render_inputs"},
+    "matview/evaluation/dataset.py": {"render_inputs", "material_inputs"},  # (the evaluation notebook's)
     "training/conditions.py": {"ConditionRenderer.__post_init__"},
     "training/configs/__init__.py": {"TrainingConfig.parsed_variant"},
     "training/loop.py": {"_make_batches"},  # a data spec of the config file may name a variant
