@@ -73,7 +73,7 @@ CONFIGURATIONS: tuple[Configuration, ...] = (
     Configuration("dpm12-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
                                               **FAST, "steps": 12}, "12 steps, 8 iterations, refined 16"),
     Configuration("euler-a8-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
-                                                 **FAST, "sampler": "euler_a"}, "Euler-A 8 steps, 8 iterations, refined 16"),
+                                                 **FAST, "sampler": "euler_a"}, "Euler-A 8 steps, 8 iterations, refined 16 (the default since session 14)"),
     Configuration("heun4-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16,
                                               **FAST, "sampler": "heun", "steps": 4},
                   "Heun 4 steps (7 network calls), 8 iterations, refined 16"),

@@ -13,7 +13,7 @@ Where an entry point deliberately starts from other values it says so here, once
 |------------|---------------------------------------------|---------------------------------------------|
 | CAPTURE    | `capture()`, `matview capture`, batches     | (the defaults of the fields)                |
 | EXPLORER   | the explorer's state                        | 4 seeds: a first look that fits one screen  |
-| EVALUATION | `matview eval` (`EvalSettings`)             | no photo guidance, Euler-A 20 steps: the paper's plain sampling, so scores compare with the paper's |
+| EVALUATION | `matview eval` (`EvalSettings`)             | no photo guidance, 20 steps: the paper's plain sampling, so scores compare with the paper's |
 
 Importing this module loads nothing heavy (the explorer reads it before torch is loaded).
 Names of things that live in heavier layers (samplers, save formats, the resolution bounds)
@@ -41,7 +41,7 @@ PRECISIONS = ("auto", "fp32", "bf16")
 #: replicates per capture or evaluation
 MAX_SEEDS = 1000
 #: the Adam iterations of photo guidance's photo-consistency step per sampler step (with the default 8
-#: DPM-Solver++(2M) steps; the paper's 20 Euler-A steps were guided with 32 before issue 30's table)
+#: Euler-A steps; 20 steps were guided with 32 before issue 30's table)
 DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 8
 #: the Adam iterations that refine replicates sampled below the capture's size (`matview.capture.refine`)
 DEFAULT_REFINE_ITERATIONS = 16
@@ -74,8 +74,8 @@ class CaptureSettings:
                                              cli=False)
     num_seeds: int = _setting(10, "number of replicates, seeds 0..N-1", low=1, high=MAX_SEEDS, metavar="N")
     steps: int = _setting(8, "sampler steps (the paper's: 20 with euler_a)", low=1, high=1000)
-    sampler: str = _setting("dpmpp_2m", "sampler (dpmpp_2m: DPM-Solver++(2M), the best quality per second in "
-                            "benchmarks/README.md's quality-versus-time table; euler_a: the paper's Euler-ancestral)",
+    sampler: str = _setting("euler_a", "sampler (euler_a: the paper's Euler-ancestral, with 8 steps the best quality "
+                            "per second of benchmarks/README.md's quality-versus-time table)",
                             choices="matview.diffusion.samplers:SAMPLERS")
     camera_distance: float = _setting(DEFAULT_CAMERA_DISTANCE, "camera (and flash) distance in units of half the "
                                       f"photographed width ({DEFAULT_CAMERA_DISTANCE}: a 45° field of view)",
@@ -286,4 +286,4 @@ CAPTURE = CaptureSettings()
 #: the explorer: 4 seeds, a first look that fits on one screen and finishes sooner than 10
 EXPLORER = CAPTURE.replace(num_seeds=4)
 #: `matview eval`: the model sampled as the paper does (no photo guidance), so its scores compare with the paper's
-EVALUATION = CAPTURE.replace(photo_guidance=0.0, sampler="euler_a", steps=20)
+EVALUATION = CAPTURE.replace(photo_guidance=0.0, steps=20)

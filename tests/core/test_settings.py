@@ -80,7 +80,7 @@ def test_no_module_spells_out_a_capture_default():
 def test_the_check_finds_what_it_looks_for(tmp_path):
     sample = ROOT / "matview" / "_sample_for_the_check.py"  # (never written: the check reads a path under ROOT)
     source = ("def capture(photo, *, steps=8, num_seeds=10): ...\n"
-              "class Settings:\n    sampler: str = 'dpmpp_2m'\n"
+              "class Settings:\n    sampler: str = 'euler_a'\n"
               "parser.add_argument('--steps', default=8)\n"
               "RANKERS = ('render_error', 'consensus', 'learned')\n")
     original = Path.read_text
@@ -95,7 +95,7 @@ def test_the_check_finds_what_it_looks_for(tmp_path):
 def test_entry_points_that_differ_say_so_by_name():
     differing = {name: {f: getattr(named, f) for f in FIELDS if getattr(named, f) != getattr(CAPTURE, f)}
                  for name, named in (("EXPLORER", EXPLORER), ("EVALUATION", EVALUATION))}
-    assert differing == {"EXPLORER": {"num_seeds": 4}, "EVALUATION": {"photo_guidance": 0.0, "sampler": "euler_a", "steps": 20}}
+    assert differing == {"EXPLORER": {"num_seeds": 4}, "EVALUATION": {"photo_guidance": 0.0, "steps": 20}}
 
 
 def test_capture_signature_and_record_come_from_the_settings():

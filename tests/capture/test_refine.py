@@ -15,11 +15,11 @@ from matview.core import variants
 from matview.core.maps import SVBRDF
 from matview.core.settings import CAPTURE
 from matview.render import render_colocated
-from synthetic_materials import smooth_material
+from tests.synthetic_materials import smooth_material
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-PHOTO = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "photos" / "henzler-0232.jpg"
+PHOTO = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "photos" / "henzler-0232.jpg"
 
 
 def _render_loss(maps, photo):
