@@ -330,7 +330,10 @@ def capture(
     guidance_iterations, tile_overlap = settings.iterations, settings.tile_overlap
     batch_size, resolution = settings.batch_size, settings.resolution
     device = resolve_device(settings.device)
-    network_dtype = autocast_dtype(settings.precision, device)
+    # photo guidance amplifies the ~1e-6 by which batched network calls round differently: one
+    # replicate a call keeps guided replicates independent of the batch (`_AutocastModel`)
+    per_item = bool(photo_guidance)
+    network_dtype = autocast_dtype(settings.precision, device, per_item=per_item)
     network, model_label = resolve_model(model, variant, on_warning)
     network = network.to(device)
     if device.type == "cpu":
@@ -361,9 +364,6 @@ def capture(
                                                           memory=settings.max_memory)
     elif batch_size is None:
         batch_size = auto_batch_size(network, sample_size, len(seed_list), device)
-    # photo guidance amplifies the ~1e-6 by which batched network calls round differently: one
-    # replicate a call keeps guided replicates independent of the batch (`_AutocastModel`)
-    per_item = bool(photo_guidance)
     previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, network_dtype, per_item=per_item),
                                                     network.schedule))
     denoiser = previewed

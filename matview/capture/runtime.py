@@ -74,13 +74,28 @@ def plan_tiled_batches(model: Any, resolution: int, window: int, num_seeds: int,
     return int(batch_size), int(max(1, min(windows, MAX_WINDOWS_PER_CALL // batch_size)))
 
 
-def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
-    """The network's autocast type: "auto" is bf16 on CUDA and float32 (None) elsewhere."""
+def autocast_dtype(precision: str, device: torch.device, *, per_item: bool = False) -> torch.dtype | None:
+    """The network's autocast type: "auto" is bf16 on CUDA, and on a CPU with bf16 instructions
+    (`cpu_has_bf16`) when the network runs one replicate a call (`per_item`: guided captures),
+    float32 (None) elsewhere. On the CPU, batched bf16 calls would round differently from single
+    ones by a bf16 step now and then, so a plain capture's replicates would depend on the batch;
+    measured, the default guided capture in bf16 scores as in float32 (benchmarks/README.md,
+    "Quality versus time": dome LPIPS −0.0006 [−0.0019, +0.0003]) in ~0.9 of the time."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    if precision == "bf16" or (precision == "auto" and device.type == "cuda"):
+    if precision == "bf16":
+        return torch.bfloat16
+    if precision == "auto" and (device.type == "cuda" or (device.type == "cpu" and per_item and cpu_has_bf16())):
         return torch.bfloat16
     return None
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU has bf16 instructions oneDNN uses (AVX-512 BF16, AMX)."""
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 class _AutocastModel:

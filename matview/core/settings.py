@@ -143,14 +143,15 @@ class CaptureSettings:
                                         "(the field: bytes)", low=0.05, high=1 << 20, metavar="GIB", scale=2**30)
     device: str | None = _setting(None, "torch device, e.g. cpu or cuda (default: cuda if available)",
                                   parse="matview.cli.arguments:device")
-    precision: str = _setting(PRECISIONS[0], "network arithmetic: auto = bf16 autocast on CUDA, float32 on CPU; bf16 "
-                              "on a CPU with bf16 instructions is ~1.5x faster and changes replicates slightly",
+    precision: str = _setting(PRECISIONS[0], "network arithmetic: auto = bf16 autocast on CUDA, and on a CPU with bf16 "
+                              "instructions for guided captures (their network runs a replicate a call, so replicates "
+                              "stay independent of the batch; measured: the same scores, ~0.9x the time), float32 "
+                              "otherwise; bf16 changes replicates slightly",
                               choices=PRECISIONS)
     guidance_scale: float = _setting(1.0, "classifier-free guidance against an unconditional backbone (1: off, the "
                                      "paper's setting)", low=-100, high=100, metavar="S")
     photo_guidance: float = _setting(1.0, "pull every x0 estimate towards maps that re-render to the photo (strength "
-                                     "S, 1 recommended; 0: the network's samples as they are, the paper's sampling with --sampler "
-                                     "euler_a --steps 20). Better fits, about 1.6x the sampling time on a CPU with the default "
+                                     "S, 1 recommended; 0: the network's samples as they are, the paper's sampling with --steps 20). Better fits, about 1.6x the sampling time on a CPU with the default "
                                      "8 iterations; see matview.capture.photo_guidance",
                                      low=0, high=100, metavar="S")
     photo_guidance_iterations: int | None = _setting(None, "Adam steps of the photo-consistency step per sampler step "

@@ -265,3 +265,23 @@ def test_ranks():
     assert ranks([0.2, 0.2, 0.1]).tolist() == [2, 3, 1]  # ties keep index order
     assert ranks([float("nan"), 0.5]).tolist() == [2, 1]
     assert ranks(torch.tensor([0.3, 0.1])).dtype == torch.int64
+
+
+def test_auto_precision_is_bf16_where_replicates_stay_independent_of_the_batch(monkeypatch, model_dirs, photo_path):
+    """auto: bf16 on CUDA, and on a bf16 CPU only for guided captures (one replicate a network
+    call); a plain capture's batched calls stay float32 so its replicates do not depend on the batch."""
+    from matview.capture import runtime
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert runtime.autocast_dtype("auto", cuda) == torch.bfloat16
+    assert runtime.autocast_dtype("fp32", cpu, per_item=True) is None
+    assert runtime.autocast_dtype("bf16", cpu) == torch.bfloat16
+    for has_bf16 in (True, False):
+        monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: has_bf16)
+        assert runtime.autocast_dtype("auto", cpu, per_item=True) == (torch.bfloat16 if has_bf16 else None)
+        assert runtime.autocast_dtype("auto", cpu, per_item=False) is None
+    monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: True)
+    common = dict(variant="colocated", seeds=[3], steps=2, model=str(model_dirs["colocated"]), resolution=SIZE,
+                  device="cpu", progress=False)
+    assert capture(photo_path, **common).settings["precision"] == "bf16"  # guided (the default)
+    assert capture(photo_path, photo_guidance=0.0, **common).settings["precision"] == "fp32"
