@@ -22,7 +22,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 _CHILD = """
-import json, resource, sys, time
+import json, sys, time
 import torch
 from matview.capture import capture
 photo, resolution, seeds, steps, model, tile = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], int(sys.argv[6])
@@ -33,9 +33,11 @@ result = capture(photo, num_seeds=seeds, steps=steps, resolution=resolution, mod
                  tile=tile or None, callback=lambda event: times.append(time.perf_counter()),
                  max_memory=max_memory * 2**30 if max_memory else None, photo_guidance=photo_guidance)
 total = time.perf_counter() - start
+# this process's own peak (VmHWM): ru_maxrss would keep the spawning process's high-water mark across exec
+peak_kib = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
 per_step = (times[-1] - times[0]) / max(1, len(times) - 1) if len(times) > 1 else None
 print(json.dumps({"seconds": total, "seconds_per_step": per_step, "first_step_seconds": times[0] - start,
-                  "tile": result.settings["tile"], "batch_size": result.settings["batch_size"], "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "tile": result.settings["tile"], "batch_size": result.settings["batch_size"], "peak_rss_mib": peak_kib / 1024}))
 """
 
 

@@ -175,10 +175,13 @@ def test_the_pixel_limit_is_configurable(tmp_path, monkeypatch):
 def test_a_capture_of_a_bomb_fails_fast_in_little_memory(tmp_path):
     """A 48 KB PNG of 20000² took 11.6 GB (and minutes) before the limit."""
     bomb = png_bomb(tmp_path / "bomb.png", 20000, 20000)
+    # the child's own peak (VmHWM of its memory map): getrusage's ru_maxrss keeps the high-water mark
+    # of the process it was spawned from across exec, i.e. this pytest process's size (1.6 GB late in the suite)
     result = run_python(
-        "import resource, sys\nfrom matview.cli import main\n"
+        "import sys\nfrom matview.cli import main\n"
         f"code = main(['capture', {str(bomb)!r}, '--quiet', '--device', 'cpu', '-o', {str(tmp_path / 'out')!r}])\n"
-        "print('peak_mb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)\nsys.exit(code)\n"
+        "peak_kb = next(int(line.split()[1]) for line in open('/proc/self/status') if line.startswith('VmHWM'))\n"
+        "print('peak_mb', peak_kb // 1024)\nsys.exit(code)\n"
     )
     assert result.returncode == 1
     assert "declares 20000x20000 px" in result.stderr
