@@ -52,12 +52,15 @@ class Configuration:
 
 # every configuration spells out its sampling, so the rows keep their meaning when the defaults change
 PAPER = {"sampler": "euler_a", "steps": 20}
-GUIDED = {**PAPER, "photo_guidance": 1, "photo_guidance_iterations": 32}  # the default before issue 30
+# (fp32: the table's rows were measured so; `precision auto` has since picked bf16 for guided captures on bf16 CPUs)
+GUIDED = {**PAPER, "photo_guidance": 1, "photo_guidance_iterations": 32, "precision": "fp32"}  # the default before issue 30
 FAST = {**GUIDED, "sampler": "dpmpp_2m", "steps": 8, "photo_guidance_iterations": 8}
 CONFIGURATIONS: tuple[Configuration, ...] = (
     Configuration("default-128", 128, {"resolution": 128, **GUIDED}, "the default before: guided, Euler-A 20 steps, 32 iterations"),
     Configuration("plain-128", 128, {"resolution": 128, **PAPER, "photo_guidance": 0}, "the paper's sampling, Euler-A 20 steps"),
     Configuration("dpm8-it8-128", 128, {"resolution": 128, **FAST}, "DPM-Solver++(2M) 8 steps, 8 iterations"),
+    Configuration("euler-a8-it8-128", 128, {"resolution": 128, **FAST, "sampler": "euler_a"},
+                  "Euler-A 8 steps, 8 iterations (the default's sampling, at 128²)"),
     Configuration("default-c128-s256", 256, {"resolution": 128, **GUIDED}, "the default before at 128², enlarged to 256²"),
     Configuration("dpm8-it8-c128-s256", 256, {"resolution": 128, **FAST}, "8 steps, 8 iterations at 128², enlarged"),
     Configuration("dpm8-it8-r16-s256", 256, {"resolution": 256, "sample_resolution": 128, "refine_iterations": 16, **FAST},
