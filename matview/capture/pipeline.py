@@ -60,7 +60,7 @@ from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.framing import AUTO, FramedPhoto, Framing, frame_photo, pixel_box, pixel_corners
 from matview.core.io import MaterialError, image_size
-from matview.core.maps import from_model_space
+from matview.core.maps import from_model_space, resize
 from matview.core.settings import CAPTURE, PRECISIONS, CaptureSettings  # noqa: F401  (PRECISIONS: matview.capture's)
 from matview.core.variants import Variant
 from matview.diffusion.denoiser import GuidedDenoiser, PreviewDenoiser, VDenoiser
@@ -344,8 +344,7 @@ def capture(
     sigmas = sampler_sigmas(network, steps)
     framed = _load_photos(photo_list, variant, resolution, framing)
     inputs = [photo.photo for photo in framed]
-    sampled_inputs = inputs if sample_size == resolution else [
-        photo.photo for photo in _load_photos(photo_list, variant, sample_size, framing)]
+    sampled_inputs = [resize(photo, sample_size) for photo in inputs]  # as is at the same size
     flash = flash_geometry_of(settings, photo_list, framed)
     if flash is not None:
         camera_distance = flash.camera_distance

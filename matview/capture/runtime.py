@@ -5,6 +5,8 @@ network under it, `_AutocastModel`)."""
 
 from __future__ import annotations
 
+import functools
+
 import os
 from typing import Any
 
@@ -90,6 +92,7 @@ def autocast_dtype(precision: str, device: torch.device, *, per_item: bool = Fal
     return None
 
 
+@functools.cache
 def cpu_has_bf16() -> bool:
     """Whether this CPU has bf16 instructions oneDNN uses (AVX-512 BF16, AMX)."""
     try:

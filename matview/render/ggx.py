@@ -44,7 +44,6 @@ def pixel_positions(
     return torch.stack((x, y, torch.zeros_like(x)))
 
 
-_normalize = unit_vectors  # noqa: E305
 
 
 def _dot(a: Tensor, b: Tensor) -> Tensor:
@@ -85,10 +84,10 @@ def shade(svbrdf: Tensor, wi: Tensor, wo: Tensor) -> Tensor:
     diffuse = svbrdf[..., 0:3, :, :].clamp(0.0, 1.0)
     specular = svbrdf[..., 3:6, :, :].clamp(0.0, 1.0)
     roughness = svbrdf[..., 6:7, :, :].clamp(0.01, 1.0)
-    normal = _normalize(svbrdf[..., 7:10, :, :])
+    normal = unit_vectors(svbrdf[..., 7:10, :, :])
     normal = torch.where(normal[..., 2:3, :, :] < 0, -normal, normal)
 
-    halfway = _normalize(wi + wo)
+    halfway = unit_vectors(wi + wo)
     n_dot_h = _dot(normal, halfway)
     n_dot_wi = _dot(normal, wi)
     n_dot_wo = _dot(normal, wo)
@@ -107,8 +106,8 @@ def _render_band(
     svbrdf: Tensor, positions: Tensor, light_pos: Tensor, camera_pos: Tensor, falloff: bool, light_power
 ) -> Tensor:
     to_light = light_pos[..., :, None, None] - positions
-    wi = _normalize(to_light)
-    wo = _normalize(camera_pos[..., :, None, None] - positions)
+    wi = unit_vectors(to_light)
+    wo = unit_vectors(camera_pos[..., :, None, None] - positions)
     radiance = shade(svbrdf, wi, wo)
     if falloff:
         radiance = radiance * light_power / to_light.square().sum(dim=-3, keepdim=True).clamp_min(EPS)
@@ -209,8 +208,8 @@ def halfway_map(
     for a distance tensor (...). This is the colocated model's second condition, as is."""
     position = colocated(distance).to(dtype=dtype, device=device)
     points = pixel_positions(height, width, device=device, dtype=dtype)
-    to_camera = _normalize(position[..., :, None, None] - points)
-    return _normalize(2 * to_camera)
+    to_camera = unit_vectors(position[..., :, None, None] - points)
+    return unit_vectors(2 * to_camera)
 
 
 

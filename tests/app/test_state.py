@@ -541,15 +541,8 @@ def test_unpick_and_repick_are_recorded_and_nothing_is_deleted(tmp_path, photo):
         assert [p.withdrawn_at is not None for p in db.picks()] == [True, False]
 
 
-def test_a_cancelled_runs_estimates_can_be_picked(tmp_path, photo):
-    """Defect 7: cancelled runs could not be picked although their estimates are complete maps."""
-    ranked = []
-
-    def ranker(maps, photos, variant, camera_distance):
-        ranked.append(maps.shape)
-        return np.abs(maps[:, 0, 0, 0] - 0.5)
-
-    state = make_state(tmp_path, photo, FakeSampler(step_delay=0.02), steps=200, ranker=ranker)
+def _cancel_once_every_card_has_maps(state) -> None:
+    """Start sampling, cancel when every card shows maps, and wait for the cancelled run's result."""
     state.start_sampling()
     while not all(card.maps is not None for card in state.cards):
         time.sleep(0.01)
@@ -559,6 +552,18 @@ def test_a_cancelled_runs_estimates_can_be_picked(tmp_path, photo):
     while state.result is None:
         assert time.monotonic() < deadline
         time.sleep(0.01)
+
+
+def test_a_cancelled_runs_estimates_can_be_picked(tmp_path, photo):
+    """Defect 7: cancelled runs could not be picked although their estimates are complete maps."""
+    ranked = []
+
+    def ranker(maps, photos, variant, camera_distance):
+        ranked.append(maps.shape)
+        return np.abs(maps[:, 0, 0, 0] - 0.5)
+
+    state = make_state(tmp_path, photo, FakeSampler(step_delay=0.02), steps=200, ranker=ranker)
+    _cancel_once_every_card_has_maps(state)
     assert state.status == "cancelled" and ranked == [(3, 10, SIZE, SIZE)]
     assert all(card.pickable and not card.done and card.rank for card in state.cards)
     record = state.pick(min(state.cards, key=lambda c: c.rank).seed)
@@ -572,15 +577,7 @@ def test_a_cancelled_run_is_ranked_by_the_pipelines_ranking_step(tmp_path, photo
         return np.abs(maps[:, 0, 0, 0] - 0.5)                       # the highest seed has the lowest error
 
     state = make_state(tmp_path, photo, FakeSampler(step_delay=0.02), steps=200, ranker=ranker, ranking="consensus")
-    state.start_sampling()
-    while not all(card.maps is not None for card in state.cards):
-        time.sleep(0.01)
-    state.cancel()
-    assert state.wait(5)
-    deadline = time.monotonic() + 10
-    while state.result is None:
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
+    _cancel_once_every_card_has_maps(state)
     cards = sorted(state.cards, key=lambda card: card.seed)
     errors = [card.render_error for card in cards]
     assert errors == sorted(errors, reverse=True)                       # by render error the last seed would lead

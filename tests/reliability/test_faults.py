@@ -23,6 +23,7 @@ from matview.cli import main
 from matview.core.io import MaterialError, write_image
 from matview.diffusion import models
 from matview.render import render_colocated
+from tests.reliability.test_reliability import fill
 from tests.synthetic_materials import smooth_material
 
 SETTINGS = dict(variant="colocated", num_seeds=1, steps=2, resolution=32, device="cpu")
@@ -530,17 +531,6 @@ def test_a_killed_single_file_write_leaves_no_temporary_for_ever(tmp_path):
     alive.write_bytes(b"busy")
     write_image(target, np.full((4, 4, 3), 0.25, np.float32))
     assert not stale.exists() and alive.exists()
-
-
-def fill(folder: Path) -> None:
-    """Fill the file system holding `folder` to the last byte."""
-    with open(folder / "filler", "wb", buffering=0) as handle:
-        for block in (4096, 1):
-            try:
-                while True:
-                    handle.write(b"\0" * block)
-            except OSError:
-                pass
 
 
 def test_a_valid_session_database_on_a_full_disk_is_read_and_not_called_unusable(tmp_path, mounted, capsys):
