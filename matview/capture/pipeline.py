@@ -4,7 +4,9 @@
 samples one replicate per seed (each from its own generator, so a seed gives the same
 replicate whatever the batch), converts them to SVBRDF maps, scores each by render error
 (LPIPS against the photo under the capture lighting, `matview.capture.ranking`) and, with `out`,
-writes `OUT/seed-NNNN/` (MatFusion layout) per replicate plus `OUT/ranking.json`.
+writes `OUT/seed-NNNN/` (MatFusion layout) per replicate plus `OUT/ranking.json`. `capture`
+itself is its stages called in turn (check inputs, prepare, sample, rank, write), each a private
+function below it; the ranking step is public (`rank_replicates`, `rank_maps`).
 
 Beside it: the capture folder's format in `matview.capture.output`, the device, memory planning
 and precision in `matview.capture.runtime`, and which model a capture uses by default in
@@ -313,133 +315,294 @@ def capture(
     itself (benchmarks/README.md). The result's `settings` record is the resolved settings'
     `to_dict()` (resolution, batch size, tile, seeds, device and precision as used) plus the
     model's label and schedule.
+
+    The stages, in order: `_check_inputs` (everything refused before a model loads),
+    `_prepare` (model, precision, sizes, framed photos, flash geometry, condition, batches and
+    the denoiser), `_sample` (the sampler per batch, then the refinement to the capture's size),
+    `_rank` (`rank_replicates`, the ranking step) and `_write` (the result and its folder).
     """
     settings = (CAPTURE if settings is None else settings).replace(**changes)
-    variant = settings.variant
+    checked = _check_inputs(photos, settings, out)
+    prepared = _prepare(checked, settings, model=model, null_model=null_model, on_warning=on_warning)
+    replicates = _sample(prepared, checked, settings, callback=callback, preview=preview, progress=progress)
+    ranked = _rank(replicates, prepared, checked, settings)
+    return _write(replicates, ranked, prepared, checked, settings, out)
+
+
+@dataclass(frozen=True)
+class _CheckedInputs:
+    """What the check stage of `capture` resolved: the photos as a list (paths or (3, H, W)
+    tensors), the seeds, the framing, the sampler function and the learned ranker (None
+    unless `ranking` is learned)."""
+
+    photos: list[PhotoInput]
+    seeds: list[int]
+    framing: Framing
+    sampler: Callable[..., Tensor]
+    learned_ranker: Any
+
+
+def _check_inputs(photos: PhotoInput | Sequence[PhotoInput] | None, settings: CaptureSettings,
+                  out: str | os.PathLike | None) -> _CheckedInputs:
+    """The check stage: what `capture` refuses before a model loads (the ranker, the photo
+    count, the sampler's name, the output folder, the framing against each photo's size)."""
     learned_ranker = resolve_ranker(settings.ranking, settings.ranker)
     photo_list = _as_photo_list(photos)
-    variant.check_photo_count(len(photo_list))
-    sample = get_sampler(settings.sampler)
-    seed_list = settings.seed_list
+    settings.variant.check_photo_count(len(photo_list))
+    sampler = get_sampler(settings.sampler)
+    seeds = settings.seed_list
     if out is not None:
-        check_capture_output(out, seed_list)
+        check_capture_output(out, seeds)
     framing = Framing.of(settings)
     _check_framing(photo_list, framing)
-    camera_distance, photo_guidance, tileable = settings.camera_distance, settings.photo_guidance, settings.tileable
-    guidance_scale, fit_exposure, steps = settings.guidance_scale, settings.fit_exposure, settings.steps
-    guidance_iterations, tile_overlap = settings.iterations, settings.tile_overlap
-    batch_size, resolution = settings.batch_size, settings.resolution
+    return _CheckedInputs(photo_list, seeds, framing, sampler, learned_ranker)
+
+
+@dataclass
+class _Prepared:
+    """What the prepare stage of `capture` resolved, for sampling, ranking and the record.
+
+    network on `device` with its `label`; dtype: the autocast dtype (None: fp32). resolution S
+    (the maps') and sample_size s (the network's); sigmas (steps + 1,) descending. framed: the
+    photos framed at S, inputs their linear (3, S, S) images; flash: the flash geometry (None
+    without a single flash photo), camera_distance the distance used (the flash's where
+    estimated). condition: the model-space (k, s, s) condition, None when unconditional; cond:
+    it as (1, k, s, s) on `device`. window: tiled diffusion's window (0: untiled); batch_size
+    replicates a batch, windows_per_call windows a network call when tiled. previewed: the
+    network's denoiser that previews its next call; model_denoiser: the chain without photo
+    guidance (the denoising-consistency feature); denoiser: what the sampler calls;
+    circular_networks: the networks that wrap around for an untiled tileable capture.
+    """
+
+    network: Any
+    label: Any
+    device: torch.device
+    dtype: torch.dtype | None
+    resolution: int
+    sample_size: int
+    sigmas: Tensor
+    framed: list[FramedPhoto]
+    inputs: list[Tensor]
+    flash: FlashGeometry | None
+    camera_distance: float
+    condition: Tensor | None
+    cond: Tensor | None
+    window: int
+    batch_size: int
+    windows_per_call: int | None
+    previewed: PreviewDenoiser
+    model_denoiser: Callable[..., Tensor]
+    denoiser: Callable[..., Tensor]
+    circular_networks: list[Any]
+
+
+def _prepare(checked: _CheckedInputs, settings: CaptureSettings, *, model: Any, null_model: Any,
+             on_warning: Callable[[str], None] | None) -> _Prepared:
+    """The prepare stage: the model on its device at its precision, the sizes and σ schedule,
+    the photos framed at the capture's size, the flash geometry, the condition, the batches
+    and the denoiser chain (guidance, tiling, photo guidance)."""
     device = resolve_device(settings.device)
     # photo guidance amplifies the ~1e-6 by which batched network calls round differently: one
     # replicate a call keeps guided replicates independent of the batch (`_AutocastModel`)
-    per_item = bool(photo_guidance)
-    network_dtype = autocast_dtype(settings.precision, device, per_item=per_item)
-    network, model_label = resolve_model(model, variant, on_warning)
+    dtype = autocast_dtype(settings.precision, device, per_item=bool(settings.photo_guidance))
+    network, label = resolve_model(model, settings.variant, on_warning)
     network = network.to(device)
     if device.type == "cpu":
         keep_large_allocations()
     resolution, sample_size = capture_sizes(settings, network)
     _check_resolution(network, resolution)
     _check_resolution(network, sample_size)
-    sigmas = sampler_sigmas(network, steps)
-    framed = _load_photos(photo_list, variant, resolution, framing)
+    sigmas = sampler_sigmas(network, settings.steps)
+    framed = _load_photos(checked.photos, settings.variant, resolution, checked.framing)
     inputs = [photo.photo for photo in framed]
     sampled_inputs = [resize(photo, sample_size) for photo in inputs]  # as is at the same size
-    flash = flash_geometry_of(settings, photo_list, framed)
-    if flash is not None:
-        camera_distance = flash.camera_distance
-    condition = build_condition(variant, sampled_inputs, camera_distance=camera_distance,
-                                normalize_exposure=variant.normalizes_exposure,
+    flash = flash_geometry_of(settings, checked.photos, framed)
+    camera_distance = settings.camera_distance if flash is None else flash.camera_distance
+    condition = _condition(settings, sampled_inputs, camera_distance, flash)
+    window, batch_size, windows_per_call = _plan_batches(settings, network, sample_size, len(checked.seeds), device)
+    previewed, model_denoiser, denoiser, circular = _denoisers(settings, network, device, dtype, null_model, window,
+                                                               windows_per_call, sampled_inputs, camera_distance, flash)
+    return _Prepared(network=network, label=label, device=device, dtype=dtype, resolution=resolution,
+                     sample_size=sample_size, sigmas=sigmas, framed=framed, inputs=inputs, flash=flash,
+                     camera_distance=camera_distance, condition=condition,
+                     cond=None if condition is None else condition[None].to(device), window=window,
+                     batch_size=batch_size, windows_per_call=windows_per_call, previewed=previewed,
+                     model_denoiser=model_denoiser, denoiser=denoiser, circular_networks=circular)
+
+
+def _condition(settings: CaptureSettings, photos: list[Tensor], camera_distance: float,
+               flash: FlashGeometry | None) -> Tensor | None:
+    """The model-space condition (k, s, s) of the linear (3, s, s) photos (None when
+    unconditional), re-shaded to the paper's flash when asked, cross-faded when tileable."""
+    condition = build_condition(settings.variant, photos, camera_distance=camera_distance,
+                                normalize_exposure=settings.variant.normalizes_exposure,
                                 flash=flash if settings.reshade_condition else None)
-    if tileable and condition is not None:
+    if settings.tileable and condition is not None:
         condition = tileable_condition(condition)
-    cond = None if condition is None else condition[None].to(device)
+    return condition
+
+
+def _plan_batches(settings: CaptureSettings, network: Any, sample_size: int, count: int,
+                  device: torch.device) -> tuple[int, int, int | None]:
+    """(tiled diffusion's window, 0 untiled; replicates a batch; windows a network call, None
+    untiled) for `count` replicates sampled at `sample_size`: the settings' batch size, else
+    what fits the memory."""
     window = _tile_window(network, sample_size, settings.tile)
+    batch_size, windows_per_call = settings.batch_size, None
     if window:
         _check_resolution(network, window)
-    if window:
-        batch_size, windows_per_call = plan_tiled_batches(network, sample_size, window, len(seed_list), device,
-                                                          batch_size=batch_size, guided=bool(photo_guidance),
+        batch_size, windows_per_call = plan_tiled_batches(network, sample_size, window, count, device,
+                                                          batch_size=batch_size, guided=bool(settings.photo_guidance),
                                                           memory=settings.max_memory)
     elif batch_size is None:
-        batch_size = auto_batch_size(network, sample_size, len(seed_list), device)
-    previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, network_dtype, per_item=per_item),
+        batch_size = auto_batch_size(network, sample_size, count, device)
+    return window, batch_size, windows_per_call
+
+
+def _denoisers(settings: CaptureSettings, network: Any, device: torch.device, dtype: torch.dtype | None,
+               null_model: Any, window: int, windows_per_call: int | None, photos: list[Tensor],
+               camera_distance: float, flash: FlashGeometry | None) -> tuple[PreviewDenoiser, Callable, Callable, list]:
+    """(the network's previewing denoiser, the chain without photo guidance, the chain the
+    sampler calls, the networks in it): v-denoiser → classifier-free guidance against the
+    backbone (guidance_scale ≠ 1) → tiled windows → photo guidance towards the linear
+    (3, s, s) `photos` (photo_guidance > 0). Every network runs under the autocast `dtype`."""
+    per_item = bool(settings.photo_guidance)
+    previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, dtype, per_item=per_item),
                                                     network.schedule))
     denoiser = previewed
-    circular_networks = [network]
-    if guidance_scale != 1.0:
+    networks = [network]
+    if settings.guidance_scale != 1.0:
         backbone = _resolve_null_model(null_model).to(device)
-        circular_networks.append(backbone)
-        null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, network_dtype, per_item=per_item),
+        networks.append(backbone)
+        null_denoiser = VDenoiser.for_model(_AutocastModel(backbone, device, dtype, per_item=per_item),
                                             network.schedule)
-        denoiser = GuidedDenoiser(denoiser, null_denoiser, guidance_scale)
+        denoiser = GuidedDenoiser(denoiser, null_denoiser, settings.guidance_scale)
     if window:
-        denoiser = TiledDenoiser(denoiser, window, tile_overlap, batch_size=windows_per_call, wrap=tileable)
+        denoiser = TiledDenoiser(denoiser, window, settings.tile_overlap, batch_size=windows_per_call,
+                                 wrap=settings.tileable)
     model_denoiser = denoiser  # without photo guidance: the denoising-consistency feature
-    if photo_guidance:
-        targets = [photo.to(device) for photo in sampled_inputs]
-        denoiser = PhotoConsistentDenoiser(denoiser, targets, variant,
-                                           camera_distance=camera_distance, strength=photo_guidance,
-                                           iterations=guidance_iterations, warm_start=settings.photo_guidance_warm_start,
-                                           fit_exposure=fit_exposure, periodic=tileable, flash=flash)
-    batches = [seed_list[start : start + batch_size] for start in range(0, len(seed_list), batch_size)]
+    if settings.photo_guidance:
+        targets = [photo.to(device) for photo in photos]
+        denoiser = PhotoConsistentDenoiser(denoiser, targets, settings.variant, camera_distance=camera_distance,
+                                           strength=settings.photo_guidance, iterations=settings.iterations,
+                                           warm_start=settings.photo_guidance_warm_start,
+                                           fit_exposure=settings.fit_exposure, periodic=settings.tileable, flash=flash)
+    return previewed, model_denoiser, denoiser, networks
 
-    bar = tqdm(total=steps * len(batches), desc=f"capture {variant}", unit="step", disable=not progress, leave=False)
-    replicates = torch.empty(len(seed_list), 10, sample_size, sample_size)  # filled batch by batch, never copied
+
+def _sample(prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSettings, *,
+            callback: Callable[[dict[str, Any]], None] | None, preview: Callable[[dict[str, Any]], None] | None,
+            progress: bool) -> Tensor:
+    """The sample stage: (N, 10, S, S) float32 SVBRDF maps on the CPU, one per seed in the
+    seeds' order, sampled batch by batch at s × s and, below the capture's size S, enlarged
+    and fitted to the photos (`matview.capture.refine`). A callback or preview that raises
+    (a cancelled run) stops it there."""
+    seeds, size, steps = checked.seeds, prepared.sample_size, settings.steps
+    batches = [seeds[start : start + prepared.batch_size] for start in range(0, len(seeds), prepared.batch_size)]
+    bar = tqdm(total=steps * len(batches), desc=f"capture {settings.variant}", unit="step", disable=not progress,
+               leave=False)
+    replicates = torch.empty(len(seeds), 10, size, size)  # filled batch by batch, never copied
     try:
         for index, batch_seeds in enumerate(batches):
-            def on_step(event: dict[str, Any], batch_seeds=batch_seeds, index=index) -> None:
-                bar.update(1)
-                if callback is not None:
-                    callback({**event, "seeds": list(batch_seeds), "batch": index, "num_batches": len(batches), "steps": steps})
-
-            if preview is not None and index == 0 and not window and guidance_scale == 1.0:
-                def on_chunk(start: int, stop: int, x0: Tensor, batch_seeds=batch_seeds) -> None:
-                    preview({"seeds": list(batch_seeds[start:stop]), "denoised": x0})
-                previewed.preview_next(PREVIEW_CHUNKS, on_chunk)
-            noise = SeedNoise(batch_seeds, device=device)
-            x = noise((10, sample_size, sample_size)) * sigmas[0].item()
-            with torch.inference_mode(), contextlib.ExitStack() as padding:
-                for net in (circular_networks if tileable and not window else []):
-                    padding.enter_context(circular_padding(net))
-                first = index * batch_size
-                replicates[first : first + len(batch_seeds)] = from_model_space(
-                    sample(denoiser, x, sigmas, noise=noise, callback=on_step, cond=cond).float().cpu())
+            on_step = _step_callback(bar, callback, batch_seeds, index, len(batches), steps)
+            if preview is not None and index == 0 and not prepared.window and settings.guidance_scale == 1.0:
+                _arm_preview(prepared.previewed, preview, batch_seeds)
+            first = index * prepared.batch_size
+            _sample_batch(prepared, checked.sampler, batch_seeds, on_step, settings.tileable,
+                          out=replicates[first : first + len(batch_seeds)])
     finally:
         bar.close()
-    if sample_size != resolution:
-        replicates = refine(replicates.to(device), [photo.to(device) for photo in inputs], variant,
-                            iterations=settings.refine_iterations, strength=photo_guidance,
-                            camera_distance=camera_distance, flash=flash, periodic=tileable).cpu()
-    if device.type == "cpu":
+    if size != prepared.resolution:
+        replicates = refine(replicates.to(prepared.device), [photo.to(prepared.device) for photo in prepared.inputs],
+                            settings.variant, iterations=settings.refine_iterations, strength=settings.photo_guidance,
+                            camera_distance=prepared.camera_distance, flash=prepared.flash,
+                            periodic=settings.tileable).cpu()
+    if prepared.device.type == "cpu":
         release_free_memory()
-    ranked = rank_replicates(replicates.to(device), inputs, settings, camera_distance=camera_distance, flash=flash,
-                             learned=learned_ranker, denoiser=model_denoiser, condition=condition)
+    return replicates
+
+
+def _step_callback(bar: tqdm, callback: Callable[[dict[str, Any]], None] | None, seeds: list[int], index: int,
+                   num_batches: int, steps: int) -> Callable[[dict[str, Any]], None]:
+    """The sampler's callback for batch `index`: advances the bar, then passes each step's
+    event to `callback` with the batch's "seeds", "batch", "num_batches" and "steps"."""
+    def on_step(event: dict[str, Any]) -> None:
+        bar.update(1)
+        if callback is not None:
+            callback({**event, "seeds": list(seeds), "batch": index, "num_batches": num_batches, "steps": steps})
+    return on_step
+
+
+def _arm_preview(previewed: PreviewDenoiser, preview: Callable[[dict[str, Any]], None], seeds: list[int]) -> None:
+    """Have the network's next call (the first step of the batch of `seeds`) report each chunk
+    of PREVIEW_CHUNKS replicates to `preview` as {"seeds", "denoised" (B, 10, s, s) x0}."""
+    def on_chunk(start: int, stop: int, x0: Tensor) -> None:
+        preview({"seeds": list(seeds[start:stop]), "denoised": x0})
+    previewed.preview_next(PREVIEW_CHUNKS, on_chunk)
+
+
+def _sample_batch(prepared: _Prepared, sampler: Callable[..., Tensor], seeds: list[int],
+                  on_step: Callable[[dict[str, Any]], None], tileable: bool, *, out: Tensor) -> None:
+    """One batch of the sample stage into `out` (B, 10, s, s): noise from each seed's own
+    generator, scaled to σ_max, sampled with the prepared denoiser and condition (the networks
+    wrapping around for an untiled tileable capture), mapped out of model space."""
+    noise = SeedNoise(seeds, device=prepared.device)
+    x = noise((10, prepared.sample_size, prepared.sample_size)) * prepared.sigmas[0].item()
+    with torch.inference_mode(), contextlib.ExitStack() as padding:
+        for net in (prepared.circular_networks if tileable and not prepared.window else []):
+            padding.enter_context(circular_padding(net))
+        out[:] = from_model_space(sampler(prepared.denoiser, x, prepared.sigmas, noise=noise, callback=on_step,
+                                          cond=prepared.cond).float().cpu())
+
+
+def _rank(replicates: Tensor, prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSettings) -> Ranking:
+    """The rank stage: `rank_replicates` of the (N, 10, S, S) maps against the framed photos,
+    at the capture's camera distance and flash, with the denoising-consistency feature."""
+    return rank_replicates(replicates.to(prepared.device), prepared.inputs, settings,
+                           camera_distance=prepared.camera_distance, flash=prepared.flash,
+                           learned=checked.learned_ranker, denoiser=prepared.model_denoiser,
+                           condition=prepared.condition)
+
+
+def _write(replicates: Tensor, ranked: Ranking, prepared: _Prepared, checked: _CheckedInputs,
+           settings: CaptureSettings, out: str | os.PathLike | None) -> CaptureResult:
+    """The write stage: the CaptureResult with its settings record (the settings as used,
+    the model's label and schedule, the flash, the framing), written to `out` when given."""
     result = CaptureResult(
         replicates=replicates,
-        seeds=seed_list,
+        seeds=checked.seeds,
         render_errors=ranked.render_errors,
         ranks=ranked.ranks,
-        inputs=inputs,
-        variant=variant,
-        condition=condition,
+        inputs=prepared.inputs,
+        variant=settings.variant,
+        condition=prepared.condition,
         features=ranked.features,
-        flash=flash,
-        settings={
-            **settings.replace(seeds=tuple(seed_list), camera_distance=camera_distance, photo_guidance_iterations=guidance_iterations, num_seeds=len(seed_list), resolution=resolution,
-                               sample_resolution=sample_size,
-                               batch_size=batch_size, tile=window or None,
-                               tile_overlap=denoiser_overlap(window, tile_overlap) if window else None,
-                               device=str(device), precision="fp32" if network_dtype is None else "bf16").to_dict(),
-            "model": model_label,
-            "schedule": dict(network.schedule),
-            "flash": None if flash is None else flash.to_dict(),
-            **({"framing": [photo.record for photo in framed]} if framing else {}),
-        },
+        flash=prepared.flash,
+        settings=_record(prepared, checked, settings),
     )
     if out is not None:
         write_capture(result, out, format=settings.format)
     return result
+
+
+def _record(prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSettings) -> dict[str, Any]:
+    """The capture's settings record: `to_dict()` of the settings as used (seeds, camera
+    distance, sizes, batch size, tile, device, precision resolved) plus model, schedule, flash
+    and, when framed, each photo's framing."""
+    window = prepared.window
+    used = settings.replace(
+        seeds=tuple(checked.seeds), camera_distance=prepared.camera_distance,
+        photo_guidance_iterations=settings.iterations, num_seeds=len(checked.seeds), resolution=prepared.resolution,
+        sample_resolution=prepared.sample_size, batch_size=prepared.batch_size, tile=window or None,
+        tile_overlap=denoiser_overlap(window, settings.tile_overlap) if window else None,
+        device=str(prepared.device), precision="fp32" if prepared.dtype is None else "bf16")
+    return {
+        **used.to_dict(),
+        "model": prepared.label,
+        "schedule": dict(prepared.network.schedule),
+        "flash": None if prepared.flash is None else prepared.flash.to_dict(),
+        **({"framing": [photo.record for photo in prepared.framed]} if checked.framing else {}),
+    }
 
 
 @dataclass(frozen=True)
