@@ -11,14 +11,16 @@ from pathlib import Path
 from traitlets import HasTraits, List, Unicode
 
 from matview.app.settings import explorer_wording
+from matview.core import demo, variants
 
 UPLOAD_FOLDER = "matview-uploads"
 MAX_UPLOAD_BYTES = 256 << 20  # an uploaded photo's largest size
 
 
 def default_photo() -> Path:
-    """The demo photograph shipped with matview (`matview/samples/flash.png`)."""
-    return Path(__file__).resolve().parents[1] / "samples" / "flash.png"
+    """The demo photograph shipped with matview: the colocated variant's bundled flash photo
+    (`matview.core.demo.photos`)."""
+    return demo.photos(variants.COLOCATED)[0]
 
 
 class PhotoInput(HasTraits):

@@ -1,9 +1,12 @@
 """The bundled demo sample (`matview/samples/`, synthetic, see its README): the photos each
-variant takes, the known material they were rendered from, and a one-material evaluation set.
+variant takes (each variant's `sample_photos`), the known material they were rendered from,
+and a one-material evaluation set.
 
     from matview.core import demo
     demo.photos("flash-no-flash")   # [.../pair-flash.png, .../pair-no-flash.png]
     demo.material()                 # (10, 256, 256) SVBRDF the photos show
+
+Importing this module loads nothing heavy (the explorer finds its default photo here).
 """
 
 from __future__ import annotations
@@ -11,29 +14,30 @@ from __future__ import annotations
 import os
 import shutil
 from pathlib import Path
-
-from torch import Tensor
+from typing import TYPE_CHECKING
 
 from matview.core import variants
 from matview.core.variants import Variant
 
+if TYPE_CHECKING:
+    from torch import Tensor
+
 SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 MATERIAL_FOLDER = SAMPLES / "material"
-#: the bundled photos of MATERIAL_FOLDER per variant, in the order `capture` takes them
-PHOTOS = {
-    variants.COLOCATED.name: ("flash.png",),
-    variants.NATURAL.name: ("natural.png",),
-    variants.FLASH_NO_FLASH.name: ("pair-flash.png", "pair-no-flash.png"),
-}
+#: the bundled photo names per variant name, in the order `capture` takes them (derived from the
+#: variants' `sample_photos`; the variants without any are left out)
+PHOTOS: dict[str, tuple[str, ...]] = {v.name: v.sample_photos for v in variants.VARIANTS.values() if v.sample_photos}
 DATASET_MATERIAL = "demo-brick"
 
 
 def photos(variant: Variant | str = variants.COLOCATED) -> list[Path]:
-    """The bundled photo paths for a conditional `variant` (a Variant or its name)."""
+    """The bundled photo paths for a conditional `variant` (a Variant or its name): its
+    `sample_photos` in `matview/samples/`. ValueError naming the variants that have some."""
     name = variant.name if isinstance(variant, Variant) else variant
-    if name not in PHOTOS:
+    found = variant if isinstance(variant, Variant) else variants.VARIANTS.get(name)
+    if found is None or not found.sample_photos:
         raise ValueError(f"no bundled photos for variant {name!r}: expected one of {', '.join(PHOTOS)}")
-    return [SAMPLES / file for file in PHOTOS[name]]
+    return [SAMPLES / file for file in found.sample_photos]
 
 
 def material(size: int | None = None) -> Tensor:
@@ -51,5 +55,5 @@ def dataset(folder: str | os.PathLike) -> Path:
     (target / "photos").mkdir(parents=True, exist_ok=True)
     for source in sorted(MATERIAL_FOLDER.glob("*.png")):
         shutil.copyfile(source, target / source.name)
-    shutil.copyfile(SAMPLES / PHOTOS["colocated"][0], target / "photos" / "00.png")
+    shutil.copyfile(photos(variants.COLOCATED)[0], target / "photos" / "00.png")
     return Path(folder)

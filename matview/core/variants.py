@@ -16,7 +16,8 @@ instead of comparing names. This is the only module that spells the variant name
 The authors' released checkpoints carry the same facts in their own words: the file names of
 the MatFusion release (`unconditional_v1_*`, `flash_v1_*`, `env_v1_*`, `fnf_v1_*`: each
 variant's `release_name`) and the `inputs` list of the JAX release's mode.json
-(`reference_inputs`). `from_release_name` and `from_reference_inputs` read them back.
+(`reference_inputs`). `from_release_name` and `from_reference_inputs` read them back. The
+bundled demo photos of each variant (`matview/samples/`) are its `sample_photos`.
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ class Variant:
     as well as normalised ones, so its photos are used as they are). release_name: the prefix
     of the authors' released checkpoint files for this variant (`flash_v1_jax.tar.lz4`, …).
     reference_inputs: the reference's names of the condition images, in channel order (the
-    `inputs` of its mode.json).
+    `inputs` of its mode.json). sample_photos: the file names of the bundled demo photos of
+    this variant in `matview/samples/` (synthetic renders of its demo material), in the order
+    capture takes them; none for the unconditional variant (`matview.core.demo.photos`).
     """
 
     name: str
@@ -49,6 +52,7 @@ class Variant:
     normalizes_exposure: bool
     release_name: str = ""
     reference_inputs: tuple[str, ...] = ()
+    sample_photos: tuple[str, ...] = ()
 
     def __str__(self) -> str:
         return self.name
@@ -85,13 +89,15 @@ UNCONDITIONAL = Variant("unconditional", 0, (), has_flash=False, needs_envmap=Fa
                         release_name="unconditional", reference_inputs=())
 COLOCATED = Variant("colocated", 6, ("a flash photo (flash next to the lens)",),
                     has_flash=True, needs_envmap=False, normalizes_exposure=False,
-                    release_name="flash", reference_inputs=("rast_flash", "rast_halfway"))
+                    release_name="flash", reference_inputs=("rast_flash", "rast_halfway"),
+                    sample_photos=("flash.png",))
 NATURAL = Variant("natural", 3, ("a photo under the ambient light",),
                   has_flash=False, needs_envmap=True, normalizes_exposure=True,
-                  release_name="env", reference_inputs=("render",))
+                  release_name="env", reference_inputs=("render",), sample_photos=("natural.png",))
 FLASH_NO_FLASH = Variant("flash-no-flash", 6, ("the flash photo", "the no-flash photo of the same view"),
                          has_flash=True, needs_envmap=True, normalizes_exposure=True,
-                         release_name="fnf", reference_inputs=("render", "other_render"))
+                         release_name="fnf", reference_inputs=("render", "other_render"),
+                         sample_photos=("pair-flash.png", "pair-no-flash.png"))
 
 #: every variant by name, unconditional first
 VARIANTS: dict[str, Variant] = {v.name: v for v in (UNCONDITIONAL, COLOCATED, NATURAL, FLASH_NO_FLASH)}

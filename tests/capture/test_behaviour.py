@@ -47,6 +47,30 @@ def test_no_module_branches_on_which_variant_it_holds():
         "matview/capture/behaviour.py):\n" + "\n".join(found)
 
 
+#: the registries allowed to key a table by particular variants: training's own photo drawing per
+#: variant (`simulate`, which matview may not import, so it cannot live in matview/capture/behaviour.py)
+REGISTRIES = {ROOT / "training" / "conditions.py"}
+
+
+def per_variant_tables(path: Path) -> list[str]:
+    """Dict literals in `path` keyed by particular variants (`variants.COLOCATED` or its `.name`)."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Dict):
+            keys = [k.value if isinstance(k, ast.Attribute) and k.attr == "name" else k for k in node.keys if k]
+            if any(_is_identity(key, False) for key in keys):
+                found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    return found
+
+
+def test_per_variant_data_lives_with_the_variant():
+    found = [place for folder in ("matview", "training", "benchmarks") for path in sorted((ROOT / folder).rglob("*.py"))
+             if path not in HOMES | REGISTRIES for place in per_variant_tables(path)]
+    assert not found, "tables keyed by particular variants (a field of matview.core.variants.Variant, or behaviour " \
+        "registered in matview/capture/behaviour.py):\n" + "\n".join(found)
+    assert per_variant_tables(ROOT / "training" / "conditions.py")  # the check sees such tables
+
+
 @pytest.mark.parametrize("variant", variants.CONDITIONAL, ids=str)
 def test_one_condition_layout_for_capture_and_training(variant):
     from matview.capture.conditions import build_condition

@@ -17,8 +17,13 @@ def test_every_conditional_variant_has_bundled_photos():
             continue
         paths = demo.photos(variant)
         assert len(paths) == len(roles) and all(path.is_file() for path in paths)
+        assert paths == [demo.SAMPLES / name for name in variant.sample_photos]   # the variant's own table
+        assert demo.photos(variant.name) == paths
     with pytest.raises(ValueError, match="no bundled photos"):
         demo.photos("unconditional")
+    with pytest.raises(ValueError, match="no bundled photos for variant 'unconditional': expected one of colocated"):
+        demo.photos(variants.UNCONDITIONAL)
+    assert list(demo.PHOTOS) == list(variants.CONDITIONAL_NAMES)
 
 
 def test_material_and_dataset(tmp_path):
