@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from matview.core.settings import PRECISIONS
 from matview.diffusion.network import PRESETS
 
 GOAL_SECONDS = 10.0
@@ -129,7 +130,7 @@ if __name__ == "__main__":
     parser.add_argument("--sampler", default="euler_a")
     parser.add_argument("--device", default=None)
     parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS)
     args = parser.parse_args()
     print(json.dumps(capture_time(preset=args.preset, variant=args.variant, num_seeds=args.seeds, steps=args.steps,
                                   resolution=args.resolution, sampler=args.sampler, device=args.device,
