@@ -358,7 +358,7 @@ def _check_inputs(photos: PhotoInput | Sequence[PhotoInput] | None, settings: Ca
     return _CheckedInputs(photo_list, seeds, framing, sampler, learned_ranker)
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Prepared:
     """What the prepare stage of `capture` resolved, for sampling, ranking and the record.
 
@@ -375,7 +375,7 @@ class _Prepared:
     """
 
     network: Any
-    label: Any
+    label: str
     device: torch.device
     dtype: torch.dtype | None
     resolution: int
