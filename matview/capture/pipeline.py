@@ -54,6 +54,7 @@ from matview.capture.runtime import (  # noqa: F401  (as above)
     autocast_dtype,
     available_memory,
     plan_tiled_batches,
+    runs_per_item,
     resolve_device,
 )
 from matview.capture.selection import ranking_keys, replicate_features, resolve_ranker
@@ -402,9 +403,7 @@ def _prepare(checked: _CheckedInputs, settings: CaptureSettings, *, model: Any, 
     the photos framed at the capture's size, the flash geometry, the condition, the batches
     and the denoiser chain (guidance, tiling, photo guidance)."""
     device = resolve_device(settings.device)
-    # photo guidance amplifies the ~1e-6 by which batched network calls round differently: one
-    # replicate a call keeps guided replicates independent of the batch (`_AutocastModel`)
-    dtype = autocast_dtype(settings.precision, device, per_item=bool(settings.photo_guidance))
+    dtype = autocast_dtype(settings.precision, device, per_item=runs_per_item(settings.photo_guidance, device))
     network, label = resolve_model(model, settings.variant, on_warning)
     network = network.to(device)
     if device.type == "cpu":
@@ -466,7 +465,7 @@ def _denoisers(settings: CaptureSettings, network: Any, device: torch.device, dt
     sampler calls, the networks in it): v-denoiser → classifier-free guidance against the
     backbone (guidance_scale ≠ 1) → tiled windows → photo guidance towards the linear
     (3, s, s) `photos` (photo_guidance > 0). Every network runs under the autocast `dtype`."""
-    per_item = bool(settings.photo_guidance)
+    per_item = runs_per_item(settings.photo_guidance, device)
     previewed = PreviewDenoiser(VDenoiser.for_model(_AutocastModel(network, device, dtype, per_item=per_item),
                                                     network.schedule))
     denoiser = previewed

@@ -76,13 +76,22 @@ def plan_tiled_batches(model: Any, resolution: int, window: int, num_seeds: int,
     return int(batch_size), int(max(1, min(windows, MAX_WINDOWS_PER_CALL // batch_size)))
 
 
+def runs_per_item(photo_guidance: float, device: torch.device) -> bool:
+    """Whether the network runs one replicate a call (`_AutocastModel` per_item): always for a
+    guided capture (its replicates then do not depend on the batch), and on a CPU for every
+    capture: one 256² replicate a call is faster there than a batch of 10 (measured on this
+    project's Zen 4 CPU, one thread, interleaved: 2.3× in fp32, 1.6× in bf16; at 128² 1.7× and
+    1.2×; at 64² the same), as the activations of one replicate stay in cache."""
+    return bool(photo_guidance) or device.type == "cpu"
+
+
 def autocast_dtype(precision: str, device: torch.device, *, per_item: bool = False) -> torch.dtype | None:
     """The network's autocast type: "auto" is bf16 on CUDA, and on a CPU with bf16 instructions
-    (`cpu_has_bf16`) when the network runs one replicate a call (`per_item`: guided captures),
+    (`cpu_has_bf16`) when the network runs one replicate a call (`per_item`, `runs_per_item`),
     float32 (None) elsewhere. On the CPU, batched bf16 calls would round differently from single
-    ones by a bf16 step now and then, so a plain capture's replicates would depend on the batch;
-    measured, the default guided capture in bf16 scores as in float32 (benchmarks/README.md,
-    "Quality versus time": dome LPIPS −0.0006 [−0.0019, +0.0003]) in ~0.9 of the time."""
+    ones by a bf16 step now and then, so the replicates would depend on the batch; measured, the
+    default guided capture in bf16 scores as in float32 (benchmarks/README.md, "Quality versus
+    time": dome LPIPS −0.0006 [−0.0019, +0.0003]) in ~0.9 of the time."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "bf16":

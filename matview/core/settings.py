@@ -144,9 +144,9 @@ class CaptureSettings:
     device: str | None = _setting(None, "torch device, e.g. cpu or cuda (default: cuda if available)",
                                   parse="matview.cli.arguments:device")
     precision: str = _setting(PRECISIONS[0], "network arithmetic: auto = bf16 autocast on CUDA, and on a CPU with bf16 "
-                              "instructions for guided captures (their network runs a replicate a call, so replicates "
-                              "stay independent of the batch; measured: the same scores, ~0.9x the time), float32 "
-                              "otherwise; bf16 changes replicates slightly",
+                              "instructions (there the network runs a replicate a call, so replicates stay independent "
+                              "of the batch; measured: the same scores in less time), float32 otherwise; bf16 changes "
+                              "replicates slightly",
                               choices=PRECISIONS)
     guidance_scale: float = _setting(1.0, "classifier-free guidance against an unconditional backbone (1: off, the "
                                      "paper's setting)", low=-100, high=100, metavar="S")

@@ -97,7 +97,7 @@ def test_bf16_precision_on_cpu(model_dirs, photo_path):
     # the network's arithmetic alone (photo guidance's fit of an untrained network's maps magnifies it)
     common = dict(variant="colocated", seeds=[3], steps=2, model=str(model_dirs["colocated"]), resolution=SIZE,
                   device="cpu", progress=False, photo_guidance=0.0)
-    full = capture(photo_path, **common)
+    full = capture(photo_path, precision="fp32", **common)
     half = capture(photo_path, precision="bf16", **common)
     assert full.settings["precision"] == "fp32" and half.settings["precision"] == "bf16"
     assert half.replicates.dtype == torch.float32
@@ -114,14 +114,15 @@ def test_seed_reproducible_across_batch_sizes(model_dirs, photo_path):
     # plain sampling; with photo guidance: test_photo_guidance.test_guided_replicates_do_not_depend_on_the_batch
     common = dict(variant="colocated", steps=3, model=str(model_dirs["colocated"]), resolution=SIZE, device="cpu",
                   progress=False, photo_guidance=0.0)
-    together = capture(photo_path, seeds=[5, 1, 9], batch_size=3, **common)
-    one_by_one = capture(photo_path, seeds=[5, 1, 9], batch_size=1, **common)
-    alone = capture(photo_path, seeds=[9], **common)
-    # equal up to float rounding of batched convolutions
-    torch.testing.assert_close(together.replicates, one_by_one.replicates, atol=2e-4, rtol=1e-4)
-    torch.testing.assert_close(together.replicates[2:], alone.replicates, atol=2e-4, rtol=1e-4)
-    assert not torch.allclose(together.replicates[0], together.replicates[1])
-    torch.testing.assert_close(together.render_errors, one_by_one.render_errors, atol=1e-5, rtol=1e-4)
+    for precision in ("fp32", "bf16"):
+        together = capture(photo_path, seeds=[5, 1, 9], batch_size=3, precision=precision, **common)
+        one_by_one = capture(photo_path, seeds=[5, 1, 9], batch_size=1, precision=precision, **common)
+        alone = capture(photo_path, seeds=[9], precision=precision, **common)
+        # on a CPU the network runs one replicate a call (`runtime.runs_per_item`): the same arithmetic
+        assert torch.equal(together.replicates, one_by_one.replicates), precision
+        assert torch.equal(together.replicates[2:], alone.replicates), precision
+        assert not torch.allclose(together.replicates[0], together.replicates[1])
+        torch.testing.assert_close(together.render_errors, one_by_one.render_errors, atol=1e-6, rtol=1e-5)
 
 
 def test_callback_streams_each_step_with_its_seeds(model_dirs, photo_path):
@@ -268,8 +269,8 @@ def test_ranks():
 
 
 def test_auto_precision_is_bf16_where_replicates_stay_independent_of_the_batch(monkeypatch, model_dirs, photo_path):
-    """auto: bf16 on CUDA, and on a bf16 CPU only for guided captures (one replicate a network
-    call); a plain capture's batched calls stay float32 so its replicates do not depend on the batch."""
+    """auto: bf16 on CUDA, and on a bf16 CPU where the network runs one replicate a call (every
+    capture on a CPU, `runs_per_item`); batched calls stay float32 so replicates do not depend on the batch."""
     from matview.capture import runtime
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
@@ -284,4 +285,5 @@ def test_auto_precision_is_bf16_where_replicates_stay_independent_of_the_batch(m
     common = dict(variant="colocated", seeds=[3], steps=2, model=str(model_dirs["colocated"]), resolution=SIZE,
                   device="cpu", progress=False)
     assert capture(photo_path, **common).settings["precision"] == "bf16"  # guided (the default)
-    assert capture(photo_path, photo_guidance=0.0, **common).settings["precision"] == "fp32"
+    assert capture(photo_path, photo_guidance=0.0, **common).settings["precision"] == "bf16"  # plain, per item on a CPU
+    assert runtime.runs_per_item(0.0, cpu) and runtime.runs_per_item(1.0, cuda) and not runtime.runs_per_item(0.0, cuda)
