@@ -43,7 +43,7 @@ from matview.capture.flash_geometry import resolve as resolve_flash
 from matview.capture.photo_guidance import PhotoConsistentDenoiser
 from matview.capture.ranking import ranks as rank_errors
 from matview.capture.ranking import render_errors
-from matview.capture.refine import refine
+from matview.capture.refine import enlarged, refine
 from matview.capture.runtime import (  # noqa: F401  (as above)
     GUIDED_STATE_STACKS,
     MAX_WINDOWS_PER_CALL,
@@ -63,7 +63,7 @@ from matview.core import variants
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE
 from matview.core.framing import AUTO, FramedPhoto, Framing, frame_photo, pixel_box, pixel_corners
 from matview.core.io import MaterialError, image_size
-from matview.core.maps import from_model_space, resize
+from matview.core.maps import from_model_space, resize, to_model_space
 from matview.core.settings import CAPTURE, PRECISIONS, CaptureSettings  # noqa: F401  (PRECISIONS: matview.capture's)
 from matview.core.variants import Variant
 from matview.diffusion.denoiser import GuidedDenoiser, PreviewDenoiser, VDenoiser
@@ -234,14 +234,16 @@ def capture_sizes(settings: CaptureSettings, model: Any) -> tuple[int, int]:
     times the model's own size (`default_resolution`), sampled at the model's own and refined
     (`matview.capture.refine`); an unguided one writes and samples at the model's own. A given
     resolution above the model's own size and at most REFINE_FACTOR times it is sampled at the
-    model's own size when guided; others are sampled at their own size (tiled above `--tile`).
+    model's own size when guided or finished at full size (`finish_steps`); others are sampled
+    at their own size (tiled above `--tile`).
     """
     own = default_resolution(model)
     guided = bool(settings.photo_guidance) and settings.variant.conditional
+    finished = not settings.photo_guidance and settings.finish_steps > 0
     resolution = settings.resolution or (REFINE_FACTOR * own if guided else own)
     sample_size = settings.sample_resolution
     if sample_size is None:
-        sample_size = own if guided and own < resolution <= REFINE_FACTOR * own else resolution
+        sample_size = own if (guided or finished) and own < resolution <= REFINE_FACTOR * own else resolution
     if sample_size > resolution:
         raise ValueError(f"sample_resolution {sample_size} is above the capture's resolution {resolution}: "
                          "the network samples at most at the capture's size")
@@ -501,17 +503,21 @@ def _sample(prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSetti
     bar = tqdm(total=steps * len(batches), desc=f"capture {settings.variant}", unit="step", disable=not progress,
                leave=False)
     replicates = torch.empty(len(seeds), 10, size, size)  # filled batch by batch, never copied
+    finish = _finish_steps(prepared, settings)
+    noises = []
     try:
         for index, batch_seeds in enumerate(batches):
             on_step = _step_callback(bar, callback, batch_seeds, index, len(batches), steps)
             if preview is not None and index == 0 and not prepared.window and settings.guidance_scale == 1.0:
                 _arm_preview(prepared.previewed, preview, batch_seeds)
             first = index * prepared.batch_size
-            _sample_batch(prepared, checked.sampler, batch_seeds, on_step, settings.tileable,
-                          out=replicates[first : first + len(batch_seeds)])
+            noises.append(_sample_batch(prepared, checked.sampler, batch_seeds, on_step, settings.tileable,
+                                        out=replicates[first : first + len(batch_seeds)]))
     finally:
         bar.close()
-    if size != prepared.resolution:
+    if finish:
+        replicates = _finish(prepared, checked.sampler, settings, replicates, batches, noises, finish)
+    elif size != prepared.resolution:
         replicates = refine(replicates.to(prepared.device), [photo.to(prepared.device) for photo in prepared.inputs],
                             settings.variant, iterations=settings.refine_iterations, strength=settings.photo_guidance,
                             camera_distance=prepared.camera_distance, flash=prepared.flash,
@@ -552,6 +558,44 @@ def _sample_batch(prepared: _Prepared, sampler: Callable[..., Tensor], seeds: li
             padding.enter_context(circular_padding(net))
         out[:] = from_model_space(sampler(prepared.denoiser, x, prepared.sigmas, noise=noise, callback=on_step,
                                           cond=prepared.cond).float().cpu())
+    return noise
+
+
+def _finish_steps(prepared: _Prepared, settings: CaptureSettings) -> int:
+    """How many of the last sampler steps an unguided capture sampled below its size runs
+    again at full size (0: none, the replicates are only enlarged): `finish_steps`, at most
+    `steps`, for an untiled capture without photo guidance."""
+    if prepared.sample_size == prepared.resolution or settings.photo_guidance or prepared.window:
+        return 0
+    return min(settings.finish_steps, settings.steps)
+
+
+def _finish(prepared: _Prepared, sampler: Callable[..., Tensor], settings: CaptureSettings, replicates: Tensor,
+            batches: list[list[int]], noises: list[SeedNoise], steps: int) -> Tensor:
+    """The end of an unguided capture sampled at s × s below its size S: each replicate
+    (N, 10, s, s) enlarged to S × S (`refine.enlarged`), noised to the σ of its last `steps`
+    sampler steps with its own seed's noise stream (continued from its sampling, so a replicate
+    does not depend on the batch), and those steps sampled at full size, conditioned on the
+    photos at S × S → (N, 10, S, S) on the CPU. The network then works at the scale it was
+    trained at for the structure and at full size only for the detail (benchmarks/README.md,
+    "Quality versus time"). No callbacks: a run can be cancelled before it, not during it."""
+    size = prepared.resolution
+    condition = _condition(settings, prepared.inputs, prepared.camera_distance, prepared.flash)
+    cond = None if condition is None else condition[None].to(prepared.device)
+    sigmas = prepared.sigmas[-(steps + 1):]
+    finished = torch.empty(len(replicates), 10, size, size)
+    first = 0
+    for batch_seeds, noise in zip(batches, noises):
+        start = enlarged(replicates[first : first + len(batch_seeds)].to(prepared.device), size,
+                         periodic=settings.tileable)
+        x = to_model_space(start) + noise((10, size, size)) * sigmas[0].item()
+        with torch.inference_mode(), contextlib.ExitStack() as padding:
+            for net in (prepared.circular_networks if settings.tileable else []):
+                padding.enter_context(circular_padding(net))
+            finished[first : first + len(batch_seeds)] = from_model_space(
+                sampler(prepared.model_denoiser, x, sigmas, noise=noise, cond=cond).float().cpu())
+        first += len(batch_seeds)
+    return finished
 
 
 def _rank(replicates: Tensor, prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSettings) -> Ranking:
@@ -594,7 +638,8 @@ def _record(prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSetti
         photo_guidance_iterations=settings.iterations, num_seeds=len(checked.seeds), resolution=prepared.resolution,
         sample_resolution=prepared.sample_size, batch_size=prepared.batch_size, tile=window or None,
         tile_overlap=denoiser_overlap(window, settings.tile_overlap) if window else None,
-        device=str(prepared.device), precision="fp32" if prepared.dtype is None else "bf16")
+        device=str(prepared.device), precision="fp32" if prepared.dtype is None else "bf16",
+        finish_steps=_finish_steps(prepared, settings))
     return {
         **used.to_dict(),
         "model": prepared.label,

@@ -114,7 +114,7 @@ def add_capture_options(parser: argparse.ArgumentParser) -> None:
                                         "matview.core.framing)")
     for name in ("crop", "corners", "white_balance"):
         add_setting(framing, name)
-    for name in ("resolution", "sample_resolution", "refine_iterations", "tile", "tile_overlap", "ranking", "ranker", "tileable", "batch_size", "max_memory",
+    for name in ("resolution", "sample_resolution", "refine_iterations", "finish_steps", "tile", "tile_overlap", "ranking", "ranker", "tileable", "batch_size", "max_memory",
                  "device", "precision", "guidance_scale"):
         add_setting(parser, name)
     parser.add_argument("--null-model", default=None, metavar="NAME|PATH",

@@ -84,7 +84,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--capture-size", type=integer(MIN_RESOLUTION, MAX_RESOLUTION), default=None,
                         help="capture at this size (e.g. 1024: tiled diffusion) and score its replicates "
                              "area-averaged to --size (default: capture at --size)")
-    for name in ("sample_resolution", "refine_iterations", "precision", "batch_size", "device"):
+    for name in ("sample_resolution", "refine_iterations", "finish_steps", "precision", "batch_size", "device"):
         add_setting(parser, name, EVALUATION)
     parser.add_argument("--no-figures", action="store_true", help="skip the bar chart and the grid images")
     parser.add_argument("-o", "--output", type=output_file, required=True, metavar="REPORT.json", help="report file to write")
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         guidance_scale=args.guidance_scale, photo_guidance_iterations=args.photo_guidance_iterations,
         photo_guidance_warm_start=args.photo_guidance_warm_start, fit_exposure=args.fit_exposure,
         capture_size=args.capture_size, sample_resolution=args.sample_resolution,
-        refine_iterations=args.refine_iterations, precision=args.precision,
+        refine_iterations=args.refine_iterations, finish_steps=args.finish_steps, precision=args.precision,
     )
     envmap = None
     if args.envmap is not None:

@@ -45,6 +45,10 @@ MAX_SEEDS = 1000
 DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 8
 #: the Adam iterations that refine replicates sampled below the capture's size (`matview.capture.refine`)
 DEFAULT_REFINE_ITERATIONS = 16
+#: the sampler steps an unguided capture sampled below its size runs at full size on its enlarged
+#: estimate (`matview.capture.pipeline`; benchmarks/README.md, "Quality versus time": 8 Euler-A steps at
+#: 128² finished with 3 at 256² score better than 8 at 256² in ~60 % of the time)
+DEFAULT_FINISH_STEPS = 3
 #: what a capture assumes about the flash photo's light (`matview.capture.flash_geometry`): estimate
 #: the flash (its offset beside the lens, 1/r² falloff, a radial gain) at the camera distance,
 #: also estimate the field of view (EXIF focal length, else fitted), or the paper's geometry
@@ -116,11 +120,17 @@ class CaptureSettings:
                                              "replicates are then enlarged to --resolution and fitted to the photo "
                                              "there (--refine-iterations Adam steps of photo guidance's objective; "
                                              "matview.capture.refine), at a fraction of the cost of sampling at full "
-                                             "size (default: with photo guidance the model's own size when --resolution "
-                                             "is above it and at most twice it, else --resolution)", low=1,
+                                             "size (default: the model's own size when --resolution is above it and at most "
+                                             "twice it, else --resolution; unguided replicates are then finished at "
+                                             "full size, --finish-steps)", low=1,
                                              high="matview.diffusion.models:MAX_RESOLUTION", metavar="S")
     refine_iterations: int = _setting(DEFAULT_REFINE_ITERATIONS, "Adam steps of the fit that refines replicates "
                                       "sampled below --resolution", low=1, high=1000, metavar="N")
+    finish_steps: int = _setting(DEFAULT_FINISH_STEPS, "without photo guidance, replicates sampled below --resolution "
+                                 "run the last N (at most all) of the --steps sampler steps again at full size, from their enlarged "
+                                 "estimate re-noised to that step's noise level (0: sampled at full size, or only enlarged when "
+                                 "--sample-resolution asks for less)", low=0, high=1000,
+                                 metavar="N")
     tile: int | None = _setting(None, "tiled diffusion: denoise replicates larger than W in overlapping W x W windows, "
                                 "each with its part of the photo's geometry (default: twice the model's own size, so "
                                 "the embedded models tile above 256; 0: never)",
@@ -191,6 +201,8 @@ class CaptureSettings:
                 raise ValueError(f"sample_resolution {self.sample_resolution} is above resolution {self.resolution}: the "
                                  "network samples at most at the capture's size")
         _positive_int("refine_iterations", self.refine_iterations)
+        if isinstance(self.finish_steps, bool) or not isinstance(self.finish_steps, int) or self.finish_steps < 0:
+            raise ValueError(f"finish_steps must be a non-negative integer, got {self.finish_steps!r}")
         if self.ranking not in RANKINGS:
             raise ValueError(f"unknown ranking {self.ranking!r}: expected one of {', '.join(RANKINGS)}")
         if self.batch_size is not None and (isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int)
@@ -245,8 +257,11 @@ class CaptureSettings:
             out[name] = value
         if not self.photo_guidance:
             out["photo_guidance_iterations"] = out["photo_guidance_warm_start"] = None
-        if self.sample_resolution is None or self.sample_resolution == self.resolution or not self.photo_guidance:
+        below = self.sample_resolution is not None and self.sample_resolution != self.resolution
+        if not below or not self.photo_guidance:
             out["refine_iterations"] = None
+        if not below or self.photo_guidance or not self.finish_steps:
+            out["finish_steps"] = None
         if self.ranking != "learned":
             out["ranker"] = None
         elif self.ranker is not None and not isinstance(self.ranker, (str, os.PathLike)):

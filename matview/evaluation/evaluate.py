@@ -110,13 +110,14 @@ class EvalSettings:
     capture_size: int | None = None  # None: capture at `size`; else capture at it and score at `size`
     sample_resolution: int | None = EVALUATION.sample_resolution  # None: the network samples at the capture's size
     refine_iterations: int = EVALUATION.refine_iterations
+    finish_steps: int = EVALUATION.finish_steps
     precision: str = EVALUATION.precision
 
     #: the fields that are CaptureSettings fields (`capture_settings`)
     CAPTURE_FIELDS = ("variant", "num_seeds", "steps", "sampler", "camera_distance", "flash_geometry", "reshade_condition",
                       "photo_guidance",
                       "photo_guidance_iterations", "photo_guidance_warm_start", "fit_exposure", "guidance_scale",
-                      "batch_size", "device", "sample_resolution", "refine_iterations", "precision")
+                      "batch_size", "device", "sample_resolution", "refine_iterations", "finish_steps", "precision")
 
     def capture_settings(self, **changes: Any) -> CaptureSettings:
         """What each material's capture runs with: EVALUATION with this eval's capture fields

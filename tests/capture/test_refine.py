@@ -88,3 +88,37 @@ def test_the_default_sizes_refine_guided_captures_to_twice_the_models_size():
     assert capture_sizes(CAPTURE.replace(resolution=512), model) == (512, 512)  # tiled, as before
     assert capture_sizes(CAPTURE.replace(resolution=128), model) == (128, 128)
     assert capture_sizes(CAPTURE.replace(resolution=256, sample_resolution=256), model) == (256, 256)
+    # unguided at up to twice the model's size: sampled at its own, the last steps finished at full size
+    assert capture_sizes(CAPTURE.replace(photo_guidance=0.0, resolution=256), model) == (256, 128)
+    assert capture_sizes(CAPTURE.replace(photo_guidance=0.0, resolution=256, finish_steps=0), model) == (256, 256)
+    assert capture_sizes(CAPTURE.replace(photo_guidance=0.0, resolution=512), model) == (512, 512)
+
+
+def test_an_unguided_capture_below_its_size_finishes_its_last_steps_at_full_size():
+    common = dict(variant="colocated", steps=3, resolution=64, sample_resolution=32, photo_guidance=0.0,
+                  device="cpu", progress=False)
+    together = capture(str(PHOTO), seeds=[1, 2], batch_size=2, **common)
+    alone = capture(str(PHOTO), seeds=[2], **common)
+    assert together.replicates.shape == (2, 10, 64, 64)
+    assert together.settings["finish_steps"] == 3 and together.settings["refine_iterations"] is None
+    assert torch.equal(alone.replicates[0], together.replicates[1])  # each seed's own noise stream, per item
+    only_enlarged = capture(str(PHOTO), seeds=[2], finish_steps=0, **common)
+    two = capture(str(PHOTO), seeds=[2], finish_steps=2, **common)
+    assert only_enlarged.settings["finish_steps"] is None
+    # finishing resamples at full size: detail a bilinear enlargement cannot have (the maps differ from it)
+    assert (alone.replicates - only_enlarged.replicates).abs().mean() > 1e-3
+    assert not torch.equal(two.replicates, alone.replicates)
+    # more finishing steps than steps: all of them at full size, from the sample's estimate
+    every = capture(str(PHOTO), seeds=[2], finish_steps=9, **common)
+    assert every.replicates.shape == (1, 10, 64, 64) and every.settings["finish_steps"] == 3  # as used
+    with pytest.raises(ValueError, match="finish_steps must be a non-negative integer"):
+        CAPTURE.replace(finish_steps=-1)
+    guided = capture(str(PHOTO), seeds=[2], **{**common, "photo_guidance": 1.0, "refine_iterations": 2})
+    assert guided.settings["finish_steps"] is None and guided.settings["refine_iterations"] == 2
+
+
+def test_a_finished_tileable_capture_has_no_seam():
+    result = capture(str(PHOTO), num_seeds=1, steps=4, resolution=64, sample_resolution=32, tileable=True,
+                     photo_guidance=0.0, progress=False, device="cpu")
+    assert result.settings["finish_steps"] == 3
+    assert max(seam_ratios(result.replicates[0]).values()) < SEAMLESS_RATIO
