@@ -98,6 +98,8 @@ CONFIGURATIONS: tuple[Configuration, ...] = (
     Configuration("euler-a8-plain-f3-s256", 256, {"resolution": 256, "sample_resolution": 128, "finish_steps": 3,
                                                   "sampler": "euler_a", "steps": 8, "photo_guidance": 0, "precision": "auto"},
                   "plain Euler-A 8 steps at 128², the last 3 again at 256² (the plain default at 256² since session 15)"),
+    Configuration("default", 256, {}, "the default capture as shipped (`matview capture PHOTO`: the row above with "
+                  "--precision auto, bf16 here; its score: the bf16 row)", scored=False),
     Configuration("plain-256", 256, {"resolution": 256, "sample_resolution": 256, **PAPER, "photo_guidance": 0}, "plain Euler-A 20 steps at 256² (time only)", scored=False),
     Configuration("default-256", 256, {"resolution": 256, "sample_resolution": 256, **GUIDED}, "the default before, sampled at 256² (time only)", scored=False),
 )
