@@ -500,10 +500,10 @@ def _sample(prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSetti
     (a cancelled run) stops it there."""
     seeds, size, steps = checked.seeds, prepared.sample_size, settings.steps
     batches = [seeds[start : start + prepared.batch_size] for start in range(0, len(seeds), prepared.batch_size)]
-    bar = tqdm(total=steps * len(batches), desc=f"capture {settings.variant}", unit="step", disable=not progress,
-               leave=False)
-    replicates = torch.empty(len(seeds), 10, size, size)  # filled batch by batch, never copied
     finish = _finish_steps(prepared, settings)
+    bar = tqdm(total=(steps + finish) * len(batches), desc=f"capture {settings.variant}", unit="step",
+               disable=not progress, leave=False)
+    replicates = torch.empty(len(seeds), 10, size, size)  # filled batch by batch, never copied
     noises = []
     try:
         for index, batch_seeds in enumerate(batches):
@@ -513,11 +513,12 @@ def _sample(prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSetti
             first = index * prepared.batch_size
             noises.append(_sample_batch(prepared, checked.sampler, batch_seeds, on_step, settings.tileable,
                                         out=replicates[first : first + len(batch_seeds)]))
+        if finish:
+            replicates = _finish(prepared, checked.sampler, settings, replicates, batches, noises, finish,
+                                 on_step=lambda event: bar.update(1))
     finally:
         bar.close()
-    if finish:
-        replicates = _finish(prepared, checked.sampler, settings, replicates, batches, noises, finish)
-    elif size != prepared.resolution:
+    if not finish and size != prepared.resolution:
         replicates = refine(replicates.to(prepared.device), [photo.to(prepared.device) for photo in prepared.inputs],
                             settings.variant, iterations=settings.refine_iterations, strength=settings.photo_guidance,
                             camera_distance=prepared.camera_distance, flash=prepared.flash,
@@ -571,14 +572,16 @@ def _finish_steps(prepared: _Prepared, settings: CaptureSettings) -> int:
 
 
 def _finish(prepared: _Prepared, sampler: Callable[..., Tensor], settings: CaptureSettings, replicates: Tensor,
-            batches: list[list[int]], noises: list[SeedNoise], steps: int) -> Tensor:
+            batches: list[list[int]], noises: list[SeedNoise], steps: int, *,
+            on_step: Callable[[dict[str, Any]], None] | None = None) -> Tensor:
     """The end of an unguided capture sampled at s × s below its size S: each replicate
     (N, 10, s, s) enlarged to S × S (`refine.enlarged`), noised to the σ of its last `steps`
     sampler steps with its own seed's noise stream (continued from its sampling, so a replicate
     does not depend on the batch), and those steps sampled at full size, conditioned on the
     photos at S × S → (N, 10, S, S) on the CPU. The network then works at the scale it was
     trained at for the structure and at full size only for the detail (benchmarks/README.md,
-    "Quality versus time"). No callbacks: a run can be cancelled before it, not during it."""
+    "Quality versus time"). `on_step` gets the sampler's events (the progress bar); the capture's
+    callback does not: a run can be cancelled before this stage, not during it."""
     size = prepared.resolution
     condition = _condition(settings, prepared.inputs, prepared.camera_distance, prepared.flash)
     cond = None if condition is None else condition[None].to(prepared.device)
@@ -593,7 +596,7 @@ def _finish(prepared: _Prepared, sampler: Callable[..., Tensor], settings: Captu
             for net in (prepared.circular_networks if settings.tileable else []):
                 padding.enter_context(circular_padding(net))
             finished[first : first + len(batch_seeds)] = from_model_space(
-                sampler(prepared.model_denoiser, x, sigmas, noise=noise, cond=cond).float().cpu())
+                sampler(prepared.model_denoiser, x, sigmas, noise=noise, cond=cond, callback=on_step).float().cpu())
         first += len(batch_seeds)
     return finished
 
