@@ -187,9 +187,11 @@ def test_eval_report_structure_and_selections(cli_report):
 
 
 def test_first_step_baseline_is_the_first_x0_estimate(cli_report):
-    """The first-step baseline scores exactly the denoiser's x0 estimate at the first step for seed 0."""
+    """The first-step baseline scores exactly the denoiser's x0 estimate at the first step for seed 0
+    (computed as the eval's capture computes it: one replicate a call, at `--precision auto`'s choice)."""
     from matview.diffusion import models
     from matview.capture import capture
+    from matview.capture.runtime import _AutocastModel, autocast_dtype, runs_per_item
     from matview.capture.conditions import build_condition
     from matview.diffusion.denoiser import VDenoiser
     from matview.diffusion.samplers import SeedNoise
@@ -205,8 +207,11 @@ def test_first_step_baseline_is_the_first_x0_estimate(cli_report):
     sigmas = sampler_sigmas(model, 2)
     x = SeedNoise([0])((10, SIZE, SIZE)) * sigmas[0].item()
     cond = build_condition("colocated", [photo])[None]
+    cpu = torch.device("cpu")
+    per_item = runs_per_item(0.0, cpu)  # the eval samples without photo guidance
+    network = _AutocastModel(model, cpu, autocast_dtype("auto", cpu, per_item=per_item), per_item=per_item)
     with torch.no_grad():
-        x0 = from_model_space(VDenoiser.for_model(model, model.schedule)(x, sigmas[:1], cond))
+        x0 = from_model_space(VDenoiser.for_model(network, model.schedule)(x, sigmas[:1], cond))
     scores = evaluate.score(reference, x0, [photo], "colocated", camera_distance=2.414,
                             dome=evaluate.DomeScorer(reference, num_lights=4))[0]
     recorded = report["materials"][0]["methods"]["first_step"]
