@@ -321,7 +321,8 @@ def capture(
 
     The stages, in order: `_check_inputs` (everything refused before a model loads),
     `_prepare` (model, precision, sizes, framed photos, flash geometry, condition, batches and
-    the denoiser), `_sample` (the sampler per batch, then the refinement to the capture's size),
+    the denoiser), `_sample` (the sampler per batch, then, below the capture's size, the refinement
+    or the finishing steps at full size),
     `_rank` (`rank_replicates`, the ranking step) and `_write` (the result and its folder).
     """
     settings = (CAPTURE if settings is None else settings).replace(**changes)
@@ -495,8 +496,9 @@ def _sample(prepared: _Prepared, checked: _CheckedInputs, settings: CaptureSetti
             callback: Callable[[dict[str, Any]], None] | None, preview: Callable[[dict[str, Any]], None] | None,
             progress: bool) -> Tensor:
     """The sample stage: (N, 10, S, S) float32 SVBRDF maps on the CPU, one per seed in the
-    seeds' order, sampled batch by batch at s × s and, below the capture's size S, enlarged
-    and fitted to the photos (`matview.capture.refine`). A callback or preview that raises
+    seeds' order, sampled batch by batch at s × s and, below the capture's size S, finished at
+    full size when unguided (`_finish`), else enlarged and fitted to the photos
+    (`matview.capture.refine`; enlarged only for a tiled unguided sample). A callback or preview that raises
     (a cancelled run) stops it there."""
     seeds, size, steps = checked.seeds, prepared.sample_size, settings.steps
     batches = [seeds[start : start + prepared.batch_size] for start in range(0, len(seeds), prepared.batch_size)]
@@ -548,10 +550,11 @@ def _arm_preview(previewed: PreviewDenoiser, preview: Callable[[dict[str, Any]],
 
 
 def _sample_batch(prepared: _Prepared, sampler: Callable[..., Tensor], seeds: list[int],
-                  on_step: Callable[[dict[str, Any]], None], tileable: bool, *, out: Tensor) -> None:
+                  on_step: Callable[[dict[str, Any]], None], tileable: bool, *, out: Tensor) -> SeedNoise:
     """One batch of the sample stage into `out` (B, 10, s, s): noise from each seed's own
     generator, scaled to σ_max, sampled with the prepared denoiser and condition (the networks
-    wrapping around for an untiled tileable capture), mapped out of model space."""
+    wrapping around for an untiled tileable capture), mapped out of model space. Returns the
+    batch's noise, its streams where sampling left them (`_finish` continues them)."""
     noise = SeedNoise(seeds, device=prepared.device)
     x = noise((10, prepared.sample_size, prepared.sample_size)) * prepared.sigmas[0].item()
     with torch.inference_mode(), contextlib.ExitStack() as padding:
@@ -573,7 +576,7 @@ def _finish_steps(prepared: _Prepared, settings: CaptureSettings) -> int:
 
 def _finish(prepared: _Prepared, sampler: Callable[..., Tensor], settings: CaptureSettings, replicates: Tensor,
             batches: list[list[int]], noises: list[SeedNoise], steps: int, *,
-            on_step: Callable[[dict[str, Any]], None] | None = None) -> Tensor:
+            on_step: Callable[[dict[str, Any]], None]) -> Tensor:
     """The end of an unguided capture sampled at s × s below its size S: each replicate
     (N, 10, s, s) enlarged to S × S (`refine.enlarged`), noised to the σ of its last `steps`
     sampler steps with its own seed's noise stream (continued from its sampling, so a replicate

@@ -6,7 +6,6 @@ network under it, `_AutocastModel`)."""
 from __future__ import annotations
 
 import functools
-
 import os
 from typing import Any
 

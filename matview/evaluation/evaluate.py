@@ -108,7 +108,7 @@ class EvalSettings:
     batch_size: int | None = EVALUATION.batch_size
     device: str | None = EVALUATION.device
     capture_size: int | None = None  # None: capture at `size`; else capture at it and score at `size`
-    sample_resolution: int | None = EVALUATION.sample_resolution  # None: the network samples at the capture's size
+    sample_resolution: int | None = EVALUATION.sample_resolution  # None: as capture decides (`capture_sizes`)
     refine_iterations: int = EVALUATION.refine_iterations
     finish_steps: int = EVALUATION.finish_steps
     precision: str = EVALUATION.precision
