@@ -89,10 +89,10 @@ class _Colocated(VariantBehaviour):
 
     def rerender(self, replicates, photos, *, camera_distance, fit_exposure=False, positions=None, flash=None) -> Tensor:
         flash = FlashGeometry.paper(camera_distance) if flash is None else flash
+        renders = flash.render(replicates, clip=not (fit_exposure or flash.fitted_gain), positions=positions)
         if fit_exposure:  # the photo's brightness over the assumed flash is unknown
-            renders = flash.render(replicates, clip=False, positions=positions)
-            return (renders * fitted_exposures(renders, photos[0]).view(-1, 1, 1, 1)).clamp(0.0, 1.0)
-        return flash.render(replicates, positions=positions).clamp(0.0, 1.0)
+            renders = renders * fitted_exposures(renders, photos[0]).view(-1, 1, 1, 1)
+        return flash.compared(renders, photos[0])
 
 
 class _Natural(VariantBehaviour):

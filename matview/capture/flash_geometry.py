@@ -57,6 +57,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, distance_to_fov
@@ -84,6 +85,10 @@ MAX_RESHADE_GAIN = 4.0
 #: the paper's geometry is kept when it fits the photo's log low-pass within this (mean squared) of the best fit
 PAPER_TOLERANCE = 1e-4
 MODES = FLASH_GEOMETRIES
+#: `fitted_gain`: the block grid of its low-pass, the blocks' floor (darker ones are left out), its ridge
+GAIN_CELLS = 16
+GAIN_FLOOR = 1e-3
+GAIN_RIDGE = 1e-3
 #: the diagonal of the 35 mm film frame (mm): EXIF's 35 mm-equivalent focal length refers to it
 FILM_DIAGONAL = math.hypot(36.0, 24.0)
 
@@ -97,6 +102,9 @@ class FlashGeometry:
     falloff: bool = False
     vignette: float = 0.0
     source: str = "paper"  # how it was found: paper, fitted (all), given (distance given, flash fitted), exif
+    #: the light beyond this geometry is fitted per replicate as a smooth gain (`fitted_gain`): re-renders
+    #: compared with the photo are taken times it, so the maps need not carry the photo's extra falloff
+    fitted_gain: bool = False
 
     def __post_init__(self) -> None:
         if not (isinstance(self.camera_distance, (int, float)) and 0 < self.camera_distance < math.inf):
@@ -110,6 +118,7 @@ class FlashGeometry:
         object.__setattr__(self, "light_offset", offset)
         object.__setattr__(self, "falloff", bool(self.falloff))
         object.__setattr__(self, "vignette", float(self.vignette))
+        object.__setattr__(self, "fitted_gain", bool(self.fitted_gain))
 
     @classmethod
     def paper(cls, camera_distance: float = DEFAULT_CAMERA_DISTANCE) -> FlashGeometry:
@@ -118,6 +127,7 @@ class FlashGeometry:
 
     @property
     def is_paper(self) -> bool:
+        """Whether the geometry (not `fitted_gain`) is the paper's: then `render` is `render_colocated`."""
         return not self.falloff and self.light_offset == (0.0, 0.0) and self.vignette == 0.0
 
     @property
@@ -176,12 +186,55 @@ class FlashGeometry:
         """JSON values, what a capture records (with the field of view, for reading)."""
         return {"source": self.source, "camera_distance": round(self.camera_distance, 6),
                 "fov": round(self.fov, 3), "light_offset": [round(v, 6) for v in self.light_offset],
-                "falloff": self.falloff, "vignette": round(self.vignette, 6)}
+                "falloff": self.falloff, "vignette": round(self.vignette, 6), "fitted_gain": self.fitted_gain}
 
     @classmethod
     def from_dict(cls, data: dict) -> FlashGeometry:
         return cls(float(data["camera_distance"]), tuple(data.get("light_offset", (0.0, 0.0))),
-                   bool(data.get("falloff", False)), float(data.get("vignette", 0.0)), str(data.get("source", "given")))
+                   bool(data.get("falloff", False)), float(data.get("vignette", 0.0)), str(data.get("source", "given")),
+                   bool(data.get("fitted_gain", False)))
+
+    def compared(self, renders: Tensor, photo: Tensor) -> Tensor:
+        """Renders (N, 3, H, W) under this geometry, unclipped, as they are compared with the photo
+        (3, H, W): times `fitted_gain`'s gain (not differentiated: it is the light's, not the maps')
+        when this geometry fits one, clipped to [0, 1]."""
+        if self.fitted_gain:
+            renders = renders * fitted_gain(renders.detach(), photo)
+        return renders.clamp(0.0, 1.0)
+
+
+def fitted_gain(renders: Tensor, photo: Tensor, *, cells: int = GAIN_CELLS) -> Tensor:
+    """(N, 1, H, W) the smooth gain exp(q(x, y)), q a quadratic in the pixel coordinates (x, y in
+    [−1, 1]) with q(0, 0) = 0, that takes each render's low-pass luminance (N, 3, H, W, linear) to
+    the photo's (3, H, W): least squares on the log of `cells` × `cells` block means, blocks that
+    are black or partly saturated left out. The light a photo has beyond the assumed flash (a
+    phone's falloff, vignette and offset flash is smooth and nearly log-quadratic) and the maps
+    should not carry; q's constant term (the exposure) is fitted but not applied, so the maps keep
+    the photo's brightness at the centre, where the flash points."""
+    height, width = renders.shape[-2:]
+    block = max(1, min(height, width) // cells)
+    render_blocks = F.avg_pool2d(renders.mean(dim=-3, keepdim=True), block)
+    photo_blocks = F.avg_pool2d(photo.mean(dim=-3, keepdim=True)[None], block)
+    saturated = F.avg_pool2d((photo >= SATURATED).any(dim=-3, keepdim=True).to(renders.dtype)[None], block)
+    usable = (render_blocks > GAIN_FLOOR) & (photo_blocks > GAIN_FLOOR) & (saturated == 0)
+    target = photo_blocks.clamp_min(GAIN_FLOOR).log() - render_blocks.clamp_min(GAIN_FLOOR).log()
+    basis = _quadratic_basis(*render_blocks.shape[-2:], renders)  # (6, h, w): 1, x, y, x², y², xy
+    design = basis.flatten(1).T  # (h·w, 6)
+    weights = usable.flatten(1).to(renders.dtype)  # (N, h·w)
+    normal = torch.einsum("nb,bi,bj->nij", weights, design, design) + GAIN_RIDGE * torch.eye(6, dtype=renders.dtype,
+                                                                                                device=renders.device)
+    right = torch.einsum("nb,bi,nb->ni", weights, design, target.flatten(1))
+    coefficients = torch.linalg.solve(normal, right[..., None])[..., 0]  # (N, 6)
+    exponent = torch.einsum("nk,khw->nhw", coefficients[:, 1:], _quadratic_basis(height, width, renders)[1:])
+    return torch.exp(exponent)[:, None]
+
+
+def _quadratic_basis(height: int, width: int, like: Tensor) -> Tensor:
+    """(6, H, W) 1, x, y, x², y², xy at the pixel centres, x and y in [−1, 1]."""
+    y = (torch.arange(height, dtype=like.dtype, device=like.device) + 0.5) / height * 2 - 1
+    x = (torch.arange(width, dtype=like.dtype, device=like.device) + 0.5) / width * 2 - 1
+    y, x = torch.meshgrid(y, x, indexing="ij")
+    return torch.stack([torch.ones_like(x), x, y, x * x, y * y, x * y])
 
 
 def _luminance(photo: Tensor) -> Tensor:
@@ -299,10 +352,13 @@ def exif_camera_distance(focal_35mm: float, record: dict) -> float | None:
 
 def resolve(mode: str, photo: Tensor | None, camera_distance: float, *, exif_distance: float | None = None) -> FlashGeometry:
     """The geometry a capture uses (setting `flash_geometry`): "paper" → `FlashGeometry.paper`;
+    "fitted-gain" → the paper's, with the light beyond it fitted per replicate (`fitted_gain`);
     "estimate" → the flash fitted to `photo` at `camera_distance`; "estimate-fov" → also the
     distance: `exif_distance` when given (the photo's EXIF focal length), else fitted."""
     if mode not in MODES:
         raise ValueError(f"unknown flash geometry {mode!r}: expected one of {', '.join(MODES)}")
+    if mode == "fitted-gain":
+        return FlashGeometry(camera_distance, fitted_gain=True)
     if mode == "paper" or photo is None:
         return FlashGeometry.paper(camera_distance)
     if mode == "estimate-fov":
@@ -314,4 +370,4 @@ def resolve(mode: str, photo: Tensor | None, camera_distance: float, *, exif_dis
     return estimate(photo, camera_distance=camera_distance)
 
 
-__all__ = ["FlashGeometry", "MODES", "estimate", "exif_camera_distance", "resolve"]
+__all__ = ["FlashGeometry", "MODES", "estimate", "exif_camera_distance", "fitted_gain", "resolve"]

@@ -51,8 +51,9 @@ DEFAULT_REFINE_ITERATIONS = 16
 DEFAULT_FINISH_STEPS = 3
 #: what a capture assumes about the flash photo's light (`matview.capture.flash_geometry`): estimate
 #: the flash (its offset beside the lens, 1/r² falloff, a radial gain) at the camera distance,
-#: also estimate the field of view (EXIF focal length, else fitted), or the paper's geometry
-FLASH_GEOMETRIES = ("estimate", "estimate-fov", "paper")
+#: also estimate the field of view (EXIF focal length, else fitted), the paper's geometry with the light
+#: beyond it fitted per replicate as a smooth gain (fitted-gain), or the paper's geometry
+FLASH_GEOMETRIES = ("estimate", "estimate-fov", "fitted-gain", "paper")
 
 
 def _setting(default: Any, help: str, **cli: Any):
@@ -87,10 +88,13 @@ class CaptureSettings:
     flash_geometry: str = _setting("paper", "the flash photo's light (default paper, the only one evaluated with "
                                    "the default capture so far; estimate suits phone photos): estimate (fit the flash's offset "
                                    "beside the lens, its 1/r² falloff and a radial vignette gain to the photo, at the "
-                                   "camera distance; the condition is re-shaded to the paper's geometry, the ranking "
-                                   "and photo guidance render under the estimate), estimate-fov (the same, and the "
+                                   "camera distance; the ranking and photo guidance render under the estimate, and "
+                                   "with --reshade-condition the condition is re-shaded to the paper's geometry), estimate-fov (the same, and the "
                                    "field of view too: EXIF focal length when present, else fitted; --fov / "
-                                   "--camera-distance fix it) or paper (the paper's: flash at the lens, no falloff)",
+                                   "--camera-distance fix it), fitted-gain (the paper's flash, and the light a photo has "
+                                   "beyond it, a phone's falloff and vignette, fitted per replicate as a smooth gain that "
+                                   "the ranking and photo guidance render with) or paper (the paper's: flash at the lens, "
+                                   "no falloff)",
                                    choices=FLASH_GEOMETRIES)
     reshade_condition: bool = _setting(False, "with an estimated flash geometry, also re-shade the photo the network "
                                        "is conditioned on into the paper's geometry (the estimated falloff and "

@@ -11,7 +11,7 @@ import torch
 from matview.capture import capture
 from matview.capture.baked_light import baked_light
 from matview.capture.conditions import build_condition
-from matview.capture.flash_geometry import FlashGeometry, estimate, exif_camera_distance, resolve
+from matview.capture.flash_geometry import FlashGeometry, estimate, exif_camera_distance, fitted_gain, resolve
 from matview.capture.photo_guidance import PhotoConsistentDenoiser
 from matview.capture.ranking import render_errors
 from matview.cli import main
@@ -146,6 +146,47 @@ def test_photo_guidance_under_the_estimate_leaves_the_falloff_out_of_the_diffuse
         ratios[name] = float(baked_light(diffuse)["centre_edge_ratio"])
     assert ratios["paper"] > 1.3, ratios
     assert abs(ratios["estimate"] - 1) < 0.1, ratios
+
+
+def test_the_fitted_gain_recovers_a_smooth_light_and_leaves_the_exposure():
+    renders = torch.stack([render_colocated(textured(), 2.414), render_colocated(uniform(), 2.414)])
+    x = (torch.arange(SIZE) + 0.5) / SIZE * 2 - 1
+    y, x = torch.meshgrid(x, x, indexing="ij")
+    light = torch.exp(0.2 * x - 0.1 * y - 0.5 * (x * x + y * y) + 0.1 * x * y)  # 1 at the centre
+    for render in renders:
+        photo = render * light * 1.7  # brighter than the assumed flash, and its own falloff
+        gain = fitted_gain(render[None], photo)[0, 0]
+        torch.testing.assert_close(gain, light, rtol=0.03, atol=0.0)
+    saturated = renders[1] * light * 1.7
+    saturated[:, :8, :8] = 1.0  # clipped blocks say nothing about the light
+    torch.testing.assert_close(fitted_gain(renders[1:], saturated)[0, 0], light, rtol=0.03, atol=0.0)
+    assert resolve("fitted-gain", saturated, 2.0) == FlashGeometry(2.0, fitted_gain=True)
+    assert FlashGeometry.from_dict(FlashGeometry(2.0, fitted_gain=True).to_dict()).fitted_gain
+
+
+def test_ranking_and_photo_guidance_under_the_fitted_gain_leave_the_falloff_out_of_the_diffuse():
+    size = 32
+    truth = uniform(size)
+    photo = PHONE.render(truth)
+    baked = truth.clone()
+    baked[0:3] = (truth[0:3] * PHONE.shading(size, size) / FlashGeometry.paper(1.6).shading(size, size)).clamp(0, 1)
+    gain = FlashGeometry(1.6, fitted_gain=True)
+    paper_errors = render_errors(torch.stack([truth, baked]), [photo], "colocated", camera_distance=1.6)
+    gain_errors = render_errors(torch.stack([truth, baked]), [photo], "colocated", camera_distance=1.6, flash=gain)
+    # the paper's light rewards the baked map (test above); under the gain the uniform one fits as well
+    assert gain_errors[0] < 0.1 * paper_errors[0] and gain_errors[0] < 0.01, (paper_errors, gain_errors)
+
+    def network(x, sigma, cond):  # a network that answers the uniform material itself
+        return torch.zeros_like(x) + torch.tensor([-0.2] * 3 + [-0.92] * 3 + [0.2, 0.0, 0.0, 1.0]).view(1, 10, 1, 1)
+
+    ratios = {}
+    for name, flash in (("paper", None), ("fitted-gain", gain)):
+        guided = PhotoConsistentDenoiser(network, [photo], "colocated", camera_distance=1.6, flash=flash, iterations=64)
+        with torch.inference_mode():
+            diffuse = from_model_space(guided(torch.zeros(1, 10, size, size), torch.tensor([5.0]), None))[0, 0:3]
+        ratios[name] = float(baked_light(diffuse)["centre_edge_ratio"])
+    assert ratios["paper"] > 1.3, ratios
+    assert abs(ratios["fitted-gain"] - 1) < 0.1, ratios
 
 
 def test_exif_focal_length_gives_the_squares_camera_distance():
