@@ -206,16 +206,17 @@ class FlashGeometry:
 def fitted_gain(renders: Tensor, photo: Tensor, *, cells: int = GAIN_CELLS) -> Tensor:
     """(N, 1, H, W) the smooth gain exp(q(x, y)), q a quadratic in the pixel coordinates (x, y in
     [−1, 1]) with q(0, 0) = 0, that takes each render's low-pass luminance (N, 3, H, W, linear) to
-    the photo's (3, H, W): least squares on the log of `cells` × `cells` block means, blocks that
+    the photo's (3, H, W; or (N, 3, H, W), one a render): least squares on the log of `cells` × `cells` block means, blocks that
     are black or partly saturated left out. The light a photo has beyond the assumed flash (a
     phone's falloff, vignette and offset flash is smooth and nearly log-quadratic) and the maps
     should not carry; q's constant term (the exposure) is fitted but not applied, so the maps keep
     the photo's brightness at the centre, where the flash points."""
     height, width = renders.shape[-2:]
     block = max(1, min(height, width) // cells)
+    photo = photo if photo.ndim == 4 else photo[None]
     render_blocks = F.avg_pool2d(renders.mean(dim=-3, keepdim=True), block)
-    photo_blocks = F.avg_pool2d(photo.mean(dim=-3, keepdim=True)[None], block)
-    saturated = F.avg_pool2d((photo >= SATURATED).any(dim=-3, keepdim=True).to(renders.dtype)[None], block)
+    photo_blocks = F.avg_pool2d(photo.mean(dim=-3, keepdim=True), block)
+    saturated = F.avg_pool2d((photo >= SATURATED).any(dim=-3, keepdim=True).to(renders.dtype), block)
     usable = (render_blocks > GAIN_FLOOR) & (photo_blocks > GAIN_FLOOR) & (saturated == 0)
     target = photo_blocks.clamp_min(GAIN_FLOOR).log() - render_blocks.clamp_min(GAIN_FLOOR).log()
     basis = _quadratic_basis(*render_blocks.shape[-2:], renders)  # (6, h, w): 1, x, y, x², y², xy
