@@ -37,7 +37,7 @@ def rank_estimates(maps: np.ndarray, photos: list[Path], variant: Variant, camer
     from matview.core.settings import EXPLORER
 
     framed = {} if not framing else dict(crop=framing.crop, corners=framing.corners, white_balance=framing.white_balance)
-    settings = EXPLORER.replace(variant=variant, camera_distance=camera_distance, flash_geometry="paper", **framed)
+    settings = EXPLORER.replace(variant=variant, camera_distance=camera_distance, **framed)
     stack = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))
     return rank_maps(stack, photos, settings).render_errors.numpy()
 

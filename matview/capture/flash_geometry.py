@@ -206,28 +206,31 @@ class FlashGeometry:
 def fitted_gain(renders: Tensor, photo: Tensor, *, cells: int = GAIN_CELLS) -> Tensor:
     """(N, 1, H, W) the smooth gain exp(q(x, y)), q a quadratic in the pixel coordinates (x, y in
     [−1, 1]) with q(0, 0) = 0, that takes each render's low-pass luminance (N, 3, H, W, linear) to
-    the photo's (3, H, W; or (N, 3, H, W), one a render): least squares on the log of `cells` × `cells` block means, blocks that
-    are black or partly saturated left out. The light a photo has beyond the assumed flash (a
+    the photo's (3, H, W; or one per render, (N, 3, H, W)): least squares on the log of `cells` ×
+    `cells` block means, blocks that are black or partly saturated left out. The light a photo has beyond the assumed flash (a
     phone's falloff, vignette and offset flash is smooth and nearly log-quadratic) and the maps
     should not carry; q's constant term (the exposure) is fitted but not applied, so the maps keep
     the photo's brightness at the centre, where the flash points."""
-    height, width = renders.shape[-2:]
+    photos = photo.expand(len(renders), -1, -1, -1) if photo.ndim == 4 else photo[None].expand(len(renders), -1, -1, -1)
+    # one replicate at a time: batched reductions would round differently with the batch's size
+    return torch.cat([_fitted_gain(render[None], one[None], cells) for render, one in zip(renders, photos)])
+
+
+def _fitted_gain(render: Tensor, photo: Tensor, cells: int) -> Tensor:
+    """`fitted_gain` of one render (1, 3, H, W) and its photo (1, 3, H, W) → (1, 1, H, W)."""
+    height, width = render.shape[-2:]
     block = max(1, min(height, width) // cells)
-    photo = photo if photo.ndim == 4 else photo[None]
-    render_blocks = F.avg_pool2d(renders.mean(dim=-3, keepdim=True), block)
-    photo_blocks = F.avg_pool2d(photo.mean(dim=-3, keepdim=True), block)
-    saturated = F.avg_pool2d((photo >= SATURATED).any(dim=-3, keepdim=True).to(renders.dtype), block)
+    render_blocks = F.avg_pool2d(render.mean(dim=-3, keepdim=True), block).flatten()
+    photo_blocks = F.avg_pool2d(photo.mean(dim=-3, keepdim=True), block).flatten()
+    saturated = F.avg_pool2d((photo >= SATURATED).any(dim=-3, keepdim=True).to(render.dtype), block).flatten()
     usable = (render_blocks > GAIN_FLOOR) & (photo_blocks > GAIN_FLOOR) & (saturated == 0)
     target = photo_blocks.clamp_min(GAIN_FLOOR).log() - render_blocks.clamp_min(GAIN_FLOOR).log()
-    basis = _quadratic_basis(*render_blocks.shape[-2:], renders)  # (6, h, w): 1, x, y, x², y², xy
-    design = basis.flatten(1).T  # (h·w, 6)
-    weights = usable.flatten(1).to(renders.dtype)  # (N, h·w)
-    normal = torch.einsum("nb,bi,bj->nij", weights, design, design) + GAIN_RIDGE * torch.eye(6, dtype=renders.dtype,
-                                                                                                device=renders.device)
-    right = torch.einsum("nb,bi,nb->ni", weights, design, target.flatten(1))
-    coefficients = torch.linalg.solve(normal, right[..., None])[..., 0]  # (N, 6)
-    exponent = torch.einsum("nk,khw->nhw", coefficients[:, 1:], _quadratic_basis(height, width, renders)[1:])
-    return torch.exp(exponent)[:, None]
+    design = _quadratic_basis(*F.avg_pool2d(render[:, :1], block).shape[-2:], render).flatten(1).T  # (blocks, 6)
+    weighted = design * usable[:, None].to(render.dtype)
+    normal = weighted.T @ design + GAIN_RIDGE * torch.eye(6, dtype=render.dtype, device=render.device)
+    coefficients = torch.linalg.solve(normal, weighted.T @ target)  # (6,): 1, x, y, x², y², xy
+    exponent = (coefficients[1:, None, None] * _quadratic_basis(height, width, render)[1:]).sum(dim=0)
+    return torch.exp(exponent)[None, None]
 
 
 def _quadratic_basis(height: int, width: int, like: Tensor) -> Tensor:

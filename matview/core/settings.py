@@ -85,16 +85,16 @@ class CaptureSettings:
     camera_distance: float = _setting(DEFAULT_CAMERA_DISTANCE, "camera (and flash) distance in units of half the "
                                       f"photographed width ({DEFAULT_CAMERA_DISTANCE}: a 45° field of view)",
                                       metavar="D", cli=False)
-    flash_geometry: str = _setting("paper", "the flash photo's light (default paper, the only one evaluated with "
-                                   "the default capture so far; estimate suits phone photos): estimate (fit the flash's offset "
-                                   "beside the lens, its 1/r² falloff and a radial vignette gain to the photo, at the "
-                                   "camera distance; the ranking and photo guidance render under the estimate, and "
-                                   "with --reshade-condition the condition is re-shaded to the paper's geometry), estimate-fov (the same, and the "
+    flash_geometry: str = _setting("fitted-gain", "the flash photo's light: fitted-gain (the default: the paper's "
+                                   "flash, and the light a photo has beyond it, a phone's falloff, vignette and offset "
+                                   "flash, fitted per replicate as a smooth gain that the ranking and photo guidance "
+                                   "render with, so the maps need not carry it), paper (the paper's flash alone: at the "
+                                   "lens, no falloff), estimate (fit the flash's offset beside the lens, its 1/r² "
+                                   "falloff and a radial vignette gain to the photo, at the camera distance; the ranking "
+                                   "and photo guidance render under the estimate, and with --reshade-condition the "
+                                   "condition is re-shaded to the paper's geometry) or estimate-fov (the same, and the "
                                    "field of view too: EXIF focal length when present, else fitted; --fov / "
-                                   "--camera-distance fix it), fitted-gain (the paper's flash, and the light a photo has "
-                                   "beyond it, a phone's falloff and vignette, fitted per replicate as a smooth gain that "
-                                   "the ranking and photo guidance render with) or paper (the paper's: flash at the lens, "
-                                   "no falloff)",
+                                   "--camera-distance fix it)",
                                    choices=FLASH_GEOMETRIES)
     reshade_condition: bool = _setting(False, "with an estimated flash geometry, also re-shade the photo the network "
                                        "is conditioned on into the paper's geometry (the estimated falloff and "
@@ -305,5 +305,6 @@ def _positive_int(name: str, value: Any) -> None:
 CAPTURE = CaptureSettings()
 #: the explorer: 4 seeds, a first look that fits on one screen and finishes sooner than 10
 EXPLORER = CAPTURE.replace(num_seeds=4)
-#: `matview eval`: the model sampled as the paper does (no photo guidance), so its scores compare with the paper's
-EVALUATION = CAPTURE.replace(photo_guidance=0.0, steps=20)
+#: `matview eval`: the model sampled and ranked as the paper does (no photo guidance, the paper's flash), so its
+#: scores compare with the paper's
+EVALUATION = CAPTURE.replace(photo_guidance=0.0, steps=20, flash_geometry="paper")

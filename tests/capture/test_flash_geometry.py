@@ -215,7 +215,7 @@ def phone_photo(tmp_path_factory):
 def test_capture_records_the_estimate_and_uses_it(model_dir, phone_photo):
     common = dict(seeds=[0], steps=1, model=str(model_dir), resolution=32, device="cpu", progress=False,
                   photo_guidance=0.0)
-    assert CAPTURE.flash_geometry == "paper"  # the default until the default capture is evaluated with the estimate
+    assert CAPTURE.flash_geometry == "fitted-gain"  # the default (benchmarks/README.md, "Phone photos")
     estimated = capture(phone_photo, flash_geometry="estimate", **common)
     record = estimated.settings["flash"]
     assert estimated.settings["flash_geometry"] == "estimate" and record["source"] == "given"

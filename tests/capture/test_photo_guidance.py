@@ -82,7 +82,7 @@ def test_capture_and_cli_pass_photo_guidance(tmp_path):
     model = models.save(models.build("tiny", "colocated"), tmp_path / "model")
     photo = render_colocated(smooth_material(5, SIZE), 2.414).clamp(0, 1)
     common = dict(variant="colocated", seeds=[0, 1], steps=3, model=str(model), resolution=SIZE, device="cpu",
-                  progress=False)
+                  progress=False, flash_geometry="paper")  # render_loss_of renders under the paper's flash alone
     plain = capture(photo, photo_guidance=0.0, **common)
     guided = capture(photo, **common)  # photo guidance is on by default (matview.core.defaults)
     assert DEFAULT_PHOTO_GUIDANCE == 1.0
@@ -293,13 +293,16 @@ def test_a_tileable_phone_photo_darker_at_its_edges_does_not_fit_as_a_bowl_of_no
         return float((normals[0] * side).mean() - (normals[1] * side.view(-1, 1)).mean()) / 2
 
     common = dict(num_seeds=1, steps=12, sampler="euler_a", photo_guidance_iterations=32, resolution=64, progress=False,
-                  photo_guidance=1.0, tileable=True)  # the sampling this was measured with (before issue 30's defaults)
+                  photo_guidance=1.0, tileable=True,  # the sampling this was measured with (before issue 30's defaults)
+                  flash_geometry="paper")  # under the paper's flash alone
     with_prior = capture(photo, **common)
     assert abs(outward_tilt(with_prior)) < 0.02 and seam_ratios(with_prior.replicates[0])["normals"] < SEAMLESS_RATIO
     original = guidance.TILT_PRIOR
     try:
         guidance.TILT_PRIOR = 0.0
         assert outward_tilt(capture(photo, **common)) > 0.05
+        # the fitted gain takes the falloff as light: no bowl even without the prior
+        assert abs(outward_tilt(capture(photo, **{**common, "flash_geometry": "fitted-gain"}))) < 0.02
     finally:
         guidance.TILT_PRIOR = original
 

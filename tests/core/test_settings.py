@@ -95,7 +95,7 @@ def test_the_check_finds_what_it_looks_for(tmp_path):
 def test_entry_points_that_differ_say_so_by_name():
     differing = {name: {f: getattr(named, f) for f in FIELDS if getattr(named, f) != getattr(CAPTURE, f)}
                  for name, named in (("EXPLORER", EXPLORER), ("EVALUATION", EVALUATION))}
-    assert differing == {"EXPLORER": {"num_seeds": 4}, "EVALUATION": {"photo_guidance": 0.0, "steps": 20}}
+    assert differing == {"EXPLORER": {"num_seeds": 4}, "EVALUATION": {"photo_guidance": 0.0, "steps": 20, "flash_geometry": "paper"}}
 
 
 def test_capture_signature_and_record_come_from_the_settings():
