@@ -89,6 +89,9 @@ MODES = FLASH_GEOMETRIES
 GAIN_CELLS = 16
 GAIN_FLOOR = 1e-3
 GAIN_RIDGE = 1e-3
+#: the gain stays within 1/4…4 (where blocks are left out the quadratic extrapolates: unbounded, it
+#: reached 1e-10 in a corner of henzler-0234 and the fit's gradient there overflowed)
+GAIN_LOG_RANGE = math.log(4.0)
 #: the diagonal of the 35 mm film frame (mm): EXIF's 35 mm-equivalent focal length refers to it
 FILM_DIAGONAL = math.hypot(36.0, 24.0)
 
@@ -227,10 +230,10 @@ def _fitted_gain(render: Tensor, photo: Tensor, cells: int) -> Tensor:
     target = photo_blocks.clamp_min(GAIN_FLOOR).log() - render_blocks.clamp_min(GAIN_FLOOR).log()
     design = _quadratic_basis(*F.avg_pool2d(render[:, :1], block).shape[-2:], render).flatten(1).T  # (blocks, 6)
     weighted = design * usable[:, None].to(render.dtype)
-    normal = weighted.T @ design + GAIN_RIDGE * torch.eye(6, dtype=render.dtype, device=render.device)
+    normal = weighted.T @ design + GAIN_RIDGE * torch.eye(design.shape[1], dtype=render.dtype, device=render.device)
     coefficients = torch.linalg.solve(normal, weighted.T @ target)  # (6,): 1, x, y, x², y², xy
     exponent = (coefficients[1:, None, None] * _quadratic_basis(height, width, render)[1:]).sum(dim=0)
-    return torch.exp(exponent)[None, None]
+    return torch.exp(exponent.clamp(-GAIN_LOG_RANGE, GAIN_LOG_RANGE))[None, None]
 
 
 def _quadratic_basis(height: int, width: int, like: Tensor) -> Tensor:

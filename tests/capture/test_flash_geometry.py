@@ -160,6 +160,12 @@ def test_the_fitted_gain_recovers_a_smooth_light_and_leaves_the_exposure():
     saturated = renders[1] * light * 1.7
     saturated[:, :8, :8] = 1.0  # clipped blocks say nothing about the light
     torch.testing.assert_close(fitted_gain(renders[1:], saturated)[0, 0], light, rtol=0.03, atol=0.0)
+    # only the left quarter unclipped, curving down steeply: the quadratic extrapolated over the
+    # clipped rest would reach exp(−20·1.75²) at the right edge; it is kept within 1/4…4
+    mostly_clipped = (renders[1] * torch.exp(-20 * (x + 0.75).square())).clamp(max=0.9)
+    mostly_clipped[:, :, SIZE // 4 :] = 1.0
+    bounded = fitted_gain(renders[1:], mostly_clipped)
+    assert torch.isfinite(bounded).all() and bounded.min() >= 0.25 - 1e-6 and bounded.max() <= 4 + 1e-6
     assert resolve("fitted-gain", saturated, 2.0) == FlashGeometry(2.0, fitted_gain=True)
     assert FlashGeometry.from_dict(FlashGeometry(2.0, fitted_gain=True).to_dict()).fitted_gain
 
