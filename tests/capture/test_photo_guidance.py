@@ -295,14 +295,14 @@ def test_a_tileable_phone_photo_darker_at_its_edges_does_not_fit_as_a_bowl_of_no
     common = dict(num_seeds=1, steps=12, sampler="euler_a", photo_guidance_iterations=32, resolution=64, progress=False,
                   photo_guidance=1.0, tileable=True,  # the sampling this was measured with (before issue 30's defaults)
                   flash_geometry="paper")  # under the paper's flash alone
-    with_prior = capture(photo, **common)
-    assert abs(outward_tilt(with_prior)) < 0.02 and seam_ratios(with_prior.replicates[0])["normals"] < SEAMLESS_RATIO
+    for flash_geometry in ("paper", "fitted-gain"):  # the paper's flash alone, and the capture's default
+        with_prior = capture(photo, **{**common, "flash_geometry": flash_geometry})
+        assert abs(outward_tilt(with_prior)) < 0.02, flash_geometry
+        assert seam_ratios(with_prior.replicates[0])["normals"] < SEAMLESS_RATIO, flash_geometry
     original = guidance.TILT_PRIOR
     try:
         guidance.TILT_PRIOR = 0.0
         assert outward_tilt(capture(photo, **common)) > 0.05
-        # the fitted gain takes the falloff as light: no bowl even without the prior
-        assert abs(outward_tilt(capture(photo, **{**common, "flash_geometry": "fitted-gain"}))) < 0.02
     finally:
         guidance.TILT_PRIOR = original
 
