@@ -3,6 +3,7 @@ sizes (seconds per sampler step and peak memory) and the seam metric of ordinary
 `--tileable` captures.
 
     .venv/bin/python -m benchmarks.production_bench [--quick] [--sizes 512,1024,2048]
+    .venv/bin/python -m benchmarks.production_bench --native-seam wood --sizes 1024
 
 Each large capture runs in a subprocess of its own so that its peak resident memory (the
 child's maximum RSS) is its own. Steps are few (the cost per step is what scales; a capture is
@@ -88,6 +89,40 @@ def seam_figures(*, num_seeds: int = 4, steps: int = 20, resolution: int | None 
     return out
 
 
+def native_seam(*, resolution: int = 1024, family: str = "stone", num_seeds: int = 1, seed: int = 7,
+                model: str | None = None) -> dict:
+    """The default tileable capture's seam ratio per map and replicate on a photo taken at the
+    capture's own size (no enlargement): a procedural `family` material rendered at 5/4 of
+    `resolution`² and cropped to its central `resolution`², so that neither the material nor the
+    photo tiles, photographed under the paper's flash; with the seam ratio of the photo itself
+    taken as a diffuse map and of the reference maps, against which the capture's are judged."""
+    import torch
+
+    from matview.capture import capture
+    from matview.capture.tileable import seam_ratios
+    from matview.core.geometry import DEFAULT_CAMERA_DISTANCE, to_display
+    from matview.core.io import write_image
+    from matview.render import render_colocated
+    from training.procedural import ProceduralMaterials
+
+    margin = resolution // 8
+    maps = ProceduralMaterials(seed=seed, size=resolution * 5 // 4, families=(family,)).sample(0)
+    maps = maps[:, margin : margin + resolution, margin : margin + resolution]
+    linear = render_colocated(maps, DEFAULT_CAMERA_DISTANCE).clamp(0, 1)
+    out = {"name": f"native {resolution}² tileable seam", "family": family, "material_seed": seed,
+           "photo_as_diffuse": seam_ratios(torch.cat([linear, maps[3:]], 0)[None])["diffuse"],
+           "reference_maps": seam_ratios(maps[None])}
+    with tempfile.TemporaryDirectory() as folder:
+        photo = Path(folder) / f"photo-{family}.png"
+        write_image(photo, to_display(linear).clamp(0, 1).permute(1, 2, 0))
+        start = time.perf_counter()
+        result = capture(photo, tileable=True, resolution=resolution, num_seeds=num_seeds, progress=False,
+                         **({} if model is None else {"model": model}))
+    out["seconds"] = time.perf_counter() - start
+    out["seam_ratios"] = [seam_ratios(replicate) for replicate in result.replicates]
+    return out
+
+
 def run_all(quick: bool = False, sizes: tuple[int, ...] = (512, 1024, 2048)) -> list[dict]:
     if quick:
         import torch
@@ -110,8 +145,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--sizes", default="512,1024,2048")
+    parser.add_argument("--native-seam", metavar="FAMILY", help="only the tileable seam on a native photo of a "
+                        "procedural FAMILY material (stone, wood, ...) at the largest of --sizes")
+    parser.add_argument("--num-seeds", type=int, default=1, help="replicates of --native-seam")
     args = parser.parse_args(argv)
-    print(json.dumps(run_all(args.quick, tuple(int(s) for s in args.sizes.split(","))), indent=2))
+    sizes = tuple(int(s) for s in args.sizes.split(","))
+    if args.native_seam:
+        print(json.dumps(native_seam(resolution=max(sizes), family=args.native_seam, num_seeds=args.num_seeds), indent=2))
+        return 0
+    print(json.dumps(run_all(args.quick, sizes), indent=2))
     return 0
 
 

@@ -53,6 +53,7 @@ estimate (`to_dict`) in its settings ("flash").
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -223,25 +224,31 @@ def _fitted_gain(render: Tensor, photo: Tensor, cells: int) -> Tensor:
     """`fitted_gain` of one render (1, 3, H, W) and its photo (1, 3, H, W) → (1, 1, H, W)."""
     height, width = render.shape[-2:]
     block = max(1, min(height, width) // cells)
-    render_blocks = F.avg_pool2d(render.mean(dim=-3, keepdim=True), block).flatten()
+    render_grid = F.avg_pool2d(render.mean(dim=-3, keepdim=True), block)  # channel means: a ratio needs no weights
+    render_blocks = render_grid.flatten()
     photo_blocks = F.avg_pool2d(photo.mean(dim=-3, keepdim=True), block).flatten()
     saturated = F.avg_pool2d((photo >= SATURATED).any(dim=-3, keepdim=True).to(render.dtype), block).flatten()
     usable = (render_blocks > GAIN_FLOOR) & (photo_blocks > GAIN_FLOOR) & (saturated == 0)
     target = photo_blocks.clamp_min(GAIN_FLOOR).log() - render_blocks.clamp_min(GAIN_FLOOR).log()
-    design = _quadratic_basis(*F.avg_pool2d(render[:, :1], block).shape[-2:], render).flatten(1).T  # (blocks, 6)
+    design = _quadratic_basis(*render_grid.shape[-2:], render.dtype, render.device).flatten(1).T  # (blocks, 6)
     weighted = design * usable[:, None].to(render.dtype)
     normal = weighted.T @ design + GAIN_RIDGE * torch.eye(design.shape[1], dtype=render.dtype, device=render.device)
     coefficients = torch.linalg.solve(normal, weighted.T @ target)  # (6,): 1, x, y, x², y², xy
-    exponent = (coefficients[1:, None, None] * _quadratic_basis(height, width, render)[1:]).sum(dim=0)
+    basis = _quadratic_basis(height, width, render.dtype, render.device)
+    exponent = (coefficients[1:, None, None] * basis[1:]).sum(dim=0)
     return torch.exp(exponent.clamp(-GAIN_LOG_RANGE, GAIN_LOG_RANGE))[None, None]
 
 
-def _quadratic_basis(height: int, width: int, like: Tensor) -> Tensor:
-    """(6, H, W) 1, x, y, x², y², xy at the pixel centres, x and y in [−1, 1]."""
-    y = (torch.arange(height, dtype=like.dtype, device=like.device) + 0.5) / height * 2 - 1
-    x = (torch.arange(width, dtype=like.dtype, device=like.device) + 0.5) / width * 2 - 1
-    y, x = torch.meshgrid(y, x, indexing="ij")
-    return torch.stack([torch.ones_like(x), x, y, x * x, y * y, x * y])
+@functools.lru_cache(maxsize=8)
+def _quadratic_basis(height: int, width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """(6, H, W) 1, x, y, x², y², xy at the pixel centres, x and y in [−1, 1] (cached: a guided
+    capture asks for the same one every iteration; read only, and an ordinary tensor even when
+    first asked for under inference mode)."""
+    with torch.inference_mode(False):
+        y = (torch.arange(height, dtype=dtype, device=device) + 0.5) / height * 2 - 1
+        x = (torch.arange(width, dtype=dtype, device=device) + 0.5) / width * 2 - 1
+        y, x = torch.meshgrid(y, x, indexing="ij")
+        return torch.stack([torch.ones_like(x), x, y, x * x, y * y, x * y])
 
 
 def _luminance(photo: Tensor) -> Tensor:
