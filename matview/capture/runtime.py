@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import functools
 import os
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import torch
@@ -110,13 +109,6 @@ def cpu_has_bf16() -> bool:
         return False
 
 
-@functools.cache
-def _item_workers(count: int) -> ThreadPoolExecutor:
-    """`count` threads that each run the network with one intra-op thread (`_AutocastModel`)."""
-    return ThreadPoolExecutor(count, thread_name_prefix="matview-network", initializer=torch.set_num_threads,
-                              initargs=(1,))
-
-
 class _AutocastModel:
     """The network under autocast to `dtype` (None: as is); the sampler's arithmetic stays float32.
 
@@ -125,31 +117,21 @@ class _AutocastModel:
     visible differences (measured before: up to 57/255 in diffuse and 40/255 in specular between
     a seed captured alone and in a batch of 3, `photo_guidance`); one item a call gives each
     replicate the same arithmetic whatever the batch, the preview's chunks or the tiled windows
-    a call holds. On a CPU the items run side by side, each on one thread (`torch.get_num_threads()`
-    workers of one intra-op thread each): a small network's convolutions scale poorly across
-    threads, whole items scale well (benchmarks/README.md, "Plain sampling at 256²"), and one
-    thread an item keeps each replicate's arithmetic the same whatever the machine's thread count
-    or the batch (a lone item runs on one worker too)."""
+    a call holds. On this CPU it costs nothing (6 guided 128² replicates: 7.1-7.8 s one at a
+    time, 7.3-8.1 s in one batch)."""
 
     def __init__(self, model: Any, device: torch.device, dtype: torch.dtype | None, *, per_item: bool = False) -> None:
         self.model, self.device, self.dtype, self.per_item = model, device, dtype, per_item
 
     def __call__(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
-        if not self.per_item or (len(y) == 1 and self.device.type != "cpu"):
+        if not self.per_item or len(y) == 1:
             return self._network(y, t, cond)
         t = torch.as_tensor(t, device=y.device).expand(len(y))
         per_item_cond = cond is not None and cond.shape[0] == len(y)
-        items = [(y[i : i + 1], t[i : i + 1], cond[i : i + 1] if per_item_cond else cond) for i in range(len(y))]
-        if self.device.type != "cpu":
-            return torch.cat([self._network(*item) for item in items])
-        workers = _item_workers(max(1, torch.get_num_threads()))
-        modes = torch.is_inference_mode_enabled(), torch.is_grad_enabled()  # thread-local: carried to the workers
-        return torch.cat(list(workers.map(lambda item: self._network(*item, modes=modes), items)))
+        return torch.cat([self._network(y[i : i + 1], t[i : i + 1], cond[i : i + 1] if per_item_cond else cond)
+                          for i in range(len(y))])
 
-    def _network(self, y: Tensor, t: Tensor, cond: Tensor | None, *, modes: tuple[bool, bool] | None = None) -> Tensor:
-        if modes is not None:
-            with torch.inference_mode(modes[0]), torch.set_grad_enabled(modes[1]):
-                return self._network(y, t, cond)
+    def _network(self, y: Tensor, t: Tensor, cond: Tensor | None) -> Tensor:
         if self.dtype is not None:
             with torch.autocast(self.device.type, dtype=self.dtype):
                 return self.model(y, t, cond).float()

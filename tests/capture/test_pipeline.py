@@ -125,37 +125,6 @@ def test_seed_reproducible_across_batch_sizes(model_dirs, photo_path):
         torch.testing.assert_close(together.render_errors, one_by_one.render_errors, atol=1e-6, rtol=1e-5)
 
 
-def test_seed_reproducible_whatever_the_thread_count(model_dirs, photo_path):
-    """On a CPU each replicate's network call runs on a worker of one intra-op thread, so a seed
-    samples the same on a machine with 1 or 3 threads (and the workers run side by side)."""
-    import threading
-
-    from matview.diffusion import models
-
-    network = models.load(model_dirs["colocated"])
-    forward, seen = network.forward, []
-
-    def recording_forward(*args, **kwargs):
-        seen.append((threading.current_thread().name, torch.get_num_threads()))
-        return forward(*args, **kwargs)
-
-    network.forward = recording_forward
-    common = dict(variant="colocated", seeds=[4, 7], steps=2, model=network, resolution=SIZE, device="cpu",
-                  progress=False, photo_guidance=0.0, precision="bf16")
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        single = capture(photo_path, **common).replicates
-        torch.set_num_threads(3)
-        seen.clear()
-        several = capture(photo_path, **common).replicates
-    finally:
-        torch.set_num_threads(threads)
-    assert torch.equal(single, several)
-    assert seen and all(name.startswith("matview-network") and count == 1 for name, count in seen)
-    assert len({name for name, _ in seen}) >= 2  # the two replicates of a step side by side
-
-
 def test_callback_streams_each_step_with_its_seeds(model_dirs, photo_path):
     events = []
     result = capture(photo_path, variant="colocated", seeds=[2, 3, 8], batch_size=2, steps=3,
