@@ -47,8 +47,8 @@ DEFAULT_PHOTO_GUIDANCE_ITERATIONS = 8
 DEFAULT_REFINE_ITERATIONS = 16
 #: the sampler steps an unguided capture sampled below its size runs at full size on its enlarged
 #: estimate (`matview.capture.pipeline`; benchmarks/README.md, "Quality versus time": 8 Euler-A steps at
-#: 128² finished with 3 at 256² score better than 8 at 256² in ~60 % of the time)
-DEFAULT_FINISH_STEPS = 3
+#: 128² finished at 256² score better than 8 at 256²; with 1 finishing step better than with 3, in 0.6 of their time)
+DEFAULT_FINISH_STEPS = 1
 #: what a capture assumes about the flash photo's light (`matview.capture.flash_geometry`): estimate
 #: the flash (its offset beside the lens, 1/r² falloff, a radial gain) at the camera distance,
 #: also estimate the field of view (EXIF focal length, else fitted), the paper's geometry with the light

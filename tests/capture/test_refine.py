@@ -13,7 +13,7 @@ from matview.capture.refine import enlarged, refine
 from matview.capture.tileable import SEAMLESS_RATIO, periodic_blend, seam_ratios
 from matview.core import variants
 from matview.core.maps import SVBRDF
-from matview.core.settings import CAPTURE
+from matview.core.settings import CAPTURE, DEFAULT_FINISH_STEPS
 from matview.render import render_colocated
 from tests.synthetic_materials import smooth_material
 
@@ -97,28 +97,32 @@ def test_the_default_sizes_refine_guided_captures_to_twice_the_models_size():
 def test_an_unguided_capture_below_its_size_finishes_its_last_steps_at_full_size():
     common = dict(variant="colocated", steps=3, resolution=64, sample_resolution=32, photo_guidance=0.0,
                   device="cpu", progress=False)
+    default = capture(str(PHOTO), seeds=[2], **common)
+    assert default.settings["finish_steps"] == DEFAULT_FINISH_STEPS == 1 and default.settings["refine_iterations"] is None
+    common["finish_steps"] = 3
     together = capture(str(PHOTO), seeds=[1, 2], batch_size=2, **common)
     alone = capture(str(PHOTO), seeds=[2], **common)
-    assert together.replicates.shape == (2, 10, 64, 64)
-    assert together.settings["finish_steps"] == 3 and together.settings["refine_iterations"] is None
+    assert together.replicates.shape == (2, 10, 64, 64) and together.settings["finish_steps"] == 3
     assert torch.equal(alone.replicates[0], together.replicates[1])  # each seed's own noise stream, per item
-    only_enlarged = capture(str(PHOTO), seeds=[2], finish_steps=0, **common)
-    two = capture(str(PHOTO), seeds=[2], finish_steps=2, **common)
+    only_enlarged = capture(str(PHOTO), seeds=[2], **{**common, "finish_steps": 0})
+    two = capture(str(PHOTO), seeds=[2], **{**common, "finish_steps": 2})
     assert only_enlarged.settings["finish_steps"] is None
     # finishing resamples at full size: detail a bilinear enlargement cannot have (the maps differ from it)
     assert (alone.replicates - only_enlarged.replicates).abs().mean() > 1e-3
-    assert not torch.equal(two.replicates, alone.replicates)
+    assert not torch.equal(two.replicates, alone.replicates) and not torch.equal(default.replicates, two.replicates)
     # more finishing steps than steps: all of them at full size, from the sample's estimate
-    every = capture(str(PHOTO), seeds=[2], finish_steps=9, **common)
+    every = capture(str(PHOTO), seeds=[2], **{**common, "finish_steps": 9})
     assert every.replicates.shape == (1, 10, 64, 64) and every.settings["finish_steps"] == 3  # as used
     with pytest.raises(ValueError, match="finish_steps must be a non-negative integer"):
         CAPTURE.replace(finish_steps=-1)
-    guided = capture(str(PHOTO), seeds=[2], **{**common, "photo_guidance": 1.0, "refine_iterations": 2})
+    guided = capture(str(PHOTO), seeds=[2], **{**common, "finish_steps": DEFAULT_FINISH_STEPS, "photo_guidance": 1.0,
+                                               "refine_iterations": 2})
     assert guided.settings["finish_steps"] is None and guided.settings["refine_iterations"] == 2
 
 
-def test_a_finished_tileable_capture_has_no_seam():
+@pytest.mark.parametrize("finish_steps", [DEFAULT_FINISH_STEPS, 3])
+def test_a_finished_tileable_capture_has_no_seam(finish_steps):
     result = capture(str(PHOTO), num_seeds=1, steps=4, resolution=64, sample_resolution=32, tileable=True,
-                     photo_guidance=0.0, progress=False, device="cpu")
-    assert result.settings["finish_steps"] == 3
+                     photo_guidance=0.0, progress=False, device="cpu", finish_steps=finish_steps)
+    assert result.settings["finish_steps"] == finish_steps
     assert max(seam_ratios(result.replicates[0]).values()) < SEAMLESS_RATIO
