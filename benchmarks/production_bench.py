@@ -90,12 +90,13 @@ def seam_figures(*, num_seeds: int = 4, steps: int = 20, resolution: int | None 
 
 
 def native_seam(*, resolution: int = 1024, family: str = "stone", num_seeds: int = 1, seed: int = 7,
-                model: str | None = None) -> dict:
+                model: str | None = None, keep: str | Path | None = None) -> dict:
     """The default tileable capture's seam ratio per map and replicate on a photo taken at the
     capture's own size (no enlargement): a procedural `family` material rendered at 5/4 of
     `resolution`² and cropped to its central `resolution`², so that neither the material nor the
     photo tiles, photographed under the paper's flash; with the seam ratio of the photo itself
-    taken as a diffuse map and of the reference maps, against which the capture's are judged."""
+    taken as a diffuse map and of the reference maps, against which the capture's are judged.
+    keep: a folder to write the photo and the capture into (`matview.capture` output)."""
     import torch
 
     from matview.capture import capture
@@ -118,7 +119,12 @@ def native_seam(*, resolution: int = 1024, family: str = "stone", num_seeds: int
         start = time.perf_counter()
         result = capture(photo, tileable=True, resolution=resolution, num_seeds=num_seeds, progress=False,
                          **({} if model is None else {"model": model}))
-    out["seconds"] = time.perf_counter() - start
+        out["seconds"] = time.perf_counter() - start
+        if keep is not None:
+            from matview.capture.output import write_capture
+
+            write_capture(result, keep)
+            write_image(Path(keep) / photo.name, to_display(linear).clamp(0, 1).permute(1, 2, 0))
     out["seam_ratios"] = [seam_ratios(replicate) for replicate in result.replicates]
     return out
 
@@ -148,10 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--native-seam", metavar="FAMILY", help="only the tileable seam on a native photo of a "
                         "procedural FAMILY material (stone, wood, ...) at the largest of --sizes")
     parser.add_argument("--num-seeds", type=int, default=1, help="replicates of --native-seam")
+    parser.add_argument("--keep", metavar="DIR", help="write --native-seam's photo and capture into DIR")
     args = parser.parse_args(argv)
     sizes = tuple(int(s) for s in args.sizes.split(","))
     if args.native_seam:
-        print(json.dumps(native_seam(resolution=max(sizes), family=args.native_seam, num_seeds=args.num_seeds), indent=2))
+        print(json.dumps(native_seam(resolution=max(sizes), family=args.native_seam,
+                                     num_seeds=args.num_seeds, keep=args.keep), indent=2))
         return 0
     print(json.dumps(run_all(args.quick, sizes), indent=2))
     return 0
