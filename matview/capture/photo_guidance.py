@@ -107,8 +107,9 @@ class PhotoConsistentDenoiser:
         points blended with their mirror images the same way, the geometry that condition describes (under
         the true one a normal tilted towards the flash at one edge faces away at the other:
         normal seam ratios up to 48), the smoothness prior spans the wrap (else it smooths
-        the inside but not across the wrap: ratios 16–28 on real photos), and each pixel's photo
-        term is weighted by how much of it is the photo (`tileable.photo_share`: 0 on the edges).
+        the inside but not across the wrap: ratios 16–28 on real photos), and the photo term moves
+        a pixel's specular, roughness and normals only as much as the pixel is the photo's own
+        (`tileable.photo_share`: 0 on the edges; `_banded`), its diffuse fully.
     tilt_prior: weight of the prior against a large-scale tilt of the normals' correction
         (`low_pass_tilt`): the photo adds normal detail, not a bowl (default: TILT_PRIOR when
         periodic, else 0).
@@ -159,7 +160,8 @@ class PhotoConsistentDenoiser:
         self.flash = FlashGeometry.paper(self.camera_distance) if flash is None else flash
         height, width = self.photos[0].shape[-2:]
         self.positions = periodic_blend(pixel_positions(height, width)) if self.periodic else None
-        self.photo_weights = photo_share(height, width) if self.periodic else None
+        # (1, 1, H, W): how far the photo term may move the specular, roughness and normals of each pixel
+        self.share = photo_share(height, width)[None, None] if self.periodic else None
         self._carried: _Carried | None = None
         self.exposures: Tensor | None = None  # (N,) photo brightness over the maps' render, last step
 
@@ -203,12 +205,12 @@ class PhotoConsistentDenoiser:
         if carried is not None:
             optimiser.load_state_dict(carried[2])
         for _ in range(self.iterations):
-            renders, photo = capture_lighting_renders(from_model_space(maps), photos, self.variant,
+            renders, photo = capture_lighting_renders(from_model_space(self._banded(maps)), photos, self.variant,
                                                       camera_distance=self.camera_distance, positions=self.positions,
                                                       flash=self.flash)
             if self.fit_exposure:
                 photo = self._at_render_exposure(photo, renders, log_exposure)
-            loss = (self.strength * display_mse(renders, photo, self.photo_weights)
+            loss = (self.strength * display_mse(renders, photo)
                     + closeness * (maps - estimate).square().mean(dim=(1, 2, 3))
                     + self.smoothness * smooth_total_variation(maps[:, 3:], TV_DELTA, wrap=self.periodic))
             if self.tilt_prior:
@@ -217,6 +219,18 @@ class PhotoConsistentDenoiser:
             (loss.sum() * pixels).backward()
             optimiser.step()
         return maps.detach(), log_exposure.detach(), optimiser.state_dict()
+
+    def _banded(self, maps: Tensor) -> Tensor:
+        """`maps` (N, 10, H, W) as the photo term sees them: in a tileable capture the gradient it
+        sends to the specular, roughness and normals of a pixel is scaled by `tileable.photo_share`
+        (the border bands show two places of the photo at once, which fitted there make a normal
+        seam), while the diffuse is fitted to the whole periodic photo (faded out with the rest, the
+        bands kept the network's grain: a wood's diffuse seam ratio 1.37 at 512², 0.39 so)."""
+        if self.share is None:
+            return maps
+        rest = maps[:, 3:]
+        share = self.share.to(maps.device, maps.dtype)
+        return torch.cat([maps[:, :3], rest * share + (rest * (1 - share)).detach()], dim=1)
 
     @staticmethod
     def _at_render_exposure(photo: Tensor, renders: Tensor, log_exposure: Tensor) -> Tensor:

@@ -307,6 +307,27 @@ def test_a_tileable_phone_photo_darker_at_its_edges_does_not_fit_as_a_bowl_of_no
         guidance.TILT_PRIOR = original
 
 
+def test_tileable_photo_term_fits_the_diffuse_in_the_border_bands_and_the_rest_by_its_photo_share():
+    """In a tileable capture the border bands show the photo cross-faded with its mirror: the photo
+    term still fits the diffuse there (faded out, the bands kept the network's grain), but moves the
+    specular, roughness and normals only by `photo_share` (fitted there, they make a normal seam)."""
+    from matview.capture.tileable import photo_share
+
+    photo = torch.rand(3, 16, 16)
+    periodic = PhotoConsistentDenoiser(lambda x, sigma, cond: x, [photo], "colocated", periodic=True)
+    ordinary = PhotoConsistentDenoiser(lambda x, sigma, cond: x, [photo], "colocated")
+    maps = torch.rand(2, 10, 16, 16, requires_grad=True)
+    assert ordinary._banded(maps) is maps
+    banded = periodic._banded(maps)
+    torch.testing.assert_close(banded, maps.detach())  # the same values: only the gradient differs
+    direction = torch.randn(2, 10, 16, 16, generator=torch.Generator().manual_seed(0))
+    banded.mul(direction).sum().backward()
+    weights = torch.ones(2, 10, 16, 16)
+    weights[:, 3:] = photo_share(16, 16)
+    torch.testing.assert_close(maps.grad, direction * weights)
+    assert maps.grad[:, :3, 0].abs().min() > 0 and maps.grad[:, 3:, 0].abs().max() == 0  # on the edge: diffuse only
+
+
 def test_a_weighted_photo_term_is_a_weighted_mean():
     from matview.capture.tileable import photo_share
 
