@@ -50,6 +50,13 @@ class Configuration:
         return arguments
 
 
+def _plain_finished(steps: int, finish_steps: int, what: str) -> Configuration:
+    """Plain Euler-A `steps` at 128², the last `finish_steps` of them again at 256²."""
+    return Configuration(f"euler-a{steps}-plain-f{finish_steps}-s256", 256,
+                         {"resolution": 256, "sample_resolution": 128, "finish_steps": finish_steps,
+                          "sampler": "euler_a", "steps": steps, "photo_guidance": 0, "precision": "auto"}, what)
+
+
 # every configuration spells out its sampling, so the rows keep their meaning when the defaults change
 PAPER = {"sampler": "euler_a", "steps": 20}
 # (fp32: the table's rows were measured so; `precision auto` has since picked bf16 for guided captures on bf16 CPUs)
@@ -95,18 +102,10 @@ CONFIGURATIONS: tuple[Configuration, ...] = (
     Configuration("euler-a8-plain-c128-s256", 256, {"resolution": 256, "sample_resolution": 128, "finish_steps": 0,
                                                     "sampler": "euler_a", "steps": 8, "photo_guidance": 0, "precision": "auto"},
                   "plain Euler-A 8 steps at 128², enlarged to 256²"),
-    Configuration("euler-a8-plain-f3-s256", 256, {"resolution": 256, "sample_resolution": 128, "finish_steps": 3,
-                                                  "sampler": "euler_a", "steps": 8, "photo_guidance": 0, "precision": "auto"},
-                  "plain Euler-A 8 steps at 128², the last 3 again at 256² (the plain default at 256² in sessions 15-16)"),
-    Configuration("euler-a8-plain-f2-s256", 256, {"resolution": 256, "sample_resolution": 128, "finish_steps": 2,
-                                                  "sampler": "euler_a", "steps": 8, "photo_guidance": 0, "precision": "auto"},
-                  "the same, the last 2 steps again at 256² (session 17)"),
-    Configuration("euler-a8-plain-f1-s256", 256, {"resolution": 256, "sample_resolution": 128, "finish_steps": 1,
-                                                  "sampler": "euler_a", "steps": 8, "photo_guidance": 0, "precision": "auto"},
-                  "the same, the last step again at 256² (the plain default at 256² since session 17)"),
-    Configuration("euler-a6-plain-f2-s256", 256, {"resolution": 256, "sample_resolution": 128, "finish_steps": 2,
-                                                  "sampler": "euler_a", "steps": 6, "photo_guidance": 0, "precision": "auto"},
-                  "plain Euler-A 6 steps at 128², the last 2 again at 256² (session 17)"),
+    _plain_finished(8, 3, "plain Euler-A 8 steps at 128², the last 3 again at 256² (the plain default at 256² in sessions 15-16)"),
+    _plain_finished(8, 2, "the same, the last 2 steps again at 256² (session 17)"),
+    _plain_finished(8, 1, "the same, the last step again at 256² (the plain default at 256² since session 17)"),
+    _plain_finished(6, 2, "plain Euler-A 6 steps at 128², the last 2 again at 256² (session 17)"),
     Configuration("default", 256, {}, "the default capture as shipped (`matview capture PHOTO`: the row above with "
                   "--precision auto, bf16 here; its score: the bf16 row)", scored=False),
     Configuration("plain-256", 256, {"resolution": 256, "sample_resolution": 256, **PAPER, "photo_guidance": 0}, "plain Euler-A 20 steps at 256² (time only)", scored=False),

@@ -113,9 +113,10 @@ def native_seam(*, resolution: int = 1024, family: str = "stone", num_seeds: int
     out = {"name": f"native {resolution}² tileable seam", "family": family, "material_seed": seed,
            "photo_as_diffuse": seam_ratios(torch.cat([linear, maps[3:]], 0)[None])["diffuse"],
            "reference_maps": seam_ratios(maps[None])}
+    display = to_display(linear).clamp(0, 1).permute(1, 2, 0)
     with tempfile.TemporaryDirectory() as folder:
         photo = Path(folder) / f"photo-{family}.png"
-        write_image(photo, to_display(linear).clamp(0, 1).permute(1, 2, 0))
+        write_image(photo, display)
         start = time.perf_counter()
         result = capture(photo, tileable=True, resolution=resolution, num_seeds=num_seeds, progress=False,
                          **({} if model is None else {"model": model}))
@@ -124,7 +125,7 @@ def native_seam(*, resolution: int = 1024, family: str = "stone", num_seeds: int
             from matview.capture.output import write_capture
 
             write_capture(result, keep)
-            write_image(Path(keep) / photo.name, to_display(linear).clamp(0, 1).permute(1, 2, 0))
+            write_image(Path(keep) / photo.name, display)
     out["seam_ratios"] = [seam_ratios(replicate) for replicate in result.replicates]
     return out
 

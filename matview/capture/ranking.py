@@ -73,16 +73,12 @@ def check_replicates(replicates: Tensor) -> None:
         raise ValueError(f"replicates must be SVBRDF maps (N, 10, H, W), got {tuple(replicates.shape)}")
 
 
-def display_mse(renders: Tensor, photo: Tensor, weights: Tensor | None = None) -> Tensor:
+def display_mse(renders: Tensor, photo: Tensor) -> Tensor:
     """Mean squared difference of renders and photo after display gamma 2.2 (so dark and bright
-    regions weigh alike), per image: (..., 3, H, W) × (3, H, W) → (...), each pixel weighted by
-    `weights` (H, W) if given (a weighted mean). Unclipped, so it stays differentiable for
-    fitting (the optimisation baseline, photo guidance)."""
+    regions weigh alike), per image: (..., 3, H, W) × (3, H, W) → (...). Unclipped, so it stays
+    differentiable for fitting (the optimisation baseline, photo guidance)."""
     difference = (renders + 1e-4).pow(1 / DISPLAY_GAMMA) - (photo + 1e-4).pow(1 / DISPLAY_GAMMA)
-    if weights is None:
-        return difference.square().mean(dim=(-3, -2, -1))
-    weights = weights.to(difference)
-    return (difference.square() * weights).mean(dim=(-3, -2, -1)) / weights.mean()
+    return difference.square().mean(dim=(-3, -2, -1))
 
 
 # Most pixels (replicates × H × W) rendered and compared per LPIPS call: all 16 replicates

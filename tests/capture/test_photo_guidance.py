@@ -328,13 +328,8 @@ def test_tileable_photo_term_fits_the_diffuse_in_the_border_bands_and_the_rest_b
     assert maps.grad[:, :3, 0].abs().min() > 0 and maps.grad[:, 3:, 0].abs().max() == 0  # on the edge: diffuse only
 
 
-def test_a_weighted_photo_term_is_a_weighted_mean():
+def test_the_photo_share_is_zero_on_the_edges_and_one_inside():
     from matview.capture.tileable import photo_share
 
-    renders, photo = torch.rand(2, 3, 16, 16), torch.rand(3, 16, 16)
-    torch.testing.assert_close(display_mse(renders, photo, torch.ones(16, 16)), display_mse(renders, photo))
     share = photo_share(16, 16)
     assert share[0].abs().max() == 0 and share[:, -1].abs().max() == 0 and share[8, 8] == 1
-    inside = torch.zeros(16, 16)
-    inside[4:12, 4:12] = 1.0
-    torch.testing.assert_close(display_mse(renders, photo, inside), display_mse(renders[..., 4:12, 4:12], photo[:, 4:12, 4:12]))
